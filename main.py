@@ -1,6 +1,6 @@
-"""lirafusion command line: `python main.py [serve|render|detect|train|eval|simulate|bench] ...`."""
+"""lirafusion command line: `python main.py [serve|render|desktop|simulate|train|eval|detect|report] ...`."""
 
-from lirafusion.cli import main
+from commands import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

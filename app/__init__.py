@@ -1,9 +1,12 @@
 """The inspection app: a viser web viewer over the detector and a nuScenes frame browser, a headless
 Open3D PNG renderer for CI and reports, and a native Open3D desktop viewer.
 
-Module map: `models` (which weights back each toggle combination), `frame_source` (frames with an
-LRU cache), `inference` (background worker, latest request wins, per-(frame, settings) cache),
-`client_state` (one browser tab's settings), `scene_draw` / `gates` / `metrics_panel` / `compare` /
-`export` (what a tab shows), `viewer_session` (one tab's GUI and scene), `server` (the one owner of the
-viser server), `offscreen` / `headless` (PNG export), `desktop` (Open3D window), `cli` (subcommands).
+Module map: `prediction` (model settings in, predictions out), `models` (which weights back each
+toggle combination), `frame_source` (frames with an LRU cache), `inference` (background worker, latest
+request wins, per-(frame, settings) cache), `controller` (one frontend's wanted vs shown detections,
+shared by all three frontends), `context` (what the frontends of a process share), `client_state` (one
+browser tab's settings), `scene_draw` / `gates` / `metrics_panel` / `compare` / `export` (what a tab
+shows), `panels` (the web viewer's GUI folders), `viewer_session` (one tab), `server` (the one owner of
+the viser server), `offscreen` / `headless` (PNG export), `desktop` (Open3D window). The command lines
+live in `commands/`.
 """

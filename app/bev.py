@@ -9,16 +9,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
+from app import colormap
+from app.scene_draw import HEIGHT_RANGE_M, ego_box_in_lidar
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.geometry import bev_corners
 
-from app import colormap
-from app.scene_draw import HEIGHT_RANGE_M, ego_box_in_lidar
-
-# The paper's detection range is +-51.2 m (DESIGN.md §1); the view shows all of it.
+# The paper's detection range is +-51.2 m (docs/design.md §1); the view shows all of it.
 DEFAULT_EXTENT_M = 51.2
 DEFAULT_SIZE_PX = 800
 BOX_THICKNESS_PX = 2
@@ -60,8 +60,6 @@ def _splat(img: np.ndarray, pix: np.ndarray, colors: np.ndarray) -> None:
 
 
 def draw_boxes(img: np.ndarray, view: BevView, layer: BoxLayer) -> None:
-    import cv2
-
     b = layer.boxes
     if not len(b):
         return
@@ -79,8 +77,6 @@ def render_bev(
     frame: Frame, layers: list[BoxLayer], view: BevView = BevView(), show_radar: bool = True, title: str = ""
 ) -> np.ndarray:
     """(size, size, 3) uint8 RGB: LiDAR points by height, radar points, the ego, and the box layers."""
-    import cv2
-
     img = np.full((view.size_px, view.size_px, 3), colormap.BACKGROUND_RGB, np.uint8)
     pts = frame.lidar
     order = np.argsort(LIDAR.col(pts, "z"), kind="stable")  # low points first: roofs stay on top

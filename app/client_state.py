@@ -1,18 +1,18 @@
 """One browser tab's state: where it is in the data, what it asked the model for, and how it draws.
 
-Plain data (no viser, no torch): the viewer's callbacks change it, the drawing reads it, and the
-tests check it. Values that change what the model computes live in `ModelSettings`; everything else
-is display-only and never triggers inference.
+Plain frozen data (no viser, no torch): the viewer's callbacks replace it (`dataclasses.replace`), the
+drawing reads it, and the tests check it. Values that change what the model computes live in
+`ModelSettings` (handed to the tab's `DetectionController`); everything else is display-only and never
+triggers inference.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import Enum
 
+from app.prediction import ModelSettings
 from lirafusion.classes import CLASSES
-
-from app.models import ModelSettings
 
 
 class ColorMode(str, Enum):
@@ -38,13 +38,13 @@ class GateModality(str, Enum):
 
 
 # Defaults a new tab starts with.
-DEFAULT_SCORE_THRESHOLD = 0.3  # above the head's 0.1 decode floor (DESIGN.md §1), so the view is not cluttered
+DEFAULT_SCORE_THRESHOLD = 0.3  # above the head's 0.1 decode floor (docs/design.md §1), so the view is not cluttered
 DEFAULT_POINT_SIZE_M = 0.06  # world units: about a LiDAR return's footprint at 20 m
 DEFAULT_FPS = 2.0  # nuScenes keyframes are 2 Hz: real time
 MAX_FPS = 20.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class ClientState:
     scene_index: int = 0
     frame_index: int = 0
@@ -67,9 +67,6 @@ class ClientState:
     drape_gates: bool = False
     compare: bool = False
     compare_model: ModelSettings = field(default_factory=lambda: ModelSettings(radar=False))
-
-    def with_model(self, **changes) -> ModelSettings:
-        return replace(self.model, **changes)
 
 
 def step_frame(state: ClientState, n_frames: int, delta: int, wrap: bool) -> int:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import matplotlib
 import numpy as np
 
-from lirafusion.classes import CLASSES
 
 LUT_SIZE = 256
 
@@ -29,8 +29,6 @@ RADAR_CHANNEL_COLORS = np.array(
 @lru_cache(maxsize=8)
 def lut(name: str = "viridis") -> np.ndarray:
     """(256, 3) uint8 samples of a matplotlib colour map."""
-    import matplotlib
-
     cmap = matplotlib.colormaps[name]
     return (np.asarray(cmap(np.linspace(0.0, 1.0, LUT_SIZE)))[:, :3] * 255.0 + 0.5).astype(np.uint8)
 
@@ -41,9 +39,3 @@ def apply(values: np.ndarray, vmin: float, vmax: float, name: str = "viridis") -
     span = max(float(vmax) - float(vmin), 1e-12)
     idx = np.nan_to_num((v - vmin) / span * (LUT_SIZE - 1), nan=0.0)
     return lut(name)[np.clip(idx, 0, LUT_SIZE - 1).astype(np.int32)]
-
-
-def class_colors() -> dict[str, tuple[int, int, int]]:
-    """A distinct colour per detection class (tab10), for per-class legends and charts."""
-    t = lut("tab10")
-    return {c: tuple(int(x) for x in t[int(i * (LUT_SIZE - 1) / 9)]) for i, c in enumerate(CLASSES)}

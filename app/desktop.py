@@ -1,10 +1,10 @@
 """The frame browser in a native Open3D window (`open3d.visualization.gui`), for a workstation.
 
-The same data, models, background worker and per-frame metrics as the web viewer: a 3D scene widget
-(points, boxes with 3D labels, radar, ego) and a side panel (scene, frame slider, prev/next, radar /
-fusion / gating toggles, score threshold, GT / prediction switches, the metrics text). Left/right
-arrow keys step through keyframes. Inference runs on the worker thread; its results are handed to
-the GUI thread with `post_to_main_thread` and drawn only if they are still what the window wants.
+The same data, models, background worker, detection controller and per-frame metrics as the web viewer:
+a 3D scene widget (points, boxes with 3D labels, radar, ego) and a side panel (scene, frame slider,
+prev/next, radar / fusion / gating toggles, score threshold, GT / prediction switches, the metrics text).
+Left/right arrow keys step through keyframes. Inference runs on the worker thread; the controller hands
+its results to the GUI thread (`post_to_main_thread`) and this window only draws what it shows.
 """
 
 from __future__ import annotations
@@ -13,21 +13,25 @@ import logging
 import os
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-from lirafusion.config import GateMode
-from lirafusion.data.schema import LIDAR, RADAR
+import open3d as o3d
+from open3d.visualization import gui, rendering
+from PIL import ImageGrab
 
 from app import colormap, scene_draw
 from app.client_state import ClientState
+from app.context import AppContext
+from app.controller import DetectionController, Slot, SlotChange
+from app.export import save_png
 from app.frame_source import FrameSource
-from app.inference import InferenceKey
-from app.metrics_panel import METRICS_UNAVAILABLE, latency_markdown, per_frame_metrics
-from app.models import FusionToggle, ModelZoo, Prediction
+from app.metrics_panel import frame_summary, summary_text
+from app.models import ModelZoo
 from app.offscreen import LINE_WIDTH_PX, POINT_SIZE_PX, RADAR_POINT_SIZE_PX, BoxSet, box_lineset_arrays
-from app.viewer_session import AppContext
+from lirafusion.config import FusionMode, GateMode
+from lirafusion.data.schema import LIDAR, RADAR
 
 log = logging.getLogger(__name__)
 
@@ -37,42 +41,17 @@ MAX_DESKTOP_LABELS = 60  # Open3D draws every 3D label each frame: keep the high
 SCREENSHOT_SETTLE_S = 1.5  # after the first detections are drawn, before the window is captured
 
 
-def _metrics_text(frame, pred: Prediction | None, threshold: float) -> str:
-    if pred is None:
-        return "computing detections ..."
-    lines = [pred.model_name, pred.settings.label, ""]
-    m = per_frame_metrics(frame, pred, threshold)
-    if m is None:
-        lines.append(METRICS_UNAVAILABLE)
-    else:
-        lines.append(f"at {m.dist_th:g} m, score >= {threshold:.2f}: TP {m.tp}  FP {m.fp}  FN {m.fn}")
-        for name, c in m.classes.items():
-            lines.append(f"  {name:<12} TP {c.tp:<3} FP {c.fp:<4} FN {c.fn:<3} AP {c.ap:.3f}" if c.ap == c.ap
-                         else f"  {name:<12} TP {c.tp:<3} FP {c.fp:<4} FN {c.fn:<3}")
-        lines.append(f"frame AP {m.mean_ap:.3f}" if m.mean_ap == m.mean_ap else "frame AP –")
-    lines.append("")
-    lat = latency_markdown(pred).splitlines()
-    lines += [row.strip("|").replace(" | ", ": ").replace("*", "") for row in lat[2:] if row.startswith("|")]
-    lines.append(lat[-1])
-    return "\n".join(lines)
-
-
 class DesktopViewer:
     def __init__(self, ctx: AppContext, scene_index: int = 0, frame_index: int = 0):
-        import open3d.visualization.gui as gui
-        import open3d.visualization.rendering as rendering
-
-        self.gui, self.rendering = gui, rendering
         self.ctx = ctx
         self.state = ClientState(scene_index=scene_index, frame_index=frame_index)
         self.frame = None
-        self.want: InferenceKey | None = None
-        self.shown: Prediction | None = None
-        self.first_drawn = threading.Event()
         self._labels: list = []
         app = gui.Application.instance
         self.app = app
         self.window = app.create_window("LiRaFusion inspector (desktop)", *WINDOW_SIZE)
+        self.controller = DetectionController(ctx.worker, self._on_detections, dispatch=self._on_gui_thread)
+        self.controller.set_settings(Slot.A, self.state.model)
         w = self.window
         em = w.theme.font_size
         self.widget = gui.SceneWidget()
@@ -90,7 +69,7 @@ class DesktopViewer:
     # ----- layout and widgets -----
 
     def _build_panel(self, em: float) -> None:
-        gui, src, st = self.gui, self.ctx.source, self.state
+        src, st = self.ctx.source, self.state
         p = self.panel
         p.add_child(gui.Label("Scene"))
         self.scene_combo = gui.Combobox()
@@ -118,10 +97,10 @@ class DesktopViewer:
         self.radar_check.set_on_checked(lambda on: self.set_model(radar=bool(on)))
         p.add_child(self.radar_check)
         self.fusion_combo = gui.Combobox()
-        for t in FusionToggle:
-            self.fusion_combo.add_item(t.value)
+        for m in FusionMode:
+            self.fusion_combo.add_item(m.value)
         self.fusion_combo.selected_text = st.model.fusion.value
-        self.fusion_combo.set_on_selection_changed(lambda text, i: self.set_model(fusion=FusionToggle(text)))
+        self.fusion_combo.set_on_selection_changed(lambda text, i: self.set_model(fusion=FusionMode(text)))
         p.add_child(self.fusion_combo)
         self.gate_combo = gui.Combobox()
         for g in GateMode:
@@ -152,11 +131,10 @@ class DesktopViewer:
     def _on_layout(self, layout_context) -> None:
         r = self.window.content_rect
         pw = PANEL_WIDTH_EM * self.window.theme.font_size
-        self.widget.frame = self.gui.Rect(r.x, r.y, r.width - pw, r.height)
-        self.panel.frame = self.gui.Rect(r.get_right() - pw, r.y, pw, r.height)
+        self.widget.frame = gui.Rect(r.x, r.y, r.width - pw, r.height)
+        self.panel.frame = gui.Rect(r.get_right() - pw, r.y, pw, r.height)
 
     def _on_key(self, event):
-        gui = self.gui
         if event.type == gui.KeyEvent.DOWN and event.key in (gui.KeyName.RIGHT, gui.KeyName.LEFT):
             self.step(+1 if event.key == gui.KeyName.RIGHT else -1)
             return gui.Widget.EventCallbackResult.HANDLED
@@ -165,29 +143,45 @@ class DesktopViewer:
     # ----- state changes (GUI thread) -----
 
     def set_scene(self, i: int) -> None:
-        self.state.scene_index, self.state.frame_index = int(i), 0
+        self.state = replace(self.state, scene_index=int(i), frame_index=0)
         self.show_frame(reset_camera=True)
 
     def set_frame(self, i: int) -> None:
         n = len(self.ctx.source.scenes[self.state.scene_index].sample_tokens)
         i = min(max(i, 0), n - 1)
         if i != self.state.frame_index:
-            self.state.frame_index = i
+            self.state = replace(self.state, frame_index=i)
             self.show_frame()
 
     def step(self, delta: int) -> None:
         self.set_frame(self.state.frame_index + delta)
 
     def set_model(self, **changes) -> None:
-        from dataclasses import replace
-
-        self.state.model = replace(self.state.model, **changes)
-        self.request()
+        self.state = replace(self.state, model=replace(self.state.model, **changes))
+        self.controller.set_settings(Slot.A, self.state.model)
 
     def set_display(self, **changes) -> None:
-        for k, v in changes.items():
-            setattr(self.state, k, v)
+        self.state = replace(self.state, **changes)
         self.draw_boxes()
+
+    # ----- detections -----
+
+    def _on_gui_thread(self, fn) -> None:
+        """The controller's dispatch: Open3D widgets may only be touched from the GUI thread."""
+        if threading.current_thread() is threading.main_thread():
+            fn()
+        else:
+            self.app.post_to_main_thread(self.window, fn)
+
+    def _on_detections(self, change: SlotChange) -> None:
+        if change.error is not None:
+            self.metrics.text = f"inference failed: {type(change.error).__name__}: {change.error}"
+            return
+        try:
+            self.draw_boxes()
+        except Exception as e:  # Open3D swallows exceptions of posted callbacks: log them
+            log.exception("drawing the detections failed")
+            self.metrics.text = f"drawing failed: {type(e).__name__}: {e}"
 
     # ----- drawing -----
 
@@ -205,8 +199,6 @@ class DesktopViewer:
         for name in ("lidar", "radar"):
             if scene.has_geometry(name):
                 scene.remove_geometry(name)
-        import open3d as o3d
-
         V = o3d.utility.Vector3dVector
         pc = o3d.geometry.PointCloud(V(LIDAR.cols(f.lidar, "x", "y", "z").astype(np.float64)))
         pc.colors = V(scene_draw.point_colors(f, st.color_mode).astype(np.float64) / 255.0)
@@ -218,13 +210,11 @@ class DesktopViewer:
         if reset_camera:
             eye, target = scene_draw.chase_view(f)
             self.widget.look_at(target.astype(np.float32), eye.astype(np.float32), np.array([0, 0, 1], np.float32))
-        if self.shown is not None and self.shown.sample_token != f.sample_token:
-            self.shown = None
+        self.controller.set_frame(f.sample_token)  # drops the previous frame's boxes, or draws cached ones
         self.draw_boxes()
-        self.request()
 
     def _material(self, size: float, line: bool):
-        m = self.rendering.MaterialRecord()
+        m = rendering.MaterialRecord()
         m.shader = "unlitLine" if line else "defaultUnlit"
         if line:
             m.line_width = size
@@ -233,8 +223,6 @@ class DesktopViewer:
         return m
 
     def _lineset(self, bs: BoxSet):
-        import open3d as o3d
-
         pts, idx = box_lineset_arrays(bs.boxes)
         ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(pts), o3d.utility.Vector2iVector(idx.astype(np.int32)))
         ls.colors = o3d.utility.Vector3dVector(np.tile(np.array(bs.color, np.float64) / 255.0, (len(idx), 1)))
@@ -242,6 +230,7 @@ class DesktopViewer:
 
     def draw_boxes(self) -> None:
         scene, st, f = self.widget.scene, self.state, self.frame
+        shown = self.controller.shown(Slot.A)
         for name in ("gt", "pred", "ego"):
             if scene.has_geometry(name):
                 scene.remove_geometry(name)
@@ -252,62 +241,25 @@ class DesktopViewer:
                            self._material(LINE_WIDTH_PX, True))
         if st.show_gt and len(f.gt):
             scene.add_geometry("gt", self._lineset(BoxSet(f.gt.boxes, colormap.GT_COLOR)), self._material(LINE_WIDTH_PX, True))
-        if st.show_pred and self.shown is not None:
-            b = scene_draw.filter_boxes(self.shown.boxes, st.score_threshold, st.classes)
+        if st.show_pred and shown is not None:
+            b = scene_draw.filter_boxes(shown.boxes, st.score_threshold, st.classes)
             if len(b):
                 scene.add_geometry("pred", self._lineset(BoxSet(b, colormap.PRED_COLOR)), self._material(LINE_WIDTH_PX, True))
                 order = np.argsort(-b.scores)[:MAX_DESKTOP_LABELS]
                 texts, pos = scene_draw.box_label_texts(b), scene_draw.label_positions(b)
                 for i in order:
                     lab = self.widget.add_3d_label(pos[i], texts[i])
-                    lab.color = self.gui.Color(0.6, 0.3, 0.0)
+                    lab.color = gui.Color(0.6, 0.3, 0.0)
                     self._labels.append(lab)
-        self.metrics.text = _metrics_text(f, self.shown, st.score_threshold)
+        self.metrics.text = ("computing detections ..." if shown is None
+                             else summary_text(frame_summary(f, shown, st.score_threshold)))
         self.window.set_needs_layout()  # the metrics text changes height
-
-    # ----- inference -----
-
-    def request(self) -> None:
-        if self.ctx.detector_problem:
-            self.metrics.text = self.ctx.detector_problem
-            return
-        key = InferenceKey.of(self.frame.sample_token, self.state.model)
-        self.want = key
-        if self.shown is not None and (self.shown.sample_token, self.shown.settings) != (key.sample_token, key.settings):
-            self.shown = None
-            self.draw_boxes()  # no stale boxes while the new setting computes
-
-        def done(k, pred, err):
-            def apply():
-                if k != self.want:
-                    return
-                if err is not None:
-                    self.metrics.text = f"inference failed: {type(err).__name__}: {err}"
-                    return
-                self.shown = pred
-                try:
-                    self.draw_boxes()
-                except Exception as e:  # Open3D swallows exceptions of posted callbacks: log them
-                    log.exception("drawing the detections failed")
-                    self.metrics.text = f"drawing failed: {type(e).__name__}: {e}"
-                self.first_drawn.set()
-
-            if threading.current_thread() is threading.main_thread():
-                apply()
-            else:
-                self.app.post_to_main_thread(self.window, apply)
-
-        self.ctx.worker.submit(0, key, done)
 
 
 def _grab_window(path: Path, viewer: DesktopViewer) -> None:
     """The whole window (widgets included) from the X display, else the 3D scene alone."""
-    from app.export import save_png
-
     display = os.environ.get("DISPLAY")
     if display:
-        from PIL import ImageGrab
-
         img = np.asarray(ImageGrab.grab(xdisplay=display).convert("RGB"))
         save_png(path, img)
         return
@@ -319,8 +271,6 @@ def run_desktop(
     source: FrameSource, zoo: ModelZoo, scene: str | None = None, frame: int = 0,
     screenshot: str | None = None, quit_after_s: float | None = None,
 ) -> int:
-    import open3d.visualization.gui as gui
-
     ctx = AppContext.create(source, zoo)
     app = gui.Application.instance
     app.initialize()
@@ -332,7 +282,7 @@ def run_desktop(
         t0 = time.monotonic()
         if screenshot:
             left = None if quit_after_s is None else max(quit_after_s - SCREENSHOT_SETTLE_S, 0.0)
-            viewer.first_drawn.wait(left)
+            viewer.controller.wait_for_predictions(left)
             time.sleep(SCREENSHOT_SETTLE_S)
             done = threading.Event()
 
@@ -355,5 +305,6 @@ def run_desktop(
     if screenshot or quit_after_s is not None:
         threading.Thread(target=background, daemon=True).start()
     app.run()
+    viewer.controller.close()
     ctx.close()
     return 0

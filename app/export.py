@@ -9,21 +9,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from app.prediction import Prediction
 from lirafusion.data.frame import Frame
-
-from app.models import Prediction
+from lirafusion.eval.results_json import Modality, results_from_boxes
 
 
 def results_dict(frames_and_predictions: Sequence[tuple[Frame, Prediction]]) -> dict:
     """{"meta": ..., "results": {sample_token: [box, ...]}}; meta says whether radar was fed."""
-    from lirafusion.eval.results_json import Modality, results_from_boxes
-
     frames = [f for f, _ in frames_and_predictions]
     preds = {f.sample_token: p.boxes for f, p in frames_and_predictions}
-    radar = any(p.radar_points_in > 0 or p.settings.radar and p.settings.fusion.mode.uses_radar
-                for _, p in frames_and_predictions)
-    return results_from_boxes(preds, frames, Modality(use_radar=bool(radar)))
+    radar = any(p.settings.canonical().radar for _, p in frames_and_predictions)
+    return results_from_boxes(preds, frames, Modality(use_radar=radar))
 
 
 def results_json_bytes(frames_and_predictions: Sequence[tuple[Frame, Prediction]]) -> bytes:
@@ -32,8 +30,6 @@ def results_json_bytes(frames_and_predictions: Sequence[tuple[Frame, Prediction]
 
 def png_bytes(img: np.ndarray) -> bytes:
     """(H, W, 3|4) uint8 RGB(A) -> PNG file bytes."""
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG")
     return buf.getvalue()

@@ -15,14 +15,13 @@ from typing import Protocol
 
 from lirafusion.config import InputConfig
 from lirafusion.data.frame import Frame
+from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
 # Frames kept in memory: a few seconds of playback either way plus the other tabs' frames.
 FRAME_CACHE_SIZE = 24
-# The embedded default data set (the simulator's `demo`), generated on first use.
-DEFAULT_DATASET = "demo"
 
 
 class SceneLike(Protocol):
@@ -104,25 +103,11 @@ class FrameSource:
             return sample_token in self._cache
 
 
-def open_dataset(dataroot: str | Path | None, version: str | None, inputs: InputConfig) -> FrameSource:
-    """A dataset folder (or, with no dataroot, the embedded demo data) read with the model's sweep counts.
+def open_dataset(dataroot: str | Path, version: str, inputs: InputConfig) -> FrameSource:
+    """A nuScenes dataset folder read with the model's sweep counts.
 
     `InputConfig` counts sweeps with the keyframe; `NuScenesFrames` counts the sweeps before it.
     """
-    from lirafusion.data.nuscenes_frames import NuScenesFrames
-
-    if dataroot is None:
-        try:
-            from lirafusion.sim.datasets import ensure_dataset
-        except ImportError as e:
-            raise DatasetError(
-                f"no --dataroot given and the embedded demo data cannot be generated ({e}); "
-                "pass --dataroot and --version of a nuScenes folder"
-            ) from None
-        dataroot, default_version = ensure_dataset(DEFAULT_DATASET)
-        version = version or default_version
-    if version is None:
-        raise DatasetError(f"{dataroot}: pass --version (the tables' folder name, e.g. v1.0-mini)")
     frames = NuScenesFrames(
         dataroot, version, lidar_sweeps=max(inputs.lidar_sweeps - 1, 0), radar_sweeps=max(inputs.radar_sweeps - 1, 0)
     )

@@ -9,11 +9,12 @@ BEV view and the 3D scene's top view show the LiDAR frame.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from app import colormap
 from app.client_state import GateModality, GateView
-from app.models import GateArrays
+from app.prediction import GateArrays
 
 GATE_RANGE = (0.0, 1.0)  # sigmoid output
 GATE_COLORMAP = "viridis"
@@ -50,8 +51,6 @@ def most_different_channels(g: np.ndarray, k: int = GRID_CHANNELS) -> np.ndarray
 
 def colorize(m: np.ndarray, size_px: int | None = None) -> np.ndarray:
     """(H, W) gate map -> (H', W', 3) uint8, +y up, nearest-neighbour scaled so the long side is size_px."""
-    import cv2
-
     img = colormap.apply(np.flipud(m), *GATE_RANGE, name=GATE_COLORMAP)
     if size_px is not None and max(m.shape) != size_px:
         s = size_px / max(m.shape)
@@ -60,8 +59,6 @@ def colorize(m: np.ndarray, size_px: int | None = None) -> np.ndarray:
 
 
 def _put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.4, color=TEXT_COLOR) -> None:
-    import cv2
-
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
 
 

@@ -3,6 +3,7 @@
 Per (frame, settings) it writes `<scene>_<frame>_<settings>_3d.png` (Open3D, chase camera),
 `_bev.png` (the exact BEV raster), `_gates.png` (the gate grid, models with middle fusion) and
 `_metrics.json` (per-frame metrics, latency, what the model was fed, which files were written).
+Detections come through a `DetectionController` and the shared worker, the same path as the viewers'.
 """
 
 from __future__ import annotations
@@ -15,29 +16,32 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lirafusion.config import GateMode
-
-from app import colormap, gates as gate_images
+from app import colormap
+from app import gates as gate_images
 from app.bev import BevView, BoxLayer, render_bev
+from app.context import AppContext
+from app.controller import DetectionController
 from app.export import save_png
 from app.frame_source import FrameSource
 from app.metrics_panel import frame_metrics_dict
-from app.models import FusionToggle, ModelSettings, ModelZoo
+from app.models import ModelZoo
 from app.offscreen import BoxSet, OffscreenRenderer, chase_camera, get_renderer
+from app.prediction import ModelSettings
 from app.scene_draw import filter_boxes
+from lirafusion.config import FusionMode, GateMode
 
 log = logging.getLogger(__name__)
 
 
 def parse_settings(text: str) -> ModelSettings:
-    """`FUSION[:GATE][:radar|:no-radar]`, e.g. `both`, `middle:channel_constant`, `both:channel_specific:no-radar`."""
+    """`FUSION[:GATE][:radar|:no-radar]`, e.g. `lo`, `middle:channel_constant`, `full:channel_specific:no-radar`."""
     parts = [p.strip() for p in text.split(":") if p.strip()]
     if not parts:
         raise ValueError("empty settings; expected FUSION[:GATE][:radar|:no-radar]")
     try:
-        fusion = FusionToggle(parts[0])
+        fusion = FusionMode(parts[0])
     except ValueError:
-        raise ValueError(f"settings {text!r}: fusion must be one of {[t.value for t in FusionToggle]}") from None
+        raise ValueError(f"settings {text!r}: fusion must be one of {[m.value for m in FusionMode]}") from None
     gate, radar = GateMode.CHANNEL_SPECIFIC, True
     for p in parts[1:]:
         if p in ("radar", "no-radar"):
@@ -102,19 +106,25 @@ def render_frames(
             for s in settings:
                 jobs.append((si, fi, s))
     renderer = renderer or get_renderer(options.width, options.height)
+    ctx = AppContext.create(source, zoo)
+    controller = DetectionController(ctx.worker)
     written: list[Path] = []
-    for si, fi, s in tqdm(jobs, desc="render", unit="image set"):
-        written += render_one(source, zoo, si, fi, s, out_dir, options, renderer)
+    try:
+        for si, fi, s in tqdm(jobs, desc="render", unit="image set"):
+            written += render_one(source, controller, si, fi, s, out_dir, options, renderer)
+    finally:
+        controller.close()
+        ctx.close()
     log.info("wrote %d files to %s", len(written), out_dir)
     return written
 
 
 def render_one(
-    source: FrameSource, zoo: ModelZoo, scene_index: int, frame_index: int, settings: ModelSettings,
-    out_dir: Path, options: RenderOptions, renderer: OffscreenRenderer,
+    source: FrameSource, controller: DetectionController, scene_index: int, frame_index: int,
+    settings: ModelSettings, out_dir: Path, options: RenderOptions, renderer: OffscreenRenderer,
 ) -> list[Path]:
     frame = source.frame(source.token(scene_index, frame_index))
-    pred = zoo.predict(frame, settings)
+    pred = controller.compute(frame.sample_token, settings)
     shown = filter_boxes(pred.boxes, options.score_threshold, None)
     stem = f"{frame.scene_name}_{frame_index:03d}_{pred.settings.slug}"
     gt = frame.gt.boxes if options.show_gt else filter_boxes(frame.gt.boxes, None, frozenset())

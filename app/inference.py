@@ -1,12 +1,11 @@
-"""Background inference: one worker thread, the latest request per tab wins, results cached per key.
+"""Background inference: one worker thread, the latest request per requester wins, results cached per key.
 
 GUI callbacks must return quickly (viser runs them on a small thread pool) and the two CPU cores are
-best used by one model run at a time, so every tab's requests go to one worker thread. Each tab
-("client") holds at most one pending request: a newer one replaces it, so toggling fast never queues
-stale work. Finished results go into an LRU cache keyed by (sample token, canonical settings) and are
-handed to the requester's callback together with their key; the tab draws them only if that key is
-still the one it wants (see `ViewerSession`), so a slow result never paints boxes of an old setting.
-Idle time is spent on prefetch requests (the next frames during playback).
+best used by one model run at a time, so every frontend's requests go to one worker thread. Each
+requester (a tab's slot, see `DetectionController`) holds at most one queued request: a newer one
+replaces it and the older one's Future is cancelled, so toggling fast never queues stale work. Results
+go into an LRU cache keyed by (sample token, canonical settings) and complete the requests' Futures;
+idle time is spent on prefetch requests (the next frames during playback).
 """
 
 from __future__ import annotations
@@ -15,10 +14,11 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
+from concurrent.futures import Future
 from dataclasses import dataclass
 
-from app.models import ModelSettings, Prediction
+from app.prediction import ModelSettings, Prediction
 
 log = logging.getLogger(__name__)
 
@@ -39,19 +39,22 @@ class InferenceKey:
         return cls(sample_token, settings.canonical())
 
 
-Callback = Callable[[InferenceKey, "Prediction | None", "BaseException | None"], None]
 Predictor = Callable[[InferenceKey], Prediction]
 
 
 def prediction_bytes(p: Prediction) -> int:
     n = p.boxes.as_array().nbytes + 64 * len(p.boxes)
-    if p.gates is not None:
-        n += sum(g.nbytes for g in p.gates.lidar) + sum(g.nbytes for g in p.gates.radar)
-    return n
+    return n + (p.gates.nbytes if p.gates is not None else 0)
+
+
+def _done_future(p: Prediction) -> Future:
+    f: Future = Future()
+    f.set_result(p)
+    return f
 
 
 class InferenceWorker:
-    """Runs `predictor(key)` off the callback threads, latest request per client first."""
+    """Runs `predictor(key)` off the callback threads, the oldest requester's latest request first."""
 
     def __init__(self, predictor: Predictor, cache_entries: int = CACHE_ENTRIES, cache_bytes: int = CACHE_BYTES):
         self._predictor = predictor
@@ -59,9 +62,8 @@ class InferenceWorker:
         self._cache_entries = cache_entries
         self._cache_bytes = cache_bytes
         self._bytes = 0
-        self._pending: OrderedDict[int, tuple[InferenceKey, Callback]] = OrderedDict()  # client -> request
+        self._pending: OrderedDict[Hashable, tuple[InferenceKey, Future]] = OrderedDict()  # requester -> request
         self._prefetch: OrderedDict[InferenceKey, None] = OrderedDict()
-        self._waiters: dict[InferenceKey, list[Callback]] = {}  # callbacks of the key being computed
         self._running: InferenceKey | None = None
         self._cv = threading.Condition()
         self._closed = False
@@ -79,24 +81,42 @@ class InferenceWorker:
                 self._cache.move_to_end(key)
             return p
 
-    def submit(self, client_id: int, key: InferenceKey, callback: Callback) -> bool:
-        """Ask for `key` on behalf of a client; replaces that client's pending request.
+    def request(self, requester: Hashable, key: InferenceKey) -> Future:
+        """A Future of `key`'s prediction on behalf of `requester`, replacing (cancelling) its queued one.
 
-        Returns True when the result was cached and the callback already ran (in this thread).
+        A cached result comes back as an already finished Future.
         """
         with self._cv:
+            displaced = self._pending.pop(requester, None)
             p = self._cache.get(key)
-            if p is None:
-                self._pending.pop(client_id, None)
-                self._pending[client_id] = (key, callback)
+            if p is not None:
+                self._cache.move_to_end(key)
+                fut = _done_future(p)
+            else:
+                fut = Future()
+                self._pending[requester] = (key, fut)
                 self._cv.notify_all()
-                return False
-        callback(key, p, None)
-        return True
+        if displaced is not None:
+            displaced[1].cancel()  # outside the lock: its callbacks run here
+        return fut
 
-    def cancel(self, client_id: int) -> None:
+    def submit(self, key: InferenceKey) -> Future:
+        """A Future of `key`'s prediction that displaces no one's request (scene metrics, exports, renders)."""
+        return self.request(object(), key)
+
+    def compute(self, key: InferenceKey, timeout: float | None = None) -> Prediction:
+        """Blocking: the cached result or a fresh run in the worker; raises the predictor's error."""
+        fut = self.submit(key)
+        try:
+            return fut.result(timeout)
+        except TimeoutError:
+            raise TimeoutError(f"inference of {key.sample_token} ({key.settings.label}) took over {timeout} s") from None
+
+    def cancel(self, requester: Hashable) -> None:
         with self._cv:
-            self._pending.pop(client_id, None)
+            pending = self._pending.pop(requester, None)
+        if pending is not None:
+            pending[1].cancel()
 
     def prefetch(self, keys: list[InferenceKey]) -> None:
         """Compute these when idle (oldest first), unless cached; replaces earlier prefetch requests."""
@@ -107,41 +127,18 @@ class InferenceWorker:
                     self._prefetch[k] = None
             self._cv.notify_all()
 
-    def compute(self, key: InferenceKey, timeout: float | None = None) -> Prediction:
-        """Blocking: the cached result or a fresh run in the worker (for scene evaluation and exports)."""
-        done = threading.Event()
-        box: dict[str, object] = {}
-
-        def cb(k, p, e):
-            box["p"], box["e"] = p, e
-            done.set()
-
-        # A private client id per call: never displaces a tab's request.
-        self.submit(-(id(done) & 0x7FFFFFFF) - 1, key, cb)
-        if not done.wait(timeout):
-            raise TimeoutError(f"inference of {key.sample_token} ({key.settings.label}) took over {timeout} s")
-        if box["e"] is not None:
-            raise box["e"]  # type: ignore[misc]
-        return box["p"]  # type: ignore[return-value]
-
-    def idle(self) -> bool:
-        with self._cv:
-            return not self._pending and not self._prefetch and self._running is None
-
     def wait_idle(self, timeout: float = 60.0) -> bool:
-        t_end = time.monotonic() + timeout
         with self._cv:
-            while self._pending or self._prefetch or self._running is not None:
-                left = t_end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cv.wait(left)
-            return True
+            return self._cv.wait_for(lambda: not self._pending and not self._prefetch and self._running is None, timeout)
 
     def close(self) -> None:
         with self._cv:
             self._closed = True
+            pending = [f for _, f in self._pending.values()]
+            self._pending.clear()
             self._cv.notify_all()
+        for f in pending:
+            f.cancel()
         self._thread.join(timeout=30)
 
     def stats(self) -> dict[str, int]:
@@ -150,16 +147,16 @@ class InferenceWorker:
 
     # ----- worker -----
 
-    def _next(self) -> tuple[InferenceKey, list[Callback]] | None:
-        """Pop the next job (under the lock): the oldest client request, else a prefetch."""
+    def _next(self) -> tuple[InferenceKey, list[Future]] | None:
+        """Pop the next job (under the lock): the oldest requester's request, else a prefetch."""
         if self._pending:
-            _, (key, cb) = self._pending.popitem(last=False)
-            cbs = [cb]
-            # Other clients waiting on the same key share the run.
-            for cid in [c for c, (k, _) in self._pending.items() if k == key]:
-                cbs.append(self._pending.pop(cid)[1])
+            _, (key, fut) = self._pending.popitem(last=False)
+            futures = [fut]
+            # Other requesters waiting on the same key share the run.
+            for r in [r for r, (k, _) in self._pending.items() if k == key]:
+                futures.append(self._pending.pop(r)[1])
             self._prefetch.pop(key, None)
-            return key, cbs
+            return key, futures
         while self._prefetch:
             key, _ = self._prefetch.popitem(last=False)
             if key not in self._cache:
@@ -169,15 +166,16 @@ class InferenceWorker:
     def _loop(self) -> None:
         while True:
             with self._cv:
-                job = None
-                while not self._closed:
-                    job = self._next()
-                    if job is not None:
-                        break
-                    self._cv.wait()
+                self._cv.wait_for(lambda: self._closed or self._pending or self._prefetch)
                 if self._closed:
                     return
-                key, cbs = job
+                job = self._next()
+                if job is None:  # only cached prefetches were left
+                    self._cv.notify_all()
+                    continue
+                key, futures = job
+                # A Future cancelled by its owner (not by `request`) is dropped here.
+                futures = [f for f in futures if f.set_running_or_notify_cancel()]
                 cached = self._cache.get(key)
                 self._running = key
             pred, err = cached, None
@@ -185,7 +183,7 @@ class InferenceWorker:
                 t0 = time.perf_counter()
                 try:
                     pred = self._predictor(key)
-                except Exception as e:  # a bad frame or a model bug: report it to the tab, keep serving
+                except Exception as e:  # a bad frame or a model bug: report it to the requesters, keep serving
                     err = e
                     log.exception("inference failed for %s (%s)", key.sample_token, key.settings.label)
                 with self._cv:
@@ -196,11 +194,12 @@ class InferenceWorker:
                                   (time.perf_counter() - t0) * 1e3)
                     else:
                         self.failures += 1
-            for cb in cbs:
-                try:
-                    cb(key, pred, err)
-                except Exception:  # a tab's drawing failure must not stop the worker
-                    log.exception("inference callback failed for %s", key.sample_token)
+            # Done-callbacks run here; concurrent.futures logs (and swallows) their exceptions.
+            for f in futures:
+                if err is None:
+                    f.set_result(pred)
+                else:
+                    f.set_exception(err)
             with self._cv:
                 self._running = None
                 self._cv.notify_all()

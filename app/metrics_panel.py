@@ -1,9 +1,10 @@
 """The metrics panel: per-frame TP/FP/FN, matched errors and AP, per-stage latency, and the scene's mAP/NDS.
 
 Per-frame numbers come from `lirafusion.eval.per_frame` and the scene's from `lirafusion.eval.evaluate`
-(the devkit's protocol); while a module is missing the panel says so instead of inventing numbers.
-Scene metrics need every keyframe's detections, so they are computed once per (scene, settings) in the
-background and cached for all tabs.
+(the devkit's protocol). A frame's numbers are gathered once into typed rows (`FrameSummary`) that the
+web viewer formats as markdown and the desktop window as plain text. Scene metrics need every
+keyframe's detections, so they are computed once per (scene, settings) in the background and cached
+for all tabs as Futures.
 """
 
 from __future__ import annotations
@@ -12,93 +13,141 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 
+from app.prediction import ModelSettings, Prediction
 from lirafusion.data.frame import Frame
-
-from app.models import ModelSettings, Prediction
+from lirafusion.eval.detection_metrics import evaluate
+from lirafusion.eval.per_frame import per_frame_metrics as compute
 
 log = logging.getLogger(__name__)
 
-METRICS_UNAVAILABLE = "metrics module not available"
+
+def _fmt(v: float, digits: int = 3) -> str:
+    return "–" if v is None or math.isnan(v) else f"{v:.{digits}f}"
 
 
-def _fmt(v, digits: int = 3) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
+@dataclass(frozen=True)
+class ClassRow:
+    """One class's per-frame numbers (or the frame's, `name` "all", `ap` its mean AP)."""
+
+    name: str
+    tp: int
+    fp: int
+    fn: int
+    ap: float  # NaN: no GT of the class in the frame
+    ate: float  # m
+    ave: float  # m/s
 
 
-def latency_markdown(pred: Prediction) -> str:
-    rows = [f"| {k} | {v:.1f} |" for k, v in pred.timings_ms.items() if k != "total"]
-    total = pred.timings_ms.get("total", pred.wall_ms)
-    return "\n".join(
-        ["| stage | ms |", "|---|---:|", *rows, f"| **total** | **{total:.1f}** |",
-         "", f"model input: {pred.lidar_points_in} LiDAR, {pred.radar_points_in} radar points"]
-    )
+@dataclass(frozen=True)
+class FrameTable:
+    dist_th: float  # m, the matching threshold of TP/FP/FN
+    score_threshold: float
+    classes: tuple[ClassRow, ...]
+    total: ClassRow
+
+
+@dataclass(frozen=True)
+class LatencyRow:
+    stage: str
+    ms: float
+
+
+@dataclass(frozen=True)
+class FrameSummary:
+    """What the panel shows of one frame's prediction."""
+
+    model_name: str
+    settings_label: str
+    table: FrameTable | None  # None: the metrics failed (`problem` says why)
+    problem: str | None
+    latency: tuple[LatencyRow, ...]
+    total_ms: float
+    lidar_points_in: int
+    radar_points_in: int
+
+    @property
+    def model_input(self) -> str:
+        return f"model input: {self.lidar_points_in} LiDAR, {self.radar_points_in} radar points"
 
 
 def per_frame_metrics(frame: Frame, pred: Prediction, score_threshold: float):
-    """`lirafusion.eval.per_frame` metrics (TP/FP/FN at the threshold; AP over all scores), or None
-    while that module is missing."""
-    try:
-        from lirafusion.eval.per_frame import per_frame_metrics as compute
-    except ImportError:
-        return None
+    """`lirafusion.eval.per_frame` metrics: TP/FP/FN at the threshold, AP over all scores."""
     return compute(frame, pred.boxes, score_threshold=score_threshold)
 
 
-def frame_metrics_markdown(frame: Frame, pred: Prediction, score_threshold: float) -> str:
-    """Per-frame metrics (or the placeholder) above the latency table."""
-    head = f"**{pred.model_name}** · {pred.settings.label}"
+def frame_table(m) -> FrameTable:
+    rows = tuple(ClassRow(name, c.tp, c.fp, c.fn, c.ap, c.ate, c.ave) for name, c in m.classes.items())
+    return FrameTable(m.dist_th, m.score_threshold, rows, ClassRow("all", m.tp, m.fp, m.fn, m.mean_ap, m.ate, m.ave))
+
+
+def frame_summary(frame: Frame, pred: Prediction, score_threshold: float) -> FrameSummary:
+    table, problem = None, None
     try:
-        m = per_frame_metrics(frame, pred, score_threshold)
+        table = frame_table(per_frame_metrics(frame, pred, score_threshold))
     except Exception as e:  # a metric bug must not take the panel down
         log.exception("per-frame metrics failed for %s", frame.sample_token)
-        body = f"per-frame metrics failed: {type(e).__name__}: {e}"
+        problem = f"per-frame metrics failed: {type(e).__name__}: {e}"
+    return FrameSummary(
+        pred.model_name, pred.settings.label, table, problem,
+        tuple(LatencyRow(stage, ms) for stage, ms in pred.timings), pred.timings.total,
+        pred.lidar_points_in, pred.radar_points_in,
+    )
+
+
+def summary_markdown(s: FrameSummary) -> str:
+    """The web viewer's panel: head line, the per-class table, the latency table, the model input."""
+    lines = [f"**{s.model_name}** · {s.settings_label}", ""]
+    if s.table is None:
+        lines.append(s.problem or "")
     else:
-        body = METRICS_UNAVAILABLE if m is None else per_frame_table(m)
-    return f"{head}\n\n{body}\n\n{latency_markdown(pred)}"
+        t = s.table
+        lines += [f"at {t.dist_th:g} m, score ≥ {t.score_threshold:.2f}:", "",
+                  "| class | TP | FP | FN | AP | ATE m | AVE m/s |", "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {c.name} | {c.tp} | {c.fp} | {c.fn} | {_fmt(c.ap)} | {_fmt(c.ate, 2)} | {_fmt(c.ave, 2)} |"
+                  for c in t.classes]
+        a = t.total
+        lines.append(f"| **all** | **{a.tp}** | **{a.fp}** | **{a.fn}** | **{_fmt(a.ap)}** | {_fmt(a.ate, 2)} | {_fmt(a.ave, 2)} |")
+    lines += ["", "| stage | ms |", "|---|---:|", *(f"| {r.stage} | {r.ms:.1f} |" for r in s.latency),
+              f"| **total** | **{s.total_ms:.1f}** |", "", s.model_input]
+    return "\n".join(lines)
 
 
-def per_frame_table(m) -> str:
-    """A `FrameMetrics` as markdown: one row per class present, then the frame's totals."""
-    lines = [
-        f"at {m.dist_th:g} m, score ≥ {m.score_threshold:.2f}:",
-        "",
-        "| class | TP | FP | FN | AP | ATE m | AVE m/s |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for name, c in m.classes.items():
-        lines.append(f"| {name} | {c.tp} | {c.fp} | {c.fn} | {_fmt(c.ap)} | {_fmt(c.ate, 2)} | {_fmt(c.ave, 2)} |")
-    lines.append(f"| **all** | **{m.tp}** | **{m.fp}** | **{m.fn}** | **{_fmt(m.mean_ap)}** | "
-                 f"{_fmt(m.ate, 2)} | {_fmt(m.ave, 2)} |")
+def summary_text(s: FrameSummary) -> str:
+    """The desktop window's panel: the same rows as plain text lines."""
+    lines = [s.model_name, s.settings_label, ""]
+    if s.table is None:
+        lines.append(s.problem or "")
+    else:
+        t = s.table
+        lines.append(f"at {t.dist_th:g} m, score >= {t.score_threshold:.2f}: TP {t.total.tp}  FP {t.total.fp}  FN {t.total.fn}")
+        for c in t.classes:
+            ap = "" if math.isnan(c.ap) else f" AP {c.ap:.3f}"
+            lines.append(f"  {c.name:<12} TP {c.tp:<3} FP {c.fp:<4} FN {c.fn:<3}{ap}")
+        lines.append(f"frame AP {_fmt(t.total.ap)}")
+    lines.append("")
+    lines += [f"{r.stage}: {r.ms:.1f}" for r in s.latency]
+    lines += [f"total: {s.total_ms:.1f}", s.model_input]
     return "\n".join(lines)
 
 
 def frame_metrics_dict(frame: Frame, pred: Prediction, score_threshold: float) -> dict:
     """JSON-able per-frame metrics and latency (the headless render writes it beside the PNGs)."""
-    m = per_frame_metrics(frame, pred, score_threshold)
-    out = {
+    d = per_frame_metrics(frame, pred, score_threshold).to_dict()
+    for k in ("pred_match", "gt_matched", "gt_evaluated"):  # per-box arrays: not a report's business
+        d.pop(k, None)
+    return {
         "sample_token": frame.sample_token, "scene": frame.scene_name, "model": pred.model_name,
         "settings": pred.settings.label, "score_threshold": score_threshold,
         "num_predictions": len(pred.boxes), "num_gt": len(frame.gt),
         "lidar_points_in": pred.lidar_points_in, "radar_points_in": pred.radar_points_in,
-        "timings_ms": dict(pred.timings_ms),
+        "timings_ms": pred.timings.to_dict(), "metrics": d,
     }
-    if m is None:
-        out["metrics"] = METRICS_UNAVAILABLE
-    else:
-        d = m.to_dict()
-        for k in ("pred_match", "gt_matched", "gt_evaluated"):  # per-box arrays: not a report's business
-            d.pop(k, None)
-        out["metrics"] = d
-    return out
 
 
-@dataclass
+@dataclass(frozen=True)
 class SceneMetrics:
     mean_ap: float
     nds: float
@@ -107,18 +156,21 @@ class SceneMetrics:
 
 
 class SceneMetricsCache:
-    """mAP / NDS per (scene, settings), computed once in a background thread and shared by every tab."""
+    """mAP / NDS per (scene, settings), computed once in a background thread and shared by every tab.
+
+    A failed evaluation is not kept: the next request tries again.
+    """
 
     def __init__(self):
-        self._done: dict[tuple[str, ModelSettings], SceneMetrics | str] = {}
-        self._running: set[tuple[str, ModelSettings]] = set()
+        self._futures: dict[tuple[str, ModelSettings], Future] = {}
         self._lock = threading.Lock()
 
-    def get(self, scene: str, settings: ModelSettings) -> SceneMetrics | str | None:
+    def get(self, scene: str, settings: ModelSettings) -> Future | None:
+        """The evaluation's Future (running or done), or None when nobody asked for it yet."""
         with self._lock:
-            return self._done.get((scene, settings.canonical()))
+            return self._futures.get((scene, settings.canonical()))
 
-    def start(
+    def evaluate(
         self,
         scene: str,
         settings: ModelSettings,
@@ -126,55 +178,49 @@ class SceneMetricsCache:
         load_frame: Callable[[str], Frame],
         predict: Callable[[str], Prediction],
         on_progress: Callable[[int, int], None],
-        on_done: Callable[[SceneMetrics | str], None],
-    ) -> bool:
-        """Compute in the background unless done or running; False when it is already known or running."""
+    ) -> Future:
+        """The Future of the scene's metrics: the known one, else a new evaluation in the background."""
         key = (scene, settings.canonical())
         with self._lock:
-            if key in self._done:
-                result = self._done[key]
-            elif key in self._running:
-                return False
-            else:
-                self._running.add(key)
-                result = None
-        if result is not None:
-            on_done(result)
-            return False
+            fut = self._futures.get(key)
+            if fut is not None:
+                return fut
+            fut = self._futures[key] = Future()
+        fut.set_running_or_notify_cancel()
 
         def run():
             try:
-                out: SceneMetrics | str = self._compute(tokens, load_frame, predict, on_progress)
+                result = _evaluate(tokens, load_frame, predict, on_progress)
             except Exception as e:
                 log.exception("scene metrics failed for %s", scene)
-                out = f"scene metrics failed: {type(e).__name__}: {e}"
-            with self._lock:
-                self._running.discard(key)
-                self._done[key] = out
-            on_done(out)
+                with self._lock:
+                    self._futures.pop(key, None)
+                fut.set_exception(e)
+            else:
+                fut.set_result(result)
 
         threading.Thread(target=run, name=f"scene-metrics-{scene}", daemon=True).start()
-        return True
-
-    @staticmethod
-    def _compute(tokens, load_frame, predict, on_progress) -> SceneMetrics | str:
-        try:
-            from lirafusion.eval.detection_metrics import evaluate
-        except ImportError:
-            return METRICS_UNAVAILABLE
-        frames, preds = [], {}
-        for i, t in enumerate(tokens):
-            frames.append(load_frame(t))
-            preds[t] = predict(t).boxes
-            on_progress(i + 1, len(tokens))
-        m = evaluate(frames, preds)
-        return SceneMetrics(float(m.mean_ap), float(m.nd_score), int(m.num_samples), m.table())
+        return fut
 
 
-def scene_metrics_markdown(result: SceneMetrics | str | None, scene: str, settings: ModelSettings) -> str:
+def _evaluate(tokens, load_frame, predict, on_progress) -> SceneMetrics:
+    frames, preds = [], {}
+    for i, t in enumerate(tokens):
+        frames.append(load_frame(t))
+        preds[t] = predict(t).boxes
+        on_progress(i + 1, len(tokens))
+    m = evaluate(frames, preds)
+    return SceneMetrics(float(m.mean_ap), float(m.nd_score), int(m.num_samples), m.table())
+
+
+def scene_metrics_markdown(result: Future | None, scene: str, settings: ModelSettings) -> str:
     if result is None:
         return f"scene {scene}: press *scene mAP/NDS* to evaluate all keyframes ({settings.label})"
-    if isinstance(result, str):
-        return result
-    return (f"**scene {scene}** ({settings.label}): mAP **{_fmt(result.mean_ap)}**, NDS **{_fmt(result.nds)}** "
-            f"over {result.num_samples} keyframes (nuScenes detection_cvpr_2019 protocol)")
+    if not result.done():
+        return f"scene {scene}: evaluating all keyframes ({settings.label}) …"
+    err = result.exception()
+    if err is not None:
+        return f"scene metrics failed: {type(err).__name__}: {err}"
+    m: SceneMetrics = result.result()
+    return (f"**scene {scene}** ({settings.label}): mAP **{_fmt(m.mean_ap)}**, NDS **{_fmt(m.nds)}** "
+            f"over {m.num_samples} keyframes (nuScenes detection_cvpr_2019 protocol)")

@@ -2,7 +2,7 @@
 
 Two backends: Open3D's Filament `OffscreenRenderer` and the legacy `Visualizer(visible=False)`. What
 each needs depends on the Open3D build (measured here): open3d 0.20's Filament runs on Vulkan (lavapipe
-from `mesa-vulkan-drivers`) and its legacy Visualizer on Mesa EGL (DESIGN.md §3); open3d-cpu 0.19's
+from `mesa-vulkan-drivers`) and its legacy Visualizer on Mesa EGL (docs/design.md §3); open3d-cpu 0.19's
 Filament runs on Mesa EGL only with `EGL_PLATFORM=surfaceless` (else eglInitialize fails and the process
 dies with SIGSEGV) and its legacy Visualizer needs OSMesa (`libosmesa6`). A failing renderer ABORTS the
 whole process -- not a Python error -- so every candidate is tried first in a child process, and the
@@ -24,14 +24,14 @@ from enum import Enum
 from functools import lru_cache
 
 import numpy as np
+import open3d as o3d
 
+from app import colormap, scene_draw
+from app.client_state import ColorMode
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.errors import LiraFusionError
 from lirafusion.geometry import BOX_EDGES, box_corners
-
-from app import colormap, scene_draw
-from app.client_state import ColorMode
 
 log = logging.getLogger(__name__)
 
@@ -225,8 +225,6 @@ class OffscreenRenderer:
     def __init__(self, width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1], backend: Backend | None = None):
         self.width, self.height = width, height
         self.backend = backend or probe_backends().require()
-        import open3d as o3d
-
         self._o3d = o3d
         if self.backend is Backend.FILAMENT:
             self._r = o3d.visualization.rendering.OffscreenRenderer(width, height)

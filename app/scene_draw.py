@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lirafusion.data.frame import RADAR_CHANNELS, Boxes, Frame
-from lirafusion.data.schema import LIDAR, RADAR
-from lirafusion.geometry import BOX_EDGES, box_corners, invert_transform, transform_points
-
 from app import colormap
 from app.client_state import ColorMode
+from lirafusion.data.frame import Boxes, Frame
+from lirafusion.data.schema import LIDAR, RADAR
+from lirafusion.data.sensors import RADAR_CHANNELS
+from lirafusion.geometry import BOX_EDGES, box_corners, invert_transform, transform_points, yaw_to_quaternion
 
 # Scene node names (the tests look them up).
 NODE_LIDAR = "/points/lidar"
@@ -242,8 +242,6 @@ def clear_boxes(scene, kind: str) -> None:
 
 def draw_ego(scene, frame: Frame) -> None:
     ego = ego_box_in_lidar(frame)
-    from lirafusion.geometry import yaw_to_quaternion
-
     scene.add_box(
         NODE_EGO, color=colormap.EGO_COLOR, dimensions=tuple(float(v) for v in ego.lwh[0]),
         wxyz=tuple(float(v) for v in yaw_to_quaternion(ego.yaw[0])), position=tuple(float(v) for v in ego.center[0]),

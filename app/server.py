@@ -8,15 +8,18 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
+import viser
+
+from app.context import AppContext
+from app.defaults import DEFAULT_HOST, DEFAULT_PORT
 from app.frame_source import FrameSource
 from app.models import ModelZoo
-from app.viewer_session import AppContext, ViewerSession
+from app.viewer_session import ViewerSession
 
 log = logging.getLogger(__name__)
 
-DEFAULT_HOST = "127.0.0.1"
-DEFAULT_PORT = 8080
 APP_TITLE = "LiRaFusion inspector"
 
 
@@ -35,19 +38,15 @@ class InspectionApp:
         return f"http://{self.host}:{port}"
 
     def start(self) -> str:
-        import viser
-
         self.server = viser.ViserServer(host=self.host, port=self.port, label=APP_TITLE, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False, show_share_button=False)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
-        if self.ctx.detector_problem:
-            log.warning("%s: the app shows data and ground truth only", self.ctx.detector_problem)
         return self.url
 
     def _on_connect(self, client) -> None:
         try:
-            session = ViewerSession(client.gui, client.scene, self.ctx, client_id=client.client_id, client=client)
+            session = ViewerSession(client, self.ctx, client_id=client.client_id)
         except Exception:  # one tab's failure must not take the server down
             log.exception("tab %d: building the viewer failed", client.client_id)
             return
@@ -76,8 +75,6 @@ class InspectionApp:
 
 def serve_forever(app: InspectionApp) -> None:
     """Start the app, print its URL, and block until Ctrl-C."""
-    import time
-
     url = app.start()
     print(f"lirafusion inspector: open {url}", flush=True)  # the user's one line on the console
     try:

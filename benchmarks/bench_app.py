@@ -3,7 +3,7 @@ with cached detections, and memory with several tabs open. Prints numbers; asser
 
     python benchmarks/bench_app.py [--preset lite] [--dataroot D --version V] [--tabs 4] [--step-frames 8]
 
-Needs Debian `chromium` and the `playwright` package (DESIGN.md §3). Uses the demo data by default.
+Needs Debian `chromium` and the `playwright` package (docs/design.md §3). Uses the demo data by default.
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ def save_screenshots(page, session, out: Path) -> None:
     close = page.locator(".mantine-Notification-closeButton")  # "software WebGL" notice: not part of the app
     if close.count():
         close.first.click()
-    session.frame_slider.value = 0
-    session.wait_for_predictions(600)
+    session.panels.frames.frame.value = 0
+    session.controller.wait_for_predictions(600)
     page.wait_for_timeout(1500)
     page.screenshot(path=str(out / "browser_viewer.png"))
     page.get_by_text("A/B compare", exact=True).click()
@@ -84,14 +84,16 @@ def main() -> int:
     import torch
     from playwright.sync_api import sync_playwright
 
+    from app.controller import Slot
     from app.frame_source import open_dataset
-    from app.inference import InferenceKey
     from app.models import ModelZoo
     from app.server import InspectionApp
+    from commands.app_args import APP_DATASET
+    from commands.args import resolve_dataset
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     zoo = ModelZoo(args.preset)
-    source = open_dataset(args.dataroot, args.version, zoo.input_config)
+    source = open_dataset(*resolve_dataset(args.dataroot, args.version, APP_DATASET), zoo.input_config)
     app = InspectionApp(source, zoo, port=0)
     url = app.start()
     print(f"app {url}, preset {args.preset}, data {source.name}, {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}")
@@ -105,8 +107,9 @@ def main() -> int:
         page.goto(url)
         page.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
         session = next(iter(app.sessions.values()))
+        first = session.controller.shown(Slot.A)
         print(f"first page load to first detections: {time.monotonic() - t0:.2f} s "
-              f"({session.shown['pred'].model_name}, model {session.shown['pred'].timings_ms.get('total', 0):.0f} ms)")
+              f"({first.model_name}, model {first.timings.total:.0f} ms)")
 
         if args.screenshots_only:
             save_screenshots(page, session, Path(args.screenshots or "assets/screenshots"))
@@ -134,17 +137,17 @@ def main() -> int:
         n = min(args.step_frames, len(sc.sample_tokens))
         t0 = time.monotonic()
         for tok in sc.sample_tokens[:n]:
-            app.ctx.worker.compute(InferenceKey.of(tok, session.state.model))
+            session.controller.compute(tok, session.state.model)
             source.frame(tok)
         print(f"precomputed {n} frames' detections in {time.monotonic() - t0:.1f} s")
         page.get_by_label("frame", exact=True)  # the slider exists
-        session.frame_slider.value = 0
+        session.panels.frames.frame.value = 0
         page.get_by_text(f"frame 1/{len(sc.sample_tokens)}", exact=False).first.wait_for(timeout=TIMEOUT_MS)
         t0 = time.monotonic()
         for i in range(1, n):
             page.get_by_role("button", name="next ▶").click()
             page.get_by_text(f"frame {i + 1}/{len(sc.sample_tokens)}", exact=False).first.wait_for(timeout=TIMEOUT_MS)
-            session.wait_for_predictions(60)
+            session.controller.wait_for_predictions(60)
         dt = time.monotonic() - t0
         print(f"frame stepping with cached detections (browser click -> new frame text, boxes drawn): "
               f"{(n - 1) / dt:.2f} frames/s over {n - 1} steps")

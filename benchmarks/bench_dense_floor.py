@@ -23,7 +23,8 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from lirafusion.config import preset  # noqa: E402
-from lirafusion.model.detector import Precision, build_detector  # noqa: E402
+from lirafusion.model.detector import build_detector  # noqa: E402
+from lirafusion.precision import Precision  # noqa: E402
 
 
 def median_s(fn, repeats: int) -> float:

@@ -11,7 +11,7 @@ Each frame runs alone (batch 1) after warm-up; the script prints medians over `-
 Accuracy of a mode is its dense-part output against fp32 on the same frames: the largest change
 of any heatmap score (sigmoid) and the relative L2 change of the regression maps. A mode counts
 as accurate when the score change stays under ACCURATE_SCORE_DELTA. Random weights are a weak
-check (DESIGN.md §5): pass `--checkpoint` to measure on trained weights.
+check (docs/design.md §5): pass `--checkpoint` to measure on trained weights.
 """
 
 from __future__ import annotations
@@ -32,8 +32,9 @@ from lirafusion.config import DetectorConfig, FusionMode, GateMode, preset  # no
 from lirafusion.data.frame import Frame, GroundTruth  # noqa: E402
 from lirafusion.data.schema import LIDAR, RADAR  # noqa: E402
 from lirafusion.model.center_head import HEAD_OUTPUTS  # noqa: E402
-from lirafusion.model.detector import LiRaFusionDetector, Precision, build_detector  # noqa: E402
+from lirafusion.model.detector import LiRaFusionDetector, build_detector  # noqa: E402
 from lirafusion.model.inputs import frames_to_batch  # noqa: E402
+from lirafusion.precision import Precision  # noqa: E402
 
 # A score moved by less than this is far below the 0.1 decode threshold and NMS decisions.
 ACCURATE_SCORE_DELTA = 0.01
@@ -80,12 +81,12 @@ def synthetic_frames(cfg: DetectorConfig, n: int, seed: int = 0) -> list[Frame]:
 
 def demo_frames(cfg: DetectorConfig, n: int) -> list[Frame] | None:
     try:
+        from lirafusion.data.nuscenes_frames import NuScenesFrames
         from lirafusion.sim.datasets import ensure_dataset
-        from lirafusion.train import frames_for
     except ImportError:
         return None
     root, version = ensure_dataset("demo", progress=False)
-    loader = frames_for(root, version, cfg.input)
+    loader = NuScenesFrames.for_inputs(root, version, cfg.input)
     tokens = loader.sample_tokens()
     # Skip each scene's first frames (fewer sweeps exist there): take from the middle of the list.
     start = max(0, min(len(tokens) - n, len(tokens) // 4))
@@ -134,7 +135,7 @@ def time_models(models: dict[str, LiRaFusionDetector], frames: list[Frame]) -> d
             if i < WARMUP_FRAMES:
                 continue
             e2e[name].append(dt)
-            for k, v in det.timings.items():
+            for k, v in det.timings.to_dict().items():
                 stage[name].setdefault(k, []).append(v)
     return {m: ({k: statistics.median(v) for k, v in stage[m].items()}, statistics.median(e2e[m])) for m in models}
 

@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=2, help="demo scenes to simulate (the second is rainy)")
     args = ap.parse_args()
 
-    from lirafusion.data.frame import LIDAR_CHANNEL
+    from lirafusion.data.sensors import LIDAR_CHANNEL
     from lirafusion.geometry import transform_matrix, yaw_to_quaternion
     from lirafusion.sim.datasets import generate, preset_config, scene_seed, with_duration
     from lirafusion.sim.raycast import Solids

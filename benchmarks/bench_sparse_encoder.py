@@ -40,20 +40,20 @@ from lirafusion.model.sparse_conv import (
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
 from lirafusion.model.voxelize import Voxels, voxelize
 
-POINT_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)  # DESIGN.md §1
+POINT_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)  # docs/design.md §1
 NUSCENES_VOXEL = (0.1, 0.1, 0.2)
 LITE_VOXEL = (0.2, 0.2, 0.4)
 MAX_POINTS = 10  # CenterPoint nuScenes pts_voxel_layer max_num_points (LiRaFusion uses 15)
 MAX_VOXELS = 120000  # mmdet3d test-time max_voxels for nuScenes
-ENCODER_IN_CHANNELS = 9  # LiRaFusion's joint voxel features (DESIGN.md §1)
+ENCODER_IN_CHANNELS = 9  # LiRaFusion's joint voxel features (docs/design.md §1)
 
-# HDL-32E (DESIGN.md §6): 32 beams -30.67..+10.67 deg, 1084 azimuths per 20 Hz turn.
+# HDL-32E (docs/design.md §6): 32 beams -30.67..+10.67 deg, 1084 azimuths per 20 Hz turn.
 BEAM_ELEVATIONS_DEG = torch.linspace(-30.67, 10.67, 32)
 AZIMUTHS = 1084
 MAX_RANGE = 100.0  # m, HDL-32E valid range
 RANGE_NOISE = 0.02  # m, HDL-32E accuracy
 SENSOR_HEIGHT = 1.84  # m above ground (nuScenes LIDAR_TOP mount height)
-SWEEPS = 10  # keyframe + 9 sweeps (DESIGN.md §1)
+SWEEPS = 10  # keyframe + 9 sweeps (docs/design.md §1)
 SWEEP_DT = 0.05  # s between 20 Hz sweeps
 EGO_SPEED = 8.0  # m/s, urban driving
 PITCH_JITTER_DEG = 0.5  # body pitch/roll per sweep, so rings do not repeat exactly
@@ -208,7 +208,7 @@ def encoder_case(name, vox: Voxels, channels, repeats, paddings=None):
         print(f"   {s.value:12s} forward (eval, no_grad) {fwd[s.value]}   forward+backward (train) {train[s.value]}",
               flush=True)
 
-    # bf16 inference (this CPU has AMX-BF16, DESIGN.md §5): the whole encoder cast, BN included.
+    # bf16 inference (this CPU has AMX-BF16, docs/design.md §5): the whole encoder cast, BN included.
     set_conv_strategy(encoder, ConvStrategy.GATHER_GEMM)
     encoder.eval()
     with torch.no_grad():

@@ -1,6 +1,6 @@
 """Typed detector configuration: one dataclass per stage, three named presets, JSON round trip.
 
-`preset("nuscenes")` carries the paper's numbers (DESIGN.md §1, from the LiRaFusion code's
+`preset("nuscenes")` carries the paper's numbers (docs/design.md §1, from the LiRaFusion code's
 `lidar_radar_lirafusion_futr3d.py` and `centerpoint_7.py` configs); `lite` trades resolution
 and channels for speed on 2 CPU cores; `tiny` exists for tests. Every variant of the paper's
 ablation is the same config with another `FusionMode` / `GateMode`.
@@ -9,6 +9,7 @@ ablation is the same config with another `FusionMode` / `GateMode`.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any
@@ -160,11 +161,8 @@ class DetectorConfig:
     def replace(self, **changes: Any) -> "DetectorConfig":
         return dataclasses.replace(self, **changes)
 
-    def with_fusion(self, mode: FusionMode, gate: GateMode | None = None) -> "DetectorConfig":
-        return dataclasses.replace(self, fusion=FusionConfig(FusionMode(mode), GateMode(gate or self.fusion.gate)))
 
-
-# --- Paper numbers (DESIGN.md §1; LiRaFusion `lidar_radar_lirafusion_futr3d.py`, `centerpoint_7.py`) ---
+# --- Paper numbers (docs/design.md §1; LiRaFusion `lidar_radar_lirafusion_futr3d.py`, `centerpoint_7.py`) ---
 NUSCENES_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 NUSCENES_LIDAR_SWEEPS = 10  # keyframe + 9 sweeps (LoadPointsFromMultiSweeps sweeps_num=9)
 NUSCENES_RADAR_SWEEPS = 4  # keyframe + 3 (LoadRadarPointsMultiSweeps_lirafusion sweeps_num=4)
@@ -315,8 +313,6 @@ def _to_jsonable(obj: Any) -> Any:
 
 def _from_jsonable(tp: Any, value: Any, where: str) -> Any:
     """Rebuild a value of (resolved) type `tp` from JSON, naming the field on any mismatch."""
-    import typing
-
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
@@ -377,14 +373,6 @@ __all__ = [
     "FusionConfig", "NeckConfig", "HeadConfig", "DetectorConfig", "preset", "PRESET_NAMES", "config_differences",
 
 ]
-
-
-# --- inference arithmetic --------------------------------------------------------------------------
-
-# What the command lines offer for inference arithmetic (lirafusion.model.detector.apply_precision):
-# fp32, bf16, or auto (bf16 where the hardware does it natively). Here, not beside the Precision enum,
-# so that building a parser does not import torch.
-PRECISION_CHOICES = ("fp32", "bf16", "auto")
 
 
 # --- training -------------------------------------------------------------------------------------

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from lirafusion.data.frame import Boxes
-
 
 def yaw_to_quaternion(yaw: np.ndarray | float) -> np.ndarray:
     """(N,) yaw -> (N, 4) w x y z quaternions of a rotation about +z."""
@@ -138,17 +136,25 @@ def global_boxes_to_lidar(
 
 
 def lidar_boxes_to_global(
-    boxes: Boxes, lidar_to_global: np.ndarray
+    center: np.ndarray,
+    lwh: np.ndarray,
+    yaw: np.ndarray,
+    velocity: np.ndarray,
+    lidar_to_global: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """LiDAR-frame boxes -> nuScenes global (translation, size w l h, rotation w x y z, velocity xy).
+    """LiDAR-frame (center, lwh, yaw, velocity xy) -> nuScenes global (translation, size w l h,
+    rotation w x y z, velocity xy); the inverse of `global_boxes_to_lidar`.
 
     Boxes are upright in the LiDAR frame; the returned rotation carries the ego's pitch and roll,
-    as the devkit's `Box.rotate` does.
+    as the devkit's `Box.rotate` does. Plain arrays rather than `data.frame.Boxes`, so that the
+    geometry layer depends on nothing above it.
     """
-    center = transform_points(lidar_to_global, boxes.center)
-    rot = lidar_to_global[:3, :3] @ quaternion_to_matrix(yaw_to_quaternion(boxes.yaw))
-    vel3 = np.concatenate([boxes.velocity, np.zeros((len(boxes), 1))], axis=1) @ lidar_to_global[:3, :3].T
-    return center, lwh_to_wlh(boxes.lwh), matrix_to_quaternion(rot), vel3[:, :2]
+    center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
+    velocity = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
+    translation = transform_points(lidar_to_global, center)
+    rot = lidar_to_global[:3, :3] @ quaternion_to_matrix(yaw_to_quaternion(np.asarray(yaw).reshape(-1)))
+    vel3 = np.concatenate([velocity, np.zeros((len(velocity), 1))], axis=1) @ lidar_to_global[:3, :3].T
+    return translation, lwh_to_wlh(np.asarray(lwh).reshape(-1, 3)), matrix_to_quaternion(rot), vel3[:, :2]
 
 
 def box_corners(center: np.ndarray, lwh: np.ndarray, yaw: np.ndarray) -> np.ndarray:

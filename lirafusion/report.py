@@ -1,7 +1,5 @@
-"""`main.py report`: the paper's tables, computed on the simulator's validation split for every zoo model.
-
-    python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
-                          [--threads 1] [--latency-threads 2]
+"""The report (`main.py report`): the paper's tables, computed on the simulator's validation split for
+every zoo model.
 
 Writes a Markdown report (generated, never typed) and the raw numbers beside it as JSON: variants x NDS,
 mAP, per-class AP and TP errors (tables III, VI, VII style), the distance breakdown (table IV), the
@@ -25,9 +23,20 @@ import statistics
 from datetime import datetime, timezone
 from pathlib import Path
 
+import torch
 
-from lirafusion.cli_args import positive_int
-from lirafusion.zoo import ALL_VARIANTS, ZOO_DIR, checkpoint_dir
+from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.eval.breakdowns import breakdowns
+from lirafusion.eval.official import eval_split_for
+from lirafusion.eval.validation import ValidationResult, max_difference
+from lirafusion.model.checkpoint import load_checkpoint
+from lirafusion.model.checkpoint_files import folder_checkpoint
+from lirafusion.model.detector import apply_precision
+from lirafusion.model.inputs import frames_to_batch
+from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
+from lirafusion.run_files import VAL_METRICS_FILE
+from lirafusion.sim.datasets import read_stamp
+from lirafusion.zoo import ALL_VARIANTS, checkpoint_dir
 
 log = logging.getLogger(__name__)
 
@@ -53,32 +62,25 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 
 
 def evaluate_variant(model, config, frames, tokens: list[str], radar_enabled: bool) -> dict:
-    from lirafusion.eval.breakdowns import breakdowns
-    from lirafusion.train import predict
-
-    val_frames, preds = predict(model, frames, tokens, config.input, 4, radar_enabled=radar_enabled)
+    val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=radar_enabled)
     return breakdowns(val_frames, preds).to_dict()
 
 
 def latency_ms(model, config, frames, tokens: list[str], n: int = 20) -> dict[str, float]:
     """Median per-stage and end-to-end latency in the model's current precision, one frame per forward,
     after two warm-up frames."""
-    from lirafusion.model.inputs import frames_to_batch
-
     picked = [frames.frame(t) for t in tokens[: n + 2]]
     per_stage: dict[str, list[float]] = {}
     for i, f in enumerate(picked):
         det = model.detect(frames_to_batch([f], config.input))[0]
         if i >= 2:
-            for k, v in det.timings.items():
+            for k, v in det.timings.to_dict().items():
                 per_stage.setdefault(k, []).append(v)
     return {k: statistics.median(v) for k, v in per_stage.items()}
 
 
 def fingerprint(stem: Path, dataroot: Path, split: str) -> str:
     """What a variant's accuracy numbers depend on: the checkpoint's bytes, the dataset's stamp, the split."""
-    from lirafusion.sim.datasets import read_stamp
-
     h = hashlib.sha256()
     for suffix in (".safetensors", ".json"):
         h.update(stem.with_suffix(suffix).read_bytes())
@@ -92,25 +94,16 @@ def fingerprint(stem: Path, dataroot: Path, split: str) -> str:
 
 def difference_to_committed(stem: Path, radar_on: dict) -> float | None:
     """Largest difference between recomputed radar-on metrics and the committed val_metrics.json (None: none)."""
-    from lirafusion.eval.cli import max_difference
-
-    committed = stem.parent / "val_metrics.json"
+    committed = stem.parent / VAL_METRICS_FILE
     if not committed.exists():
         return None
-    return max_difference(radar_on["overall"], json.loads(committed.read_text())["metrics"])
+    return max_difference(radar_on["overall"], ValidationResult.read(committed).metrics)
 
 
 def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None = None,
                  refresh: tuple[str, ...] = (), latency_threads: int = 2) -> tuple[str, dict]:
     """The report's Markdown and numbers; `previous` (an earlier report's JSON) supplies unchanged variants
     except those named in `refresh`. Accuracy runs with the current torch threads, latency with `latency_threads`."""
-    import torch
-
-    from lirafusion.eval.official import eval_split_for
-    from lirafusion.model.checkpoint import load_checkpoint
-    from lirafusion.model.detector import apply_precision
-    from lirafusion.train import frames_for
-
     present = [(v, checkpoint_dir(v, zoo)) for v in ALL_VARIANTS]
     present = [(v, d) for v, d in present if d is not None]
     if not present:
@@ -119,9 +112,9 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
     results: dict = {"dataroot": str(dataroot), "version": version, "split": split, "latency_threads": latency_threads,
                      "variants": {}}
     for v, d in present:
-        stem = d / "model"
+        stem = folder_checkpoint(d)
         model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
-        frames = frames_for(dataroot, version, cfg.input)
+        frames = NuScenesFrames.for_inputs(dataroot, version, cfg.input)
         tokens = frames.sample_tokens(frames.split_scene_names(split))
         key = fingerprint(stem, Path(dataroot), split)
         old = ((previous or {}).get("variants") or {}).get(v.name)
@@ -149,8 +142,6 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
 
 
 def render(results: dict) -> str:
-    import torch
-
     variants = results["variants"]
     any_v = next(iter(variants.values()))
     classes = list(any_v["radar_on"]["overall"]["mean_dist_aps"])
@@ -227,42 +218,3 @@ def _paper_comparison(variants: dict) -> list[str]:
         o = e["radar_on"]["overall"]
         rows.append([name, f"{100 * (o['nd_score'] - base['nd_score']):+.2f}", f"{100 * (o['mean_ap'] - base['mean_ap']):+.2f}"])
     return lines + [_table(["variant", "NDS gain", "mAP gain"], rows), ""]
-
-
-def register(subparsers, common) -> None:
-    p = subparsers.add_parser("report", parents=[common], help="the paper's tables for the zoo models (assets/RESULTS.md)",
-                              description=__doc__)
-    p.add_argument("--zoo", type=Path, default=ZOO_DIR)
-    p.add_argument("--dataroot", type=Path, help="default: the simulator's bench data")
-    p.add_argument("--version")
-    p.add_argument("--out", type=Path, default=ZOO_DIR.parent / "RESULTS.md")
-    p.add_argument("--fresh", nargs="*", metavar="VARIANT", default=None,
-                   help="re-evaluate these variants (none named: all), even if unchanged")
-    p.add_argument("--threads", type=positive_int, default=1,
-                   help="torch threads for the accuracy runs (default 1: the zoo's validation ran with 1, and the "
-                        "last digits of the metrics depend on it)")
-    p.add_argument("--latency-threads", type=positive_int, default=2, help="torch threads for the latency table")
-    p.set_defaults(func=_run)
-
-
-def _run(args) -> int:
-    if args.dataroot is None:
-        from lirafusion.sim.datasets import ensure_dataset
-
-        args.dataroot, args.version = ensure_dataset("bench")
-    import torch
-
-    torch.set_num_threads(args.threads)
-    previous = None
-    if args.fresh != [] and args.out.with_suffix(".json").exists():
-        try:
-            previous = json.loads(args.out.with_suffix(".json").read_text())
-        except json.JSONDecodeError:
-            log.warning("%s: unreadable previous report; evaluating every variant", args.out.with_suffix(".json"))
-    text, results = build_report(args.zoo, args.dataroot, args.version or "v1.0-trainval", previous,
-                                 tuple(args.fresh or ()), args.latency_threads)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    args.out.with_suffix(".json").write_text(json.dumps(results, indent=2, default=lambda x: None))
-    log.info("wrote %s and %s", args.out, args.out.with_suffix(".json"))
-    return 0

@@ -26,19 +26,28 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
 
 from lirafusion.config import DetectorConfig, InputConfig, TrainConfig
+from lirafusion.data.augment import (
+    PAPER_GT_PASTE_FADE_LAST_EPOCHS,
+    AugmentConfig,
+    GlobalAugment,
+    class_balanced_indices,
+)
 from lirafusion.data.frame import Frame
+from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, GTPaste, GTPasteConfig, build_gt_database
 from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.eval.detection_metrics import evaluate
+from lirafusion.eval.validation import ValidationResult, read_history, write_history
+from lirafusion.model.checkpoint import save_checkpoint
+from lirafusion.model.checkpoint_files import FOLDER_STEM
+from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import Batch, frames_to_batch
+from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
+from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
 
 log = logging.getLogger(__name__)
-
-
-def frames_for(dataroot: str | Path, version: str, inputs: InputConfig, **kw) -> NuScenesFrames:
-    """A frame loader delivering what a model's InputConfig asks (its sweep counts include the keyframe)."""
-    return NuScenesFrames(dataroot, version, lidar_sweeps=inputs.lidar_sweeps - 1,
-                          radar_sweeps=inputs.radar_sweeps - 1, **kw)
 
 
 # ----- distributed -----------------------------------------------------------------------------
@@ -130,8 +139,6 @@ def epoch_order(n: int, epoch: int, seed: int, info: DistInfo, balanced: list[in
 
 def gt_database_for(frames: NuScenesFrames, tokens: list[str], split: str, cache_root: Path):
     """The GT-paste database of a training split, built once and cached (its points depend on the sweeps)."""
-    from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, build_gt_database
-
     key = f"{frames.dataroot.resolve().name}-{frames.version}-{split}-{len(tokens)}f-l{frames.lidar_sweeps}r{frames.radar_sweeps}"
     root = cache_root / key
     cache_root.mkdir(parents=True, exist_ok=True)
@@ -146,16 +153,12 @@ def gt_database_for(frames: NuScenesFrames, tokens: list[str], split: str, cache
 
 def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list[str], run_dir: Path):
     """epoch -> the augmentation callable of that epoch (or None)."""
-    from lirafusion.data.augment import PAPER_GT_PASTE_FADE_LAST_EPOCHS, AugmentConfig, GlobalAugment
-
     if not cfg.augment and not cfg.gt_paste:
         return lambda epoch: None
     base = AugmentConfig() if cfg.augment else AugmentConfig.identity()
     plain = GlobalAugment(dataclasses.replace(base, gt_paste=False))
     if not cfg.gt_paste:
         return lambda epoch: plain
-    from lirafusion.data.gt_database import GTPaste, GTPasteConfig
-
     db = gt_database_for(frames, tokens, cfg.train_split, run_dir.parent / "gt_database")
     pasting = GlobalAugment(dataclasses.replace(base, gt_paste=True), GTPaste(db, GTPasteConfig(paste_radar=cfg.paste_radar)))
     # The paper's 7 of 20 epochs without paste, scaled to this schedule.
@@ -175,7 +178,7 @@ def load_state(path: Path) -> dict:
 
 
 def _file_logger(run_dir: Path) -> logging.Handler:
-    h = logging.FileHandler(run_dir / "train.log")
+    h = logging.FileHandler(run_dir / RUN_LOG)
     h.setLevel(logging.INFO)
     h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     root = logging.getLogger("lirafusion")
@@ -185,19 +188,101 @@ def _file_logger(run_dir: Path) -> logging.Handler:
     return h
 
 
+@dataclass
+class TrainData:
+    """What a run trains and validates on."""
+
+    frames: NuScenesFrames
+    train_tokens: list[str]
+    val_tokens: list[str]
+    dataset: TrainFrames
+    balanced: list[int] | None  # class-balanced sample indices (CBGS), or None for the plain order
+
+
+def split_tokens(frames: NuScenesFrames, split: str, dataroot, version: str) -> list[str]:
+    tokens = frames.sample_tokens(frames.split_scene_names(split)) if split else frames.sample_tokens()
+    if not tokens:
+        raise ValueError(f"{dataroot}: no scene of split {split!r} in {version}")
+    return tokens
+
+
+def load_train_data(cfg: TrainConfig, detector_config: DetectorConfig, dataroot, version: str, run_dir: Path) -> TrainData:
+    frames = NuScenesFrames.for_inputs(dataroot, version, detector_config.input)
+    train_tokens = split_tokens(frames, cfg.train_split, dataroot, version)
+    val_tokens = split_tokens(frames, cfg.val_split, dataroot, version) if cfg.val_split else []
+    dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, run_dir), cfg.seed,
+                          cfg.radar_dropout)
+    balanced = None
+    if cfg.class_balanced:
+        labels = [frames.frame(t).gt.boxes.labels for t in train_tokens]
+        balanced = class_balanced_indices(labels, np.random.default_rng(cfg.seed))
+    return TrainData(frames, train_tokens, val_tokens, dataset, balanced)
+
+
+def optimisation(model, cfg: TrainConfig, total_steps: int):
+    """AdamW and the one-cycle schedule over `total_steps`."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=cfg.pct_start,
+        div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor,
+    )
+    return optimizer, scheduler
+
+
+def resume(state_path: Path, model, optimizer, scheduler, total_steps: int) -> tuple[int, int]:
+    """(epoch, step) to start from: a run folder's saved state, else (0, 0)."""
+    if not state_path.exists():
+        return 0, 0
+    state = load_state(state_path)
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    epoch, step = int(state["epoch"]), int(state["step"])
+    # The schedule follows this run's config (a resumed run may have been given more epochs):
+    # replay it up to the step reached instead of restoring the old one.
+    with warnings.catch_warnings():  # replaying without optimizer steps is the point here
+        warnings.simplefilter("ignore", UserWarning)
+        for _ in range(min(step, total_steps)):
+            scheduler.step()
+    log.info("resumed from %s at epoch %d, step %d", state_path, epoch, step)
+    return epoch, step
+
+
+def train_epoch(ddp, model, loader, optimizer, scheduler, cfg: TrainConfig, device, info: DistInfo, epoch: int,
+                step: int, total_steps: int) -> int:
+    """One epoch of optimizer steps (stopping at `total_steps`); returns the step reached."""
+    model.train()
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not info.is_main, leave=False)
+    for batch in bar:
+        batch = batch.to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            losses = ddp(batch)
+        loss = losses["total"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v) for k, v in losses.items()})}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        if info.is_main and step % cfg.log_every == 0:
+            parts = " ".join(f"{k}={v.item():.4f}" for k, v in losses.items())
+            log.info("step %d epoch %d lr %.3g grad_norm %.3f %s", step, epoch + 1,
+                     scheduler.get_last_lr()[0], float(grad_norm), parts)
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+        if step >= total_steps:
+            break
+    return step
+
+
 def train(
     cfg: TrainConfig,
     detector_config: DetectorConfig,
     dataroot: str | Path,
     version: str,
     run_dir: str | Path,
-) -> dict:
-    """Train (or resume) a detector; returns the final validation metrics dict."""
-    from tqdm import tqdm
-
-    from lirafusion.model.checkpoint import save_checkpoint
-    from lirafusion.model.detector import build_detector
-
+) -> ValidationResult | None:
+    """Train (or resume) a detector; returns the last validation result (None without a validation split)."""
     info = init_distributed()
     device = device_for(info)
     run_dir = Path(run_dir)
@@ -205,107 +290,59 @@ def train(
     handler = _file_logger(run_dir) if info.is_main else None
     torch.manual_seed(cfg.seed)
     try:
-        frames = frames_for(dataroot, version, detector_config.input)
-        train_tokens = frames.sample_tokens(frames.split_scene_names(cfg.train_split)) if cfg.train_split else frames.sample_tokens()
-        if not train_tokens:
-            raise ValueError(f"{dataroot}: no scene of split {cfg.train_split!r} in {version}")
-        val_tokens = frames.sample_tokens(frames.split_scene_names(cfg.val_split)) if cfg.val_split else []
-        dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, run_dir), cfg.seed,
-                              cfg.radar_dropout)
-        balanced = None
-        if cfg.class_balanced:
-            from lirafusion.data.augment import class_balanced_indices
-
-            labels = [frames.frame(t).gt.boxes.labels for t in train_tokens]
-            balanced = class_balanced_indices(labels, np.random.default_rng(cfg.seed))
-
+        data = load_train_data(cfg, detector_config, dataroot, version, run_dir)
         model = build_detector(detector_config).to(device)
-        steps_per_epoch = len(epoch_order(len(dataset), 0, cfg.seed, info, balanced)) // cfg.batch_size
+        steps_per_epoch = len(epoch_order(len(data.dataset), 0, cfg.seed, info, data.balanced)) // cfg.batch_size
         if steps_per_epoch == 0:
-            raise ValueError(f"{len(train_tokens)} training frames over {info.world_size} processes give no full "
-                             f"batch of {cfg.batch_size}")
+            raise ValueError(f"{len(data.train_tokens)} training frames over {info.world_size} processes give no "
+                             f"full batch of {cfg.batch_size}")
         total_steps = steps_per_epoch * cfg.epochs
         if cfg.max_steps is not None:
             total_steps = min(total_steps, cfg.max_steps)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=cfg.pct_start,
-            div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor,
-        )
-        start_epoch, step = 0, 0
-        state_path = run_dir / "state.pt"
-        if state_path.exists():
-            state = load_state(state_path)
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            start_epoch, step = int(state["epoch"]), int(state["step"])
-            # The schedule follows this run's config (a resumed run may have been given more epochs):
-            # replay it up to the step reached instead of restoring the old one.
-            with warnings.catch_warnings():  # replaying without optimizer steps is the point here
-                warnings.simplefilter("ignore", UserWarning)
-                for _ in range(min(step, total_steps)):
-                    scheduler.step()
-            log.info("resumed from %s at epoch %d, step %d", state_path, start_epoch, step)
+        optimizer, scheduler = optimisation(model, cfg, total_steps)
+        state_path = run_dir / STATE_FILE
+        start_epoch, step = resume(state_path, model, optimizer, scheduler, total_steps)
         ddp = model
         if info.world_size > 1:
             ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[info.local_rank] if device.type == "cuda" else None)
         if info.is_main:
-            (run_dir / "train_config.json").write_text(json.dumps(
+            (run_dir / RUN_CONFIG).write_text(json.dumps(
                 {"train": asdict(cfg), "detector": detector_config.to_dict(), "dataroot": str(dataroot),
                  "version": version, "world_size": info.world_size, "device": str(device),
-                 "train_frames": len(train_tokens), "val_frames": len(val_tokens)}, indent=2))
+                 "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2))
             log.info("training %s/%s on %d frames (%d val), %d steps of %d x %d, device %s",
-                     detector_config.preset, detector_config.fusion.mode.value, len(train_tokens), len(val_tokens),
-                     total_steps, cfg.batch_size, info.world_size, device)
-        history = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else []
+                     detector_config.preset, detector_config.fusion.mode.value, len(data.train_tokens),
+                     len(data.val_tokens), total_steps, cfg.batch_size, info.world_size, device)
+        history_path = run_dir / HISTORY_FILE
+        history = read_history(history_path) if history_path.exists() else []
         collate_fn = partial(collate, inputs=detector_config.input)
         for epoch in range(start_epoch, cfg.epochs):
             if step >= total_steps:
                 break
-            dataset.epoch = epoch
-            order = epoch_order(len(dataset), epoch, cfg.seed, info, balanced)
-            loader = DataLoader(torch.utils.data.Subset(dataset, order), batch_size=cfg.batch_size, shuffle=False,
+            data.dataset.epoch = epoch
+            order = epoch_order(len(data.dataset), epoch, cfg.seed, info, data.balanced)
+            loader = DataLoader(torch.utils.data.Subset(data.dataset, order), batch_size=cfg.batch_size, shuffle=False,
                                 num_workers=cfg.workers, collate_fn=collate_fn, drop_last=True,
                                 persistent_workers=False)
-            model.train()
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not info.is_main, leave=False)
             t0 = time.perf_counter()
-            for batch in bar:
-                batch = batch.to(device)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-                    losses = ddp(batch)
-                loss = losses["total"]
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v) for k, v in losses.items()})}")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                step += 1
-                if info.is_main and step % cfg.log_every == 0:
-                    parts = " ".join(f"{k}={v.item():.4f}" for k, v in losses.items())
-                    log.info("step %d epoch %d lr %.3g grad_norm %.3f %s", step, epoch + 1,
-                             scheduler.get_last_lr()[0], float(grad_norm), parts)
-                    bar.set_postfix(loss=f"{loss.item():.3f}")
-                if step >= total_steps:
-                    break
+            step = train_epoch(ddp, model, loader, optimizer, scheduler, cfg, device, info, epoch, step, total_steps)
             if info.is_main:
                 log.info("epoch %d done in %.1f s", epoch + 1, time.perf_counter() - t0)
                 # Resumable per epoch: a killed run repeats at most the epoch it was in.
                 save_state(state_path, model, optimizer, epoch + 1, step)
-                if val_tokens and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs or step >= total_steps):
-                    m = validate(model, frames, val_tokens, detector_config)
-                    history.append({"epoch": epoch + 1, "step": step, **m})
-                    (run_dir / "metrics.json").write_text(json.dumps(history, indent=2))
-                    log.info("validation epoch %d: mAP %.4f NDS %.4f", epoch + 1, m["mAP"], m["NDS"])
+                if data.val_tokens and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs or step >= total_steps):
+                    result = validate(model, data.frames, data.val_tokens, detector_config).at(epoch + 1, step)
+                    history.append(result)
+                    write_history(history_path, history)
+                    log.info("validation epoch %d: mAP %.4f NDS %.4f", epoch + 1, result.mean_ap, result.nd_score)
             if info.world_size > 1:
                 dist.barrier()
-        final = history[-1] if history else {}
+        final = history[-1] if history else None
         if info.is_main:
-            save_checkpoint(run_dir / "model", model, detector_config,
-                            {"train": asdict(cfg), "steps": step, "val": final, "dataroot": str(dataroot),
-                             "version": version, "world_size": info.world_size, "device": str(device)})
+            save_checkpoint(run_dir / FOLDER_STEM, model, detector_config,
+                            {"train": asdict(cfg), "steps": step, "val": final.to_json() if final else {},
+                             "dataroot": str(dataroot), "version": version, "world_size": info.world_size,
+                             "device": str(device)})
         return final
     finally:
         if handler is not None:
@@ -313,28 +350,10 @@ def train(
             handler.close()
 
 
-@torch.no_grad()
-def predict(model, frames: NuScenesFrames, tokens: list[str], inputs: InputConfig, batch_size: int = 4,
-            radar_enabled: bool = True, progress: bool = True):
-    """Run a detector over frames: (frames, {token: Boxes})."""
-    from tqdm import tqdm
-
-    model.eval()
-    all_frames, preds = [], {}
-    for i in tqdm(range(0, len(tokens), batch_size), desc="predict", disable=not progress, leave=False):
-        chunk = [frames.frame(t) for t in tokens[i : i + batch_size]]
-        dets = model.detect(frames_to_batch(chunk, inputs).to(model.device), radar_enabled=radar_enabled)
-        for f, d in zip(chunk, dets):
-            preds[f.sample_token] = d.boxes
-        all_frames.extend(chunk)
-    return all_frames, preds
-
-
-def validate(model, frames: NuScenesFrames, tokens: list[str], config: DetectorConfig, batch_size: int = 4) -> dict:
-    """Validation metrics; `main.py eval --checkpoint` recomputes them with the same batch size (4)."""
-    from lirafusion.eval.detection_metrics import evaluate
-
+def validate(model, frames: NuScenesFrames, tokens: list[str], config: DetectorConfig,
+             batch_size: int = EVAL_BATCH_SIZE) -> ValidationResult:
+    """Validation metrics of a model over `tokens`; `main.py eval --checkpoint` recomputes them the same way."""
     val_frames, preds = predict(model, frames, tokens, config.input, batch_size)
-    metrics = evaluate(val_frames, preds).to_dict()
+    m = evaluate(val_frames, preds).to_dict()
     # The thread count is part of the result: GEMM sums (and so the last digits) depend on it.
-    return {"mAP": metrics["mean_ap"], "NDS": metrics["nd_score"], "threads": torch.get_num_threads(), "metrics": metrics}
+    return ValidationResult(m["mean_ap"], m["nd_score"], m, torch.get_num_threads())

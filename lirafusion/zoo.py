@@ -11,13 +11,15 @@ the data and reports the largest difference to the committed ones.
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from lirafusion.config import FusionMode, GateMode
+from lirafusion.eval.validation import read_history, write_history
+from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoint
+from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, VAL_HISTORY_FILE, VAL_METRICS_FILE
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +63,8 @@ def variant_for(fusion: FusionMode | str, gate: GateMode | str) -> Variant:
 
 def checkpoint_dir(variant: Variant, zoo: Path = ZOO_DIR) -> Path | None:
     """The variant's folder when its checkpoint is committed, else None."""
-    d = zoo / variant.name
-    return d if (d / "model.safetensors").exists() and (d / "model.json").exists() else None
+    d = Path(zoo) / variant.name
+    return d if folder_checkpoint(d) is not None else None
 
 
 # The zoo's one schedule for every variant (same seed, data order and augmentation draws). Three epochs
@@ -84,16 +86,20 @@ def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR) -> Path:
     run_dir = Path(run_dir)
     if name not in {v.name for v in ALL_VARIANTS}:
         raise ValueError(f"unknown zoo variant {name!r}; variants are {[v.name for v in ALL_VARIANTS]}")
-    missing = [f for f in ("model.safetensors", "model.json", "train.log", "metrics.json") if not (run_dir / f).exists()]
+    weights, meta = checkpoint_paths(run_dir)
+    needed = (weights, meta, run_dir / RUN_LOG, run_dir / HISTORY_FILE)
+    missing = [p.name for p in needed if not p.exists()]
     if missing:
         raise FileNotFoundError(f"{run_dir}: not a finished run, missing {', '.join(missing)}")
-    out = zoo / name
+    history = read_history(run_dir / HISTORY_FILE)
+    if not history:
+        raise ValueError(f"{run_dir / HISTORY_FILE}: the run was never validated")
+    out = Path(zoo) / name
     out.mkdir(parents=True, exist_ok=True)
-    for f in ("model.safetensors", "model.json", "train.log", "train_config.json"):
-        if (run_dir / f).exists():
-            shutil.copy2(run_dir / f, out / f)
-    history = json.loads((run_dir / "metrics.json").read_text())
-    (out / "val_metrics.json").write_text(json.dumps(history[-1], indent=2))
-    (out / "val_history.json").write_text(json.dumps(history, indent=2))
+    for p in (weights, meta, run_dir / RUN_LOG, run_dir / RUN_CONFIG):
+        if p.exists():
+            shutil.copy2(p, out / p.name)
+    history[-1].write(out / VAL_METRICS_FILE)
+    write_history(out / VAL_HISTORY_FILE, history)
     log.info("published %s as zoo variant %s", run_dir, out)
     return out

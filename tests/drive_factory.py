@@ -18,10 +18,16 @@ import numpy as np
 
 from lirafusion.data.calibration import standard_mounts
 from lirafusion.data.drive import Annotation, Drive, Pose, Scene, SensorSpec, Sweep
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.pointfiles import radar_points
 from lirafusion.data.schema import LIDAR_FILE
-from lirafusion.geometry import count_points_in_boxes, quaternion_to_matrix, transform_matrix, wlh_to_lwh, yaw_to_quaternion
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.geometry import (
+    count_points_in_boxes,
+    quaternion_to_matrix,
+    transform_matrix,
+    wlh_to_lwh,
+    yaw_to_quaternion,
+)
 
 # The v1.0-mini scene names, so the devkit's splits (mini_train / mini_val) know them.
 MINI_SCENE_NAMES: tuple[str, ...] = (
@@ -36,11 +42,11 @@ LOGS: tuple[tuple[str, str, str], ...] = (
 
 FIRST_TIMESTAMP_US = 1532402927647951  # scene-0061's first sample: a realistic epoch
 SCENE_SPACING_US = 60_000_000  # scenes one minute apart
-LIDAR_PERIOD_US = 50_000  # nuScenes spins the HDL-32E at 20 Hz (DESIGN.md §6)
+LIDAR_PERIOD_US = 50_000  # nuScenes spins the HDL-32E at 20 Hz (docs/design.md §6)
 SWEEPS_PER_KEYFRAME = 10  # 2 Hz samples at 20 Hz LiDAR: 9 intermediate sweeps between keyframes
 TRAILING_LIDAR_SWEEPS = 3  # sweeps after the last keyframe (they belong to the last sample)
 TIMESTAMP_JITTER_US = 300  # real sweep intervals wobble by a few hundred µs
-RADAR_PERIOD_US = 76_923  # nuScenes records the ARS 408-21 at 13 Hz (DESIGN.md §6)
+RADAR_PERIOD_US = 76_923  # nuScenes records the ARS 408-21 at 13 Hz (docs/design.md §6)
 
 EGO_START_XY = (120.0, 150.0)  # positive: nuScenes' map masks put global (0, 0) at their bottom-left
 EGO_START_YAW = 0.2  # rad
@@ -51,7 +57,7 @@ LIDAR_RINGS = 32  # HDL-32E
 LIDAR_MAX_RANGE_M = 50.0
 EGO_RETURN_FRACTION = 0.05  # points within |x|, |y| < 1 m of the sensor: the ego's own body
 OBJECT_POINTS = 30  # LiDAR returns put inside each object's box per sweep
-RADAR_FOV_RAD = np.deg2rad(45.0)  # ARS 408 near beam +-45 deg (DESIGN.md §6)
+RADAR_FOV_RAD = np.deg2rad(45.0)  # ARS 408 near beam +-45 deg (docs/design.md §6)
 RADAR_MAX_RANGE_M = 70.0  # ARS 408 near-beam range
 
 

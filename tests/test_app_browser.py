@@ -17,7 +17,7 @@ import pytest
 from drive_factory import write_tiny_dataset
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-# DESIGN.md §3: what headless Chromium needs on these machines (software WebGL renders viser).
+# docs/design.md §3: what headless Chromium needs on these machines (software WebGL renders viser).
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -61,13 +61,15 @@ def test_toggle_radar_in_the_browser(app, browser_context, tmp_path):
     # The metrics panel appears with the first detections: radar on, radar points fed to the model.
     page.get_by_text("radar on", exact=False).first.wait_for(timeout=TIMEOUT_MS)
     page.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    from app.controller import Slot
+
     session = next(iter(app.sessions.values()))
-    assert session.shown["pred"].radar_points_in > 0
+    assert session.controller.shown(Slot.A).radar_points_in > 0
     t0 = time.monotonic()
     page.get_by_label("radar", exact=True).click()
     page.get_by_text(" 0 radar points", exact=False).first.wait_for(timeout=TIMEOUT_MS)
     latency = time.monotonic() - t0
-    assert session.state.model.radar is False and session.shown["pred"].radar_points_in == 0
+    assert session.state.model.radar is False and session.controller.shown(Slot.A).radar_points_in == 0
     page.wait_for_timeout(500)  # let WebGL draw the new boxes
     png = page.screenshot(path=str(tmp_path / "viewer.png"))
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)

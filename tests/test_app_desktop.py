@@ -24,7 +24,7 @@ SCREEN = "1400x860x24"  # app.desktop.WINDOW_SIZE
 def test_desktop_window_under_xvfb(tmp_path):
     root, drive = write_tiny_dataset(tmp_path, n_scenes=1, n_keyframes=2)
     shot = tmp_path / "desktop.png"
-    cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {SCREEN}", sys.executable, "-m", "app.cli", "desktop",
+    cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {SCREEN}", sys.executable, "main.py", "desktop",
            "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--frame", "1",
            "--screenshot", str(shot), "--quit-after", "150"]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))

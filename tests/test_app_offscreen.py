@@ -3,7 +3,6 @@ images that differ between the gate modes, the `render` command's files, and its
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -11,15 +10,23 @@ import pytest
 from drive_factory import write_tiny_dataset
 from PIL import Image
 
-from lirafusion.config import GateMode
-
 from app import colormap
 from app.bev import BevView, BoxLayer, render_bev
 from app.frame_source import open_dataset
 from app.gates import summary_image
 from app.headless import parse_frames, parse_settings
-from app.models import FusionToggle, ModelSettings, ModelZoo
-from app.offscreen import BoxSet, Camera, OffscreenUnavailable, _explain, box_lineset_arrays, chase_camera, probe_backends
+from app.models import ModelZoo
+from app.offscreen import (
+    BoxSet,
+    Camera,
+    OffscreenUnavailable,
+    _explain,
+    box_lineset_arrays,
+    chase_camera,
+    probe_backends,
+)
+from app.prediction import ModelSettings
+from lirafusion.config import FusionMode, GateMode
 
 W, H = 480, 320
 COLOR_TOL = 60  # L1 distance in RGB that still counts as "the box colour" (antialiasing blends edges)
@@ -112,7 +119,7 @@ def test_bev_box_pixels(frame):
 def test_gate_images_differ_between_gate_modes(zoo, frame):
     imgs = {}
     for gate in GateMode:
-        p = zoo.predict(frame, ModelSettings(True, FusionToggle.BOTH, gate))
+        p = zoo.predict(frame, ModelSettings(True, FusionMode.FULL, gate))
         assert p.gates is not None
         imgs[gate] = summary_image(p.gates)
         assert len(np.unique(imgs[gate].reshape(-1, 3), axis=0)) > 10
@@ -121,23 +128,22 @@ def test_gate_images_differ_between_gate_modes(zoo, frame):
 
 
 def test_render_command_writes_pngs_and_metrics(dataset, tmp_path, renderer):
-    from app.cli import register
+    from commands import build_parser
 
     root, drive = dataset
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"), argparse.ArgumentParser(add_help=False))
+    parser = build_parser()
     out = tmp_path / "renders"
     args = parser.parse_args([
         "render", "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--frames", "1",
-        "--settings", "both:channel_constant", "early:no-radar", "--out", str(out), "--width", str(W),
+        "--settings", "full:channel_constant", "early:no-radar", "--out", str(out), "--width", str(W),
         "--height", str(H), "--bev-size", "300", "--score-threshold", "0.0",
     ])
     assert args.func(args) == 0
     names = sorted(p.name for p in out.iterdir())
     scene = drive.scenes[0].name
-    both = f"{scene}_001_both-channel_constant-radaron"
-    early = f"{scene}_001_early-channel_specific-radaroff"
-    assert {f"{both}_3d.png", f"{both}_bev.png", f"{both}_gates.png", f"{both}_metrics.json",
+    full = f"{scene}_001_full_cc-radar"
+    early = f"{scene}_001_early-no-radar"
+    assert {f"{full}_3d.png", f"{full}_bev.png", f"{full}_gates.png", f"{full}_metrics.json",
             f"{early}_3d.png", f"{early}_bev.png", f"{early}_metrics.json"} == set(names), names
     for n in names:
         if n.endswith(".png"):
@@ -146,6 +152,7 @@ def test_render_command_writes_pngs_and_metrics(dataset, tmp_path, renderer):
     rep = json.loads((out / f"{early}_metrics.json").read_text())
     assert rep["radar_points_in"] == 0 and rep["lidar_points_in"] > 0
     assert rep["num_gt"] > 0 and "timings_ms" in rep and "total" in rep["timings_ms"]
+    assert rep["timings_ms"]["total"] == pytest.approx(sum(v for k, v in rep["timings_ms"].items() if k != "total"))
     assert isinstance(rep["metrics"], dict) and {"tp", "fp", "fn", "mean_ap"} <= set(rep["metrics"])
 
 
@@ -153,8 +160,9 @@ def test_bad_arguments_name_the_problem(source):
     with pytest.raises(ValueError, match="fusion must be one of"):
         parse_settings("sideways")
     with pytest.raises(ValueError, match="neither a gate mode"):
-        parse_settings("both:diagonal")
-    assert parse_settings("middle:channel_constant:no-radar") == ModelSettings(False, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT)
+        parse_settings("full:diagonal")
+    assert parse_settings("middle:channel_constant:no-radar") == ModelSettings(False, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)
+    assert parse_settings("lo") == ModelSettings(True, FusionMode.LO)
     assert parse_frames("0,2-3", 5) == [0, 2, 3]
     with pytest.raises(ValueError, match="out of range"):
         parse_frames("7", 2)

@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
 import pytest
 
-from lirafusion.classes import CLASS_INDEX
-from lirafusion.data.frame import Boxes
-
 from app import gates as G
 from app.client_state import GateModality, GateView
 from app.compare import compare
 from app.inference import InferenceKey, InferenceWorker
-from app.models import FusionToggle, GateArrays, ModelSettings, Prediction
+from app.metrics_panel import ClassRow, FrameSummary, FrameTable, LatencyRow, summary_markdown, summary_text
+from app.prediction import GateArrays, ModelSettings, Prediction
 from app.scene_draw import SEGMENTS_PER_BOX, box_segments, filter_boxes
+from lirafusion.classes import CLASS_INDEX
+from lirafusion.config import FusionMode, GateMode
+from lirafusion.data.frame import Boxes
+from lirafusion.model.timings import StageTimings
 
 
 def boxes(xy, labels, scores=None):
@@ -39,28 +42,32 @@ class GatedPredictor:
         self.calls.append(key)
         self.started.set()
         assert self.release.acquire(timeout=30)
-        return Prediction(key.sample_token, key.settings, "stub", Boxes.empty(), None, {}, 0, 0)
+        return stub_prediction(key)
 
 
-def test_latest_request_per_client_wins_and_results_are_cached():
+def stub_prediction(key: InferenceKey) -> Prediction:
+    return Prediction(key.sample_token, key.settings, "stub", Boxes.empty(), None, StageTimings({"decode": 1.0}), 0, 0)
+
+
+def test_latest_request_per_requester_wins_and_results_are_cached():
     pred = GatedPredictor()
     w = InferenceWorker(pred)
-    got: list[InferenceKey] = []
-    cb = lambda k, p, e: got.append(k)  # noqa: E731
     k0, k1, k2, k3 = (InferenceKey.of(f"t{i}", ModelSettings()) for i in range(4))
     try:
-        w.submit(7, k0, cb)
+        f0 = w.request("tab-a", k0)
         assert pred.started.wait(10)  # k0 is running
-        w.submit(7, k1, cb)
-        w.submit(7, k2, cb)  # replaces k1 (never run)
-        w.submit(8, k3, cb)  # another client: queued after client 7's
+        f1 = w.request("tab-a", k1)
+        f2 = w.request("tab-a", k2)  # replaces k1 (never run): its Future is cancelled
+        f3 = w.request("tab-b", k3)  # another requester: queued after tab-a's
+        assert f1.cancelled() and not f0.cancelled()
         for _ in range(3):
             pred.release.release()
+        assert [f.result(30).sample_token for f in (f0, f2, f3)] == ["t0", "t2", "t3"]
         assert w.wait_idle(30)
         assert pred.calls == [k0, k2, k3]
-        assert got == [k0, k2, k3]
-        # Cached: answered in the caller's thread, no model run.
-        assert w.submit(9, k2, cb) is True and got[-1] == k2 and len(pred.calls) == 3
+        # Cached: an already finished Future, no model run.
+        again = w.request("tab-c", k2)
+        assert again.done() and again.result() is f2.result() and len(pred.calls) == 3
         assert w.cached(k0) is not None and w.stats()["runs"] == 3
     finally:
         for _ in range(5):
@@ -69,10 +76,19 @@ def test_latest_request_per_client_wins_and_results_are_cached():
 
 
 def test_canonical_settings_share_a_cache_entry():
-    a = InferenceKey.of("t", ModelSettings(True, FusionToggle.EARLY, "channel_constant"))
-    b = InferenceKey.of("t", ModelSettings(True, FusionToggle.EARLY, "channel_specific"))
+    a = InferenceKey.of("t", ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_CONSTANT))
+    b = InferenceKey.of("t", ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_SPECIFIC))
     assert a == b
     assert InferenceKey.of("t", ModelSettings(False)) != InferenceKey.of("t", ModelSettings(True))
+    assert ModelSettings(True, FusionMode.LO).canonical() == ModelSettings(False, FusionMode.LO).canonical()
+
+
+def test_settings_are_named_by_their_zoo_variant():
+    assert ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_CONSTANT).slug == "full_cc-radar"
+    assert ModelSettings(False, FusionMode.EARLY, GateMode.CHANNEL_CONSTANT).slug == "early-no-radar"
+    assert ModelSettings(True, FusionMode.LO).slug == "lo-no-radar"
+    assert ModelSettings(False, FusionMode.MIDDLE).label == "middle_cs, radar OFF"
+    assert ModelSettings(True, FusionMode.LO).label == "lo"
 
 
 def test_worker_survives_a_failing_prediction():
@@ -80,13 +96,21 @@ def test_worker_survives_a_failing_prediction():
         raise RuntimeError("corrupt frame")
 
     w = InferenceWorker(bad)
-    errors = []
     try:
-        w.submit(1, InferenceKey.of("x", ModelSettings()), lambda k, p, e: errors.append(e))
-        assert w.wait_idle(10)
-        assert isinstance(errors[0], RuntimeError) and w.stats()["failures"] == 1
+        fut = w.request(1, InferenceKey.of("x", ModelSettings()))
+        assert isinstance(fut.exception(10), RuntimeError) and w.stats()["failures"] == 1
         with pytest.raises(RuntimeError, match="corrupt frame"):
             w.compute(InferenceKey.of("y", ModelSettings()), timeout=10)
+    finally:
+        w.close()
+
+
+def test_worker_survives_a_failing_callback():
+    w = InferenceWorker(stub_prediction)
+    try:
+        fut = w.request(1, InferenceKey.of("x", ModelSettings()))
+        fut.add_done_callback(lambda f: 1 / 0)  # logged by concurrent.futures, the worker goes on
+        assert w.compute(InferenceKey.of("y", ModelSettings()), timeout=10).sample_token == "y"
     finally:
         w.close()
 
@@ -156,3 +180,20 @@ def test_gate_images():
     with pytest.raises(ValueError, match="scale 5 out of range"):
         G.gate_tensor(g, GateModality.LIDAR, 5)
     assert G.summary_image(g).shape[0] > G.summary_image(cc).shape[0]
+
+
+def test_metrics_rows_render_as_markdown_and_text():
+    nan = math.nan
+    table = FrameTable(2.0, 0.3, (ClassRow("car", 2, 1, 0, 0.5, 0.21, 0.4), ClassRow("pedestrian", 0, 3, 1, nan, nan, nan)),
+                       ClassRow("all", 2, 4, 1, 0.25, 0.21, 0.4))
+    s = FrameSummary("tiny/full_cs (random init, seed 0)", "full_cs, radar OFF", table, None,
+                     (LatencyRow("voxelize", 1.26), LatencyRow("decode", 2.0)), 3.26, 1000, 0)
+    md = summary_markdown(s)
+    assert "| car | 2 | 1 | 0 | 0.500 | 0.21 | 0.40 |" in md and "| pedestrian | 0 | 3 | 1 | – |" in md
+    assert "| voxelize | 1.3 |" in md and "| **total** | **3.3** |" in md
+    assert md.endswith("model input: 1000 LiDAR, 0 radar points")
+    text = summary_text(s)
+    assert "TP 2  FP 4  FN 1" in text and "frame AP 0.250" in text and "voxelize: 1.3" in text
+    assert "|" not in text and "*" not in text and text.endswith("model input: 1000 LiDAR, 0 radar points")
+    failed = summary_markdown(FrameSummary("m", "lo", None, "per-frame metrics failed: boom", (), 0.0, 1, 0))
+    assert "per-frame metrics failed: boom" in failed

@@ -10,14 +10,17 @@ import numpy as np
 import pytest
 from drive_factory import write_tiny_dataset
 
-from lirafusion.config import FusionMode, GateMode
-
 from app import scene_draw
 from app.compare import compare
+from app.context import AppContext
+from app.controller import Slot
 from app.export import results_dict
 from app.frame_source import open_dataset
-from app.models import FusionToggle, ModelSettings, ModelZoo
-from app.viewer_session import SLOT_A, SLOT_B, AppContext, ViewerSession
+from app.models import ModelZoo
+from app.prediction import ModelSettings
+from app.viewer_session import ViewerSession
+from lirafusion.config import FusionMode, GateMode
+from lirafusion.zoo import variant_for
 
 WAIT_S = 120  # tiny models take well under a second alone; the shared 2-core machine can be busy
 
@@ -48,9 +51,9 @@ def server():
 
 @pytest.fixture
 def session(ctx, server):
-    s = ViewerSession(server.gui, server.scene, ctx)
-    s.threshold_slider.value = 0.0  # random weights score ~0.1: show them all
-    assert s.wait_for_predictions(WAIT_S)
+    s = ViewerSession(server, ctx)
+    s.panels.model.threshold.value = 0.0  # random weights score ~0.1: show them all
+    assert s.controller.wait_for_predictions(WAIT_S)
     yield s
     s.close()
     server.gui.reset()
@@ -85,7 +88,7 @@ def test_scene_nodes_match_the_frame(session, server):
     gt = node(server, "/boxes/gt")
     assert gt.points.shape == (scene_draw.SEGMENTS_PER_BOX * len(f.gt), 2, 3)
     assert len(label_nodes(server, "gt")) == len(f.gt)
-    pred = session.shown[SLOT_A]
+    pred = session.controller.shown(Slot.A)
     n = len(pred.boxes)
     assert n > 0
     assert node(server, "/boxes/pred").points.shape == (scene_draw.SEGMENTS_PER_BOX * n, 2, 3)
@@ -94,51 +97,48 @@ def test_scene_nodes_match_the_frame(session, server):
 
 def test_display_toggles_redraw_without_inference(session, server, ctx):
     runs = ctx.worker.runs
-    scores = session.shown[SLOT_A].boxes.scores
+    scores = session.controller.shown(Slot.A).boxes.scores
     th = float(np.median(scores))
-    session.threshold_slider.value = th
+    session.panels.model.threshold.value = th
     assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * int((scores >= th).sum())
-    session.threshold_slider.value = 1.0
+    session.panels.model.threshold.value = 1.0
     assert node(server, "/boxes/pred") is None and not label_nodes(server, "pred")
-    session.threshold_slider.value = 0.0
-    labels = session.shown[SLOT_A].boxes.label_names()
-    session.class_checkboxes["car"].value = False
-    assert session.counts[SLOT_A].segments == scene_draw.SEGMENTS_PER_BOX * sum(c != "car" for c in labels)
+    session.panels.model.threshold.value = 0.0
+    labels = session.controller.shown(Slot.A).boxes.label_names()
+    session.panels.model.classes["car"].value = False
+    assert session.counts[Slot.A.value].segments == scene_draw.SEGMENTS_PER_BOX * sum(c != "car" for c in labels)
     assert session.counts["gt"].segments == scene_draw.SEGMENTS_PER_BOX * sum(
         c != "car" for c in session.frame.gt.boxes.label_names())
-    session.class_checkboxes["car"].value = True
-    session.show_gt_checkbox.value = False
+    session.panels.model.classes["car"].value = True
+    session.panels.model.show_gt.value = False
     assert node(server, "/boxes/gt") is None
-    session.show_pred_checkbox.value = False
+    session.panels.model.show_pred.value = False
     assert node(server, "/boxes/pred") is None
-    session.show_pred_checkbox.value = True
-    session.show_radar_checkbox.value = False
+    session.panels.model.show_pred.value = True
+    session.panels.display.show_radar.value = False
     assert node(server, scene_draw.NODE_RADAR) is None and node(server, scene_draw.NODE_RADAR_VELOCITY) is None
-    session.point_size_slider.value = 0.2
+    session.panels.display.point_size.value = 0.2
     assert node(server, scene_draw.NODE_LIDAR).point_size == pytest.approx(0.2)
-    session.color_dropdown.value = "intensity"
+    session.panels.display.color.value = "intensity"
     assert session.state.color_mode.value == "intensity"
     assert ctx.worker.runs == runs, "display-only toggles must not run the model"
 
 
 def test_toggles_select_the_matching_model(ctx):
     zoo = ctx.zoo
-    expect = {
-        FusionToggle.NONE: FusionMode.LO, FusionToggle.EARLY: FusionMode.EARLY,
-        FusionToggle.MIDDLE: FusionMode.MIDDLE, FusionToggle.BOTH: FusionMode.FULL,
-    }
-    for toggle, mode in expect.items():
+    for mode in FusionMode:
         for gate in GateMode:
             for radar in (True, False):
-                spec = zoo.spec(ModelSettings(radar, toggle, gate))
-                assert spec.fusion is mode
-                assert spec.gate is (gate if mode.middle_fusion else GateMode.CHANNEL_SPECIFIC)
+                spec = zoo.spec(ModelSettings(radar, mode, gate))
+                assert spec.variant == variant_for(mode, gate)
+                assert spec.variant.fusion is mode
                 assert spec.checkpoint is None and "random init" in spec.name
+                assert spec.name.startswith(f"tiny/{spec.variant.name} ")
     # Radar off is the same weights, fed differently; gates do not exist without middle fusion.
     assert zoo.spec(ModelSettings(False)) == zoo.spec(ModelSettings(True))
-    assert ModelSettings(True, FusionToggle.EARLY, GateMode.CHANNEL_CONSTANT).canonical() == \
-        ModelSettings(True, FusionToggle.EARLY, GateMode.CHANNEL_SPECIFIC).canonical()
-    assert ModelSettings(True, FusionToggle.NONE).canonical() == ModelSettings(False, FusionToggle.NONE).canonical()
+    assert ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_CONSTANT).canonical() == \
+        ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_SPECIFIC).canonical()
+    assert ModelSettings(True, FusionMode.LO).canonical() == ModelSettings(False, FusionMode.LO).canonical()
 
 
 def test_zoo_checkpoint_backs_its_variant(tmp_path):
@@ -149,125 +149,126 @@ def test_zoo_checkpoint_backs_its_variant(tmp_path):
     cfg = preset("tiny", fusion=FusionMode.MIDDLE, gate=GateMode.CHANNEL_CONSTANT)
     save_checkpoint(tmp_path / "middle_cc" / "model", build_detector(cfg), cfg)  # lirafusion/zoo.py's layout
     zoo = ModelZoo("tiny", zoo_dir=tmp_path)
-    spec = zoo.spec(ModelSettings(True, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT))
+    spec = zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT))
     assert spec.checkpoint == tmp_path / "middle_cc" / "model" and "(middle_cc)" in spec.name
-    assert zoo.spec(ModelSettings(True, FusionToggle.MIDDLE, GateMode.CHANNEL_SPECIFIC)).checkpoint is None
+    assert zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_SPECIFIC)).checkpoint is None
     assert ModelZoo("lite", zoo_dir=tmp_path).spec(  # a zoo of another preset is not used
-        ModelSettings(True, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is None
+        ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is None
     loaded = zoo.model(spec)
     assert loaded.config == cfg
     user = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc" / "model.json", zoo_dir=tmp_path / "none")
-    assert user.spec(ModelSettings(False, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is not None
-    assert user.spec(ModelSettings(True, FusionToggle.BOTH)).checkpoint is None
+    assert user.spec(ModelSettings(False, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is not None
+    assert user.spec(ModelSettings(True, FusionMode.FULL)).checkpoint is None
     folder = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc", zoo_dir=tmp_path / "none")  # a zoo variant's folder
-    assert folder.spec(ModelSettings(True, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint == tmp_path / "middle_cc" / "model"
+    assert folder.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint == tmp_path / "middle_cc" / "model"
 
 
 def test_gui_toggles_change_model_and_radar_input(session, server):
-    assert session.shown[SLOT_A].radar_points_in > 0
-    session.fusion_dropdown.value = "middle"
-    session.gate_dropdown.value = "channel_constant"
-    assert session.state.model == ModelSettings(True, FusionToggle.MIDDLE, GateMode.CHANNEL_CONSTANT)
-    assert "tiny/middle/channel_constant" in session.model_info.content
-    assert session.wait_for_predictions(WAIT_S)
-    p = session.shown[SLOT_A]
-    assert p.model_name.startswith("tiny/middle/channel_constant") and p.radar_points_in > 0
+    assert session.controller.shown(Slot.A).radar_points_in > 0
+    session.panels.model.fusion.value = "middle"
+    session.panels.model.gate.value = "channel_constant"
+    assert session.state.model == ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)
+    assert "tiny/middle_cc" in session.panels.model.info.content
+    assert session.controller.wait_for_predictions(WAIT_S)
+    p = session.controller.shown(Slot.A)
+    assert p.model_name.startswith("tiny/middle_cc") and p.radar_points_in > 0
     assert p.gates is not None and all(g.shape[0] == 1 for g in p.gates.lidar + p.gates.radar)
-    assert "one map" in session.gate_caption.content
-    session.radar_checkbox.value = False
-    assert session.wait_for_predictions(WAIT_S)
-    p = session.shown[SLOT_A]
+    assert "one map" in session.panels.gates.caption.content
+    session.panels.model.radar.value = False
+    assert session.controller.wait_for_predictions(WAIT_S)
+    p = session.controller.shown(Slot.A)
     assert p.radar_points_in == 0 and p.lidar_points_in > 0, "radar off must feed the model no radar points"
-    assert "radar OFF" in session.metrics_md.content and "0 radar points" in session.metrics_md.content
-    session.fusion_dropdown.value = "none"
-    assert session.wait_for_predictions(WAIT_S)
-    assert session.shown[SLOT_A].model_name.startswith("tiny/lo")
-    assert "no gated middle fusion" in session.gate_caption.content
+    assert "radar OFF" in session.panels.metrics.frame.content and "0 radar points" in session.panels.metrics.frame.content
+    session.panels.model.fusion.value = "lo"
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert session.controller.shown(Slot.A).model_name.startswith("tiny/lo")
+    assert "no gated middle fusion" in session.panels.gates.caption.content
 
 
 def test_new_setting_never_shows_stale_boxes(session, server, ctx):
     assert node(server, "/boxes/pred") is not None
     # Rapid toggling: each change drops the drawn boxes at once unless that setting is cached.
-    for radar, fusion in ((False, "both"), (True, "early"), (False, "early"), (True, "both"), (True, "early")):
-        session.radar_checkbox.value = radar
-        session.fusion_dropdown.value = fusion
+    for radar, fusion in ((False, "full"), (True, "early"), (False, "early"), (True, "full"), (True, "early")):
+        session.panels.model.radar.value = radar
+        session.panels.model.fusion.value = fusion
         want = session.state.model.canonical()
-        shown = session.shown.get(SLOT_A)
+        shown = session.controller.shown(Slot.A)
         if shown is not None:
             assert shown.settings == want and shown.sample_token == session.frame.sample_token
         else:
             assert node(server, "/boxes/pred") is None
-    assert session.wait_for_predictions(WAIT_S)
-    assert session.shown[SLOT_A].settings == ModelSettings(True, FusionToggle.EARLY).canonical()
-    n = len(session.shown[SLOT_A].boxes)
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert session.controller.shown(Slot.A).settings == ModelSettings(True, FusionMode.EARLY).canonical()
+    n = len(session.controller.shown(Slot.A).boxes)
     assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
     # Back to a cached setting: drawn immediately, no model run.
     runs = ctx.worker.runs
-    session.fusion_dropdown.value = "both"
-    assert session.shown[SLOT_A].settings == ModelSettings(True, FusionToggle.BOTH).canonical()
+    session.panels.model.fusion.value = "full"
+    assert session.controller.shown(Slot.A).settings == ModelSettings(True, FusionMode.FULL).canonical()
     assert ctx.worker.runs == runs
 
 
 def test_frame_browser(session, server, ctx):
     src = ctx.source
-    session.step_buttons.value = "next ▶"  # what a click on "next" sets; its callback steps
-    assert session.state.frame_index == 1 and session.frame_slider.value == 1
+    session.panels.frames.step.value = "next ▶"  # what a click on "next" sets; its callback steps
+    assert session.state.frame_index == 1 and session.panels.frames.frame.value == 1
     assert session.frame.sample_token == src.token(0, 1)
     assert node(server, scene_draw.NODE_LIDAR).points.shape[0] == len(session.frame.lidar)
-    assert SLOT_A not in session.shown or session.shown[SLOT_A].sample_token == src.token(0, 1)
+    shown = session.controller.shown(Slot.A)
+    assert shown is None or shown.sample_token == src.token(0, 1)
     session.step(-5)
     assert session.state.frame_index == 0
-    session.frame_slider.value = 2
+    session.panels.frames.frame.value = 2
     assert session.frame.sample_token == src.token(0, 2)
-    session.scene_dropdown.value = src.scenes[1].label
+    session.panels.frames.scene.value = src.scenes[1].label
     assert session.state.scene_index == 1 and session.state.frame_index == 0
     assert session.frame.sample_token == src.token(1, 0)
-    assert "rain" in session.scene_info.content and "rain" in src.scenes[1].label
-    assert session.wait_for_predictions(WAIT_S)
-    assert session.shown[SLOT_A].sample_token == src.token(1, 0)
+    assert "rain" in session.panels.frames.info.content and "rain" in src.scenes[1].label
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert session.controller.shown(Slot.A).sample_token == src.token(1, 0)
 
 
 def test_playback_advances_with_detections(session, ctx):
-    session.fps_number.value = 20.0
-    session.play_checkbox.value = True
+    session.panels.frames.fps.value = 20.0
+    session.panels.frames.play.value = True
     t_end = time.monotonic() + WAIT_S
     seen = set()
     while time.monotonic() < t_end and len(seen) < 3:
         seen.add(session.state.frame_index)
         time.sleep(0.02)
-    session.play_checkbox.value = False
+    session.panels.frames.play.value = False
     assert seen == {0, 1, 2}, "playback wraps through the scene's keyframes"
 
 
 def test_compare_highlights_one_sided_detections(session, server):
-    session.compare_checkbox.value = True
+    session.panels.compare.compare.value = True
     assert session.state.compare and session.state.compare_model.radar is False
-    assert session.wait_for_predictions(WAIT_S)
-    a, b = session.visible_boxes(SLOT_A), session.visible_boxes(SLOT_B)
-    assert session.shown[SLOT_B].radar_points_in == 0 and session.shown[SLOT_A].radar_points_in > 0
+    assert session.controller.wait_for_predictions(WAIT_S)
+    a, b = session.visible_boxes(Slot.A), session.visible_boxes(Slot.B)
+    assert session.controller.shown(Slot.B).radar_points_in == 0 and session.controller.shown(Slot.A).radar_points_in > 0
     r = compare(a, b)
     n_a, n_b = r.counts
     assert session.counts["only_a"].segments == scene_draw.SEGMENTS_PER_BOX * n_a
     assert session.counts["only_b"].segments == scene_draw.SEGMENTS_PER_BOX * n_b
-    assert f"{n_a} only in A" in session.compare_md.content
-    assert session.compare_image.visible and session.compare_image.image.shape[2] == 3
-    session.compare_checkbox.value = False
+    assert f"{n_a} only in A" in session.panels.compare.text.content
+    assert session.panels.compare.image.visible and session.panels.compare.image.image.shape[2] == 3
+    session.panels.compare.compare.value = False
     assert node(server, "/boxes/pred_b") is None and node(server, "/boxes/only_a") is None
 
 
 def test_gate_panel_views(session):
-    p = session.shown[SLOT_A]
+    p = session.controller.shown(Slot.A)
     assert p.gates is not None and p.gates.lidar[0].shape[0] > 1  # default: full, channel-specific
-    first = session.gate_image.image.copy()
-    session.gate_view_dropdown.value = "one channel"
-    session.gate_channel_slider.value = 3
-    assert "channel 3 of" in session.gate_caption.content
-    session.gate_view_dropdown.value = "most different channels"
-    assert session.gate_image.image.shape != first.shape
-    session.gate_modality_dropdown.value = "radar"
-    session.gate_scale_dropdown.value = "1"
-    assert session.gate_caption.content.startswith("radar gate, scale 1")
-    session.drape_checkbox.value = True
+    first = session.panels.gates.image.image.copy()
+    session.panels.gates.view.value = "one channel"
+    session.panels.gates.channel.value = 3
+    assert "channel 3 of" in session.panels.gates.caption.content
+    session.panels.gates.view.value = "most different channels"
+    assert session.panels.gates.image.image.shape != first.shape
+    session.panels.gates.modality.value = "radar"
+    session.panels.gates.scale.value = "1"
+    assert session.panels.gates.caption.content.startswith("radar gate, scale 1")
+    session.panels.gates.drape.value = True
     assert session.scene.get_handle_by_name(scene_draw.NODE_GATE_GROUND) is not None
 
 
@@ -279,7 +280,7 @@ def test_failures_are_reported_not_raised(session):
 
 
 def test_results_export_is_nuscenes_format(session):
-    p = session.shown[SLOT_A]
+    p = session.controller.shown(Slot.A)
     d = results_dict([(session.frame, p)])
     entries = d["results"][session.frame.sample_token]
     assert len(entries) == len(p.boxes) and d["meta"]["use_radar"] is True
@@ -288,8 +289,9 @@ def test_results_export_is_nuscenes_format(session):
 
 
 def test_each_tab_has_its_own_session(dataset):
+    from app_fixtures import HeadlessTab
+
     from app.server import InspectionApp
-    from app.testing import HeadlessTab
 
     root, drive = dataset
     zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
@@ -303,11 +305,12 @@ def test_each_tab_has_its_own_session(dataset):
                 time.sleep(0.05)
             a, b = list(app.sessions.values())
             assert a.scene is not b.scene and a.gui is not b.gui and a.state is not b.state
-            a.radar_checkbox.value = False
-            a.frame_slider.value = 2
+            a.panels.model.radar.value = False
+            a.panels.frames.frame.value = 2
             assert a.state.model.radar is False and a.state.frame_index == 2
+            assert a.controller.settings(Slot.A).radar is False
             assert b.state.model.radar is True and b.state.frame_index == 0
-            assert b.radar_checkbox.value is True
+            assert b.panels.model.radar.value is True
             assert a.scene.get_handle_by_name(scene_draw.NODE_LIDAR).points.shape[0] == len(a.frame.lidar)
             assert a.frame.sample_token != b.frame.sample_token
         t_end = time.monotonic() + 30

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import factories
 import numpy as np
 import pytest
 
@@ -20,7 +21,7 @@ from lirafusion.data.augment import (
     transform_frame,
     translate_frame,
 )
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.geometry import count_points_in_boxes, points_in_boxes, wrap_angle
 
@@ -46,6 +47,8 @@ def surface_points(center, lwh, yaw, n, rng) -> np.ndarray:
 
 
 def make_frame(rng: np.random.Generator) -> Frame:
+    """Four boxes with 200 LiDAR points on each one's surface (in box order, first), a ground plane,
+    and six radar returns with its velocity on each box whose velocity is known."""
     center = np.array([[10.0, 5.0, -0.5], [-12.0, 8.0, 0.0], [20.0, -15.0, -0.2], [-5.0, -20.0, 0.3]])
     lwh = np.array([[4.5, 1.9, 1.6], [10.0, 2.8, 3.2], [0.8, 0.7, 1.7], [2.0, 0.8, 1.4]])
     yaw = np.array([0.3, -2.0, 1.2, 2.9])
@@ -54,11 +57,8 @@ def make_frame(rng: np.random.Generator) -> Frame:
     pts = [surface_points(center[k], lwh[k], yaw[k], 200, rng) for k in range(len(center))]
     ground = np.concatenate([rng.uniform(-50, 50, (3000, 2)), np.full((3000, 1), -3.0)], axis=1)
     xyz = np.concatenate(pts + [ground])
-    lidar = np.zeros((len(xyz), 5), np.float32)
-    lidar[:, :3] = xyz
-    lidar[:, 3] = rng.uniform(0, 255, len(xyz))
-    lidar[:, 4] = np.where(rng.random(len(xyz)) < 0.3, 0.0, rng.uniform(0.05, 0.45, len(xyz)))
-    # Radar returns on the boxes carry the box's velocity (the ones with a known velocity).
+    intensity = rng.uniform(0, 255, len(xyz))
+    dt = np.where(rng.random(len(xyz)) < 0.3, 0.0, rng.uniform(0.05, 0.45, len(xyz)))
     rows = []
     for k in np.flatnonzero(~np.isnan(vel[:, 0])):
         p = surface_points(center[k], lwh[k], yaw[k], 6, rng)
@@ -69,14 +69,10 @@ def make_frame(rng: np.random.Generator) -> Frame:
         r[:, 4:6] = vel[k]
         rows.append(r)
     radar = np.concatenate(rows)
-    gt = GroundTruth(
-        Boxes(center, lwh, yaw, vel, labels),
-        [f"ann{i}" for i in range(4)], [f"inst{i}" for i in range(4)], [""] * 4,
-        count_points_in_boxes(xyz, center, lwh, yaw), np.zeros(4, np.int64), np.full(4, 4),
-    )
-    return Frame(
-        "tok", "scene-0001", "", 0, False, lidar, radar, rng.integers(0, 5, len(radar)).astype(np.int8), gt,
-        np.eye(4), np.eye(4), 10, {"RADAR_FRONT": 4},
+    return factories.make_frame(
+        Boxes(center, lwh, yaw, vel, labels), lidar=xyz, intensity=intensity, dt=dt, radar=radar,
+        radar_channel=rng.integers(0, 5, len(radar)).astype(np.int8), scene_name="scene-0001",
+        num_lidar_sweeps=10, num_radar_sweeps={"RADAR_FRONT": 4},
     )
 
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 from test_model_detector import make_frame
 
+from commands import main
 from lirafusion.config import FusionMode, preset
 from lirafusion.data.calibration import standard_mounts
 from lirafusion.data.pointfiles import radar_points, write_lidar_bin, write_radar_pcd
@@ -18,7 +19,6 @@ from lirafusion.geometry import invert_transform, transform_matrix
 from lirafusion.model import detect
 from lirafusion.model.checkpoint import save_checkpoint
 from lirafusion.model.detector import build_detector
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -50,8 +50,8 @@ def files(tmp_path_factory):
 @pytest.mark.parametrize("precision", ["fp32", "auto"])
 def test_detect_writes_json_boxes_and_prints_a_table(precision, files, tmp_path, capsys):
     out = tmp_path / "boxes.json"
-    rc = detect.main(["--lidar", str(files / "lidar.pcd.bin"), "--radar", f"RADAR_FRONT={files / 'front.pcd'}",
-                      "--checkpoint", str(files / "ckpt"), "--out", str(out), "--precision", precision])
+    rc = main(["detect", "--lidar", str(files / "lidar.pcd.bin"), "--radar", f"RADAR_FRONT={files / 'front.pcd'}",
+               "--checkpoint", str(files / "ckpt"), "--out", str(out), "--precision", precision])
     assert rc == 0
     rows = json.loads(out.read_text())
     assert isinstance(rows, list) and rows  # an untrained head sits at the 0.1 prior: some boxes pass
@@ -119,7 +119,7 @@ def test_bad_arguments_give_a_clear_error_and_exit_2(case, files, tmp_path, capl
     if "--checkpoint" not in argv and case != "no_zoo":
         argv += ["--checkpoint", str(ckpt)]
     with caplog.at_level(logging.ERROR):
-        rc = detect.main(argv)
+        rc = main(["detect", *argv])
     assert rc == 2
     assert expect in caplog.text
     assert "Traceback" not in caplog.text
@@ -127,5 +127,5 @@ def test_bad_arguments_give_a_clear_error_and_exit_2(case, files, tmp_path, capl
 
 def test_missing_required_argument_is_an_argparse_error():
     with pytest.raises(SystemExit) as e:
-        detect.main([])
+        main(["detect"])
     assert e.value.code == 2

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from factories import make_frame
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.common.loaders import filter_eval_boxes
 from nuscenes.eval.common.utils import center_distance
@@ -18,8 +19,7 @@ from nuscenes.eval.detection.data_classes import DetectionMetrics as DkMetrics
 from nuscenes.eval.detection.utils import detection_name_to_rel_attributes
 
 from lirafusion.classes import CLASS_INDEX, CLASSES
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
-from lirafusion.data.schema import LIDAR, RADAR
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.eval.config import ATTRIBUTES, CLASS_ATTRIBUTES, TP_METRICS, DetectionConfig, EmptyClassPolicy
 from lirafusion.eval.detection_metrics import accumulate, calc_ap, calc_tp, compute_metrics, evaluate
 from lirafusion.eval.eval_set import BoxTable, EvalSet, PredictionSet
@@ -205,13 +205,8 @@ def _frame(token: str, yaw: float, gt: Boxes, attrs: list[str], npts: list[int])
     e2g = np.eye(4)
     e2g[:3, :3] = rotz(yaw)
     e2g[:3, 3] = [300.0, 600.0, 0.0]
-    n = len(gt)
-    return Frame(
-        token, "scene-0103", "", 0, False, LIDAR.empty(), RADAR.empty(), np.zeros(0, np.int8),
-        GroundTruth(gt, [f"a{i}" for i in range(n)], [f"i{i}" for i in range(n)], attrs, np.array(npts),
-                    np.zeros(n, np.int64), np.full(n, 4)),
-        l2e, e2g, 1,
-    )
+    return make_frame(gt, token=token, scene_name="scene-0103", ann_prefix="a", instance_prefix="i", attributes=attrs,
+                      num_lidar_pts=npts, lidar_to_ego=l2e, ego_to_global=e2g)
 
 
 def test_evaluate_on_frames_and_lidar_boxes():

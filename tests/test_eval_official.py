@@ -17,13 +17,13 @@ import pytest
 pytest.importorskip("lirafusion.data.nuscenes_writer", reason="the nuScenes writer (issue 5, data part) is not in yet")
 drive_factory = pytest.importorskip("drive_factory", reason="tests/drive_factory.py is not in yet")
 
+from commands.eval import register  # noqa: E402
 from lirafusion.classes import CLASS_INDEX  # noqa: E402
 from lirafusion.data.drive import Annotation  # noqa: E402
 from lirafusion.data.frame import Boxes  # noqa: E402
 from lirafusion.data.nuscenes_writer import write_dataset  # noqa: E402
 from lirafusion.errors import DatasetError  # noqa: E402
 from lirafusion.eval.bike_racks import racks_from_tables  # noqa: E402
-from lirafusion.eval.cli import register  # noqa: E402
 from lirafusion.eval.config import TP_METRICS, DetectionConfig  # noqa: E402
 from lirafusion.eval.detection_metrics import evaluate  # noqa: E402
 from lirafusion.eval.eval_set import BoxTable, EvalSet, PredictionSet  # noqa: E402

@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
+from factories import make_frame
 
 from lirafusion.classes import CLASS_INDEX
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
-from lirafusion.data.schema import LIDAR, RADAR
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.eval.bike_racks import RackBoxes
 from lirafusion.eval.config import DetectionConfig, EmptyClassPolicy
 from lirafusion.eval.detection_metrics import evaluate
@@ -17,18 +17,16 @@ from lirafusion.eval.per_frame import NOT_EVALUATED, UNMATCHED, per_frame_metric
 from lirafusion.geometry import rotz
 
 
-def _frame(gt: Boxes, npts, attrs=None) -> Frame:
+def _frame(gt: Boxes, npts) -> Frame:
+    """A rainy keyframe holding `gt` only, LIDAR_TOP turned and mounted as on the nuScenes car."""
     l2e = np.eye(4)
     l2e[:3, :3] = rotz(-np.pi / 2)
     l2e[:3, 3] = [0.94, 0.0, 1.84]
     e2g = np.eye(4)
     e2g[:3, :3] = rotz(0.8)
     e2g[:3, 3] = [410.0, 1170.0, 0.0]
-    n = len(gt)
-    attrs = attrs or [""] * n
-    return Frame("tok", "scene-0916", "Rain", 0, True, LIDAR.empty(), RADAR.empty(), np.zeros(0, np.int8),
-                 GroundTruth(gt, [f"a{i}" for i in range(n)], [f"i{i}" for i in range(n)], attrs, np.array(npts),
-                             np.zeros(n, np.int64), np.full(n, 4)), l2e, e2g, 1)
+    return make_frame(gt, scene_name="scene-0916", rain=True, ann_prefix="a", instance_prefix="i", num_lidar_pts=npts,
+                      lidar_to_ego=l2e, ego_to_global=e2g)
 
 
 def _boxes(rows, scores=None) -> Boxes:

@@ -13,8 +13,8 @@ from nuscenes.eval.detection.data_classes import DetectionBox
 from lirafusion.classes import CLASS_INDEX, CLASSES
 from lirafusion.data.frame import Boxes
 from lirafusion.errors import DataFileError
-from lirafusion.eval.eval_set import BoxTable, PredictionSet, default_attributes
 from lirafusion.eval.config import ATTRIBUTE_INDEX
+from lirafusion.eval.eval_set import BoxTable, PredictionSet, default_attributes
 from lirafusion.eval.official import to_eval_boxes
 from lirafusion.eval.results_json import Modality, read_results, results_dict, results_from_boxes, write_results
 from lirafusion.eval.synthetic import ScenarioSpec, make_scenario
@@ -81,9 +81,12 @@ def test_round_trip_keeps_every_value(tmp_path):
     path = write_results(tmp_path / "r.json", results_dict(pred))
     back = read_results(path).predictions
     assert back.tokens == pred.tokens
-    # Same boxes in the same order; floats survive JSON exactly.
-    for name in ("sample", "translation", "size", "rotation", "velocity", "label", "attribute", "score", "yaw"):
+    # Same boxes in the same order; stored floats survive JSON exactly.
+    for name in ("sample", "translation", "size", "rotation", "velocity", "label", "attribute", "score"):
         np.testing.assert_array_equal(getattr(pred.boxes, name), getattr(back.boxes, name))
+    # yaw is recomputed from the quaternion (arctan2): numpy's SIMD and scalar loops, picked by the arrays'
+    # alignment, may differ in the last bit, so equal inputs give yaw equal to within an ulp or two.
+    np.testing.assert_allclose(pred.boxes.yaw, back.boxes.yaw, rtol=0, atol=4 * np.finfo(float).eps)
 
 
 def test_writer_keeps_the_best_500_per_sample(tmp_path, caplog):

@@ -76,7 +76,7 @@ def test_lidar_global_roundtrip():
     n = 15
     boxes = Boxes(rng.normal(size=(n, 3)) * 20, rng.uniform(1, 5, (n, 3)), rng.uniform(-np.pi, np.pi, n),
                   rng.normal(size=(n, 2)), rng.integers(0, 10, n))
-    t, wlh, q, v = lidar_boxes_to_global(boxes, lidar_to_global)
+    t, wlh, q, v = lidar_boxes_to_global(boxes.center, boxes.lwh, boxes.yaw, boxes.velocity, lidar_to_global)
     center, lwh, yaw, v2 = global_boxes_to_lidar(t, wlh, q, np.concatenate([v, np.zeros((n, 1))], 1), lidar_to_global)
     np.testing.assert_allclose(center, boxes.center, atol=1e-9)
     np.testing.assert_allclose(lwh, boxes.lwh, atol=1e-12)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import copy
 import json
 
+import factories
 import numpy as np
 import pytest
 
 from lirafusion.classes import CLASS_INDEX
 from lirafusion.data.augment import AugmentConfig, GlobalAugment
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.gt_database import (
     INDEX_FILE,
     NUSCENES_SAMPLE_GROUPS,
@@ -65,23 +66,22 @@ def make_frame(token: str, classes: list[str], rng: np.random.Generator, points_
     clutter = np.concatenate([rng.uniform(-50, 50, (4000, 2)), rng.uniform(-1, 1, (4000, 1))], axis=1)
     clutter = clutter[~points_in_boxes(clutter, center, lwh, yaw).any(axis=1)]
     xyz = np.concatenate([interior_points(center[k], lwh[k], yaw[k], n_pts[k], rng) for k in range(len(classes))] + [ground, clutter])
-    lidar = np.zeros((len(xyz), 5), np.float32)
-    lidar[:, :3] = xyz
-    lidar[:, 3] = rng.uniform(0, 255, len(xyz))
-    lidar[:, 4] = np.where(rng.random(len(xyz)) < 0.4, 0.0, rng.uniform(0.05, 0.45, len(xyz)))
-    lidar = np.concatenate([lidar[lidar[:, 4] == 0], lidar[lidar[:, 4] > 0]])  # keyframe rows first
+    intensity = rng.uniform(0, 255, len(xyz))
+    dt = np.where(rng.random(len(xyz)) < 0.4, 0.0, rng.uniform(0.05, 0.45, len(xyz)))
+    key_first = np.argsort(dt > 0, kind="stable")  # keyframe rows first, as the loader writes them
     # Radar: a few returns per object, on it at their sweep time (older sweeps trail behind a mover),
     # up to 0.3 m outside the box as a noisy radar would put them.
     rows = []
     for k in range(len(classes)):
         m = 5
-        dt = rng.integers(0, 4, m) * RADAR_SWEEP_S
+        dt_r = rng.integers(0, 4, m) * RADAR_SWEEP_S
         local = rng.uniform(-0.5, 0.5, (m, 2)) * (lwh[k, :2] + 0.6)
         c, s = np.cos(yaw[k]), np.sin(yaw[k])
         v = np.nan_to_num(vel[k])
-        xy = np.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], axis=1) + center[k, :2] - v * dt[:, None]
+        xy = np.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], axis=1)
+        xy += center[k, :2] - v * dt_r[:, None]
         r = np.zeros((m, 7), np.float32)
-        r[:, 0:2], r[:, 2], r[:, 3], r[:, 4:6], r[:, 6] = xy, RADAR_Z, rng.uniform(-5, 20, m), v, dt
+        r[:, 0:2], r[:, 2], r[:, 3], r[:, 4:6], r[:, 6] = xy, RADAR_Z, rng.uniform(-5, 20, m), v, dt_r
         rows.append(r)
     boxes = Boxes(center, lwh, yaw, vel, labels)
     clutter = np.zeros((400, 7), np.float32)
@@ -89,13 +89,13 @@ def make_frame(token: str, classes: list[str], rng: np.random.Generator, points_
     clutter[:, 2] = RADAR_Z
     clutter[:, 6] = rng.integers(0, 4, 400) * RADAR_SWEEP_S
     radar = np.concatenate(rows + [clutter[~radar_in_footprints(clutter, boxes, 0.5).any(axis=1)]])
-    n = len(classes)
-    gt = GroundTruth(
-        boxes, [f"{token}-ann{i}" for i in range(n)], [f"{token}-inst{i}" for i in range(n)], ["vehicle.moving"] * n,
-        count_points_in_boxes(xyz, center, lwh, yaw), np.zeros(n, np.int64), rng.integers(1, 5, n),
+    visibility = rng.integers(1, 5, len(classes))
+    return factories.make_frame(
+        boxes, lidar=xyz[key_first], intensity=intensity[key_first], dt=dt[key_first], radar=radar,
+        radar_channel=rng.integers(0, 5, len(radar)).astype(np.int8), token=token, scene_name=f"scene-{token}",
+        ann_prefix=f"{token}-ann", instance_prefix=f"{token}-inst", attributes=["vehicle.moving"] * len(classes),
+        visibility=visibility, num_lidar_sweeps=10, num_radar_sweeps={"RADAR_FRONT": 4},
     )
-    return Frame(token, f"scene-{token}", "", 0, False, lidar, radar, rng.integers(0, 5, len(radar)).astype(np.int8),
-                 gt, np.eye(4), np.eye(4), 10, {"RADAR_FRONT": 4})
 
 
 ALL = ["car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle", "pedestrian", "barrier", "traffic_cone"]

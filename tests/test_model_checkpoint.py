@@ -12,10 +12,10 @@ from test_model_detector import make_frame
 
 from lirafusion.config import FusionMode, GateMode, preset
 from lirafusion.errors import DataFileError
-from lirafusion.model.checkpoint import load_checkpoint, load_weights, read_checkpoint_meta, save_checkpoint
+from lirafusion.model.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from lirafusion.model.checkpoint_files import read_checkpoint_meta
 from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import frames_to_batch
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -51,10 +51,10 @@ def test_round_trip_gives_the_same_model_and_detections(trained):
 
 def test_json_describes_the_variant_and_keeps_extra_info(trained):
     _, cfg, stem, _ = trained
-    doc = read_checkpoint_meta(stem)
-    assert doc["preset"] == "tiny" and doc["fusion"] == "full" and doc["gate"] == "channel_constant"
-    assert doc["classes"] == list(cfg.classes)
-    assert doc["extra"] == {"steps": 1, "note": "test"}
+    meta = read_checkpoint_meta(stem)
+    assert meta.preset == "tiny" and meta.fusion == "full" and meta.gate == "channel_constant"
+    assert meta.classes == tuple(cfg.classes) and meta.config == cfg
+    assert meta.extra == {"steps": 1, "note": "test"}
     with safe_open(str(stem.with_suffix(".safetensors")), framework="pt") as f:  # plain safetensors, no pickle
         assert "head.shared.0.weight" in set(f.keys())
 

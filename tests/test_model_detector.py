@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+import factories
 import numpy as np
 import pytest
 import torch
 
 from lirafusion.classes import CLASSES
 from lirafusion.config import FusionMode, GateMode, preset
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
-from lirafusion.data.schema import LIDAR, RADAR
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.model.detector import Detections, build_detector, count_parameters
 from lirafusion.model.gated_fusion import GateMaps
 from lirafusion.model.inputs import Batch, frames_to_batch
@@ -27,47 +27,17 @@ SCENE_BOXES = np.array([
     [-6.0, 7.0, -0.5, 7.0, 2.5, 3.0, -1.2, np.nan, np.nan],
 ])
 SCENE_LABELS = np.array([CLASSES.index("car"), CLASSES.index("pedestrian"), CLASSES.index("truck")])
-GROUND_Z = -1.8
+SCENE = Boxes(SCENE_BOXES[:, :3], SCENE_BOXES[:, 3:6], SCENE_BOXES[:, 6], SCENE_BOXES[:, 7:9], SCENE_LABELS)
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def box_surface_points(box: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) points on the top and four sides of an upright box (what a LiDAR sees of an object)."""
-    l, w, h = box[3:6]
-    u = rng.uniform(-0.5, 0.5, (n, 3)) * [l, w, h]
-    face = rng.integers(0, 5, n)
-    u[face == 0, 0], u[face == 1, 0] = l / 2, -l / 2
-    u[face == 2, 1], u[face == 3, 1] = w / 2, -w / 2
-    u[face == 4, 2] = h / 2
-    c, s = np.cos(box[6]), np.sin(box[6])
-    return np.stack([u[:, 0] * c - u[:, 1] * s + box[0], u[:, 0] * s + u[:, 1] * c + box[1], u[:, 2] + box[2]], 1)
-
-
 def make_frame(seed: int = 0, per_box: int = 300, n_ground: int = 600, n_radar: int = 12, half: float = 12.0) -> Frame:
-    """A Frame with LiDAR on the boxes' surfaces and a ground plane, radar returns on the objects
-    (with their velocities) plus clutter. Surface-like points keep the sparse encoder realistic:
-    random points in a volume are its worst case (every stride-2 conv multiplies isolated voxels)."""
-    rng = np.random.default_rng(seed)
-    ground = np.stack([rng.uniform(-half, half, n_ground), rng.uniform(-half, half, n_ground), np.full(n_ground, GROUND_Z)], 1)
-    xyz = np.concatenate([box_surface_points(b, per_box, rng) for b in SCENE_BOXES] + [ground])
-    lidar = np.zeros((len(xyz), len(LIDAR)), np.float32)
-    lidar[:, :3] = xyz
-    lidar[:, LIDAR.index("intensity")] = rng.uniform(0, 255, len(xyz))
-    radar = np.zeros((n_radar, len(RADAR)), np.float32)
-    on_box = rng.integers(0, len(SCENE_BOXES), n_radar)
-    radar[:, :2] = SCENE_BOXES[on_box, :2] + rng.normal(0, 0.3, (n_radar, 2))
-    radar[: n_radar // 4, :2] = rng.uniform(-half, half, (n_radar // 4, 2))  # clutter
-    radar[:, RADAR.index("z")] = 1.0
-    radar[:, RADAR.index("rcs")] = rng.normal(5, 3, n_radar)
-    radar[:, RADAR.indices("vx_comp", "vy_comp")] = np.nan_to_num(SCENE_BOXES[on_box, 7:9])
-    boxes = Boxes(SCENE_BOXES[:, :3], SCENE_BOXES[:, 3:6], SCENE_BOXES[:, 6], SCENE_BOXES[:, 7:9], SCENE_LABELS)
-    z = np.zeros(len(SCENE_BOXES), np.int64)
-    names = [f"ann{i}" for i in range(len(SCENE_BOXES))]
-    gt = GroundTruth(boxes, names, names, [""] * len(names), z, z, z)
-    return Frame(f"tok{seed}", "scene-test", "", 0, False, lidar, radar, np.zeros(n_radar, np.int8), gt,
-                 np.eye(4), np.eye(4), 1)
+    """The scene above with LiDAR on the boxes' surfaces and a ground plane, radar returns on the
+    objects (with their velocities) plus clutter; other model tests import it."""
+    return factories.make_frame(SCENE.copy(), seed=seed, points_per_box=per_box, n_ground=n_ground,
+                                ground_half=half, n_radar=n_radar, token=f"tok{seed}")
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +79,7 @@ def test_every_variant_infers_with_radar_off_and_with_no_radar_points(mode, gate
         assert len(dets) == 2 and all(isinstance(d, Detections) for d in dets)
         for d in dets:
             assert np.isfinite(d.boxes.as_array()).all() and d.boxes.scores is not None
-            assert d.timings["total"] > 0 and "sparse_encoder" in d.timings
+            assert d.timings.total > 0 and "sparse_encoder" in d.timings.stages
             if mode.middle_fusion:
                 assert isinstance(d.gates, GateMaps) and len(d.gates.lidar) == 2
                 for g, c in zip(d.gates.lidar + d.gates.radar, 2 * model.lidar_backbone.out_channels):
@@ -178,8 +148,11 @@ def test_frames_to_batch_crops_to_range_and_keeps_boxes():
     assert 0 < len(pts) < len(frame.lidar)
     assert (pts[:, 0] >= x0).all() and (pts[:, 0] < x1).all() and (pts[:, 1] >= y0).all() and (pts[:, 1] < y1).all()
     assert batch.gt[0].boxes.shape == (3, 9) and batch.gt[0].labels.tolist() == SCENE_LABELS.tolist()
-    off = frames_to_batch([frame], cfg.input, radar_enabled=False)
-    assert off.radar[0].shape == (0, len(RADAR))
+    # Radar off is the detector's decision (one place): it reports what it was fed.
+    model = build_detector(preset("tiny", fusion=FusionMode.FULL))
+    on, off = model.detect(batch, radar_enabled=True)[0], model.detect(batch, radar_enabled=False)[0]
+    assert on.radar_points == len(batch.radar[0]) > 0 and off.radar_points == 0
+    assert on.lidar_points == off.lidar_points == len(pts)
     with pytest.raises(ValueError, match="radar must be"):
         Batch([torch.zeros(3, 5)], [torch.zeros(3, 5)])
 
@@ -194,7 +167,7 @@ def test_training_on_a_batch_without_radar_keeps_every_parameter_in_the_graph(mo
 
 
 def test_bf16_inference_runs_the_sparse_encoder_in_bf16_and_stays_close_to_fp32(tiny_batch):
-    from lirafusion.model.detector import Precision
+    from lirafusion.precision import Precision
 
     torch.manual_seed(0)
     model = build_detector(preset("tiny", "full")).eval()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 from pathlib import Path
@@ -215,13 +214,9 @@ def test_foreign_dataset_folder_is_refused(tmp_path: Path) -> None:
 
 
 def test_cli_registers_simulate(tmp_path: Path, monkeypatch) -> None:
-    from lirafusion.sim import cli
+    from commands import build_parser
 
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-v", "--verbose", action="store_true")
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers(dest="command")
-    cli.register(sub, common)
+    parser = build_parser()
     args = parser.parse_args(["simulate", "--preset", "bench", "--out", str(tmp_path), "--seed", "5", "--scenes", "10", "-v"])
     assert (args.preset, args.seed, args.scenes, args.verbose) == ("bench", 5, 10, True)
     seen = {}

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from lirafusion.classes import CLASSES
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import count_points_in_boxes, quaternion_yaw, transform_matrix
 from lirafusion.sim.materials import Material
-from lirafusion.sim.scenario import draw_spec, build_scenario
+from lirafusion.sim.scenario import build_scenario, draw_spec
 from lirafusion.sim.scenes import SceneRequest, SceneSimulator
 
 
@@ -48,8 +48,9 @@ def test_worlds_are_positive_drivable_and_collision_free(seed: int) -> None:
     assert np.all((mat == Material.ASPHALT) | (mat == Material.LANE_PAINT))
     assert world.ground.drivable_mask().max() == 255
     # Moving agents never overlap each other (their footprints, at a few instants).
-    from lirafusion.geometry import bev_corners
     from shapely.geometry import Polygon
+
+    from lirafusion.geometry import bev_corners
 
     for t in (0.0, 7.0, 14.0):
         st = sc.agents.states(t)

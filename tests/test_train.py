@@ -13,9 +13,10 @@ import torch.multiprocessing as mp
 from drive_factory import write_tiny_dataset
 
 from lirafusion.config import preset
+from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import frames_to_batch
-from lirafusion.train import TrainConfig, frames_for, load_state, train
+from lirafusion.train import TrainConfig, load_state, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -46,7 +47,8 @@ def test_tiny_training_loss_falls_and_checkpoint_is_written(dataset, tmp_path):
     losses = _losses(tmp_path / "run")
     assert len(losses) == 24 and all(math.isfinite(x) for x in losses)
     assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5, losses
-    assert {"mAP", "NDS"} <= set(final)
+    assert final.epoch == 12 and 0 <= final.nd_score <= 1 and final.threads == 1
+    assert {"mAP", "NDS", "metrics"} <= set(final.to_json())
     assert (tmp_path / "run" / "model.safetensors").exists() and (tmp_path / "run" / "model.json").exists()
     hist = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert [h["epoch"] for h in hist] == [12]  # validated once, at the end
@@ -89,7 +91,7 @@ def _ddp_worker(rank: int, world: int, init_file: str, root: str, version: str, 
     model.train()
     _freeze_bn(model)
     ddp = torch.nn.parallel.DistributedDataParallel(model)
-    frames = frames_for(root, version, cfg.input)
+    frames = NuScenesFrames.for_inputs(root, version, cfg.input)
     tokens = frames.sample_tokens()[:4]
     mine = [frames.frame(t) for t in tokens[rank * 2 : rank * 2 + 2]]
     ddp(frames_to_batch(mine, cfg.input, with_targets=True))["total"].backward()
@@ -109,7 +111,7 @@ def test_ddp_gradients_equal_single_process(dataset, tmp_path):
     model = build_detector(cfg)
     model.train()
     _freeze_bn(model)
-    frames = frames_for(root, version, cfg.input)
+    frames = NuScenesFrames.for_inputs(root, version, cfg.input)
     batch = [frames.frame(t) for t in frames.sample_tokens()[:4]]
     model(frames_to_batch(batch, cfg.input, with_targets=True))["total"].backward()
     single = _grads(model)
@@ -135,7 +137,7 @@ def test_training_with_gt_paste_and_augmentation(dataset, tmp_path):
 
 
 def test_train_command_line(dataset, tmp_path, capsys):
-    from lirafusion.cli import main
+    from commands import main
 
     root, version = dataset
     args = ["train", "--preset", "tiny", "--fusion", "middle", "--gate", "channel_constant", "--dataroot", str(root),
@@ -157,7 +159,7 @@ def test_radar_dropout_removes_whole_frames_of_radar_and_nothing_else(dataset):
     from lirafusion.train import TrainFrames
 
     root, version = dataset
-    frames = frames_for(root, version, preset("tiny", "full").input)
+    frames = NuScenesFrames.for_inputs(root, version, preset("tiny", "full").input)
     tokens = frames.sample_tokens()
     plain = TrainFrames(frames, tokens, lambda epoch: None, seed=0)
     never, always = (TrainFrames(frames, tokens, lambda epoch: None, seed=0, radar_dropout=p) for p in (0.0, 1.0))

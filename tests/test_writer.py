@@ -18,10 +18,10 @@ from nuscenes.utils.map_mask import MapMask
 from PIL import Image
 
 from lirafusion.data import nuscenes_writer
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.nuscenes_frames import NuScenesFrames
-from lirafusion.data.pointfiles import RADAR_FIELD_NAMES, read_lidar_bin, read_radar_pcd
 from lirafusion.data.nuscenes_writer import ALL_TABLES, MAP_RESOLUTION_M, make_token, plan_dataset, write_dataset
+from lirafusion.data.pointfiles import RADAR_FIELD_NAMES, read_lidar_bin, read_radar_pcd
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import DatasetError
 
 VERSION = "v1.0-mini"

@@ -7,11 +7,10 @@ import json
 import pytest
 from drive_factory import write_tiny_dataset
 
-from lirafusion.cli import main
+from commands import main
 from lirafusion.config import FusionMode, GateMode, preset
 from lirafusion.train import TrainConfig, train
 from lirafusion.zoo import VARIANTS, publish, variant_for
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

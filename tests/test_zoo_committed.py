@@ -14,8 +14,9 @@ import pytest
 from drive_factory import write_tiny_dataset
 
 from app.frame_source import open_dataset
-from app.models import FusionToggle, ModelSettings, ModelZoo
-from lirafusion.config import GateMode
+from app.models import ModelZoo
+from app.prediction import ModelSettings
+from lirafusion.config import FusionMode, GateMode
 from lirafusion.zoo import ALL_VARIANTS, VARIANTS, ZOO_DIR, checkpoint_dir, variant_for
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -45,12 +46,12 @@ def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
     frames = open_dataset(root, drive.version, zoo.input_config)
     frame = frames.frame(frames.token(0, 0))
     seen = set()
-    for fusion in FusionToggle:
+    for fusion in FusionMode:
         for gate in GateMode:
             for radar in (True, False):
                 settings = ModelSettings(radar, fusion, gate)
                 spec = zoo.spec(settings)
-                want = variant_for(fusion.mode, gate).name
+                want = variant_for(fusion, gate).name
                 assert spec.checkpoint is not None and spec.checkpoint.parent.name == want, spec.name
                 if (want, settings.canonical().radar) in seen:
                     continue
@@ -60,7 +61,7 @@ def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
                 assert len(pred.boxes) == len(pred.boxes.scores)
                 if not settings.canonical().radar:
                     assert pred.radar_points_in == 0
-                if fusion.mode.middle_fusion:
+                if fusion.middle_fusion:
                     assert pred.gates is not None
     assert zoo.builds == len(VARIANTS)
 
@@ -70,7 +71,7 @@ def test_app_bf16_precision_keeps_the_trained_detections(tmp_path):
     fp32, bf16 = ModelZoo("lite"), ModelZoo("lite", precision="bf16")
     frames = open_dataset(root, drive.version, fp32.input_config)
     frame = frames.frame(frames.token(0, 0))
-    settings = ModelSettings(True, FusionToggle.BOTH, GateMode.CHANNEL_SPECIFIC)
+    settings = ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_SPECIFIC)
     a, b = fp32.predict(frame, settings), bf16.predict(frame, settings)
     assert len(a.boxes) > 0
     top_a, top_b = np.sort(a.boxes.scores)[::-1][:5], np.sort(b.boxes.scores)[::-1][:5]

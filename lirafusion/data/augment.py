@@ -34,16 +34,16 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 
 from lirafusion.classes import CLASSES
-from lirafusion.data.frame import Boxes, Frame, GroundTruth
+from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.geometry import wrap_angle
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # for the annotation only: gt_database must stay importable without this module
     from lirafusion.data.gt_database import GTPaste
 
 log = logging.getLogger(__name__)
 
-# The paper's augmentation numbers (DESIGN.md §1), as in LiRaFusion's
+# The paper's augmentation numbers (docs/design.md §1), as in LiRaFusion's
 # `lidar_radar_lirafusion_futr3d.py` train pipeline and mmdet3d's nuScenes CenterPoint configs.
 PAPER_ROTATION_RANGE_RAD = (-0.3925, 0.3925)  # GlobalRotScaleTrans rot_range, about ±pi/8
 PAPER_SCALE_RANGE = (0.95, 1.05)  # scale_ratio_range
@@ -133,39 +133,6 @@ class AugmentParams:
         return linear, flip @ np.asarray(self.translation[:2], dtype=np.float64)
 
 
-def _copy_boxes(b: Boxes) -> Boxes:
-    return Boxes(
-        b.center.copy(), b.lwh.copy(), b.yaw.copy(), b.velocity.copy(), b.labels.copy(),
-        None if b.scores is None else b.scores.copy(), b.classes,
-    )
-
-
-def copy_gt(gt: GroundTruth, boxes: Boxes | None = None) -> GroundTruth:
-    """A copy of `gt` (its boxes replaced by `boxes` when given; they must be as many)."""
-    boxes = _copy_boxes(gt.boxes) if boxes is None else boxes
-    if len(boxes) != len(gt):
-        raise ValueError(f"copy_gt: {len(boxes)} boxes for {len(gt)} annotations")
-    return GroundTruth(
-        boxes, list(gt.tokens), list(gt.instance_tokens), list(gt.attributes),
-        gt.num_lidar_pts.copy(), gt.num_radar_pts.copy(), gt.visibility.copy(),
-    )
-
-
-def copy_frame(frame: Frame, **changes: Any) -> Frame:
-    """A frame sharing no mutable state with `frame`, with `changes` (already new objects) applied."""
-    base: dict[str, Any] = dict(
-        lidar_to_ego=frame.lidar_to_ego.copy(), ego_to_global=frame.ego_to_global.copy(),
-        num_radar_sweeps=dict(frame.num_radar_sweeps),
-    )
-    for name in ("lidar", "radar", "radar_channel"):
-        if name not in changes:
-            base[name] = getattr(frame, name).copy()
-    if "gt" not in changes:
-        base["gt"] = copy_gt(frame.gt)
-    base.update(changes)
-    return dataclasses.replace(frame, **base)
-
-
 def _affine_columns(points: np.ndarray, ix: int, iy: int, linear: np.ndarray, shift: np.ndarray) -> None:
     """In place: (x, y) <- linear @ (x, y) + shift on two columns (column-wise: ~2x faster than a
     fancy-indexed (N, 2) @ (2, 2) matmul on these machines)."""
@@ -203,7 +170,7 @@ def transform_frame(frame: Frame, params: AugmentParams, scale_radar_velocity: b
         center, b.lwh * s, yaw, b.velocity @ linear.T, b.labels.copy(),
         None if b.scores is None else b.scores.copy(), b.classes,
     )
-    return copy_frame(frame, lidar=lidar, radar=radar, gt=copy_gt(frame.gt, boxes))
+    return frame.copy(lidar=lidar, radar=radar, gt=frame.gt.copy(boxes))
 
 
 def rotate_frame(frame: Frame, angle: float) -> Frame:

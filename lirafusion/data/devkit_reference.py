@@ -10,15 +10,17 @@ from functools import reduce
 from pathlib import Path
 
 import numpy as np
+from nuscenes.eval.detection.utils import category_to_detection_name
+from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
+from nuscenes.utils.geometry_utils import transform_matrix
+from pyquaternion import Quaternion
 
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.pointfiles import RadarFilter
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 
 
 def devkit_lidar(nusc, sample_token: str, nsweeps: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4) x y z intensity and (N,) dt, keyframe + nsweeps-1 earlier sweeps, ego returns removed from all."""
-    from nuscenes.utils.data_classes import LidarPointCloud
-
     sample = nusc.get("sample", sample_token)
     pc, times = LidarPointCloud.from_file_multisweep(nusc, sample, LIDAR_CHANNEL, LIDAR_CHANNEL, nsweeps=nsweeps,
                                                      min_distance=1.0)
@@ -26,11 +28,7 @@ def devkit_lidar(nusc, sample_token: str, nsweeps: int) -> tuple[np.ndarray, np.
 
 
 def devkit_radar(nusc, sample_token: str, nsweeps: int, radar_filter: RadarFilter) -> np.ndarray:
-    """(M, 7) x y z rcs vx_comp vy_comp dt in the LIDAR_TOP frame, as DESIGN.md §1 specifies, via the devkit."""
-    from nuscenes.utils.data_classes import RadarPointCloud
-    from nuscenes.utils.geometry_utils import transform_matrix
-    from pyquaternion import Quaternion
-
+    """(M, 7) x y z rcs vx_comp vy_comp dt in the LIDAR_TOP frame, as docs/design.md §1 specifies, via the devkit."""
     sample = nusc.get("sample", sample_token)
     ref_sd = nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
     ref_cs = nusc.get("calibrated_sensor", ref_sd["calibrated_sensor_token"])
@@ -65,9 +63,6 @@ def devkit_radar(nusc, sample_token: str, nsweeps: int, radar_filter: RadarFilte
 
 def devkit_boxes(nusc, sample_token: str) -> list:
     """The keyframe's boxes in the LIDAR_TOP frame with box_velocity rotated in, detection classes only."""
-    from nuscenes.eval.detection.utils import category_to_detection_name
-    from pyquaternion import Quaternion
-
     sample = nusc.get("sample", sample_token)
     sd_token = sample["data"][LIDAR_CHANNEL]
     _, boxes, _ = nusc.get_sample_data(sd_token)

@@ -2,21 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
 from lirafusion.classes import CLASSES
 from lirafusion.data.schema import LIDAR, RADAR
-
-RADAR_CHANNELS: tuple[str, ...] = (
-    "RADAR_FRONT",
-    "RADAR_FRONT_LEFT",
-    "RADAR_FRONT_RIGHT",
-    "RADAR_BACK_LEFT",
-    "RADAR_BACK_RIGHT",
-)
-LIDAR_CHANNEL = "LIDAR_TOP"
 
 
 @dataclass
@@ -73,6 +65,12 @@ class Boxes:
     def label_names(self) -> list[str]:
         return [self.classes[i] for i in self.labels]
 
+    def copy(self) -> "Boxes":
+        return Boxes(
+            self.center.copy(), self.lwh.copy(), self.yaw.copy(), self.velocity.copy(), self.labels.copy(),
+            None if self.scores is None else self.scores.copy(), self.classes,
+        )
+
 
 @dataclass
 class GroundTruth:
@@ -93,6 +91,16 @@ class GroundTruth:
     def empty(cls) -> "GroundTruth":
         z = np.zeros(0, np.int64)
         return cls(Boxes.empty(), [], [], [], z, z.copy(), z.copy())
+
+    def copy(self, boxes: Boxes | None = None) -> "GroundTruth":
+        """A copy sharing no mutable state, its boxes replaced by `boxes` when given (as many)."""
+        boxes = self.boxes.copy() if boxes is None else boxes
+        if len(boxes) != len(self):
+            raise ValueError(f"GroundTruth.copy: {len(boxes)} boxes for {len(self)} annotations")
+        return GroundTruth(
+            boxes, list(self.tokens), list(self.instance_tokens), list(self.attributes),
+            self.num_lidar_pts.copy(), self.num_radar_pts.copy(), self.visibility.copy(),
+        )
 
 
 @dataclass
@@ -123,10 +131,25 @@ class Frame:
     def lidar_to_global(self) -> np.ndarray:
         return self.ego_to_global @ self.lidar_to_ego
 
+    def copy(self, **changes: Any) -> "Frame":
+        """A frame sharing no mutable state with this one, with `changes` (already new objects) applied.
+
+        Augmentation and GT paste build on it, so a training sample never aliases a cached frame.
+        """
+        base: dict[str, Any] = dict(
+            lidar_to_ego=self.lidar_to_ego.copy(), ego_to_global=self.ego_to_global.copy(),
+            num_radar_sweeps=dict(self.num_radar_sweeps),
+        )
+        for name in ("lidar", "radar", "radar_channel"):
+            if name not in changes:
+                base[name] = getattr(self, name).copy()
+        if "gt" not in changes:
+            base["gt"] = self.gt.copy()
+        base.update(changes)
+        return replace(self, **base)
+
     def without_radar(self) -> "Frame":
         """The same frame as a model sees it with the radar switched off: no radar points."""
-        from dataclasses import replace
-
         return replace(
             self, radar=RADAR.empty(), radar_channel=np.zeros(0, np.int8),
             num_radar_sweeps={c: 0 for c in self.num_radar_sweeps},

@@ -32,7 +32,6 @@ import numpy as np
 from tqdm import tqdm
 
 from lirafusion.classes import CLASSES
-from lirafusion.data.augment import copy_frame
 from lirafusion.data.frame import Boxes, Frame, GroundTruth
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.errors import DataFileError
@@ -528,7 +527,7 @@ class GTPaste:
             raise ValueError(f"frame {frame.sample_token}: classes {gt.boxes.classes} differ from the GT database's {self.db.classes}")
         chosen = self.sample(gt.boxes, rng)
         if not len(chosen):
-            return copy_frame(frame)
+            return frame.copy()
         db, b = self.db, self.db.boxes
         new_boxes = b.select(chosen)
         lidar_new, radar_new, channel_new = db.placed(chosen)
@@ -569,4 +568,4 @@ class GTPaste:
             np.concatenate([gt.num_radar_pts, n_radar]),
             np.concatenate([gt.visibility, db.visibility[chosen]]),
         )
-        return copy_frame(frame, lidar=lidar, radar=radar, radar_channel=radar_channel, gt=new_gt)
+        return frame.copy(lidar=lidar, radar=radar, radar_channel=radar_channel, gt=new_gt)

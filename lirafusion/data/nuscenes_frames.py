@@ -14,11 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from nuscenes.eval.detection.utils import category_to_detection_name
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.splits import create_splits_scenes
 
 from lirafusion.classes import CLASS_INDEX
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS, Boxes, Frame, GroundTruth
+from lirafusion.config import InputConfig
+from lirafusion.data.frame import Boxes, Frame, GroundTruth
 from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
 from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR, select_rows
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import DatasetError
 from lirafusion.geometry import global_boxes_to_lidar, invert_transform, transform_matrix
 
@@ -31,7 +36,7 @@ NUSCENES_TABLES = (
     "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
 )
 
-# Sweep points this close to the sensor in x and y are the ego vehicle's own body (DESIGN.md §1; the
+# Sweep points this close to the sensor in x and y are the ego vehicle's own body (docs/design.md §1; the
 # devkit's `remove_close` and mmdet3d's multi-sweep loader use 1 m).
 EGO_RETURN_RADIUS_M = 1.0
 # Radar elevation is unreliable (the ARS 408 has no elevation measurement): every radar point gets this
@@ -103,8 +108,6 @@ class NuScenesFrames:
         radar_sweeps: int = 3,
         radar_filter: RadarFilter = RadarFilter(),
     ):
-        from nuscenes.nuscenes import NuScenes
-
         self.dataroot = Path(dataroot)
         self.version = version
         if lidar_sweeps < 0 or radar_sweeps < 0:
@@ -124,6 +127,13 @@ class NuScenesFrames:
             raise DatasetError(f"{table_root}: the nuScenes devkit cannot load these tables: {type(e).__name__}: {e}") from e
         self._matrices: dict[str, np.ndarray] = {}
         self._scenes = self._index_scenes()
+
+    @classmethod
+    def for_inputs(cls, dataroot: str | Path, version: str, inputs: InputConfig, **kw) -> "NuScenesFrames":
+        """A loader delivering what a model's InputConfig asks: its sweep counts include the keyframe,
+        this loader's count the sweeps before it."""
+        return cls(dataroot, version, lidar_sweeps=max(inputs.lidar_sweeps - 1, 0),
+                   radar_sweeps=max(inputs.radar_sweeps - 1, 0), **kw)
 
     # ----- scenes and tokens -----
 
@@ -154,8 +164,6 @@ class NuScenesFrames:
 
     def split_scene_names(self, split: str) -> list[str]:
         """Scene names of this dataset in one of the devkit's splits ("train", "val", "mini_val", ...)."""
-        from nuscenes.utils.splits import create_splits_scenes
-
         splits = create_splits_scenes()
         if split not in splits:
             raise ValueError(f"unknown split {split!r}; the devkit's splits are {sorted(splits)}")
@@ -285,8 +293,6 @@ class NuScenesFrames:
         return np.concatenate(parts), np.concatenate(channels), counts, n_bad
 
     def _ground_truth(self, sample: dict, lidar_to_global: np.ndarray) -> GroundTruth:
-        from nuscenes.eval.detection.utils import category_to_detection_name
-
         anns, labels = [], []
         for tok in sample["anns"]:
             ann = self.nusc.get("sample_annotation", tok)

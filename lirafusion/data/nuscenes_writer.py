@@ -32,12 +32,15 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
+import cv2  # opencv-python-headless: thick polylines in C
 import numpy as np
+from PIL import Image  # the devkit reads masks with PIL
+from tqdm import tqdm
 
 from lirafusion.data.drive import Annotation, Drive, Scene, SensorSpec, Sweep
-from lirafusion.data.frame import LIDAR_CHANNEL
 from lirafusion.data.pointfiles import RADAR_DTYPE, write_lidar_bin, write_radar_pcd
 from lirafusion.data.schema import LIDAR_FILE
+from lirafusion.data.sensors import LIDAR_CHANNEL
 from lirafusion.errors import DatasetError
 
 log = logging.getLogger(__name__)
@@ -50,8 +53,6 @@ ALL_TABLES: tuple[str, ...] = (
     "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
     "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
 )
-
-TOKEN_HEX_CHARS = 32  # nuScenes tokens: 32 lowercase hex characters (an MD5 hex digest has exactly that)
 
 # Map masks (nuscenes.utils.map_mask.MapMask): native resolution 0.1 m/px, foreground 255.
 MAP_RESOLUTION_M = 0.1
@@ -432,8 +433,6 @@ def rasterize_drivable(paths: list[np.ndarray], half_width_m: float = DRIVABLE_H
 
     The image spans global (0, 0) (its bottom-left pixel) to the farthest pose plus `margin_m`.
     """
-    import cv2  # opencv-python-headless: thick polylines in C
-
     xy = np.concatenate(paths)
     width = math.ceil((xy[:, 0].max() + margin_m) / MAP_RESOLUTION_M)
     height = math.ceil((xy[:, 1].max() + margin_m) / MAP_RESOLUTION_M)
@@ -537,8 +536,6 @@ def plan_dataset(drive: Drive, vocabulary: Vocabulary | None = None) -> DatasetP
 
 
 def _write_png(path: Path, mask: np.ndarray) -> None:
-    from PIL import Image  # the devkit reads masks with PIL
-
     Image.fromarray(mask, mode="L").save(path, format="PNG")
 
 
@@ -556,8 +553,6 @@ def write_dataset(drive: Drive, dataroot: str | Path, *, progress: bool = True, 
     `<dataroot>/<version>` is an error unless `overwrite` (then only its tables are replaced;
     point files of the old dataset that the new one does not name stay on disk).
     """
-    from tqdm import tqdm
-
     plan = plan_dataset(drive)
     root = Path(dataroot)
     table_dir = root / plan.version

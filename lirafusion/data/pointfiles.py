@@ -2,7 +2,7 @@
 
 Both readers are vectorized numpy. The radar reader is a structured-dtype `np.frombuffer`: the
 devkit's `RadarPointCloud.from_file` unpacks every field of every point with `struct` in Python
-(~1.7 ms per real file here, against ~85 µs for this reader, DESIGN.md §5), so we read the same
+(~1.7 ms per real file here, against ~85 µs for this reader, docs/design.md §5), so we read the same
 bytes ourselves and a test checks the two agree value for value.
 """
 
@@ -39,7 +39,7 @@ LIDAR_BYTES_PER_POINT = 4 * len(LIDAR_FILE)
 
 @dataclass(frozen=True)
 class RadarFilter:
-    """Which radar returns to keep, by state field. The devkit's defaults plus pdh0 (DESIGN.md §1)."""
+    """Which radar returns to keep, by state field. The devkit's defaults plus pdh0 (docs/design.md §1)."""
 
     invalid_states: tuple[int, ...] = (0,)
     dynprop_states: tuple[int, ...] = tuple(range(7))

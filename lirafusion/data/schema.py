@@ -61,7 +61,7 @@ LIDAR_FILE = PointSchema("lidar_file", ("x", "y", "z", "intensity", "ring"))
 LIDAR = PointSchema("lidar", ("x", "y", "z", "intensity", "dt"))
 # Radar model input, in the LiDAR frame: z constant, velocities ego-motion compensated.
 RADAR = PointSchema("radar", ("x", "y", "z", "rcs", "vx_comp", "vy_comp", "dt"))
-# Early fusion's stacked layout (DESIGN.md §1): LiDAR rows then radar rows, zero-padded.
+# Early fusion's stacked layout (docs/design.md §1): LiDAR rows then radar rows, zero-padded.
 FUSED = PointSchema(
     "fused", ("x", "y", "z", "intensity", "dt", "rcs", "vx_comp", "vy_comp", "dt_r", "sensor_flag")
 )

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 from lirafusion.classes import CLASSES
@@ -104,20 +104,6 @@ class DetectionConfig:
     def cvpr_2019(cls) -> "DetectionConfig":
         return cls()
 
-    @classmethod
-    def from_devkit(cls, content: Mapping) -> "DetectionConfig":
-        """From a devkit config JSON object (the same keys as detection_cvpr_2019.json)."""
-        try:
-            return cls(
-                class_range=dict(content["class_range"]), dist_ths=tuple(content["dist_ths"]),
-                dist_th_tp=float(content["dist_th_tp"]), min_recall=float(content["min_recall"]),
-                min_precision=float(content["min_precision"]),
-                max_boxes_per_sample=int(content["max_boxes_per_sample"]),
-                mean_ap_weight=float(content["mean_ap_weight"]),
-            )
-        except KeyError as e:
-            raise ValueError(f"detection config is missing the key {e.args[0]!r}") from None
-
     def to_devkit(self) -> dict:
         """The devkit's serialized form (DetectionConfig.deserialize accepts it when all 10 classes are in)."""
         return {
@@ -127,8 +113,6 @@ class DetectionConfig:
         }
 
     def with_empty_classes(self, policy: EmptyClassPolicy) -> "DetectionConfig":
-        from dataclasses import replace
-
         return replace(self, empty_classes=policy)
 
     @property

@@ -17,7 +17,7 @@ import numpy as np
 from lirafusion.classes import CLASS_INDEX, CLASSES
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.eval.bike_racks import RACK_FILTERED_CLASSES, RackBoxes, RackTable, centres_in_racks
-from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, NO_ATTRIBUTE, DetectionConfig
+from lirafusion.eval.config import ATTRIBUTE_INDEX, DetectionConfig
 from lirafusion.geometry import lidar_boxes_to_global, quaternion_yaw
 
 log = logging.getLogger(__name__)
@@ -107,12 +107,6 @@ class BoxTable:
             return tables[0]
         return cls._trusted(**{name: np.concatenate([getattr(t, name) for t in tables]) for name in _COLUMNS})
 
-    def attribute_names(self) -> list[str]:
-        return [ATTRIBUTES[a] if a != NO_ATTRIBUTE else "" for a in self.attribute]
-
-    def counts_per_sample(self, n_samples: int) -> np.ndarray:
-        return np.bincount(self.sample, minlength=n_samples)
-
 
 _COLUMNS: tuple[str, ...] = (
     "sample", "translation", "size", "rotation", "velocity", "label", "attribute", "score", "num_pts", "yaw",
@@ -136,7 +130,9 @@ def lidar_boxes_to_table(
 ) -> BoxTable:
     """LiDAR-frame Boxes of one sample -> global BoxTable rows (attributes derived when not given)."""
     n = len(boxes)
-    translation, size, rotation, velocity = lidar_boxes_to_global(boxes, lidar_to_global)
+    translation, size, rotation, velocity = lidar_boxes_to_global(
+        boxes.center, boxes.lwh, boxes.yaw, boxes.velocity, lidar_to_global
+    )
     labels = _labels_in_classes(boxes)
     if is_gt:
         score = np.full(n, -1.0)

@@ -17,8 +17,16 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.common.loaders import load_gt, load_gt_of_sample_tokens
+from nuscenes.eval.detection.data_classes import DetectionBox
+from nuscenes.eval.detection.data_classes import DetectionConfig as DevkitConfig
+from nuscenes.eval.detection.evaluate import DetectionEval
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.splits import create_splits_scenes
 
 from lirafusion.classes import CLASS_INDEX, CLASSES
+from lirafusion.data.nuscenes_frames import is_rain_description
 from lirafusion.errors import DatasetError
 from lirafusion.eval.bike_racks import RACK_CATEGORY, RackBoxes, RackTable
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, NO_ATTRIBUTE, DetectionConfig
@@ -40,8 +48,6 @@ def eval_split_for(version: str) -> str:
 
 def load_nuscenes(dataroot: str | Path, version: str):
     """A devkit NuScenes object, with a clear error when the folder is not a dataset."""
-    from nuscenes.nuscenes import NuScenes
-
     folder = Path(dataroot) / version
     if not folder.is_dir():
         raise DatasetError(f"{folder}: no such folder; a nuScenes dataroot holds its tables in <dataroot>/<version>/")
@@ -55,9 +61,6 @@ def load_nuscenes(dataroot: str | Path, version: str):
 def to_eval_boxes(tokens: Sequence[str], table: BoxTable, ego_translation: np.ndarray | None = None):
     """A BoxTable -> the devkit's EvalBoxes of DetectionBox, samples in `tokens` order (every one
     present, maybe empty), rows in table order. `ego_translation` (S, 3) fills box.ego_translation."""
-    from nuscenes.eval.common.data_classes import EvalBoxes
-    from nuscenes.eval.detection.data_classes import DetectionBox
-
     out = EvalBoxes()
     order = np.argsort(table.sample, kind="stable")
     bounds = np.searchsorted(table.sample[order], np.arange(len(tokens) + 1))
@@ -92,8 +95,6 @@ def from_eval_boxes(eval_boxes, tokens: Sequence[str]) -> BoxTable:
 
 
 def _split_tokens(nusc, eval_split: str) -> list[str]:
-    from nuscenes.utils.splits import create_splits_scenes
-
     splits = create_splits_scenes()
     if eval_split not in splits:
         raise ValueError(f"unknown split {eval_split!r}; the devkit knows {sorted(splits)}")
@@ -103,11 +104,6 @@ def _split_tokens(nusc, eval_split: str) -> list[str]:
 
 def gt_from_nuscenes(nusc, eval_split: str | None = None, sample_tokens: Sequence[str] | None = None) -> GroundTruthSet:
     """A split's (or the given samples') GT through the devkit's own loader, with ego poses and racks."""
-    from nuscenes.eval.common.loaders import load_gt, load_gt_of_sample_tokens
-    from nuscenes.eval.detection.data_classes import DetectionBox
-
-    from lirafusion.data.nuscenes_frames import is_rain_description
-
     if (eval_split is None) == (sample_tokens is None):
         raise ValueError("gt_from_nuscenes: give exactly one of eval_split and sample_tokens")
     with contextlib.redirect_stdout(io.StringIO()):
@@ -141,8 +137,6 @@ def gt_from_nuscenes(nusc, eval_split: str | None = None, sample_tokens: Sequenc
 
 def devkit_config(config: DetectionConfig):
     """Our config as the devkit's DetectionConfig (which needs all ten classes)."""
-    from nuscenes.eval.detection.data_classes import DetectionConfig as DevkitConfig
-
     if set(config.classes) != set(CLASSES):
         raise ValueError(f"the devkit evaluates all ten classes; this config has {config.classes}")
     return DevkitConfig.deserialize(config.to_devkit())
@@ -162,8 +156,6 @@ def run_detection_eval(
     prints go to the debug log. `output_dir`: where it writes its JSON files (a temporary folder
     if None); plots are not rendered.
     """
-    from nuscenes.eval.detection.evaluate import DetectionEval
-
     results_path = Path(results_path)
     if not results_path.is_file():
         raise DatasetError(f"{results_path}: results file does not exist")

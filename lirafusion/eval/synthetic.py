@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lirafusion.classes import CLASS_INDEX, CLASSES
-from lirafusion.eval.bike_racks import RackBoxes, RackTable
+from lirafusion.eval.bike_racks import RackTable
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, CLASS_ATTRIBUTES, NO_ATTRIBUTE
 from lirafusion.eval.eval_set import BoxTable, GroundTruthSet, PredictionSet, SampleInfo, default_attributes
 from lirafusion.geometry import matrix_to_quaternion, quaternion_to_matrix, rotz, yaw_to_quaternion
@@ -142,12 +142,3 @@ def make_scenario(spec: ScenarioSpec = ScenarioSpec()) -> tuple[GroundTruthSet, 
     samples = SampleInfo(tokens, ego, l2g, np.arange(s_n) % 3 == 0, tuple(f"scene-{i // 5:04d}" for i in range(s_n)))
     return GroundTruthSet(samples, gt, racks), PredictionSet(tokens, pred)
 
-
-def racks_by_token(gt: GroundTruthSet) -> dict[str, RackBoxes]:
-    """A GroundTruthSet's racks keyed by sample token (the form the loaders return)."""
-    out: dict[str, RackBoxes] = {}
-    for i, tok in enumerate(gt.samples.tokens):
-        m = gt.racks.sample == i
-        if m.any():
-            out[tok] = RackBoxes(gt.racks.translation[m], gt.racks.size[m], gt.racks.rotation[m])
-    return out

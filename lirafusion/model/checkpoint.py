@@ -1,4 +1,5 @@
-"""Checkpoints: `<stem>.safetensors` (weights) + `<stem>.json` (config, classes, variant, extra info).
+"""Checkpoints: `<stem>.safetensors` (weights) + `<stem>.json` (config, classes, variant, extra info);
+where they live and the JSON half are in `checkpoint_files.py`.
 
 Nothing is ever unpickled: weights go through safetensors, everything else is JSON. Loading into
 a model of another configuration fails with an error that names the differing config fields or
@@ -19,31 +20,15 @@ from torch import nn
 
 from lirafusion.config import DetectorConfig, config_differences
 from lirafusion.errors import DataFileError
+from lirafusion.model.checkpoint_files import (
+    CHECKPOINT_FORMAT,
+    CheckpointMeta,
+    checkpoint_paths,
+    read_checkpoint_config,
+)
+from lirafusion.model.detector import build_detector
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = "lirafusion-checkpoint"
-CHECKPOINT_VERSION = 1
-WEIGHTS_SUFFIX = ".safetensors"
-META_SUFFIX = ".json"
-
-
-# A folder (a zoo variant, a training run) holds its checkpoint as model.safetensors + model.json.
-FOLDER_STEM = "model"
-
-
-def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
-    """(weights, metadata) paths for a stem, a `.safetensors` or `.json` path, or a folder."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / FOLDER_STEM
-    if p.name.endswith(WEIGHTS_SUFFIX):
-        stem = p.with_name(p.name[: -len(WEIGHTS_SUFFIX)])
-    elif p.name.endswith(META_SUFFIX):
-        stem = p.with_name(p.name[: -len(META_SUFFIX)])
-    else:
-        stem = p
-    return stem.with_name(stem.name + WEIGHTS_SUFFIX), stem.with_name(stem.name + META_SUFFIX)
 
 
 def save_checkpoint(path_stem: str | Path, model: nn.Module, config: DetectorConfig, extra: dict[str, Any] | None = None) -> tuple[Path, Path]:
@@ -53,17 +38,7 @@ def save_checkpoint(path_stem: str | Path, model: nn.Module, config: DetectorCon
     # safetensors refuses shared or strided storage: store contiguous copies.
     state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     save_file(state, str(weights), metadata={"format": CHECKPOINT_FORMAT})
-    doc = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "preset": config.preset,
-        "fusion": config.fusion.mode.value,
-        "gate": config.fusion.gate.value,
-        "classes": list(config.classes),
-        "weights": weights.name,
-        "config": config.to_dict(),
-        "extra": extra or {},
-    }
+    doc = CheckpointMeta.for_model(meta, config, weights.name, extra).to_json()
     try:
         text = json.dumps(doc, indent=2, allow_nan=False)
     except (TypeError, ValueError) as e:
@@ -71,31 +46,6 @@ def save_checkpoint(path_stem: str | Path, model: nn.Module, config: DetectorCon
     meta.write_text(text + "\n")
     log.info("saved checkpoint %s (+ %s)", weights, meta.name)
     return weights, meta
-
-
-def read_checkpoint_meta(path: str | Path) -> dict[str, Any]:
-    """The JSON half of a checkpoint, checked for format; raises DataFileError naming the file."""
-    _, meta = checkpoint_paths(path)
-    try:
-        doc = json.loads(meta.read_text())
-    except FileNotFoundError:
-        raise DataFileError(meta, "checkpoint JSON does not exist (a checkpoint is <stem>.safetensors + <stem>.json)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataFileError(meta, f"checkpoint JSON is not valid JSON: {e}") from None
-    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
-        raise DataFileError(meta, f"not a lirafusion checkpoint (no \"format\": \"{CHECKPOINT_FORMAT}\")")
-    if doc.get("version") != CHECKPOINT_VERSION:
-        raise DataFileError(meta, f"checkpoint version {doc.get('version')!r}; this code reads version {CHECKPOINT_VERSION}")
-    return doc
-
-
-def read_checkpoint_config(path: str | Path) -> DetectorConfig:
-    doc = read_checkpoint_meta(path)
-    _, meta = checkpoint_paths(path)
-    try:
-        return DetectorConfig.from_dict(doc["config"])
-    except (KeyError, ValueError, TypeError) as e:
-        raise DataFileError(meta, f"checkpoint config is invalid: {e}") from None
 
 
 def state_dict_mismatches(model: nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
@@ -133,8 +83,6 @@ def load_checkpoint(
 
     With `expected_config`, a checkpoint of any other configuration is refused, naming the fields.
     """
-    from lirafusion.model.detector import build_detector
-
     config = read_checkpoint_config(path)
     _, meta = checkpoint_paths(path)
     if expected_config is not None:

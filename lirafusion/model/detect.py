@@ -1,35 +1,38 @@
-"""`main.py detect`: run a checkpoint on your own point files and write the boxes as JSON.
-
-    python main.py detect --lidar FILE.pcd.bin [--radar RADAR_FRONT=FILE.pcd ...]
-                          [--checkpoint CKPT] [--calibration CHANNEL=calib.json ...] [--out FILE.json]
+"""Detection on your own point files (`main.py detect`): reading them into the model's frame, picking
+a zoo checkpoint for them, and writing the boxes.
 
 The LiDAR file (nuScenes `.pcd.bin`, sensor frame) defines the frame the model works in and the
 boxes come back in. Each radar file (nuScenes radar PCD, sensor frame) is filtered with the
 devkit's default states plus pdh0 (`RadarFilter()`), then placed by nuScenes' standard mounting
-of its channel (the real calibrated_sensor table) — sensor -> ego -> LiDAR — unless
-`--calibration CHANNEL=calib.json` gives that sensor's (or LIDAR_TOP's) calibrated_sensor record.
-A single sweep each: dt is 0 for every point. torch is imported only when the command runs.
+of its channel (the real calibrated_sensor table) — sensor -> ego -> LiDAR — unless a
+calibrated_sensor JSON gives that sensor's (or LIDAR_TOP's) record. A single sweep each: dt is 0
+for every point.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from lirafusion.config import PRECISION_CHOICES
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS, Boxes
+from lirafusion.config import DetectorConfig
+from lirafusion.data.calibration import load_calibration_json, standard_mounts
+from lirafusion.data.frame import Boxes
+from lirafusion.data.nuscenes_frames import radar_to_lidar_points
+from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
 from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR
+from lirafusion.data.sensors import LIDAR_CHANNEL
 from lirafusion.errors import LiraFusionError
+from lirafusion.geometry import invert_transform, lwh_to_wlh, transform_matrix
+from lirafusion.model.checkpoint_files import folder_checkpoint
+from lirafusion.model.detector import Detections
+from lirafusion.model.inputs import Batch, crop_to_range
 
 log = logging.getLogger(__name__)
 
-EXIT_BAD_INPUT = 2
 SINGLE_SWEEP_DT_S = 0.0
 # Zoo preference: with radar, the fullest fusion; without, the LiDAR-only model first.
 ZOO_ORDER_WITH_RADAR = ("full_cs", "full_cc", "middle_cs", "middle_cc", "early", "lo")
@@ -47,7 +50,8 @@ class DetectInputs:
     radar_counts: dict[str, int]  # channel -> points kept after filtering
 
 
-def _pairs(values: list[str], what: str, allowed: tuple[str, ...]) -> dict[str, Path]:
+def channel_files(values: list[str], what: str, allowed: tuple[str, ...]) -> dict[str, Path]:
+    """`CHANNEL=FILE` arguments -> {channel: path}, refusing unknown or repeated channels."""
     out: dict[str, Path] = {}
     for v in values:
         channel, sep, file = v.partition("=")
@@ -63,9 +67,6 @@ def _pairs(values: list[str], what: str, allowed: tuple[str, ...]) -> dict[str, 
 
 def sensor_to_lidar(channel: str, calibrations: dict[str, Path]) -> np.ndarray:
     """4x4 radar sensor -> LiDAR transform: inverse(LiDAR mount) @ radar mount."""
-    from lirafusion.data.calibration import load_calibration_json, standard_mounts
-    from lirafusion.geometry import invert_transform, transform_matrix
-
     mounts = standard_mounts()
 
     def mount(ch: str) -> np.ndarray:
@@ -76,9 +77,6 @@ def sensor_to_lidar(channel: str, calibrations: dict[str, Path]) -> np.ndarray:
 
 
 def read_inputs(lidar_path: Path, radar_paths: dict[str, Path], calibrations: dict[str, Path]) -> DetectInputs:
-    from lirafusion.data.nuscenes_frames import radar_to_lidar_points
-    from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
-
     raw = read_lidar_bin(lidar_path)
     raw, _ = drop_nonfinite(raw, lidar_path, "LiDAR")
     lidar = np.empty((len(raw), len(LIDAR)), np.float32)
@@ -101,7 +99,7 @@ def default_checkpoint(zoo: Path, with_radar: bool) -> Path:
     order = ZOO_ORDER_WITH_RADAR if with_radar else ZOO_ORDER_LIDAR_ONLY
     for name in order:
         d = zoo / name
-        if (d / "model.safetensors").is_file() and (d / "model.json").is_file():
+        if folder_checkpoint(d) is not None:
             return d
     raise UsageError(
         f"no --checkpoint given and no zoo checkpoint in {zoo} (looked for {', '.join(order)}); pass "
@@ -111,8 +109,6 @@ def default_checkpoint(zoo: Path, with_radar: bool) -> Path:
 
 def boxes_to_json(boxes: Boxes) -> list[dict]:
     """nuScenes-style sizes (w, l, h) in the LiDAR frame, one dict per box, best score first."""
-    from lirafusion.geometry import lwh_to_wlh
-
     order = np.argsort(-boxes.scores) if boxes.scores is not None else np.arange(len(boxes))
     wlh = lwh_to_wlh(boxes.lwh)
     names = boxes.label_names()
@@ -141,87 +137,12 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except (LiraFusionError, ValueError) as e:
-        # Bad input: one clear line, no traceback (DataFileError names the file).
-        log.error("%s", e)
-        return EXIT_BAD_INPUT
-
-
-def _run(args: argparse.Namespace) -> int:
-    import torch  # heavy: imported when the command runs, not when the CLI parser is built
-
-    from lirafusion.model.checkpoint import load_checkpoint
-    from lirafusion.model.detector import apply_precision
-    from lirafusion.model.inputs import Batch, crop_to_range
-
-    if str(args.device).startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {args.device}: CUDA is not available here; use --device cpu")
-    radar_paths = _pairs(args.radar, "radar", RADAR_CHANNELS)
-    calibrations = _pairs(args.calibration, "calibration", (LIDAR_CHANNEL, *RADAR_CHANNELS))
-    if args.out is not None and not args.out.parent.is_dir():
-        raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
-    inputs = read_inputs(args.lidar, radar_paths, calibrations)
-    ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, bool(radar_paths))
-    model, config = load_checkpoint(ckpt, map_location=args.device)
-    precision = apply_precision(model, args.precision, args.device)
-    log.info("checkpoint %s: preset %s, fusion %s, gate %s, %s", ckpt, config.preset, config.fusion.mode.value,
-             config.fusion.gate.value, precision.value)
-    if radar_paths and not config.fusion.mode.uses_radar:
-        log.warning("checkpoint %s is LiDAR-only (fusion %s): the radar files are not used", ckpt, config.fusion.mode.value)
+def detect_inputs(model, config: DetectorConfig, inputs: DetectInputs, radar_enabled: bool,
+                  device: str | torch.device = "cpu") -> Detections:
+    """Run a model on one frame's inputs (cropped to its range here, as frames_to_batch does for datasets)."""
     lidar = crop_to_range(inputs.lidar, config.input.point_range, LIDAR)
     radar = crop_to_range(inputs.radar, config.input.point_range, RADAR)
     log.info("%d of %d LiDAR points and %d of %d radar points inside the model's range %s", len(lidar), len(inputs.lidar),
              len(radar), len(inputs.radar), config.input.point_range)
-    batch = Batch([torch.from_numpy(lidar)], [torch.from_numpy(radar)]).to(args.device)
-    det = model.detect(batch, radar_enabled=bool(radar_paths))[0]
-    rows = boxes_to_json(det.boxes)
-    sys.stdout.write(format_table(rows) + "\n")
-    log.info("%d boxes in %.0f ms (%s)", len(rows), det.timings.get("total", 0.0),
-             ", ".join(f"{k} {v:.0f}" for k, v in det.timings.items() if k != "total"))
-    if args.out is not None:
-        args.out.write_text(json.dumps(rows, indent=2) + "\n")
-        log.info("wrote %d boxes to %s", len(rows), args.out)
-    return 0
-
-
-def register(subparsers, common: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    from lirafusion.zoo import ZOO_DIR
-
-    p = subparsers.add_parser(
-        "detect", parents=[common], help="detect objects in your own LiDAR (+ radar) files",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--lidar", type=Path, required=True, help="LiDAR .pcd.bin (float32 x y z intensity ring), sensor frame")
-    p.add_argument("--radar", action="append", default=[], metavar="CHANNEL=FILE.pcd",
-                   help=f"a radar PCD and its channel ({', '.join(RADAR_CHANNELS)}); repeat per sensor")
-    p.add_argument("--checkpoint", type=Path, help="checkpoint stem, .safetensors/.json or folder (default: the zoo's)")
-    p.add_argument("--calibration", action="append", default=[], metavar="CHANNEL=calib.json",
-                   help="a calibrated_sensor JSON ({translation, rotation w x y z}) overriding a channel's standard mount")
-    p.add_argument("--out", type=Path, help="write the boxes here as a JSON list")
-    p.add_argument("--zoo", type=Path, default=ZOO_DIR, help="model zoo folder for the default checkpoint")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
-                   help="dense-part arithmetic; auto = bf16 where the CPU/GPU has native bf16, else fp32")
-    p.set_defaults(func=run)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (`python -m lirafusion.model.detect ...`)."""
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-v", "--verbose", action="store_true")
-    parser = argparse.ArgumentParser(prog="main.py")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub, common)
-    args = parser.parse_args(["detect", *(sys.argv[1:] if argv is None else argv)])
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    batch = Batch([torch.from_numpy(lidar)], [torch.from_numpy(radar)]).to(device)
+    return model.detect(batch, radar_enabled=radar_enabled)[0]

@@ -19,37 +19,29 @@ import contextlib
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 import torch
 from torch import nn
 
 from lirafusion.classes import CLASSES
-from lirafusion.config import PRECISION_CHOICES, DetectorConfig, FusionMode
+from lirafusion.config import DetectorConfig, FusionMode
 from lirafusion.data.frame import Boxes
 from lirafusion.data.schema import LIDAR
 from lirafusion.model.backbone2d import Second2D
-from lirafusion.model.center_head import CenterHead, DecodedBoxes, head_grid
+from lirafusion.model.center_head import CenterHead, DecodedBoxes, GroupedSeparateHeads, head_grid
 from lirafusion.model.gated_fusion import GatedFusion, GateMaps
 from lirafusion.model.inputs import Batch, stack_fused_tensors
 from lirafusion.model.neck import SecondFPN
 from lirafusion.model.radar_stream import PillarFeatureNet, RadarStream
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
+from lirafusion.model.timings import StageTimings
 from lirafusion.model.voxel_encoders import JointVoxelEncoder, MeanVoxelEncoder
 from lirafusion.model.voxelize import Voxels, grid_shape, voxelize_batch
-
-
-class Precision(str, Enum):
-    """Inference arithmetic: BF16 runs the sparse encoder's features in bf16 and the dense 2D part under
-    bf16 autocast (voxelization, the voxel encoder and decoding stay fp32). Needs AMX (or a GPU) to pay off."""
-
-    FP32 = "fp32"
-    BF16 = "bf16"
-
+from lirafusion.precision import AUTO, Precision, check_precision_choice
 
 # CPU flags with native bf16 arithmetic (Linux /proc/cpuinfo names): there bf16 convs are 2-3x fp32
-# (DESIGN.md §5); without them bf16 is emulated and can be slower than fp32.
+# (docs/design.md §5); without them bf16 is emulated and can be slower than fp32.
 NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
@@ -73,20 +65,22 @@ def auto_precision(device: torch.device | str = "cpu") -> Precision:
 def apply_precision(model: "LiRaFusionDetector", choice: str, device: torch.device | str = "cpu") -> Precision:
     """Put a model in the inference mode a command line asked for (PRECISION_CHOICES): bf16 always with
     channels-last (the fast mode bench_detector.py measures), `auto` by auto_precision(device)."""
-    if choice not in PRECISION_CHOICES:
-        raise ValueError(f"precision must be one of {', '.join(PRECISION_CHOICES)}, got {choice!r}")
-    precision = auto_precision(device) if choice == "auto" else Precision(choice)
+    check_precision_choice(choice)
+    precision = auto_precision(device) if choice == AUTO else Precision(choice)
     model.set_precision(precision, channels_last=precision is Precision.BF16)
     return precision
 
 
 @dataclass
 class Detections:
-    """One frame's detections in its LiDAR frame, the fusion gates (middle/full) and stage timings (ms)."""
+    """One frame's detections in its LiDAR frame, the fusion gates (middle/full), stage timings (ms) and
+    how many points the model was fed (radar 0 when it was switched off or the model reads none)."""
 
     boxes: Boxes
     gates: GateMaps | None
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: StageTimings = field(default_factory=StageTimings)
+    lidar_points: int = 0
+    radar_points: int = 0
 
 
 class _Timer:
@@ -226,6 +220,8 @@ class LiRaFusionDetector(nn.Module):
     def forward(self, batch: Batch, radar_enabled: bool = True):
         if self.training and batch.gt is None:
             raise ValueError("training forward needs batch.gt (frames_to_batch(..., with_targets=True))")
+        # The one place "radar off" is decided: a model without radar input, or radar switched off,
+        # sees every frame with zero radar points.
         if not radar_enabled or not self.fusion_mode.uses_radar:
             batch = batch.without_radar()
         bsz = batch.batch_size
@@ -255,12 +251,10 @@ class LiRaFusionDetector(nn.Module):
             return self.head.loss(preds, batch.gt)
         with timer("decode"):
             decoded = self.head.decode(preds)
-        total = sum(timer.ms.values())
-        out = []
-        for i, d in enumerate(decoded):
-            out.append(Detections(decoded_to_boxes(d), None if gates is None else gates.frame(i),
-                                  {**timer.ms, "total": total}))
-        return out
+        timings = StageTimings(dict(timer.ms))
+        return [Detections(decoded_to_boxes(d), None if gates is None else gates.frame(i), timings,
+                           len(batch.lidar[i]), len(batch.radar[i]))
+                for i, d in enumerate(decoded)]
 
     def _timed_dense(self, timer: _Timer, bev: torch.Tensor, canvas: torch.Tensor | None):
         """`_dense` with a timing per stage (eager inference)."""
@@ -350,7 +344,5 @@ def _head_stride(config: DetectorConfig, sparse: SparseEncoder) -> int:
 
 def count_parameters(model: nn.Module) -> int:
     """Learned parameters, without the grouped head's padding channels (equal to separate heads' count)."""
-    from lirafusion.model.center_head import GroupedSeparateHeads
-
     padding = sum(m.padding_parameters for m in model.modules() if isinstance(m, GroupedSeparateHeads))
     return sum(p.numel() for p in model.parameters()) - padding

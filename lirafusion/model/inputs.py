@@ -79,19 +79,17 @@ def crop_to_range(points: np.ndarray, point_range: Sequence[float], schema=LIDAR
     return points[keep]
 
 
-def frames_to_batch(
-    frames: Sequence[Frame], inputs: InputConfig, with_targets: bool = False, radar_enabled: bool = True
-) -> Batch:
+def frames_to_batch(frames: Sequence[Frame], inputs: InputConfig, with_targets: bool = False) -> Batch:
     """Frames -> a Batch on the CPU, points cropped to the model's range.
 
     The frame loader is asked for `inputs.lidar_sweeps` / `inputs.radar_sweeps`; this function
-    takes what the frame holds.
+    takes what the frame holds. Switching the radar off is the detector's call
+    (`LiRaFusionDetector.forward(batch, radar_enabled=False)`), not the batch's.
     """
     lidar, radar, gt = [], [], []
     for f in frames:
         lidar.append(torch.from_numpy(np.ascontiguousarray(crop_to_range(f.lidar, inputs.point_range, LIDAR))))
-        r = crop_to_range(f.radar, inputs.point_range, RADAR) if radar_enabled else RADAR.empty()
-        radar.append(torch.from_numpy(np.ascontiguousarray(r)))
+        radar.append(torch.from_numpy(np.ascontiguousarray(crop_to_range(f.radar, inputs.point_range, RADAR))))
         if with_targets:
             gt.append(GtBoxes.from_boxes(f.gt.boxes))
     return Batch(lidar, radar, gt if with_targets else None)

@@ -1,7 +1,7 @@
 """Sparse 3D convolution in plain PyTorch: submanifold and strided convs, BN, ReLU, residual block.
 
 Why not spconv: on these CPUs spconv 2.3.8 gives wrong outputs and gradients with more than one
-thread and its backward asserts CUDA (DESIGN.md §3). Everything here is ordinary torch ops, so it
+thread and its backward asserts CUDA (docs/design.md §3). Everything here is ordinary torch ops, so it
 is autograd-correct, runs unchanged on CUDA tensors, and is checked against dense nn.Conv3d.
 
 A *rulebook* says, for a given set of active sites and a kernel geometry, which input row every
@@ -531,9 +531,6 @@ class SparseConv3d(_SparseConvBase):
         self.padding = _triple(padding, "padding")
         if any(s <= 0 for s in self.stride) or any(p < 0 for p in self.padding):
             raise ValueError(f"stride must be positive and padding non-negative, got {self.stride}, {self.padding}")
-
-    def output_shape(self, spatial_shape: Triple) -> Triple:
-        return conv_output_shape(_triple(spatial_shape, "spatial_shape"), self.kernel_size, self.stride, self.padding)
 
     def forward(self, x: SparseVoxels) -> SparseVoxels:
         key = "conv_k{}x{}x{}_s{}x{}x{}_p{}x{}x{}".format(*self.kernel_size, *self.stride, *self.padding)

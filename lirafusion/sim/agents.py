@@ -8,7 +8,7 @@ from enum import Enum
 
 import numpy as np
 
-from lirafusion.sim.materials import Material, REFLECTANCE
+from lirafusion.sim.materials import REFLECTANCE, Material
 from lirafusion.sim.raycast import Solids
 from lirafusion.sim.roads import Polyline
 
@@ -53,7 +53,7 @@ class ClassSpec:
 # (configs/_base_/models/hv_pointpillars_fpn_nus.py, centerpoint nus configs). Spreads: nuScenes
 # publishes no per-class spread; ~10 % (vehicles) to ~15 % (people, cycles) matches the spread of
 # the size histograms in the nuScenes paper's supplementary figures, read by eye.
-# RCS at 77 GHz (dBsm, mean and 1 sigma, DESIGN.md section 6): cars ~10 (5-20), trucks/buses 20-30,
+# RCS at 77 GHz (dBsm, mean and 1 sigma, docs/design.md §6): cars ~10 (5-20), trucks/buses 20-30,
 # two-wheelers -5..+5, pedestrians -10..0 (Yamada et al. 2005, "Radar cross section for pedestrian
 # in 76 GHz band"; Bel Kamel et al. 2017 for vehicles), cones and barriers small.
 CLASS_SPECS: dict[str, ClassSpec] = {

@@ -13,9 +13,11 @@ import contextlib
 import fcntl
 import json
 import logging
+import multiprocessing as mp
 import os
 import shutil
 import zlib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
@@ -23,13 +25,18 @@ from typing import Iterator
 
 import cv2
 import numpy as np
+from nuscenes.utils.splits import create_splits_scenes
+from threadpoolctl import threadpool_limits  # with scikit-learn, which the devkit needs
+from tqdm import tqdm
 
 from lirafusion.data.calibration import standard_mounts
 from lirafusion.data.drive import Annotation, Drive, Pose, Scene, Sweep
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.data.nuscenes_writer import write_dataset
 from lirafusion.data.pointfiles import RADAR_DTYPE
 from lirafusion.data.schema import LIDAR_FILE
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import DatasetError
+from lirafusion.sim.scenes import KEYFRAME_HZ, LIDAR_SWEEPS_PER_KEYFRAME, SceneRequest, SceneSimulator
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +102,6 @@ def preset_config(preset: Preset | str, n_scenes: int | None = None, seed: int =
         if n_scenes is not None:
             entries = entries[: max(int(n_scenes), 1)]
         return SimConfig(preset.value, "v1.0-mini", tuple(entries), DEMO_SCENE_SECONDS)
-    from nuscenes.utils.splits import create_splits_scenes
-
     splits = create_splits_scenes()
     n_train, n_val = BENCH_TRAIN_SCENES, BENCH_VAL_SCENES
     if n_scenes is not None:
@@ -139,8 +144,6 @@ def _ann_from_json(d: dict) -> Annotation:
 
 def simulate_to_cache(entry: SceneEntry, seed: int, duration_s: float, folder: Path, progress=None) -> None:
     """Simulate one scene into `folder` (points streamed to disk); DONE is written last."""
-    from lirafusion.sim.scenes import SceneRequest, SceneSimulator
-
     if folder.exists():
         shutil.rmtree(folder)  # a half-written scene from a killed run
     folder.mkdir(parents=True)
@@ -239,10 +242,6 @@ def generate(preset: Preset | str | SimConfig, out_dir: str | Path, seed: int = 
     Resumable: scenes already cached under `out_dir/.sim_cache` are not simulated again. A folder
     already holding this exact dataset (same stamp) is left as is.
     """
-    from tqdm import tqdm
-
-    from lirafusion.data.nuscenes_writer import write_dataset
-
     cfg = preset if isinstance(preset, SimConfig) else preset_config(preset, n_scenes, seed)
     root = Path(out_dir).expanduser()
     stamp = cfg.stamp(seed)
@@ -286,11 +285,6 @@ def _simulate_scene_job(entry: SceneEntry, seed: int, duration_s: float, folder:
 
 @contextlib.contextmanager
 def _single_threaded() -> Iterator[None]:
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # numpy's BLAS then uses its default; results do not depend on it
-        yield
-        return
     with threadpool_limits(1):
         yield
 
@@ -299,9 +293,6 @@ def _simulate_parallel(todo: list[SceneEntry], seed: int, duration_s: float, cac
                        per_scene: int) -> None:
     """Scenes in `jobs` worker processes; the bar advances a scene at a time. A failing scene stops the run
     (the others already cached stay cached for the next, resumed, run)."""
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
     with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(_simulate_scene_job, e, seed, duration_s, str(cache / e.name)): e for e in todo}
         pending = set(futures)
@@ -319,8 +310,6 @@ def _simulate_parallel(todo: list[SceneEntry], seed: int, duration_s: float, cac
 
 
 def _lidar_sweeps_per_scene(duration_s: float) -> int:
-    from lirafusion.sim.scenes import KEYFRAME_HZ, LIDAR_SWEEPS_PER_KEYFRAME
-
     return LIDAR_SWEEPS_PER_KEYFRAME * (int(round(duration_s * KEYFRAME_HZ)) - 1) + 1
 
 

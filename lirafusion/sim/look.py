@@ -7,12 +7,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure  # not pyplot: no global figure state, no GUI backend
 
 from lirafusion.data.drive import Scene
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
-from lirafusion.data.pointfiles import RadarFilter
+from lirafusion.data.pointfiles import RadarFilter, read_lidar_bin
 from lirafusion.data.schema import LIDAR_FILE
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import bev_corners, invert_transform, quaternion_yaw, transform_matrix
+from lirafusion.sim.datasets import preset_config, scene_seed
+from lirafusion.sim.scenes import SceneRequest, simulate_scene
 
 BEV_EXTENT_M = 60.0  # half width of the picture
 FIGURE_INCHES = 9.0
@@ -57,14 +61,11 @@ def keyframe_in_lidar_frame(scene: Scene, keyframe: int) -> dict:
 def render_bev(lidar: np.ndarray, out: str | Path, title: str, radar_xy: np.ndarray | None = None,
                radar_v: np.ndarray | None = None, radar_ok: np.ndarray | None = None, boxes: list | None = None,
                extent: float = BEV_EXTENT_M) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(FIGURE_INCHES, FIGURE_INCHES), dpi=DPI)
+    fig = Figure(figsize=(FIGURE_INCHES, FIGURE_INCHES), dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     ax.set_facecolor("black")
     x, y = LIDAR_FILE.col(lidar, "x"), LIDAR_FILE.col(lidar, "y")
     inten = LIDAR_FILE.col(lidar, "intensity")
@@ -95,7 +96,6 @@ def render_bev(lidar: np.ndarray, out: str | Path, title: str, radar_xy: np.ndar
     ax.set_ylabel("y (m)")
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
@@ -107,10 +107,6 @@ def render_keyframe(scene: Scene, keyframe: int, out: str | Path, title: str | N
 
 def save_look(out_dir: str | Path, seed: int = 0, seconds: float = 2.0) -> list[Path]:
     """The comparison pictures: a clear and a rainy simulated keyframe, and the real fixture sweep."""
-    from lirafusion.data.pointfiles import read_lidar_bin
-    from lirafusion.sim.datasets import preset_config, scene_seed
-    from lirafusion.sim.scenes import SceneRequest, simulate_scene
-
     out_dir = Path(out_dir)
     paths = []
     demo = {e.name: e for e in preset_config("demo").scenes}

@@ -90,11 +90,6 @@ def straight_arc_straight(
     return Polyline(np.concatenate([a.xy, arc[1:], b.xy[1:]]))
 
 
-class Side(Enum):
-    LEFT = 1
-    RIGHT = -1
-
-
 @dataclass
 class Road:
     """One two-way road about its centre line. Lane 0 is the innermost lane of a direction."""
@@ -132,10 +127,6 @@ class Road:
 
     def parking_path(self, forward: bool) -> Polyline:
         return self.path(forward, self.carriageway_half_width - 0.5 * PARKING_LANE_WIDTH_M)
-
-    def sidewalk_path(self, forward: bool, frac: float) -> Polyline:
-        """A walking line on the sidewalk of the `forward` side, frac 0 at the kerb, 1 at the back."""
-        return self.path(forward, self.carriageway_half_width + frac * self.sidewalk_width)
 
 
 class LayoutKind(Enum):

@@ -16,7 +16,7 @@ import numpy as np
 
 from lirafusion.data.calibration import standard_mounts
 from lirafusion.data.drive import Annotation, Pose, Scene, SensorSpec, Sweep
-from lirafusion.data.frame import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import transform_matrix, yaw_to_quaternion
 from lirafusion.sim.agents import AgentStates
 from lirafusion.sim.lidar import NUSCENES_LIDAR_HZ, Lidar
@@ -104,7 +104,6 @@ class _KeyframeRecord:
     radar_world: list[np.ndarray] = field(default_factory=list)
     states: AgentStates | None = None
     ego_xy: np.ndarray | None = None
-    lidar_origin: np.ndarray | None = None
     visibility: np.ndarray | None = None
 
 
@@ -170,10 +169,6 @@ class SceneSimulator:
         order = sorted(range(len(events)), key=lambda i: (events[i].t_us, events[i].channel))
         self.events = [events[i] for i in order]
 
-    @property
-    def n_lidar_sweeps(self) -> int:
-        return sum(e.channel == LIDAR_CHANNEL for e in self.events)
-
     # --- simulation -------------------------------------------------------------------------------
     def _t(self, t_us: int) -> float:
         return (t_us - self.t0_us) * 1e-6
@@ -195,7 +190,7 @@ class SceneSimulator:
                 if ev.keyframe is not None:
                     rec = self._kf[ev.keyframe]
                     rec.lidar_world = pts[:, :3].astype(np.float64) @ s2w[:3, :3].T + s2w[:3, 3]
-                    rec.states, rec.ego_xy, rec.lidar_origin = st, ego_xy, s2w[:3, 3].copy()
+                    rec.states, rec.ego_xy = st, ego_xy
                     rec.visibility = self._visibility(st, s2w[:3, 3], solids)
             else:
                 pts = self._radar_sweep(ev.channel, s2w, ego_v, ego_w, ego_yaw, st).points

@@ -9,7 +9,7 @@ free-space optical links. Returns fall as exp(-2 alpha r) on the way out and bac
 Electronics 8(1):89, use the same two-way Beer-Lambert form).
 
 Radar: ITU-R P.838-3 specific attenuation at 77 GHz, horizontal polarisation, interpolated in
-frequency: ~0.9 dB/km at 1 mm/h, 5.6 at 10, 11.4 at 25, 33 at 100 (DESIGN.md section 6), fitted
+frequency: ~0.9 dB/km at 1 mm/h, 5.6 at 10, 11.4 at 25, 33 at 100 (docs/design.md §6), fitted
 here as gamma = 0.9 R^0.79 dB/km (within 5 % of those four values).
 """
 
@@ -76,10 +76,6 @@ def lidar_extinction_per_m(rain_rate_mm_h: float) -> float:
     lam = MP_LAMBDA_COEF_PER_MM * rain_rate_mm_h ** MP_LAMBDA_EXP  # 1/mm
     # Integral of (pi/4) D^2 N0 exp(-lam D) dD = (pi/4) N0 * 2 / lam^3  [mm^2 m^-3] -> x 1e-6 m^2/mm^2
     return Q_EXT_LARGE_DROPS * (np.pi / 4) * MP_N0_PER_M3_MM * 2.0 / lam**3 * 1e-6
-
-
-def lidar_two_way_transmission(rain_rate_mm_h: float, range_m: np.ndarray) -> np.ndarray:
-    return np.exp(-2.0 * lidar_extinction_per_m(rain_rate_mm_h) * np.asarray(range_m))
 
 
 def radar_attenuation_db_per_km(rain_rate_mm_h: float) -> float:

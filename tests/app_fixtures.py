@@ -1,4 +1,4 @@
-"""Support for the tests and benchmarks: a headless "tab" that connects to a viser server without a browser.
+"""Test support: a headless "tab" that connects to a viser server without a browser.
 
 It speaks just enough of viser's websocket protocol to be a client -- the version subprotocol and one
 camera message (viser counts a client as connected once its first camera pose arrives) -- and drains

@@ -1,10 +1,24 @@
-"""The command line: one parser per subcommand, each registered by the module that owns the command."""
+"""The command line: `python main.py [serve|render|desktop|simulate|train|eval|detect|report] ...`.
+
+One module per subcommand, each with `register(subparsers, common)`. Building the parser imports no
+torch, viser or Open3D: every heavy import happens inside a command's run function, and only here
+(library modules import what they need at the top), so `main.py --help` stays fast.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+
+from commands import desktop, detect, eval as eval_command, render, report, serve, simulate, train
+from commands.args import EXIT_BAD_INPUT
+from lirafusion.errors import LiraFusionError
+
+log = logging.getLogger(__name__)
+
+SUBCOMMANDS = (serve, render, desktop, simulate, train, eval_command, report, detect)
+DEFAULT_COMMAND = "serve"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,19 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
         "training, evaluation and detection on your own point files.",
     )
     sub = p.add_subparsers(dest="command")
-
-    from app.cli import register as register_app
-    from lirafusion import report, train_cli
-    from lirafusion.eval import cli as eval_cli
-    from lirafusion.model import detect
-    from lirafusion.sim import cli as sim_cli
-
-    register_app(sub, common)  # serve (the default command), render, desktop
-    sim_cli.register(sub, common)
-    train_cli.register(sub, common)
-    eval_cli.register(sub, common)
-    report.register(sub, common)
-    detect.register(sub, common)
+    for command in SUBCOMMANDS:
+        command.register(sub, common)
     return p
 
 
@@ -36,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
-        argv = ["serve", *argv]
+        argv = [DEFAULT_COMMAND, *argv]
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -44,4 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     if not hasattr(args, "func"):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except LiraFusionError as e:  # bad input (a file, a folder, a value): one line naming it, no traceback
+        log.error("%s", e)
+        return EXIT_BAD_INPUT

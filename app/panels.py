@@ -1,0 +1,190 @@
+"""The web viewer's GUI, one builder per folder (Frames, Model, Display, Metrics, Gates, A/B compare,
+Export, Legend), in the manner of nerfstudio's viewer: each class builds its widgets on a tab's `gui`,
+translates their values into typed changes for the callbacks it is given, and offers the `show_*`
+methods the session calls to fill it. No panel draws into the 3D scene or holds the tab's state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from lirafusion.classes import CLASSES
+from lirafusion.config import FusionMode, GateMode
+
+from app import gates as gate_images, scene_draw
+from app.client_state import MAX_FPS, ClientState, ColorMode, GateModality, GateView
+from app.frame_source import FrameSource
+from app.prediction import GateArrays
+
+NO_GATES_IMAGE_PX = 64
+BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
+
+Changes = Callable[..., None]  # called with keyword changes, e.g. on_model(radar=False)
+
+
+class FramesPanel:
+    """Scene, keyframe slider, prev/next, playback."""
+
+    def __init__(self, gui, source: FrameSource, state: ClientState, on_scene: Callable[[str], None],
+                 on_frame: Callable[[int], None], on_step: Callable[[int], None], on_play: Callable[[bool], None],
+                 on_fps: Callable[[float], None]):
+        labels = [s.label for s in source.scenes]
+        with gui.add_folder("Frames"):
+            self.scene = gui.add_dropdown("scene", labels, initial_value=labels[state.scene_index])
+            n = len(source.scenes[state.scene_index].sample_tokens)
+            self.frame = gui.add_slider("frame", 0, max(n - 1, 1), 1, state.frame_index)
+            self.step = gui.add_button_group("step", ("◀ prev", "next ▶"))
+            self.play = gui.add_checkbox("play", state.playing)
+            self.fps = gui.add_number("fps", state.fps, min=0.1, max=MAX_FPS, step=0.1)
+            self.info = gui.add_markdown("")
+        self.scene.on_update(lambda _: on_scene(self.scene.value))
+        self.frame.on_update(lambda _: on_frame(int(self.frame.value)))
+        self.step.on_click(lambda _: on_step(-1 if self.step.value.startswith("◀") else 1))
+        self.play.on_update(lambda _: on_play(bool(self.play.value)))
+        self.fps.on_update(lambda _: on_fps(float(self.fps.value)))
+
+    def show_frame(self, index: int, n_frames: int) -> None:
+        """Move the slider (its callback then sees the frame already shown) before changing its range."""
+        self.frame.value = index
+        self.frame.max = max(n_frames - 1, 1)
+
+
+def _model_widgets(gui, prefix: str, settings) -> tuple:
+    radar = gui.add_checkbox(f"{prefix}radar", settings.radar)
+    fusion = gui.add_dropdown(f"{prefix}fusion", [m.value for m in FusionMode], initial_value=settings.fusion.value)
+    gate = gui.add_dropdown(f"{prefix}gating", [m.value for m in GateMode], initial_value=settings.gate.value)
+    return radar, fusion, gate
+
+
+class ModelPanel:
+    """The model setting (radar, fusion, gating) and what of its output is drawn."""
+
+    def __init__(self, gui, state: ClientState, on_model: Changes, on_boxes: Changes):
+        with gui.add_folder("Model"):
+            self.radar, self.fusion, self.gate = _model_widgets(gui, "", state.model)
+            self.info = gui.add_markdown("")
+            self.threshold = gui.add_slider("score threshold", 0.0, 1.0, 0.01, state.score_threshold)
+            self.show_gt = gui.add_checkbox("show ground truth", state.show_gt)
+            self.show_pred = gui.add_checkbox("show predictions", state.show_pred)
+            self.show_labels = gui.add_checkbox("labels", state.show_labels)
+            with gui.add_folder("classes", expand_by_default=False):
+                self.classes = {c: gui.add_checkbox(c, c in state.classes) for c in CLASSES}
+        self.radar.on_update(lambda _: on_model(radar=bool(self.radar.value)))
+        self.fusion.on_update(lambda _: on_model(fusion=FusionMode(self.fusion.value)))
+        self.gate.on_update(lambda _: on_model(gate=GateMode(self.gate.value)))
+        self.threshold.on_update(lambda _: on_boxes(score_threshold=float(self.threshold.value)))
+        self.show_gt.on_update(lambda _: on_boxes(show_gt=bool(self.show_gt.value)))
+        self.show_pred.on_update(lambda _: on_boxes(show_pred=bool(self.show_pred.value)))
+        self.show_labels.on_update(lambda _: on_boxes(show_labels=bool(self.show_labels.value)))
+        for box in self.classes.values():
+            box.on_update(lambda _: on_boxes(classes=frozenset(c for c, b in self.classes.items() if b.value)))
+
+
+class DisplayPanel:
+    """How the points look."""
+
+    def __init__(self, gui, state: ClientState, on_points: Changes):
+        with gui.add_folder("Display", expand_by_default=False):
+            self.color = gui.add_dropdown("colour by", [m.value for m in ColorMode], initial_value=state.color_mode.value)
+            self.point_size = gui.add_slider("point size", 0.01, 0.3, 0.01, state.point_size)
+            self.show_radar = gui.add_checkbox("radar points", state.show_radar)
+            self.arrows = gui.add_checkbox("radar velocity arrows", state.show_radar_arrows)
+        self.color.on_update(lambda _: on_points(color_mode=ColorMode(self.color.value)))
+        self.point_size.on_update(lambda _: on_points(point_size=float(self.point_size.value)))
+        self.show_radar.on_update(lambda _: on_points(show_radar=bool(self.show_radar.value)))
+        self.arrows.on_update(lambda _: on_points(show_radar_arrows=bool(self.arrows.value)))
+
+
+class MetricsPanel:
+    """The frame's metrics and latency, and the scene's mAP/NDS on request."""
+
+    def __init__(self, gui, on_scene_metrics: Callable[[], None]):
+        with gui.add_folder("Metrics"):
+            self.frame = gui.add_markdown("metrics: waiting for detections")
+            self.scene_button = gui.add_button("scene mAP/NDS")
+            self.scene = gui.add_markdown("")
+        self.scene_button.on_click(lambda _: on_scene_metrics())
+
+
+class GatesPanel:
+    """The middle fusion's gates of slot A as an image."""
+
+    def __init__(self, gui, state: ClientState, on_gates: Changes):
+        with gui.add_folder("Gates", expand_by_default=False):
+            self.modality = gui.add_dropdown("modality", [m.value for m in GateModality], initial_value=state.gate_modality.value)
+            self.scale = gui.add_dropdown("scale", ("0", "1"), initial_value=str(state.gate_scale))
+            self.view = gui.add_dropdown("view", [v.value for v in GateView], initial_value=state.gate_view.value)
+            self.channel = gui.add_slider("channel", 0, 255, 1, state.gate_channel)
+            self.caption = gui.add_markdown("")
+            self.image = gui.add_image(BLANK_GATES, format="png")
+            self.drape = gui.add_checkbox("drape on ground", state.drape_gates)
+        self.modality.on_update(lambda _: on_gates(gate_modality=GateModality(self.modality.value)))
+        self.scale.on_update(lambda _: on_gates(gate_scale=int(self.scale.value)))
+        self.view.on_update(lambda _: on_gates(gate_view=GateView(self.view.value)))
+        self.channel.on_update(lambda _: on_gates(gate_channel=int(self.channel.value)))
+        self.drape.on_update(lambda _: on_gates(drape_gates=bool(self.drape.value)))
+
+    def show_none(self, fusion: FusionMode) -> None:
+        self.caption.content = f"no gates: fusion '{fusion.value}' has no gated middle fusion"
+        self.image.image = BLANK_GATES
+
+    def show(self, gates: GateArrays, state: ClientState, scale: int) -> None:
+        channels = gate_images.gate_tensor(gates, state.gate_modality, scale).shape[0]
+        self.channel.max = max(channels - 1, 1)
+        img, caption = gate_images.panel_image(gates, state.gate_modality, scale, state.gate_view, state.gate_channel)
+        self.image.image = img
+        self.caption.content = caption
+
+
+class ComparePanel:
+    """Slot B's setting and the A/B difference: counts and side-by-side BEV pictures."""
+
+    def __init__(self, gui, state: ClientState, on_compare: Callable[[bool], None], on_compare_model: Changes):
+        with gui.add_folder("A/B compare", expand_by_default=False):
+            self.compare = gui.add_checkbox("compare", state.compare)
+            self.radar, self.fusion, self.gate = _model_widgets(gui, "B: ", state.compare_model)
+            self.text = gui.add_markdown("")
+            self.image = gui.add_image(np.full((8, 16, 3), 255, np.uint8), format="jpeg", visible=False)
+        self.compare.on_update(lambda _: on_compare(bool(self.compare.value)))
+        self.radar.on_update(lambda _: on_compare_model(radar=bool(self.radar.value)))
+        self.fusion.on_update(lambda _: on_compare_model(fusion=FusionMode(self.fusion.value)))
+        self.gate.on_update(lambda _: on_compare_model(gate=GateMode(self.gate.value)))
+
+    def show_text(self, text: str) -> None:
+        self.text.content = text
+        if not text:
+            self.image.visible = False
+
+    def show_image(self, img: np.ndarray) -> None:
+        self.image.image = img
+        self.image.visible = True
+
+
+class ExportPanel:
+    def __init__(self, gui, on_screenshot: Callable[[], None], on_export_results: Callable[[], None]):
+        with gui.add_folder("Export", expand_by_default=False):
+            self.screenshot = gui.add_button("screenshot (PNG)")
+            self.results = gui.add_button("detections (nuScenes JSON)")
+        self.screenshot.on_click(lambda _: on_screenshot())
+        self.results.on_click(lambda _: on_export_results())
+
+
+def add_legend(gui) -> None:
+    with gui.add_folder("Legend", expand_by_default=False):
+        gui.add_html(scene_draw.legend_html())
+
+
+@dataclass
+class Panels:
+    """A tab's panels, top to bottom."""
+
+    frames: FramesPanel
+    model: ModelPanel
+    display: DisplayPanel
+    metrics: MetricsPanel
+    gates: GatesPanel
+    compare: ComparePanel
+    export: ExportPanel

@@ -1,0 +1,86 @@
+"""What the app asks of a model and what it gets back: `ModelSettings` in, a `Prediction` out.
+
+Plain data shared by the zoo adapter (`models`), the worker, the controller and every frontend; no torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lirafusion.config import FusionMode, GateMode
+from lirafusion.data.frame import Boxes
+from lirafusion.model.timings import StageTimings
+from lirafusion.zoo import Variant, variant_for
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """What decides a frame's detections: the model variant (fusion, gate) and whether it is fed radar."""
+
+    radar: bool = True
+    fusion: FusionMode = FusionMode.FULL
+    gate: GateMode = GateMode.CHANNEL_SPECIFIC
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fusion", FusionMode(self.fusion))
+        object.__setattr__(self, "gate", GateMode(self.gate))
+
+    def canonical(self) -> "ModelSettings":
+        """Settings that run the same weights on the same input compare equal (one cache entry).
+
+        The gate only exists with middle fusion; a LiDAR-only model reads no radar either way.
+        """
+        gate = self.gate if self.fusion.middle_fusion else GateMode.CHANNEL_SPECIFIC
+        return ModelSettings(self.radar and self.fusion.uses_radar, self.fusion, gate)
+
+    @property
+    def variant(self) -> Variant:
+        return variant_for(self.fusion, self.gate)
+
+    @property
+    def label(self) -> str:
+        """The variant's name and, for a model that reads radar, whether it is fed any."""
+        c = self.canonical()
+        if not c.fusion.uses_radar:
+            return c.variant.name
+        return f"{c.variant.name}, {'radar on' if c.radar else 'radar OFF'}"
+
+    @property
+    def slug(self) -> str:
+        """A file-name-safe name of the canonical settings: `full_cc-radar`, `early-no-radar`, `lo-no-radar`."""
+        c = self.canonical()
+        return f"{c.variant.name}-{'radar' if c.radar else 'no-radar'}"
+
+
+@dataclass
+class GateArrays:
+    """One frame's gates as numpy: per scale (C or 1, H, W) float32 in [0, 1]; rows are BEV y, columns x."""
+
+    lidar: list[np.ndarray]
+    radar: list[np.ndarray]
+
+    @property
+    def num_scales(self) -> int:
+        return len(self.lidar)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(g.nbytes for g in self.lidar) + sum(g.nbytes for g in self.radar)
+
+
+@dataclass
+class Prediction:
+    """One frame's detections under one setting, with what the model was fed and how long it took."""
+
+    sample_token: str
+    settings: ModelSettings  # canonical
+    model_name: str
+    boxes: Boxes  # with scores; LiDAR frame
+    gates: GateArrays | None
+    timings: StageTimings
+    lidar_points_in: int
+    radar_points_in: int
+    wall_ms: float = 0.0
+    point_range: tuple[float, ...] = field(default_factory=tuple)

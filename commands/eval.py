@@ -1,0 +1,156 @@
+"""`main.py eval`: nuScenes detection metrics of a results file, or of a checkpoint run over a dataset's
+evaluation split.
+
+    main.py eval --results results_nusc.json --dataroot data/nuscenes [--version v1.0-mini]
+                 [--official] [--breakdowns] [--output metrics.json]
+    main.py eval --checkpoint assets/zoo/full_cs [--dataroot DIR --version V] [--radar off]
+                 [--official] [--breakdowns] [--output metrics.json]
+
+Our vectorized metrics run on the GT the devkit's own loader returns; `--official` also runs the
+devkit's DetectionEval and reports the largest difference; `--breakdowns` adds the distance-band
+and weather tables. With `--checkpoint` the detector runs over the split first (the same code path
+as training's validation) and, when the checkpoint folder holds `val_metrics.json`, the largest
+difference to those committed metrics is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from commands.args import add_dataset_args, positive_int, resolve_dataset
+from lirafusion.errors import LiraFusionError
+
+log = logging.getLogger(__name__)
+
+EXIT_EVAL_FAILED = 1
+CHECKPOINT_DATASET = "bench"
+
+
+def register(subparsers, common: argparse.ArgumentParser) -> None:
+    p = subparsers.add_parser(
+        "eval", parents=[common], help="nuScenes detection metrics (mAP, NDS, TP errors) of a results file",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--results", type=Path, help="results JSON in the nuScenes submission format")
+    src.add_argument("--checkpoint", type=Path, help="a checkpoint (stem, .safetensors, or a zoo folder) to run first")
+    add_dataset_args(p, f"{CHECKPOINT_DATASET} (with --checkpoint; --results needs --dataroot)")
+    p.add_argument("--radar", choices=("on", "off"), default="on", help="with --checkpoint: feed the model radar or not")
+    p.add_argument("--batch-size", type=positive_int, default=None,
+                   help="with --checkpoint: frames per forward (default: the batch size validation uses)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="with --checkpoint: torch threads (default: those the committed val_metrics.json records, "
+                        "else torch's default). The float sums of a GEMM depend on the thread count, so metrics "
+                        "recomputed with other threads than the committed ones differ by ~1e-6; the zoo's were "
+                        "computed with 1")
+    p.add_argument("--official", action="store_true", help="also run the devkit's DetectionEval and compare")
+    p.add_argument("--breakdowns", action="store_true", help="also print metrics by distance band and by weather")
+    p.add_argument("--output", type=Path, help="write the metrics (and breakdowns) as JSON to this file")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        out = run_checkpoint(args) if args.checkpoint is not None else run_results(args)
+    except (LiraFusionError, ValueError) as e:
+        log.error("%s", e)
+        return EXIT_EVAL_FAILED
+    if args.output:
+        from lirafusion.eval.validation import strict_json
+
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(strict_json(out), indent=2, allow_nan=False))
+        log.info("wrote metrics to %s", args.output)
+    return 0
+
+
+def _print_official(out: dict, official: dict) -> None:
+    from lirafusion.eval.validation import max_difference
+
+    out["official"] = official
+    print(f"\nDevkit DetectionEval: mAP {official['mean_ap']:.4f}  NDS {official['nd_score']:.4f}  "
+          f"(largest difference to ours: {max_difference(out['overall'], official):.3g})")
+
+
+def run_results(args: argparse.Namespace) -> dict:
+    """Evaluate a results file against the dataset's evaluation split."""
+    from lirafusion.eval.breakdowns import breakdowns
+    from lirafusion.eval.detection_metrics import evaluate
+    from lirafusion.eval.official import eval_split_for, gt_from_nuscenes, load_nuscenes, run_detection_eval
+    from lirafusion.eval.results_json import read_results
+
+    if args.dataroot is None:
+        raise ValueError("--results needs --dataroot (the dataset the results are for)")
+    dataroot, version = resolve_dataset(args.dataroot, args.version, CHECKPOINT_DATASET)
+    split = eval_split_for(version)
+    results = read_results(args.results)
+    nusc = load_nuscenes(dataroot, version)
+    gt = gt_from_nuscenes(nusc, split)
+    log.info("evaluating %s on %s/%s (%d samples)", args.results, version, split, len(gt.samples))
+    if args.breakdowns:
+        report = breakdowns(gt, results.predictions)
+        metrics, out = report.overall, report.to_dict()
+    else:
+        metrics = evaluate(gt, results.predictions)
+        out = {"overall": metrics.to_dict()}
+    print(metrics.table())
+    if args.breakdowns:
+        print("\nBreakdowns (classes without GT in a subset are left out of its means):")
+        print(report.table())
+    if args.official:
+        _print_official(out, run_detection_eval(args.results, dataroot, version, nusc=nusc))
+    return out
+
+
+def run_checkpoint(args: argparse.Namespace) -> dict:
+    """Run a checkpoint over the evaluation split and evaluate its detections."""
+    import torch
+
+    from lirafusion.data.nuscenes_frames import NuScenesFrames
+    from lirafusion.eval.breakdowns import breakdowns
+    from lirafusion.eval.official import eval_split_for, run_detection_eval
+    from lirafusion.eval.results_json import results_from_boxes, write_results
+    from lirafusion.eval.validation import ValidationResult, max_difference
+    from lirafusion.model.checkpoint import load_checkpoint
+    from lirafusion.model.checkpoint_files import checkpoint_stem
+    from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
+    from lirafusion.run_files import VAL_METRICS_FILE
+
+    stem = checkpoint_stem(args.checkpoint)
+    committed_path = stem.parent / VAL_METRICS_FILE
+    committed = ValidationResult.read(committed_path) if committed_path.exists() else None
+    threads = args.threads or (committed.threads if committed else None)
+    if threads:
+        torch.set_num_threads(int(threads))
+    model, config = load_checkpoint(stem)
+    dataroot, version = resolve_dataset(args.dataroot, args.version, CHECKPOINT_DATASET)
+    split = eval_split_for(version)
+    frames = NuScenesFrames.for_inputs(dataroot, version, config.input)
+    tokens = frames.sample_tokens(frames.split_scene_names(split))
+    if not tokens:
+        raise ValueError(f"{dataroot}: no scene of the {split} split in {version}")
+    log.info("running %s (%s/%s/%s) over %d %s frames, radar %s, %d threads", stem, config.preset,
+             config.fusion.mode.value, config.fusion.gate.value, len(tokens), split, args.radar, torch.get_num_threads())
+    val_frames, preds = predict(model, frames, tokens, config.input, args.batch_size or EVAL_BATCH_SIZE,
+                                radar_enabled=args.radar == "on")
+    report = breakdowns(val_frames, preds)
+    metrics = report.overall
+    out = {"checkpoint": str(stem), "radar": args.radar, "overall": metrics.to_dict()}
+    print(metrics.table())
+    if args.breakdowns:
+        out.update(report.to_dict())
+        print("\nBreakdowns (classes without GT in a subset are left out of its means):")
+        print(report.table())
+    if committed is not None and args.radar == "on":
+        diff = max_difference(out["overall"], committed.metrics)
+        out["difference_to_committed"] = diff
+        print(f"\nCommitted {committed_path}: mAP {committed.mean_ap:.6f} NDS {committed.nd_score:.6f}; recomputed mAP "
+              f"{metrics.mean_ap:.6f} NDS {metrics.nd_score:.6f}; largest difference {diff:.3g}")
+    if args.official:
+        results_path = (args.output or Path("results")).with_suffix(".results_nusc.json")
+        write_results(results_path, results_from_boxes(preds, val_frames))
+        _print_official(out, run_detection_eval(results_path, dataroot, version))
+    return out

@@ -1,0 +1,60 @@
+"""`main.py report`: the paper's tables for every zoo model (assets/RESULTS.md + .json; lirafusion/report.py).
+
+    python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
+                          [--threads 1] [--latency-threads 2]
+
+A variant whose checkpoint and dataset are unchanged since the previous report keeps its accuracy
+numbers; `--fresh` recomputes every variant, `--fresh NAME ...` those named. Latency is measured anew.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from commands.args import add_dataset_args, positive_int, resolve_dataset
+from lirafusion.zoo import ZOO_DIR
+
+log = logging.getLogger(__name__)
+
+REPORT_DATASET = "bench"
+REPORT_FILE = ZOO_DIR.parent / "RESULTS.md"
+
+
+def register(subparsers, common: argparse.ArgumentParser) -> None:
+    p = subparsers.add_parser("report", parents=[common], help="the paper's tables for the zoo models (assets/RESULTS.md)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--zoo", type=Path, default=ZOO_DIR)
+    add_dataset_args(p, REPORT_DATASET)
+    p.add_argument("--out", type=Path, default=REPORT_FILE)
+    p.add_argument("--fresh", nargs="*", metavar="VARIANT", default=None,
+                   help="re-evaluate these variants (none named: all), even if unchanged")
+    p.add_argument("--threads", type=positive_int, default=1,
+                   help="torch threads for the accuracy runs (default 1: the zoo's validation ran with 1, and the "
+                        "last digits of the metrics depend on it)")
+    p.add_argument("--latency-threads", type=positive_int, default=2, help="torch threads for the latency table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from lirafusion.report import build_report
+
+    dataroot, version = resolve_dataset(args.dataroot, args.version, REPORT_DATASET)
+    torch.set_num_threads(args.threads)
+    previous = None
+    previous_path = args.out.with_suffix(".json")
+    if args.fresh != [] and previous_path.exists():
+        try:
+            previous = json.loads(previous_path.read_text())
+        except json.JSONDecodeError:
+            log.warning("%s: unreadable previous report; evaluating every variant", previous_path)
+    text, results = build_report(args.zoo, dataroot, version, previous, tuple(args.fresh or ()), args.latency_threads)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    previous_path.write_text(json.dumps(results, indent=2, default=lambda x: None))
+    log.info("wrote %s and %s", args.out, previous_path)
+    return 0
