@@ -6,6 +6,7 @@ import argparse
 
 from app.defaults import DEFAULT_PRESET
 from commands.args import add_dataset_args, resolve_dataset
+from lirafusion.config import PRESET_NAMES
 from lirafusion.precision import PRECISION_CHOICES
 
 APP_DATASET = "demo"  # the embedded demo data: 4 simulated scenes, 2 rainy
@@ -15,7 +16,8 @@ def add_app_args(p: argparse.ArgumentParser) -> None:
     add_dataset_args(p, APP_DATASET)
     p.add_argument("--checkpoint", default=None,
                    help="weights (<stem>.safetensors + <stem>.json, or their folder) backing the toggles of their variant")
-    p.add_argument("--preset", default=DEFAULT_PRESET, help="preset of the models without a checkpoint (tiny, lite, nuscenes)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=DEFAULT_PRESET,
+                   help="preset of the models without a checkpoint")
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="fp32",
                    help="inference arithmetic: fp32 (default: detections and metrics equal `main.py eval`'s), bf16 "
                         "(faster on CPUs with AMX or AVX512-BF16 and on GPUs; scores move by ~1e-2), auto (bf16 where native)")

@@ -1,14 +1,31 @@
-"""`main.py detect`: run a checkpoint on your own point files and write the boxes as JSON.
+"""`main.py detect`: run a checkpoint on your own sweeps, or on one dataset sample, and write the boxes as JSON.
 
-    python main.py detect --lidar FILE.pcd.bin [--radar RADAR_FRONT=FILE.pcd ...]
-                          [--checkpoint CKPT] [--calibration CHANNEL=calib.json ...] [--out FILE.json]
+    python main.py detect --lidar FILE.pcd.bin|FOLDER [--lidar ...] [--radar CHANNEL=FILE.pcd|FOLDER ...]
+                          [--poses poses.json] [--calibration CHANNEL=calib.json ...]
+                          [--checkpoint CKPT] [--out FILE.json]
+    python main.py detect --sample TOKEN [--dataroot DIR [--version V]] [--checkpoint CKPT] [--out FILE.json]
 
-The LiDAR file (nuScenes `.pcd.bin`, sensor frame) defines the frame the model works in and the
-boxes come back in. Each radar file (nuScenes radar PCD, sensor frame) is filtered with the
-devkit's default states plus pdh0, then placed by nuScenes' standard mounting of its channel (the
-real calibrated_sensor table) unless `--calibration CHANNEL=calib.json` gives that sensor's (or
-LIDAR_TOP's) calibrated_sensor record. A single sweep each: dt is 0 for every point. Without
---checkpoint the best zoo variant for the inputs is used (lirafusion/model/detect.py).
+Sweeps. Give a model the sweeps it was trained with (`config.input`: the lite zoo uses 2 LiDAR
+sweeps and 4 per radar sensor, keyframe included; fewer give one warning and lower accuracy):
+repeat --lidar, or name a folder of .pcd.bin files, and repeat --radar CHANNEL=FILE per sweep (or
+CHANNEL=FOLDER). The newest LiDAR sweep is the keyframe: its sensor frame is the frame the model
+works in and the boxes come back in; each sensor keeps its newest sweeps up to the model's count.
+A sweep's time is the "timestamp" of its --poses entry, else the number ending a nuScenes-style
+name (..._<timestamp_us>.pcd.bin); several sweeps of a sensor need every time: they give the order
+and dt, the keyframe's time minus the sweep's.
+
+Poses. --poses is a JSON object mapping each file name to the ego pose when that sweep was taken,
+{"translation": [x, y, z], "rotation": [w, x, y, z], "timestamp": µs} (timestamp optional), as in
+nuScenes' ego_pose table; with it every sweep is motion-compensated into the keyframe's LiDAR frame
+(sensor -> ego(t_sweep) -> global -> ego(t_key) -> LiDAR), by the same code as training. Without
+it the ego is taken to stand still. Radar returns are filtered with the devkit's default states
+plus pdh0; sensors sit at nuScenes' standard mounts unless --calibration CHANNEL=calib.json gives
+that sensor's (or LIDAR_TOP's) calibrated_sensor record.
+
+A sample. --sample TOKEN loads one sample of a nuScenes folder exactly as validation does (without
+--dataroot: the simulator's demo data, generated on first use).
+
+Without --checkpoint the best zoo variant for the inputs is used (lirafusion/model/detect.py).
 """
 
 from __future__ import annotations
@@ -19,7 +36,7 @@ import logging
 import sys
 from pathlib import Path
 
-from commands.args import EXIT_BAD_INPUT
+from commands.args import EXIT_BAD_INPUT, add_dataset_args, resolve_dataset
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import LiraFusionError
 from lirafusion.precision import PRECISION_CHOICES
@@ -27,18 +44,29 @@ from lirafusion.zoo import ZOO_DIR
 
 log = logging.getLogger(__name__)
 
+SAMPLE_DATASET = "demo"
+
 
 def register(subparsers, common: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "detect", parents=[common], help="detect objects in your own LiDAR (+ radar) files",
+        "detect", parents=[common], help="detect objects in your own LiDAR (+ radar) sweeps or one dataset sample",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--lidar", type=Path, required=True, help="LiDAR .pcd.bin (float32 x y z intensity ring), sensor frame")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--lidar", type=Path, action="append", metavar="FILE.pcd.bin|FOLDER",
+                        help="a LiDAR .pcd.bin (float32 x y z intensity ring, sensor frame) or a folder of them; "
+                             "repeat per sweep, the newest is the keyframe")
+    source.add_argument("--sample", metavar="TOKEN", help="a sample token of --dataroot, loaded as validation loads it")
     p.add_argument("--radar", action="append", default=[], metavar="CHANNEL=FILE.pcd",
-                   help=f"a radar PCD and its channel ({', '.join(RADAR_CHANNELS)}); repeat per sensor")
-    p.add_argument("--checkpoint", type=Path, help="checkpoint stem, .safetensors/.json or folder (default: the zoo's)")
+                   help=f"a radar PCD (or a folder of them) and its channel ({', '.join(RADAR_CHANNELS)}); "
+                        "repeat per sweep and sensor")
+    p.add_argument("--poses", type=Path, metavar="POSES.json",
+                   help='ego pose per file name: {"FILE": {"translation": [x, y, z], "rotation": [w, x, y, z], '
+                        '"timestamp": us}}; motion-compensates the older sweeps')
     p.add_argument("--calibration", action="append", default=[], metavar="CHANNEL=calib.json",
                    help="a calibrated_sensor JSON ({translation, rotation w x y z}) overriding a channel's standard mount")
+    add_dataset_args(p, SAMPLE_DATASET)
+    p.add_argument("--checkpoint", type=Path, help="checkpoint stem, .safetensors/.json or folder (default: the zoo's)")
     p.add_argument("--out", type=Path, help="write the boxes here as a JSON list")
     p.add_argument("--zoo", type=Path, default=ZOO_DIR, help="model zoo folder for the default checkpoint")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
@@ -52,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
     except (LiraFusionError, ValueError) as e:
-        # Bad input: one clear line, no traceback (DataFileError names the file).
+        # Bad input: one clear line, no traceback (DataFileError names the file, DatasetError the token).
         log.error("%s", e)
         return EXIT_BAD_INPUT
 
@@ -62,25 +90,46 @@ def _run(args: argparse.Namespace) -> int:
 
     from lirafusion.model.checkpoint import load_checkpoint
     from lirafusion.model.detect import (
-        UsageError, boxes_to_json, channel_files, default_checkpoint, detect_inputs, format_table, read_inputs,
+        LIDAR_SUFFIX, UsageError, assemble_files, boxes_to_json, channel_files, default_checkpoint, detect_inputs,
+        expand_files, fewer_sweeps_warning, format_table, order_sweeps, radar_files, read_poses, sample_inputs,
     )
     from lirafusion.model.detector import apply_precision
 
     if str(args.device).startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {args.device}: CUDA is not available here; use --device cpu")
-    radar_paths = channel_files(args.radar, "radar", RADAR_CHANNELS)
-    calibrations = channel_files(args.calibration, "calibration", (LIDAR_CHANNEL, *RADAR_CHANNELS))
     if args.out is not None and not args.out.parent.is_dir():
         raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
-    inputs = read_inputs(args.lidar, radar_paths, calibrations)
-    ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, bool(radar_paths))
+    # Check every input before the model loads, so a bad one fails at once.
+    if args.sample is not None:
+        if args.radar or args.poses or args.calibration:
+            raise UsageError("--sample takes its sweeps, poses and mounts from the dataset; "
+                             "--radar, --poses and --calibration go with --lidar")
+        dataroot, version = resolve_dataset(args.dataroot, args.version, SAMPLE_DATASET)
+        with_radar = True
+    else:
+        if args.dataroot is not None or args.version is not None:
+            raise UsageError("--dataroot/--version go with --sample; --lidar reads your own files")
+        poses = read_poses(args.poses) if args.poses is not None else None
+        lidar = order_sweeps(expand_files(args.lidar, LIDAR_SUFFIX, "LiDAR"), poses, "LiDAR")
+        radar = {ch: order_sweeps(files, poses, ch) for ch, files in radar_files(args.radar).items()}
+        calibrations = channel_files(args.calibration, "calibration", (LIDAR_CHANNEL, *RADAR_CHANNELS))
+        with_radar = bool(radar)
+    ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, with_radar)
     model, config = load_checkpoint(ckpt, map_location=args.device)
     precision = apply_precision(model, args.precision, args.device)
-    log.info("checkpoint %s: preset %s, fusion %s, gate %s, %s", ckpt, config.preset, config.fusion.mode.value,
-             config.fusion.gate.value, precision.value)
-    if radar_paths and not config.fusion.mode.uses_radar:
-        log.warning("checkpoint %s is LiDAR-only (fusion %s): the radar files are not used", ckpt, config.fusion.mode.value)
-    det = detect_inputs(model, config, inputs, bool(radar_paths), args.device)
+    log.info("checkpoint %s: preset %s, fusion %s, gate %s, %s; trained with %d LiDAR and %d radar sweeps", ckpt,
+             config.preset, config.fusion.mode.value, config.fusion.gate.value, precision.value,
+             config.input.lidar_sweeps, config.input.radar_sweeps)
+    if args.sample is not None:
+        inputs = sample_inputs(dataroot, version, args.sample, config.input)
+    else:
+        inputs = assemble_files(lidar, radar, config.input, poses, calibrations)
+        if radar and not config.fusion.mode.uses_radar:
+            log.warning("checkpoint %s is LiDAR-only (fusion %s): the radar files are not used", ckpt, config.fusion.mode.value)
+    shortfall = fewer_sweeps_warning(config.input, inputs, config.fusion.mode.uses_radar)
+    if shortfall:
+        log.warning("checkpoint %s: %s", ckpt, shortfall)
+    det = detect_inputs(model, config, inputs, with_radar, args.device)
     rows = boxes_to_json(det.boxes)
     sys.stdout.write(format_table(rows) + "\n")
     log.info("%d boxes in %.0f ms (%s)", len(rows), det.timings.total, ", ".join(f"{k} {v:.0f}" for k, v in det.timings))

@@ -9,8 +9,9 @@ evaluation split.
 Our vectorized metrics run on the GT the devkit's own loader returns; `--official` also runs the
 devkit's DetectionEval and reports the largest difference; `--breakdowns` adds the distance-band
 and weather tables. With `--checkpoint` the detector runs over the split first (the same code path
-as training's validation) and, when the checkpoint folder holds `val_metrics.json`, the largest
-difference to those committed metrics is printed.
+as training's validation), is scored over the classes it predicts (a 7-class model over its 7; the
+devkit, with `--official`, always scores all 10, and both are reported) and, when the checkpoint
+folder holds `val_metrics.json`, the largest difference to those committed metrics is printed.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                         "else torch's default). The float sums of a GEMM depend on the thread count, so metrics "
                         "recomputed with other threads than the committed ones differ by ~1e-6; the zoo's were "
                         "computed with 1")
+    p.add_argument("--tta", action="store_true",
+                   help="with --checkpoint: double-flip test-time augmentation (4 forwards per frame, head maps "
+                        "averaged before decoding; the paper's CenterHead results use it)")
     p.add_argument("--official", action="store_true", help="also run the devkit's DetectionEval and compare")
     p.add_argument("--breakdowns", action="store_true", help="also print metrics by distance band and by weather")
     p.add_argument("--output", type=Path, help="write the metrics (and breakdowns) as JSON to this file")
@@ -67,12 +71,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_official(out: dict, official: dict) -> None:
+def _print_official(out: dict, official: dict, ours: dict) -> None:
+    """The devkit's headline numbers and their largest difference to `ours` (our metrics over the same classes)."""
     from lirafusion.eval.validation import max_difference
 
     out["official"] = official
     print(f"\nDevkit DetectionEval: mAP {official['mean_ap']:.4f}  NDS {official['nd_score']:.4f}  "
-          f"(largest difference to ours: {max_difference(out['overall'], official):.3g})")
+          f"(largest difference to ours: {max_difference(ours, official):.3g})")
 
 
 def run_results(args: argparse.Namespace) -> dict:
@@ -101,7 +106,7 @@ def run_results(args: argparse.Namespace) -> dict:
         print("\nBreakdowns (classes without GT in a subset are left out of its means):")
         print(report.table())
     if args.official:
-        _print_official(out, run_detection_eval(args.results, dataroot, version, nusc=nusc))
+        _print_official(out, run_detection_eval(args.results, dataroot, version, nusc=nusc), out["overall"])
     return out
 
 
@@ -111,6 +116,8 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
 
     from lirafusion.data.nuscenes_frames import NuScenesFrames
     from lirafusion.eval.breakdowns import breakdowns
+    from lirafusion.eval.config import DetectionConfig
+    from lirafusion.eval.detection_metrics import evaluate
     from lirafusion.eval.official import eval_split_for, run_detection_eval
     from lirafusion.eval.results_json import results_from_boxes, write_results
     from lirafusion.eval.validation import ValidationResult, max_difference
@@ -135,16 +142,17 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
     log.info("running %s (%s/%s/%s) over %d %s frames, radar %s, %d threads", stem, config.preset,
              config.fusion.mode.value, config.fusion.gate.value, len(tokens), split, args.radar, torch.get_num_threads())
     val_frames, preds = predict(model, frames, tokens, config.input, args.batch_size or EVAL_BATCH_SIZE,
-                                radar_enabled=args.radar == "on")
-    report = breakdowns(val_frames, preds)
+                                radar_enabled=args.radar == "on", tta=args.tta)
+    scored = DetectionConfig.for_classes(config.classes)  # the classes the model predicts, as its validation
+    report = breakdowns(val_frames, preds, scored)
     metrics = report.overall
-    out = {"checkpoint": str(stem), "radar": args.radar, "overall": metrics.to_dict()}
+    out = {"checkpoint": str(stem), "radar": args.radar, "tta": args.tta, "overall": metrics.to_dict()}
     print(metrics.table())
     if args.breakdowns:
         out.update(report.to_dict())
         print("\nBreakdowns (classes without GT in a subset are left out of its means):")
         print(report.table())
-    if committed is not None and args.radar == "on":
+    if committed is not None and args.radar == "on" and not args.tta:
         diff = max_difference(out["overall"], committed.metrics)
         out["difference_to_committed"] = diff
         print(f"\nCommitted {committed_path}: mAP {committed.mean_ap:.6f} NDS {committed.nd_score:.6f}; recomputed mAP "
@@ -152,5 +160,11 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
     if args.official:
         results_path = (args.output or Path("results")).with_suffix(".results_nusc.json")
         write_results(results_path, results_from_boxes(preds, val_frames))
-        _print_official(out, run_detection_eval(results_path, dataroot, version))
+        ours = out["overall"]
+        if scored != DetectionConfig.cvpr_2019():
+            log.info("the devkit's DetectionEval scores all 10 classes, this model predicts %d: reporting the devkit's "
+                     "10-class numbers beside ours over the model's classes", len(scored.classes))
+            ours = out["overall_all_classes"] = evaluate(val_frames, preds).to_dict()
+            print(f"\nOurs over all 10 classes (the devkit's protocol): mAP {ours['mean_ap']:.4f}  NDS {ours['nd_score']:.4f}")
+        _print_official(out, run_detection_eval(results_path, dataroot, version), ours)
     return out

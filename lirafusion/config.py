@@ -1,7 +1,8 @@
-"""Typed detector configuration: one dataclass per stage, three named presets, JSON round trip.
+"""Typed detector configuration: one dataclass per stage, four named presets, JSON round trip.
 
-`preset("nuscenes")` carries the paper's numbers (docs/design.md §1, from the LiRaFusion code's
-`lidar_radar_lirafusion_futr3d.py` and `centerpoint_7.py` configs); `lite` trades resolution
+`preset("nuscenes")` carries the paper's TransHead-setting numbers (docs/design.md §1, from the
+LiRaFusion code's `lidar_radar_lirafusion_futr3d.py` config), `preset("nuscenes_center")` its
+CenterHead setting (`centerpoint_7.py`: ±54 m, 0.075 m voxels, DCN heads); `lite` trades resolution
 and channels for speed on 2 CPU cores; `tiny` exists for tests. Every variant of the paper's
 ablation is the same config with another `FusionMode` / `GateMode`.
 """
@@ -48,7 +49,8 @@ class GateMode(str, Enum):
 class Preset(str, Enum):
     TINY = "tiny"
     LITE = "lite"
-    NUSCENES = "nuscenes"
+    NUSCENES = "nuscenes"  # the paper's TransHead setting (Table I): ±51.2 m, 0.1 m voxels
+    NUSCENES_CENTER = "nuscenes_center"  # its CenterHead setting (Table II): ±54 m, 0.075 m voxels, DCN heads
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,12 @@ class HeadConfig:
     nms_min_radius: tuple[float, ...]  # circle NMS, one per task: SQUARED centre distance, m^2
     post_max_size: int  # boxes kept per task after NMS
     post_center_range: tuple[float, float, float, float, float, float]
+    # CenterPoint's `DCNSeparateHead`: per task, a deformable 3x3 conv (mmcv `DCN`, i.e. DCN v1,
+    # `dcn_groups` conv groups) adapts the shared features separately for the heatmap and for the
+    # regression heads (docs/design.md §1). Off: mmdet3d's plain `SeparateHead`. Configs saved before
+    # these fields existed load with the defaults (`_from_jsonable`).
+    dcn_heads: bool = False
+    dcn_groups: int = 4
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -224,6 +232,36 @@ def _nuscenes(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> Detec
     )
 
 
+# --- The paper's CenterHead setting (LiRaFusion `centerpoint_7.py` = mmdet3d's CenterPoint 0.075 m nuScenes
+# config with DCN heads and circle NMS; Table II and CenterPoint-7 use it) ---
+NUSCENES_CENTER_RANGE = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+# 0.075 x 0.075 x 0.2 m: 1440 x 1440 x 40 voxels, sparse shape 41 x 1440 x 1440. At most 10 points per
+# voxel and 90k / 120k voxels (train / test), as `centerpoint_7.py` and mmdet3d's 0.075 m config (which
+# inherits them from its 0.1 m base) set them; CenterPoint's own det3d config raises the voxel cap to
+# 120k / 160k.
+NUSCENES_CENTER_VOXEL = VoxelConfig((0.075, 0.075, 0.2), 10, 90000, 120000)
+# Radar pillars: the paper publishes no LiDAR-radar CenterHead config, so the radar stream is the
+# `nuscenes` one with the pillar resized to keep the scales aligned. The LiDAR maps are 1440 / 8 = 180
+# cells (0.6 m) and 90; the radar backbone's strides (4, 2) need a 720 x 720 canvas, i.e. 108 m / 720 =
+# 0.15 m pillars (0.2 m would give 540 -> 135, which does not fuse). Max pillars as in `nuscenes`: a
+# frame has a few thousand radar returns, far below them.
+NUSCENES_CENTER_PILLAR = VoxelConfig((0.15, 0.15, 8.0), 64, 30000, 40000)
+
+
+def _nuscenes_center(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorConfig:
+    base = _nuscenes(tasks, fusion)
+    return base.replace(
+        preset=Preset.NUSCENES_CENTER.value,
+        input=InputConfig(NUSCENES_CENTER_RANGE, NUSCENES_LIDAR_SWEEPS, NUSCENES_RADAR_SWEEPS),
+        lidar=dataclasses.replace(base.lidar, voxel=NUSCENES_CENTER_VOXEL),
+        radar=dataclasses.replace(base.radar, pillar=NUSCENES_CENTER_PILLAR),
+        # The same CenterHead numbers (out_size_factor 8, post_center_range ±61.2 m, circle NMS with
+        # squared radii car 4, truck 12, bus 10, barrier 1, motorcycle 0.85, pedestrian 0.175 m^2, 83
+        # boxes per task, top 500, score > 0.1), plus DCNSeparateHead with 4 conv groups.
+        head=dataclasses.replace(base.head, dcn_heads=True, dcn_groups=4),
+    )
+
+
 def _lite(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorConfig:
     # Chosen by measurement on these 2-core machines (benchmarks/bench_detector.py). The sparse encoder
     # and voxelization dominate: its residual SubM blocks cost 2-3x the rest of the encoder, so lite
@@ -274,7 +312,7 @@ def _tiny(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
     )
 
 
-_PRESETS = {Preset.TINY: _tiny, Preset.LITE: _lite, Preset.NUSCENES: _nuscenes}
+_PRESETS = {Preset.TINY: _tiny, Preset.LITE: _lite, Preset.NUSCENES: _nuscenes, Preset.NUSCENES_CENTER: _nuscenes_center}
 PRESET_NAMES: tuple[str, ...] = tuple(p.value for p in Preset)
 
 
@@ -284,7 +322,8 @@ def preset(
     gate: GateMode | str = GateMode.CHANNEL_SPECIFIC,
     seven_classes: bool = False,
 ) -> DetectorConfig:
-    """A named preset with the given fusion variant; `seven_classes` is the paper's 7-class CenterHead."""
+    """A named preset with the given fusion variant; `seven_classes` gives the 7 classes of the paper's
+    CenterHead models (with `nuscenes_center`: the Table II setting)."""
     try:
         p = Preset(name)
     except ValueError:
@@ -319,11 +358,14 @@ def _from_jsonable(tp: Any, value: Any, where: str) -> Any:
             raise ValueError(f"{where}: expected an object for {tp.__name__}, got {type(value).__name__}")
         hints = typing.get_type_hints(tp)
         names = {f.name for f in fields(tp)}
-        missing = sorted(names - value.keys())
+        # A field with a default was added after configs were first saved: absent, it takes the default.
+        required = {f.name for f in fields(tp)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+        missing = sorted(required - value.keys())
         unknown = sorted(value.keys() - names)
         if missing or unknown:
             raise ValueError(f"{where}: {tp.__name__} fields missing {missing}, unknown {unknown}")
-        return tp(**{n: _from_jsonable(hints[n], value[n], f"{where}.{n}") for n in names})
+        return tp(**{n: _from_jsonable(hints[n], value[n], f"{where}.{n}") for n in names if n in value})
     if isinstance(tp, type) and issubclass(tp, Enum):
         try:
             return tp(value)
@@ -338,6 +380,10 @@ def _from_jsonable(tp: Any, value: Any, where: str) -> Any:
         if len(args) != len(value):
             raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(_from_jsonable(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
     if tp is float:
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             raise ValueError(f"{where}: expected a number, got {value!r}")

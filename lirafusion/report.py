@@ -1,10 +1,13 @@
 """The report (`main.py report`): the paper's tables, computed on the simulator's validation split for
 every zoo model.
 
-Writes a Markdown report (generated, never typed) and the raw numbers beside it as JSON: variants x NDS,
-mAP, per-class AP and TP errors (tables III, VI, VII style), the distance breakdown (table IV), the
-weather breakdown (table V), radar on vs off for every fusion model, latency per variant, and how far
-the recomputed metrics are from each checkpoint's committed val_metrics.json.
+Writes a Markdown report (generated, never typed) and the raw numbers beside it as JSON. The tables are
+named and laid out as the paper's (`lirafusion/paper_tables.py`): the main table (I: NDS, mAP, AP per
+class; II when the models score the 7 moving classes), TP errors and runtime (IV), mAP by distance (V),
+by weather (VI), the fusion ablation (VII) and the gate ablation (VIII), each with the published rows
+beside ours; then radar on vs off for every fusion model, latency per stage, and how far the recomputed
+metrics are from each checkpoint's committed val_metrics.json. Every model is scored over the classes it
+predicts, and its gains are compared with the published table of the same head (CenterHead: Table II).
 
 Evaluating a variant runs it twice over the validation split (radar on and off); a variant whose
 checkpoint and dataset are unchanged since the previous report (same fingerprint in the JSON beside
@@ -25,8 +28,10 @@ from pathlib import Path
 
 import torch
 
+from lirafusion.classes import CLASSES_7
 from lirafusion.data.nuscenes_frames import NuScenesFrames
-from lirafusion.eval.breakdowns import breakdowns
+from lirafusion.eval.breakdowns import DISTANCE_BANDS, Weather, band_name, breakdowns
+from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.official import eval_split_for
 from lirafusion.eval.validation import ValidationResult, max_difference
 from lirafusion.model.checkpoint import load_checkpoint
@@ -34,27 +39,45 @@ from lirafusion.model.checkpoint_files import folder_checkpoint
 from lirafusion.model.detector import apply_precision
 from lirafusion.model.inputs import frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
+from lirafusion.paper_tables import (
+    BASELINE_OF,
+    MAIN_TABLE_BY_HEAD,
+    PAPER,
+    PAPER_CLASS_COLUMNS,
+    TABLE_IV,
+    TABLE_V,
+    TABLE_VI,
+    TABLE_VII,
+    TABLE_VIII,
+    PaperRow,
+    PaperTable,
+)
 from lirafusion.run_files import VAL_METRICS_FILE
 from lirafusion.sim.datasets import read_stamp
 from lirafusion.zoo import ALL_VARIANTS, checkpoint_dir
 
 log = logging.getLogger(__name__)
 
-# The published numbers reachable from here: the official repository's README table (LiRaFusion with
-# TransHead vs FUTR3D-LO, nuScenes, in %). The paper's own ablation, distance and weather tables were not
-# reachable, so the report compares gains over LiDAR-only with these two rows only.
-PAPER_REFERENCE = {
-    "source": "README of github.com/Song-Jingyu/LiRaFusion (TransHead, nuScenes)",
-    "lo": {"name": "FUTR3D-LO", "NDS": 65.74, "mAP": 59.39},
-    "full": {"name": "LiRaFusion", "NDS": 66.69, "mAP": 60.11},
-}
+# HeadConfig is CenterHead's, the one head this project implements (docs/design.md §1): its published
+# counterpart, whose gains ours are compared with, is the paper's CenterHead table.
+MODEL_HEAD = "CenterHead"
 
 TP_COLUMNS = (("trans_err", "mATE"), ("scale_err", "mASE"), ("orient_err", "mAOE"), ("vel_err", "mAVE"),
               ("attr_err", "mAAE"))
+# The zoo variants in the rows of the paper's ablations: fusion stages (Table VII, channel-specific
+# gates as the paper's default) and gate shape (Table VIII: middle fusion; full fusion is ours only).
+ABLATION_VARIANTS: tuple[str, ...] = ("lo", "early", "middle_cs", "full_cs")
+GATE_VARIANTS: tuple[str, ...] = ("middle_cc", "middle_cs", "full_cc", "full_cs")
+# Our weather subsets under the paper's column names (Table VI).
+WEATHER_COLUMNS: tuple[tuple[str, str], ...] = (("sunny", Weather.CLEAR.value), ("rainy", Weather.RAIN.value))
+
+
+def _missing(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
 
 
 def _f(x, digits: int = 3) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+    return "-" if _missing(x) else f"{x:.{digits}f}"
 
 
 def _table(head: list[str], rows: list[list[str]]) -> str:
@@ -62,8 +85,9 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 
 
 def evaluate_variant(model, config, frames, tokens: list[str], radar_enabled: bool) -> dict:
+    """Overall, distance and weather metrics over the classes the model predicts (as its validation)."""
     val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=radar_enabled)
-    return breakdowns(val_frames, preds).to_dict()
+    return breakdowns(val_frames, preds, DetectionConfig.for_classes(config.classes)).to_dict()
 
 
 def latency_ms(model, config, frames, tokens: list[str], n: int = 20) -> dict[str, float]:
@@ -110,7 +134,7 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
         raise FileNotFoundError(f"{zoo}: no zoo checkpoints (train them: see README, 'Model zoo')")
     split = eval_split_for(version)
     results: dict = {"dataroot": str(dataroot), "version": version, "split": split, "latency_threads": latency_threads,
-                     "variants": {}}
+                     "head": MODEL_HEAD, "variants": {}}
     for v, d in present:
         stem = folder_checkpoint(d)
         model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
@@ -128,6 +152,8 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
             if v.fusion.uses_radar:
                 entry["radar_off"] = evaluate_variant(model, cfg, frames, tokens, False)
         entry["fingerprint"] = key
+        entry["sensor"] = "LR" if v.fusion.uses_radar else "LO"
+        entry["classes"] = list(cfg.classes)
         entry["difference_to_committed"] = difference_to_committed(stem, entry["radar_on"])
         eval_threads = torch.get_num_threads()
         torch.set_num_threads(latency_threads)
@@ -141,43 +167,67 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
     return render(results), results
 
 
+def _pct(x, digits: int = 2) -> str:
+    """A fraction in the paper's percent."""
+    return "-" if _missing(x) else f"{100 * x:.{digits}f}"
+
+
+def _pct_gain(x, base) -> str:
+    """Ours in % with the gain over `base` in points, as the paper writes 74.14 (+0.28); no base: the value."""
+    if _missing(x) or base is None or _missing(base):
+        return _pct(x)
+    return f"{_pct(x)} ({100 * (x - base):+.2f})"
+
+
+def _published(row: PaperRow, column: str, digits: int = 2, base: PaperRow | None = None) -> str:
+    """A published value (already in the paper's units), with its gain over `base`'s when given."""
+    v = row.values.get(column)
+    if v is None:
+        return "-"
+    return f"{v:.{digits}f}" if base is None else f"{v:.{digits}f} ({v - base.values[column]:+.{digits}f})"
+
+
+def _paper_rows(table: PaperTable, columns: list[str], digits: list[int]) -> list[list[str]]:
+    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, d) for c, d in zip(columns, digits))] for r in table.rows]
+
+
+def _published_note(table: PaperTable) -> str:
+    return f"*paper*: Table {table.number}, {table.caption}."
+
+
 def render(results: dict) -> str:
     variants = results["variants"]
+    head = results["head"]
     any_v = next(iter(variants.values()))
-    classes = list(any_v["radar_on"]["overall"]["mean_dist_aps"])
     lines = [
         "# Results on the simulator's validation split",
         "",
         f"Generated by `python main.py report` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M UTC} "
         f"({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads); data "
-        f"`{results['version']}` split `{results['split']}`, {any_v['num_frames']} keyframes. Every number below "
-        "is computed by that command from the committed checkpoints in `assets/zoo/`; nothing is typed in.",
+        f"`{results['version']}` split `{results['split']}`, {any_v['num_frames']} keyframes. Every number of "
+        "ours below is computed by that command from the committed checkpoints in `assets/zoo/`; nothing is "
+        "typed in.",
         "",
-        "## Main table: NDS, mAP and TP errors (tables III / VI / VII style)",
+        f"Tables are numbered and laid out as in {PAPER}; the rows marked *paper* quote its published nuScenes "
+        f"val numbers (`lirafusion/paper_tables.py`). NDS, mAP and AP are in %, TP errors in the devkit's units. "
+        f"Our models use {head}; the paper reports that head in Table {MAIN_TABLE_BY_HEAD[head].number} only, "
+        "so Tables IV-VIII quote its TransHead rows. Levels are not comparable (simulated data, small models, short "
+        "training); gains over LiDAR-only are the comparison (last section).",
         "",
     ]
-    rows = []
-    for name, e in variants.items():
-        o = e["radar_on"]["overall"]
-        rows.append([name, _f(o["nd_score"]), _f(o["mean_ap"]), *(_f(o["tp_errors"][k]) for k, _ in TP_COLUMNS)])
-    lines += [_table(["variant", "NDS", "mAP", *(c for _, c in TP_COLUMNS)], rows), "", "## AP per class", ""]
-    rows = [[name, *(_f(e["radar_on"]["overall"]["mean_dist_aps"][c]) for c in classes)] for name, e in variants.items()]
-    lines += [_table(["variant", *classes], rows), "", "## By distance from the ego (table IV style): mAP / NDS", ""]
-    bands = list(any_v["radar_on"]["by_distance"])
-    rows = [[name, *(f"{_f(e['radar_on']['by_distance'][b]['mean_ap'])} / {_f(e['radar_on']['by_distance'][b]['nd_score'])}"
-                     for b in bands)] for name, e in variants.items()]
-    lines += [_table(["variant", *bands], rows), "", "## By weather (table V style): mAP / NDS", ""]
-    weathers = list(any_v["radar_on"]["by_weather"])
-    rows = [[name, *(f"{_f(e['radar_on']['by_weather'][w]['mean_ap'])} / {_f(e['radar_on']['by_weather'][w]['nd_score'])}"
-                     for w in weathers)] for name, e in variants.items()]
-    lines += [_table(["variant", *weathers], rows), "",
-              "## Sensor failure: radar on vs off (the same checkpoint fed no radar)", ""]
+    lines += _main_table(variants, head)
+    lines += _table_iv(variants, results.get("latency_threads", "-"))
+    lines += _table_v(variants)
+    lines += _table_vi(variants)
+    lines += _table_vii(variants)
+    lines += _table_viii(variants)
+    lines += ["## Sensor failure: radar on vs off (the same checkpoint fed no radar)", ""]
     rows = []
     for name, e in variants.items():
         if "radar_off" not in e:
             continue
         on, off = e["radar_on"]["overall"], e["radar_off"]["overall"]
-        rows.append([name, _f(on["nd_score"]), _f(off["nd_score"]), _f(on["mean_ap"]), _f(off["mean_ap"]),
+        rows.append([name, _pct(on["nd_score"]), _pct(off["nd_score"]), _pct(on["mean_ap"]), _pct(off["mean_ap"]),
                      _f(on["tp_errors"]["vel_err"]), _f(off["tp_errors"]["vel_err"])])
     lines += [_table(["variant", "NDS on", "NDS off", "mAP on", "mAP off", "mAVE on", "mAVE off"], rows), "",
               f"## Latency per frame (ms, median of 20 validation frames, batch 1, {results.get('latency_threads', '-')} threads)", "",
@@ -190,27 +240,148 @@ def render(results: dict) -> str:
     lines += [_table(["variant", "fp32", "bf16", *stages], rows), "",
               "## Reproduction: recomputed vs committed validation metrics", "",
               "The largest absolute difference over mAP, NDS, every per-class AP and TP error between this "
-              "report's radar-on numbers and the checkpoint's `val_metrics.json` (written at the end of training); "
-              "`python main.py eval --checkpoint assets/zoo/<variant>` prints the same comparison.", ""]
+              "report's radar-on numbers and the checkpoint's `val_metrics.json` (written at the end of training; "
+              "fractions, as there); `python main.py eval --checkpoint assets/zoo/<variant>` prints the same "
+              "comparison.", ""]
     rows = [[name, e.get("evaluated", "-"), str(e.get("threads", "-")), _f(e["radar_on"]["overall"]["mean_ap"], 6),
              _f(e["radar_on"]["overall"]["nd_score"], 6),
              "-" if e.get("difference_to_committed") is None else f"{e['difference_to_committed']:.3g}"]
             for name, e in variants.items()]
     lines += [_table(["variant", "evaluated", "threads", "mAP", "NDS", "largest difference"], rows), ""]
-    lines += _paper_comparison(variants)
+    lines += _paper_comparison(variants, head)
     return "\n".join(lines)
 
 
-def _paper_comparison(variants: dict) -> list[str]:
-    """Gains over LiDAR-only here next to the published gain (points of NDS / mAP, x100)."""
+def _main_table(variants: dict, head: str) -> list[str]:
+    """Table I (10 classes) or II (the 7 moving classes): NDS, mAP and AP per class in the paper's column order,
+    with the published rows of the same head."""
+    scored = {c for e in variants.values() for c in e["classes"]}
+    columns = [(c, abbr) for c, abbr in PAPER_CLASS_COLUMNS if c in scored]
+    number = "II" if scored == set(CLASSES_7) else "I"
+    published = MAIN_TABLE_BY_HEAD[head]
+    rows = []
+    for name, e in variants.items():
+        o = e["radar_on"]["overall"]
+        aps = o["mean_dist_aps"]
+        rows.append([name, e["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"]), *(_pct(aps.get(c), 1) for c, _ in columns)])
+    rows += _paper_rows(published, ["NDS", "mAP", *(c for c, _ in columns)], [2, 2, *(1 for _ in columns)])
+    n_paper = sum(c in published.rows[0].values for c, _ in columns)
+    text = (f"Each model is scored over the classes it predicts: mAP and NDS average over these {len(columns)}. "
+            f"{_published_note(published)}")
+    if n_paper != len(columns):
+        text += f" Its NDS and mAP average over {n_paper} classes, ours over {len(columns)}."
+    return [f"## Table {number}: NDS, mAP and AP per class ({head}, {len(columns)} classes)", "", text, "",
+            _table(["Method", "Sensor", "NDS", "mAP", *(abbr for _, abbr in columns)], rows), ""]
+
+
+def _table_iv(variants: dict, latency_threads) -> list[str]:
+    def fps(ms) -> str:
+        return "-" if _missing(ms) else f"{1000 / ms:.1f}"
+
+    rows = []
+    for name, e in variants.items():
+        o = e["radar_on"]["overall"]
+        runtime = f"{fps(e['latency_ms'].get('total'))} / {fps(e.get('latency_ms_bf16', {}).get('total'))}"
+        rows.append([name, e["sensor"], runtime, *(_f(o["tp_errors"][k]) for k, _ in TP_COLUMNS)])
+    tp = [c for _, c in TP_COLUMNS]
+    rows += [[f"*paper* {r.method}", r.sensor, f"{r.values['FPS']:.1f} (RTX A6000)", *(_published(r, c, 3) for c in tp)]
+             for r in TABLE_IV.rows]
+    return ["## Table IV: runtime and TP errors", "",
+            f"Runtime here: frames per second, fp32 / bf16, batch 1 on this machine's CPU ({latency_threads} threads; "
+            f"the latency section below). {_published_note(TABLE_IV)}", "",
+            _table(["Method", "Sensor", "Runtime (FPS)", *tp], rows), ""]
+
+
+def _base(variants: dict) -> dict | None:
+    return variants["lo"]["radar_on"] if "lo" in variants else None
+
+
+def _table_v(variants: dict) -> list[str]:
+    bands = [band_name(a, b) for a, b in DISTANCE_BANDS]
+    base = _base(variants)
+    rows = []
+    for name, e in variants.items():
+        d = e["radar_on"]["by_distance"]
+        ref = None if base is None or name == "lo" else base["by_distance"]
+        rows.append([name, e["sensor"], *(_pct_gain(d.get(b, {}).get("mean_ap"),
+                                                    None if ref is None else ref.get(b, {}).get("mean_ap"))
+                                          for b in bands)])
+    columns = [f"[{a:g},{b:g}] m" for a, b in DISTANCE_BANDS]  # the paper's band names
+    lo_row = TABLE_V.rows[0]
+    rows += [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
+             for r in TABLE_V.rows]
+    return ["## Table V: mAP by object distance from the ego", "",
+            "In parentheses: the gain over LiDAR-only (`lo`; the paper's FUTR3D-LO) in points. A class with no "
+            f"GT in a band is left out of that band's mean. {_published_note(TABLE_V)}", "",
+            _table(["Method", "Sensor", *columns], rows), ""]
+
+
+def _table_vi(variants: dict) -> list[str]:
+    base = _base(variants)
+    keys = [(metric, key, paper, weather) for metric, key in (("NDS", "nd_score"), ("mAP", "mean_ap"))
+            for paper, weather in WEATHER_COLUMNS]
+    rows = []
+    for name, e in variants.items():
+        w = e["radar_on"]["by_weather"]
+        ref = None if base is None or name == "lo" else base["by_weather"]
+        rows.append([name, e["sensor"], *(_pct_gain(w.get(weather, {}).get(key),
+                                                    None if ref is None else ref.get(weather, {}).get(key))
+                                          for _, key, _, weather in keys)])
+    columns = [f"{metric} {paper}" for metric, _, paper, _ in keys]
+    lo_row = TABLE_VI.rows[0]
+    rows += [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
+             for r in TABLE_VI.rows]
+    return ["## Table VI: by weather", "",
+            "Sunny: frames whose scene description does not mention rain; rainy: those that do. In parentheses: "
+            f"the gain over LiDAR-only in points. {_published_note(TABLE_VI)}", "",
+            _table(["Method", "Sensor", *columns], rows), ""]
+
+
+def _table_vii(variants: dict) -> list[str]:
+    present = [v for v in ABLATION_VARIANTS if v in variants]
+    if not present:
+        return []
+    rows = []
+    for name in present:
+        e = variants[name]
+        o = e["radar_on"]["overall"]
+        rows.append([name, e["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"]), _f(o["tp_errors"]["vel_err"]),
+                     _pct(o["mean_dist_aps"].get("car"), 1)])
+    rows += _paper_rows(TABLE_VII, ["NDS", "mAP", "mAVE", "car"], [2, 2, 3, 1])
+    return ["## Table VII: ablation of the fusion modules", "",
+            f"`lo`: LiDAR only; `early`: joint voxel encoder; `middle_cs`: gated BEV fusion; `full_cs`: both "
+            f"(LiRaFusion). AP car in the last column. {_published_note(TABLE_VII)}", "",
+            _table(["Method", "Sensor", "NDS", "mAP", "mAVE", "AP car"], rows), ""]
+
+
+def _table_viii(variants: dict) -> list[str]:
+    present = [v for v in GATE_VARIANTS if v in variants]
+    if not present:
+        return []
+    rows = []
+    for name in present:
+        o = variants[name]["radar_on"]["overall"]
+        rows.append([name, variants[name]["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"])])
+    rows += _paper_rows(TABLE_VIII, ["NDS", "mAP"], [2, 2])
+    return ["## Table VIII: gated network design", "",
+            "`_cc`: channel-constant gates (one per BEV cell), `_cs`: channel-specific (one per channel and cell). "
+            f"The paper compares them with middle fusion only; `full_cc` / `full_cs` are the same pair with early "
+            f"fusion on (ours only). {_published_note(TABLE_VIII)}", "",
+            _table(["Method", "Sensor", "NDS", "mAP"], rows), ""]
+
+
+def _paper_comparison(variants: dict, head: str = MODEL_HEAD) -> list[str]:
+    """Gains over LiDAR-only here next to the published gain of the same head (points of NDS / mAP)."""
     if "lo" not in variants:
         return []
-    ref, base = PAPER_REFERENCE, variants["lo"]["radar_on"]["overall"]
-    paper = (ref["full"]["NDS"] - ref["lo"]["NDS"], ref["full"]["mAP"] - ref["lo"]["mAP"])
-    lines = ["## Gain over LiDAR-only, here and in the published numbers", "",
-             f"Published ({ref['source']}): {ref['full']['name']} {ref['full']['NDS']:.2f} NDS / "
-             f"{ref['full']['mAP']:.2f} mAP vs {ref['lo']['name']} {ref['lo']['NDS']:.2f} / {ref['lo']['mAP']:.2f}: "
-             f"{paper[0]:+.2f} NDS, {paper[1]:+.2f} mAP points. Here, in points (x100), over `lo`:", ""]
+    table = MAIN_TABLE_BY_HEAD[head]
+    lo, full = table.row(BASELINE_OF[table.number]), table.row("LiRaFusion")
+    base = variants["lo"]["radar_on"]["overall"]
+    gain = (full.values["NDS"] - lo.values["NDS"], full.values["mAP"] - lo.values["mAP"])
+    lines = ["## Gain over LiDAR-only, here and in the published numbers of the same head", "",
+             f"Published ({PAPER}, Table {table.number}: {table.caption}): {full.method} {full.values['NDS']:.2f} NDS / "
+             f"{full.values['mAP']:.2f} mAP vs {lo.method} {lo.values['NDS']:.2f} / {lo.values['mAP']:.2f}: "
+             f"{gain[0]:+.2f} NDS, {gain[1]:+.2f} mAP points. Here, in points, over `lo`:", ""]
     rows = []
     for name, e in variants.items():
         if name == "lo":

@@ -30,14 +30,17 @@ from tqdm import tqdm
 
 from lirafusion.config import DetectorConfig, InputConfig, TrainConfig
 from lirafusion.data.augment import (
-    PAPER_GT_PASTE_FADE_LAST_EPOCHS,
     AugmentConfig,
     GlobalAugment,
     class_balanced_indices,
+    drop_invalid_boxes,
+    gt_paste_epochs,
+    shuffle_lidar,
 )
 from lirafusion.data.frame import Frame
 from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, GTPaste, GTPasteConfig, build_gt_database
 from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import evaluate
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
 from lirafusion.model.checkpoint import save_checkpoint
@@ -85,14 +88,18 @@ def device_for(info: DistInfo) -> torch.device:
 # ----- data -----------------------------------------------------------------------------------
 
 
+# Extra random streams of a training frame: drawing from them leaves the augmentation's draws as they are.
 RADAR_DROPOUT_STREAM = 0xD50
+POINT_SHUFFLE_STREAM = 0x5AF
 
 
 class TrainFrames(Dataset):
     """Training frames, augmented deterministically per (seed, epoch, index).
 
     `augment_for(epoch)` picks the augmentation of an epoch: GT paste is switched off for the last
-    epochs, as LiRaFusion's schedule does (PAPER_GT_PASTE_FADE_LAST_EPOCHS of 20).
+    epochs, as LiRaFusion's schedule does (`gt_paste_epochs`). As the official training pipeline: GT
+    boxes that no LiDAR and no radar point hits are dropped first (`use_valid_flag`), and the LiDAR
+    rows are shuffled last (PointShuffle), each from its own random stream.
     """
 
     def __init__(self, frames: NuScenesFrames, tokens: list[str], augment_for, seed: int, radar_dropout: float = 0.0):
@@ -109,7 +116,7 @@ class TrainFrames(Dataset):
         return len(self.tokens)
 
     def __getitem__(self, i: int) -> Frame:
-        frame = self.frames.frame(self.tokens[i])
+        frame = drop_invalid_boxes(self.frames.frame(self.tokens[i]))
         augment = self.augment_for(self.epoch)
         if augment is not None:
             frame = augment(frame, np.random.default_rng([self.seed, self.epoch, i]))
@@ -119,7 +126,7 @@ class TrainFrames(Dataset):
             draw = np.random.default_rng([self.seed, self.epoch, i, RADAR_DROPOUT_STREAM]).random()
             if draw < self.radar_dropout:
                 frame = frame.without_radar()
-        return frame
+        return shuffle_lidar(frame, np.random.default_rng([self.seed, self.epoch, i, POINT_SHUFFLE_STREAM]))
 
 
 def collate(frames: list[Frame], inputs: InputConfig) -> Batch:
@@ -151,8 +158,10 @@ def gt_database_for(frames: NuScenesFrames, tokens: list[str], split: str, cache
         return build_gt_database((frames.frame(t) for t in tokens), root, total=len(tokens), overwrite=True)
 
 
-def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list[str], run_dir: Path):
-    """epoch -> the augmentation callable of that epoch (or None)."""
+def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list[str], run_dir: Path,
+                          classes: tuple[str, ...]):
+    """epoch -> the augmentation callable of that epoch (or None). GT paste draws objects of the model's
+    `classes` only (the database holds every class; it is shared by runs of either class set)."""
     if not cfg.augment and not cfg.gt_paste:
         return lambda epoch: None
     base = AugmentConfig() if cfg.augment else AugmentConfig.identity()
@@ -160,9 +169,9 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
     if not cfg.gt_paste:
         return lambda epoch: plain
     db = gt_database_for(frames, tokens, cfg.train_split, run_dir.parent / "gt_database")
-    pasting = GlobalAugment(dataclasses.replace(base, gt_paste=True), GTPaste(db, GTPasteConfig(paste_radar=cfg.paste_radar)))
-    # The paper's 7 of 20 epochs without paste, scaled to this schedule.
-    paste_until = cfg.epochs - round(cfg.epochs * PAPER_GT_PASTE_FADE_LAST_EPOCHS / 20)
+    paste = GTPaste(db, GTPasteConfig.for_classes(classes, paste_radar=cfg.paste_radar))
+    pasting = GlobalAugment(dataclasses.replace(base, gt_paste=True), paste)
+    paste_until = gt_paste_epochs(cfg.epochs)
     return lambda epoch: pasting if epoch < paste_until else plain
 
 
@@ -210,12 +219,13 @@ def load_train_data(cfg: TrainConfig, detector_config: DetectorConfig, dataroot,
     frames = NuScenesFrames.for_inputs(dataroot, version, detector_config.input)
     train_tokens = split_tokens(frames, cfg.train_split, dataroot, version)
     val_tokens = split_tokens(frames, cfg.val_split, dataroot, version) if cfg.val_split else []
-    dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, run_dir), cfg.seed,
-                          cfg.radar_dropout)
+    classes = detector_config.classes
+    dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, run_dir, classes),
+                          cfg.seed, cfg.radar_dropout)
     balanced = None
     if cfg.class_balanced:
         labels = [frames.frame(t).gt.boxes.labels for t in train_tokens]
-        balanced = class_balanced_indices(labels, np.random.default_rng(cfg.seed))
+        balanced = class_balanced_indices(labels, np.random.default_rng(cfg.seed), classes)
     return TrainData(frames, train_tokens, val_tokens, dataset, balanced)
 
 
@@ -352,8 +362,9 @@ def train(
 
 def validate(model, frames: NuScenesFrames, tokens: list[str], config: DetectorConfig,
              batch_size: int = EVAL_BATCH_SIZE) -> ValidationResult:
-    """Validation metrics of a model over `tokens`; `main.py eval --checkpoint` recomputes them the same way."""
+    """Validation metrics of a model over `tokens`, scored over the classes it predicts (`config.classes`);
+    `main.py eval --checkpoint` recomputes them the same way."""
     val_frames, preds = predict(model, frames, tokens, config.input, batch_size)
-    m = evaluate(val_frames, preds).to_dict()
+    m = evaluate(val_frames, preds, DetectionConfig.for_classes(config.classes)).to_dict()
     # The thread count is part of the result: GEMM sums (and so the last digits) depend on it.
     return ValidationResult(m["mean_ap"], m["nd_score"], m, torch.get_num_threads())

@@ -251,3 +251,63 @@ def test_cbgs_raises_the_share_of_rare_classes():
     assert class_balanced_indices([np.zeros(0, np.int64)] * 3, rng) == []
     with pytest.raises(ValueError, match="frame 1 has label 10"):
         class_balanced_indices([np.array([0]), np.array([len(CLASSES)])], rng)
+
+
+# --- the paper's training protocol: valid_flag and PointShuffle (issue 11) ------------------------
+
+from lirafusion.data.augment import drop_invalid_boxes, shuffle_lidar  # noqa: E402
+from lirafusion.data.gt_database import GTPaste, GTPasteConfig, build_gt_database  # noqa: E402
+from lirafusion.data.schema import RADAR_FLAG, stack_fused  # noqa: E402
+
+
+def test_valid_flag_drops_the_boxes_no_lidar_and_no_radar_point_hits(frame):
+    frame.gt.num_lidar_pts[:] = [12, 0, 0, 3]
+    frame.gt.num_radar_pts[:] = [0, 4, 0, 0]  # box 1: radar only is valid too; box 2: nothing, dropped
+    before = copy.deepcopy(frame)
+    out = drop_invalid_boxes(frame)
+    assert out.gt.tokens == [frame.gt.tokens[i] for i in (0, 1, 3)]
+    assert out.gt.instance_tokens == [frame.gt.instance_tokens[i] for i in (0, 1, 3)]
+    assert out.gt.boxes.label_names() == ["car", "truck", "bicycle"]
+    np.testing.assert_array_equal(out.gt.boxes.center, frame.gt.boxes.center[[0, 1, 3]])
+    np.testing.assert_array_equal(out.gt.num_lidar_pts, [12, 0, 3])
+    np.testing.assert_array_equal(out.gt.num_radar_pts, [0, 4, 0])
+    assert len(out.gt.attributes) == len(out.gt.visibility) == 3
+    np.testing.assert_array_equal(out.lidar, frame.lidar)  # points untouched, but not shared
+    assert out.lidar is not frame.lidar and out.radar is not frame.radar
+    np.testing.assert_array_equal(frame.gt.num_lidar_pts, before.gt.num_lidar_pts)
+    assert frame.gt.tokens == before.gt.tokens and len(frame.gt.boxes) == 4
+    assert len(drop_invalid_boxes(drop_invalid_boxes(out)).gt) == 3
+
+
+def test_valid_flag_runs_before_gt_paste_so_invalid_boxes_neither_count_nor_block(frame, tmp_path):
+    db = build_gt_database([frame], tmp_path / "db")
+    paste = GTPaste(db, GTPasteConfig(sample_groups={"car": 1}))
+    # A car box nothing hit, far from the database's car: it would fill the car quota of 1.
+    empty_car = Boxes(np.array([[-40.0, 40.0, 0.0]]), np.array([[4.5, 1.9, 1.6]]), np.zeros(1), np.zeros((1, 2)),
+                      np.array([CLASS_INDEX["car"]]))
+    target = factories.make_frame(empty_car, lidar=np.zeros((0, 3)), num_lidar_pts=[0])
+    # Filtered after the paste, the frame ends with no car: the invalid one filled the quota, then went.
+    after = paste(target, np.random.default_rng(0))
+    assert len(after.gt) == 1 and len(drop_invalid_boxes(after).gt) == 0
+    pasted = paste(drop_invalid_boxes(target), np.random.default_rng(0))  # before: mmdet3d's order
+    assert pasted.gt.boxes.label_names() == ["car"] and pasted.gt.num_lidar_pts[0] >= 5
+    assert len(drop_invalid_boxes(pasted).gt) == 1  # pasted objects carry their own counts: valid
+
+
+def test_shuffle_lidar_permutes_lidar_rows_only_and_is_seeded(frame):
+    before = copy.deepcopy(frame)
+    a = shuffle_lidar(frame, np.random.default_rng(7))
+    b = shuffle_lidar(frame, np.random.default_rng(7))
+    c = shuffle_lidar(frame, np.random.default_rng(8))
+    np.testing.assert_array_equal(a.lidar, b.lidar)
+    assert not np.array_equal(a.lidar, frame.lidar) and not np.array_equal(a.lidar, c.lidar)
+    # The same rows (a permutation), every other field as it was.
+    order = lambda p: p[np.lexsort(p.T[::-1])]
+    np.testing.assert_array_equal(order(a.lidar), order(frame.lidar))
+    np.testing.assert_array_equal(a.radar, frame.radar)
+    np.testing.assert_array_equal(a.radar_channel, frame.radar_channel)
+    assert a.gt.tokens == frame.gt.tokens and a.lidar is not frame.lidar and a.radar is not frame.radar
+    np.testing.assert_array_equal(frame.lidar, before.lidar)
+    # Stacked for early fusion, the radar rows still follow all the LiDAR rows.
+    fused = stack_fused(a.lidar, a.radar)
+    np.testing.assert_array_equal(fused[:, -1], [0.0] * len(a.lidar) + [RADAR_FLAG] * len(a.radar))

@@ -11,10 +11,11 @@ from drive_factory import write_tiny_dataset
 
 from lirafusion.classes import CLASSES
 from lirafusion.data.devkit_reference import devkit_boxes, devkit_lidar, devkit_radar
-from lirafusion.data.nuscenes_frames import NuScenesFrames, is_rain_description, remove_ego_returns
+from lirafusion.data.nuscenes_frames import NuScenesFrames, is_rain_description
 from lirafusion.data.pointfiles import RadarFilter, read_lidar_bin, write_lidar_bin
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.data.sensors import RADAR_CHANNELS
+from lirafusion.data.sweeps import remove_ego_returns
 from lirafusion.errors import DataFileError, DatasetError
 from lirafusion.geometry import wrap_angle
 

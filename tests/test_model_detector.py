@@ -184,3 +184,90 @@ def test_bf16_inference_runs_the_sparse_encoder_in_bf16_and_stays_close_to_fp32(
         assert all(x.dtype == torch.float32 for x in g.gates.lidar)
     model.train()  # training ignores the inference precision: fp32 sparse features
     assert model.lidar_features(vox).dtype == torch.float32
+
+
+def test_nuscenes_center_preset_has_the_centerhead_settings_shapes():
+    """The paper's CenterHead setting: 1440^2 LiDAR grid, 180^2 maps (0.6 m cells), 0.15 m radar pillars
+    (720^2) so that the radar maps align, DCN separate heads; 7 classes as Table II."""
+    from lirafusion.model.center_head import DCNHeadInput
+
+    cfg = preset("nuscenes_center", FusionMode.FULL, GateMode.CHANNEL_SPECIFIC, seven_classes=True)
+    model = build_detector(cfg).eval()
+    assert model.sparse_encoder.grid_shape == (41, 1440, 1440)
+    assert model.sparse_encoder.out_spatial_shape[1:] == (180, 180)
+    assert model.radar_stream.bev_shape == (720, 720)
+    g = model.head.grid
+    assert (g.x0, g.y0) == (-54.0, -54.0) and g.cell_x == pytest.approx(0.6) and g.cell_y == pytest.approx(0.6)
+    assert isinstance(model.head.heads.hidden[0], DCNHeadInput) and len(model.head.heads.hidden[0].adapt_cls) == 5
+    seen: dict[str, list] = {}
+    model.fusion.register_forward_hook(lambda m, i, o: seen.update(fused=[tuple(t.shape) for t in o[0]]))
+    model.radar_stream.backbone.register_forward_hook(lambda m, i, o: seen.update(radar=[tuple(t.shape) for t in o]))
+    batch = frames_to_batch([make_frame(0, n_ground=1000, half=40.0)], cfg.input)
+    with torch.no_grad():
+        # The sparse part runs for real; the dense part on meta tensors (shapes only).
+        vox = model.voxelize_lidar(model.lidar_points(batch))
+        bev = model.sparse_encoder(model.voxel_encoder(vox.points, vox.num_points), vox.coords, 1)
+        canvas = model.radar_canvas(model.voxelize_radar(batch.radar), 1, bev)
+        assert tuple(bev.shape) == (1, 256, 180, 180) and tuple(canvas.shape) == (1, 64, 720, 720)
+        n = count_parameters(model)
+        model.to("meta")
+        preds, _ = model._dense(bev.to("meta"), canvas.to("meta"))
+    assert seen["radar"] == [(1, 128, 180, 180), (1, 256, 90, 90)]
+    assert seen["fused"] == [(1, 256, 180, 180), (1, 512, 90, 90)]
+    assert len(preds) == 5 and tuple(preds[2]["heatmap"].shape) == (1, 2, 180, 180)
+    print(f"nuscenes_center preset (full, channel_specific, 7 classes): {n:,} parameters")
+    # nuscenes' 7-class model (16,024,281) + 5 tasks x 2 DCNs x (64 x 16 x 9 weights + 18 x (64 x 9 + 1) offsets).
+    assert n == 16_024_281 + 5 * 2 * (64 * 16 * 9 + 18 * (64 * 9 + 1))
+
+
+def _tiny_dcn(mode=FusionMode.FULL, gate=GateMode.CHANNEL_SPECIFIC):
+    from dataclasses import replace
+
+    cfg = preset("tiny", fusion=mode, gate=gate)
+    return cfg.replace(head=replace(cfg.head, dcn_heads=True))
+
+
+@pytest.mark.parametrize("mode", [FusionMode.LO, FusionMode.FULL], ids=lambda m: m.value)
+def test_dcn_heads_train_and_infer_on_tiny(mode, tiny_batch):
+    torch.manual_seed(0)
+    model = build_detector(_tiny_dcn(mode)).train()
+    losses = model(tiny_batch)
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["total"].backward()
+    no_grad = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not no_grad, f"parameters without gradient: {no_grad[:5]}"
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+    dcn = model.head.heads.hidden[0]
+    assert float(dcn.adapt_cls[0].conv_offset.weight.grad.abs().sum()) > 0
+    assert float(dcn.adapt_reg[0].weight.grad.abs().sum()) > 0
+    plain = count_parameters(build_detector(preset("tiny", fusion=mode)))
+    # 6 tasks x 2 DCNs x (16 x 4 x 9 weights + 18 x (16 x 9 + 1) offsets) on top of the plain model.
+    assert count_parameters(model) == plain + 6 * 2 * (16 * 4 * 9 + 18 * (16 * 9 + 1))
+    dets = model.detect(tiny_batch)
+    assert len(dets) == 2 and all(np.isfinite(d.boxes.as_array()).all() for d in dets)
+
+
+def test_dcn_heads_in_bf16_inference_stay_close_to_fp32(tiny_batch):
+    from lirafusion.precision import Precision
+
+    torch.manual_seed(0)
+    model = build_detector(_tiny_dcn()).eval()
+    for dcn in list(model.head.heads.hidden[0].adapt_cls) + list(model.head.heads.hidden[0].adapt_reg):
+        dcn.conv_offset.weight.data.normal_(0, 0.02)  # non-zero offsets: the sampling path matters
+    ref = model.detect(tiny_batch)
+    model.set_precision(Precision.BF16, channels_last=True)
+    got = model.detect(tiny_batch)
+    for r, g in zip(ref, got):
+        assert abs(float(r.boxes.scores.max()) - float(g.boxes.scores.max())) < 0.05
+
+
+def test_plain_presets_build_the_same_model_as_before_the_dcn_switch():
+    """tiny / lite / nuscenes keep their modules and parameter counts (the zoo's lite checkpoints load
+    strictly: tests/test_zoo_committed.py)."""
+    from lirafusion.model.center_head import DCNHeadInput
+
+    for name, count in (("tiny", 249_054), ("lite", 2_462_630), ("nuscenes", 16_253_734)):
+        model = build_detector(preset(name))
+        assert not any(isinstance(m, DCNHeadInput) for m in model.modules())
+        assert not any("adapt_" in k for k in model.state_dict())
+        assert count_parameters(model) == count

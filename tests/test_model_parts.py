@@ -397,3 +397,171 @@ def test_grouped_heads_equal_separate_conv_stacks():
         torch.testing.assert_close(y, F.conv2d(h, fw, fb, padding=1), rtol=1e-5, atol=1e-5)
         assert y.shape == (2, n, 9, 7)
     assert torch.allclose(heads.final.bias[:2], torch.tensor(-2.19))  # heatmap prior
+
+
+# --- deformable convolution and DCN heads (the nuscenes_center setting) ----------------------------
+
+
+@pytest.mark.parametrize("stride,padding,dilation,groups,deform_groups",
+                         [(1, 1, 1, 1, 1), (1, 1, 1, 4, 1), (2, 1, 1, 2, 2), (1, 2, 2, 4, 4), (2, 0, 1, 1, 1)])
+def test_deform_conv_with_zero_offsets_is_a_plain_conv(stride, padding, dilation, groups, deform_groups):
+    from torch.nn import functional as F
+
+    from lirafusion.model.center_head import deform_conv2d
+
+    torch.manual_seed(0)
+    x, w, b = torch.randn(2, 8, 9, 11), torch.randn(8, 8 // groups, 3, 3), torch.randn(8)
+    ref = F.conv2d(x, w, b, stride=stride, padding=padding, dilation=dilation, groups=groups)
+    offset = torch.zeros(2, 2 * deform_groups * 9, *ref.shape[2:])
+    got = deform_conv2d(x, offset, w, b, stride=stride, padding=padding, dilation=dilation)
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
+    # Modulation: a constant mask scales every sample.
+    half = deform_conv2d(x, offset, w, None, stride, padding, dilation, mask=torch.full((2, deform_groups * 9, *ref.shape[2:]), 0.5))
+    torch.testing.assert_close(half, 0.5 * (ref - b[None, :, None, None]), rtol=1e-4, atol=1e-4)
+
+
+def test_deform_conv_samples_bilinearly_at_the_displaced_taps():
+    """Hand-computed samples: a 1x1 conv with a constant displacement is a shifted / interpolated copy
+    of the input, zeros outside; per-tap offsets move only their tap."""
+    from lirafusion.model.center_head import deform_conv2d
+
+    x = torch.arange(20.0).reshape(1, 1, 4, 5) + 1.0
+    pad = torch.zeros(1, 1, 6, 7)
+    pad[..., 1:5, 1:6] = x  # x with one cell of zeros around it
+
+    def shifted(dy, dx):
+        off = torch.tensor([dy, dx]).reshape(1, 2, 1, 1).expand(1, 2, 4, 5)
+        return deform_conv2d(x, off, torch.ones(1, 1, 1, 1))
+
+    torch.testing.assert_close(shifted(0.0, 1.0), pad[..., 1:5, 2:7])  # x[i, j + 1]
+    torch.testing.assert_close(shifted(-1.0, 0.0), pad[..., 0:4, 1:6])  # x[i - 1, j]
+    torch.testing.assert_close(shifted(0.0, 0.25), 0.75 * x + 0.25 * pad[..., 1:5, 2:7])
+    torch.testing.assert_close(shifted(0.5, -0.5), 0.25 * (x + pad[..., 2:6, 1:6] + pad[..., 1:5, 0:5] + pad[..., 2:6, 0:5]))
+    assert shifted(0.0, 5.0).abs().max() == 0  # entirely outside: zeros
+    # 3x3 kernel with only the centre tap non-zero (tap 4): displacing another tap changes nothing,
+    # displacing the centre tap by +1 row reads x[i + 1, j].
+    w = torch.zeros(1, 1, 3, 3)
+    w[0, 0, 1, 1] = 1.0
+    off = torch.zeros(1, 18, 4, 5)
+    off[:, 0] = 0.7  # tap 0's dy
+    torch.testing.assert_close(deform_conv2d(x, off, w, padding=1), x)
+    off[:, 2 * 4] = 1.0  # tap 4's dy
+    torch.testing.assert_close(deform_conv2d(x, off, w, padding=1), pad[..., 2:6, 1:6])
+
+
+def test_deform_conv_gradients_match_finite_differences():
+    from lirafusion.model.center_head import deform_conv2d
+
+    torch.manual_seed(0)
+    x = torch.randn(1, 4, 4, 5, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(4, 2, 3, 3, dtype=torch.float64, requires_grad=True)  # 2 conv groups
+    # 2 deformable groups; fractional parts in [0.2, 0.8]: away from bilinear interpolation's kinks.
+    frac = torch.rand(1, 36, 4, 5, dtype=torch.float64) * 0.6 + 0.2
+    off = (frac + torch.randint(-1, 1, (1, 36, 4, 5))).requires_grad_()
+    mask = torch.rand(1, 18, 4, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, o, k, m: deform_conv2d(a, o, k, padding=1, mask=m), (x, off, w, mask),
+                                    fast_mode=True)
+
+
+def test_dcn_head_input_computes_each_head_from_its_tasks_adapted_features():
+    """DCNHeadInput = per task: DCN_cls -> heatmap first conv, DCN_reg -> each regression head's first conv."""
+    from torch.nn import functional as F
+
+    from lirafusion.model.center_head import DCNHeadInput, deform_conv2d
+
+    torch.manual_seed(0)
+    layer = DCNHeadInput(8, tasks=2, regression_heads=3, head_channels=4, dcn_groups=4).eval()
+    for dcn in list(layer.adapt_cls) + list(layer.adapt_reg):  # non-zero offsets
+        dcn.conv_offset.weight.data.normal_(0, 0.05)
+    x = torch.randn(2, 8, 7, 9)
+    got = layer(x)
+    assert got.shape == (2, 2 * 4 * 4, 7, 9)
+
+    def dcn(m, t):
+        return deform_conv2d(t, m.conv_offset(t), m.weight, padding=1)
+
+    for t in range(2):
+        c, r = dcn(layer.adapt_cls[t], x), dcn(layer.adapt_reg[t], x)
+        # Heads in order: both tasks' heatmap heads (4 channels each), then task 0's 3 regression heads, task 1's.
+        ref_cls = F.conv2d(c, layer.cls_conv.weight[t * 4:(t + 1) * 4], padding=1)
+        torch.testing.assert_close(got[:, t * 4:(t + 1) * 4], ref_cls, rtol=1e-4, atol=1e-4)
+        for j in range(3):
+            head = t * 3 + j
+            wj = layer.reg_conv.weight[head * 4:(head + 1) * 4]
+            torch.testing.assert_close(got[:, 8 + head * 4:8 + (head + 1) * 4], F.conv2d(r, wj, padding=1),
+                                       rtol=1e-4, atol=1e-4)
+    # Channels-last in, channels-last out (the head's later grouped convs are faster so).
+    cl = layer(x.contiguous(memory_format=torch.channels_last))
+    assert cl.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(cl, got, rtol=1e-4, atol=1e-4)
+
+
+def test_center_head_with_dcn_heads_trains_and_keeps_its_outputs():
+    from dataclasses import replace
+
+    from lirafusion.model.center_head import DCNHeadInput
+
+    torch.manual_seed(0)
+    plain = _head()
+    cfg = replace(plain.config, dcn_heads=True, dcn_groups=4)
+    head = CenterHead(8, cfg, plain.grid)
+    assert isinstance(head.heads.hidden[0], DCNHeadInput) and not isinstance(plain.heads.hidden[0], DCNHeadInput)
+    preds = head(torch.randn(2, 8, 16, 16))
+    assert [sorted(p) for p in preds] == [sorted(p) for p in plain(torch.randn(2, 8, 16, 16))]
+    assert preds[1]["heatmap"].shape == (2, 2, 16, 16) and preds[0]["vel"].shape == (2, 2, 16, 16)
+    gt = GtBoxes(torch.tensor([[3.3, -2.1, -0.8, 4.5, 1.9, 1.6, 0.7, 2.0, -1.0]]), torch.tensor([0]))
+    head.loss(preds, [gt, gt])["total"].backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
+    # The offsets learn: zero-initialised, they get a gradient from the loss.
+    assert float(head.heads.hidden[0].adapt_reg[0].conv_offset.weight.grad.abs().sum()) > 0
+    assert torch.allclose(head.heads.final.bias[:1], torch.tensor(-2.19))  # heatmap prior kept
+    with pytest.raises(ValueError, match="dcn_groups"):
+        CenterHead(8, replace(cfg, dcn_groups=3), plain.grid)
+
+
+def test_nuscenes_center_preset_carries_the_centerhead_setting():
+    import json
+    from dataclasses import replace
+
+    from lirafusion.config import PRESET_NAMES, DetectorConfig
+
+    assert PRESET_NAMES == ("tiny", "lite", "nuscenes", "nuscenes_center")
+    for seven in (False, True):
+        for mode in FusionMode:
+            cfg = preset("nuscenes_center", mode, GateMode.CHANNEL_SPECIFIC, seven_classes=seven)
+            assert DetectorConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    cfg = preset("nuscenes_center", seven_classes=True)
+    assert cfg.input.point_range == (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    assert cfg.lidar.voxel.voxel_size == (0.075, 0.075, 0.2) and cfg.lidar.voxel.max_points_per_voxel == 10
+    assert (cfg.lidar.voxel.max_voxels_train, cfg.lidar.voxel.max_voxels_test) == (90000, 120000)
+    assert cfg.radar.pillar.voxel_size[:2] == (0.15, 0.15)
+    assert cfg.head.dcn_heads and cfg.head.dcn_groups == 4 and cfg.head.top_k == 500
+    assert cfg.head.nms_min_radius == (4.0, 12.0, 10.0, 0.85, 0.175) and cfg.head.post_max_size == 83
+    assert cfg.classes == ("car", "truck", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
+    # Everything else is the nuscenes preset's.
+    ref = preset("nuscenes", seven_classes=True)
+    assert replace(cfg.lidar, voxel=ref.lidar.voxel) == ref.lidar
+    assert replace(cfg.radar, pillar=ref.radar.pillar) == ref.radar
+    assert replace(cfg.head, dcn_heads=False) == ref.head
+    assert cfg.neck == ref.neck and cfg.fusion == ref.fusion
+    assert (cfg.input.lidar_sweeps, cfg.input.radar_sweeps) == (ref.input.lidar_sweeps, ref.input.radar_sweeps)
+
+
+def test_configs_saved_before_the_dcn_switch_load_as_plain_heads():
+    """Checkpoint JSON written before HeadConfig.dcn_heads existed (the zoo's) loads, with the switch off."""
+    from lirafusion.config import DetectorConfig
+
+    for name in ("tiny", "lite", "nuscenes"):
+        cfg = preset(name)
+        assert not cfg.head.dcn_heads
+        old = cfg.to_dict()
+        del old["head"]["dcn_heads"], old["head"]["dcn_groups"]
+        assert DetectorConfig.from_dict(old) == cfg
+    bad = preset("tiny").to_dict()
+    bad["head"]["dcn_heads"] = 1
+    with pytest.raises(ValueError, match="head.dcn_heads"):
+        DetectorConfig.from_dict(bad)
+    bad["head"]["dcn_heads"] = False
+    del bad["head"]["top_k"]
+    with pytest.raises(ValueError, match="missing \\['top_k'\\]"):
+        DetectorConfig.from_dict(bad)

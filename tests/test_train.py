@@ -177,3 +177,38 @@ def test_radar_dropout_removes_whole_frames_of_radar_and_nothing_else(dataset):
     assert 0 < dropped < len(tokens)
     with pytest.raises(ValueError, match="probability"):
         TrainFrames(frames, tokens, lambda epoch: None, seed=0, radar_dropout=1.5)
+
+
+def test_gt_paste_fade_is_the_papers_fraction_of_any_schedule():
+    from lirafusion.data.augment import PAPER_GT_PASTE_FADE_FRACTION, gt_paste_epochs
+
+    assert PAPER_GT_PASTE_FADE_FRACTION == 7 / 40
+    assert gt_paste_epochs(40) == 33  # LiRaFusion's own schedule: paste off for the last 7 of 40
+    assert gt_paste_epochs(20) == 16 and gt_paste_epochs(3) == 2 and gt_paste_epochs(1) == 1
+    with pytest.raises(ValueError):
+        gt_paste_epochs(0)
+
+
+def test_training_frames_drop_invalid_boxes_and_shuffle_lidar_deterministically():
+    from factories import make_frame
+
+    from lirafusion.data.frame import Boxes
+    from lirafusion.train import TrainFrames
+
+    boxes = Boxes(np.array([[5.0, 0, 0], [-5.0, 3, 0], [0, -6, 0]]), np.tile([4.0, 2, 1.5], (3, 1)), np.zeros(3),
+                  np.zeros((3, 2)), np.zeros(3, np.int64))
+    frame = make_frame(boxes, points_per_box=50, n_ground=200, n_radar=6, num_lidar_pts=[50, 0, 0])
+    frame.gt.num_radar_pts[:] = [0, 2, 0]  # box 1: radar only, still valid; box 2: no point at all
+
+    class OneFrame:
+        def frame(self, token):
+            return frame
+
+    ds = TrainFrames(OneFrame(), ["tok"], lambda epoch: None, seed=0)
+    f = ds[0]
+    # valid_flag: the box no LiDAR or radar point hits is not trained on.
+    assert len(f.gt) == 2 and f.gt.tokens == [frame.gt.tokens[0], frame.gt.tokens[1]]
+    # PointShuffle: the same LiDAR points in another order, the same every time; radar untouched.
+    assert not np.array_equal(f.lidar, frame.lidar)
+    assert np.array_equal(f.lidar[np.lexsort(f.lidar.T)], frame.lidar[np.lexsort(frame.lidar.T)])
+    assert np.array_equal(ds[0].lidar, f.lidar) and np.array_equal(f.radar, frame.radar)

@@ -46,11 +46,21 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
     assert main(["eval", "--checkpoint", str(folder), "--dataroot", str(root), "--version", drive.version,
                  "--radar", "off", "--output", str(out)]) == 0
     assert json.loads(out.read_text())["radar"] == "off"
+    # Double-flip TTA is an eval option; it is not compared with the plain committed metrics.
+    assert main(["eval", "--checkpoint", str(folder), "--dataroot", str(root), "--version", drive.version,
+                 "--tta", "--output", str(out)]) == 0
+    tta = json.loads(out.read_text())
+    assert tta["tta"] is True and "difference_to_committed" not in tta and 0 <= tta["overall"]["nd_score"] <= 1
     # The report renders the paper's tables from the same checkpoint.
     from lirafusion.report import build_report
 
     text, results = build_report(tmp_path / "zoo", root, drive.version)
     assert "| middle_cc |" in text and "radar on vs off" in text
+    # Named and laid out as the paper's tables, the published rows quoted beside ours.
+    assert "## Table I: NDS, mAP and AP per class (CenterHead, 10 classes)" in text
+    assert all(f"## Table {n}:" in text for n in ("IV", "V", "VI", "VIII"))
+    assert "## Table VII:" not in text  # none of its variants is in this zoo
+    assert "| *paper* CenterPoint-7 | LO | 69.41 | 61.38 |" in text and "not reachable" not in text
     on = results["variants"]["middle_cc"]["radar_on"]["overall"]
     assert on["nd_score"] == pytest.approx(committed["NDS"], abs=1e-6)
     assert results["variants"]["middle_cc"]["latency_ms"]["total"] > 0
@@ -72,12 +82,15 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
         build_report(tmp_path / "zoo", root, drive.version, previous=results)
 
 
-def test_report_compares_gains_over_lidar_only_with_the_published_ones():
+def test_report_compares_gains_over_lidar_only_with_the_published_ones_of_the_same_head():
     from lirafusion.report import _paper_comparison
 
     def entry(nds, m):
         return {"radar_on": {"overall": {"nd_score": nds, "mean_ap": m}}}
 
-    lines = "\n".join(_paper_comparison({"lo": entry(0.40, 0.30), "full_cs": entry(0.425, 0.31)}))
-    assert "| full_cs | +2.50 | +1.00 |" in lines and "+0.95 NDS, +0.72 mAP" in lines
+    variants = {"lo": entry(0.40, 0.30), "full_cs": entry(0.425, 0.31)}
+    lines = "\n".join(_paper_comparison(variants))  # CenterHead: Table II, LiRaFusion over CenterPoint-7
+    assert "| full_cs | +2.50 | +1.00 |" in lines and "Table II" in lines and "+2.75 NDS, +3.80 mAP" in lines
+    transhead = "\n".join(_paper_comparison(variants, "TransHead"))  # Table I, over FUTR3D-LO
+    assert "Table I:" in transhead and "+0.95 NDS, +0.72 mAP" in transhead
     assert _paper_comparison({"full_cs": entry(0.4, 0.3)}) == []

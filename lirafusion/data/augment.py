@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
-from lirafusion.classes import CLASSES
+from lirafusion.classes import CLASS_INDEX, CLASSES
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.geometry import wrap_angle
@@ -50,9 +50,17 @@ PAPER_SCALE_RANGE = (0.95, 1.05)  # scale_ratio_range
 PAPER_FLIP_PROB = 0.5  # RandomFlip3D flip_ratio_bev_horizontal = flip_ratio_bev_vertical
 # translation_std [0, 0, 0]: mmdet3d's nuScenes CenterPoint and LiRaFusion (which asserts it is 0).
 PAPER_TRANSLATION_STD_M = (0.0, 0.0, 0.0)
-# LiRaFusion switches GT paste off for the last epochs (`FadeOjectSampleHook`, num_last_epochs=7 of
-# 40): the trainer should set `gt_paste=False` then, so the model ends on the real distribution.
-PAPER_GT_PASTE_FADE_LAST_EPOCHS = 7
+# LiRaFusion switches GT paste off for the last 7 of its 40 epochs (`FadeOjectSampleHook`,
+# num_last_epochs=7), so the model ends on the real distribution. One fraction for every schedule
+# length: the zoo's and the tests' schedules are shorter than the paper's.
+PAPER_GT_PASTE_FADE_FRACTION = 7 / 40
+
+
+def gt_paste_epochs(epochs: int, fade_fraction: float = PAPER_GT_PASTE_FADE_FRACTION) -> int:
+    """How many of a schedule's first epochs paste GT objects (the rest fade paste out)."""
+    if epochs < 1 or not 0.0 <= fade_fraction <= 1.0:
+        raise ValueError(f"need epochs >= 1 and a fade fraction in [0, 1], got {epochs}, {fade_fraction}")
+    return epochs - round(epochs * fade_fraction)
 
 _LX, _LY, _LZ = LIDAR.indices("x", "y", "z")
 _RX, _RY = RADAR.indices("x", "y")
@@ -204,8 +212,8 @@ class GlobalAugment:
 
     The order is mmdet3d's nuScenes pipeline (ObjectSample, GlobalRotScaleTrans, RandomFlip3D).
     Range filtering and point shuffling come after, in the dataset. With `gt_paste=False` a given
-    `paste` is ignored, so a trainer can fade GT paste out for the last epochs
-    (`PAPER_GT_PASTE_FADE_LAST_EPOCHS`) by swapping the config only.
+    `paste` is ignored, so a trainer can fade GT paste out for the last epochs (`gt_paste_epochs`) by
+    swapping the config only.
     """
 
     def __init__(self, config: AugmentConfig = AugmentConfig(), paste: "GTPaste | None" = None):
@@ -239,7 +247,7 @@ class GlobalAugment:
 
 
 def class_balanced_indices(
-    frames_labels: Sequence[np.ndarray], rng: np.random.Generator, num_classes: int = len(CLASSES)
+    frames_labels: Sequence[np.ndarray], rng: np.random.Generator, classes: Sequence[str] = CLASSES
 ) -> list[int]:
     """CBGS resampling (Zhu et al. 2019, arXiv:1908.09492) as mmdet3d's `CBGSDataset` does it.
 
@@ -248,19 +256,29 @@ def class_balanced_indices(
     n_c, so every class ends up with about D / C draws. The indices come grouped by class, as in
     mmdet3d; shuffle them per epoch in the sampler. Classes with no frame are skipped (mmdet3d
     would divide by zero there).
+
+    `frames_labels` hold CLASSES indices; `classes` are the classes the model predicts
+    (`DetectorConfig.classes`), C = len(classes). Boxes of other classes are not counted, as in
+    mmdet3d, whose 7-class dataset drops the other GT before CBGS sees it.
     """
-    if num_classes < 1:
-        raise ValueError(f"num_classes must be >= 1, got {num_classes}")
+    unknown = [c for c in classes if c not in CLASS_INDEX]
+    if unknown or not classes:
+        raise ValueError(f"class_balanced_indices: need classes out of {CLASSES}, got {tuple(classes)}")
+    num_classes = len(classes)
     lengths = np.array([len(np.asarray(l).reshape(-1)) for l in frames_labels], dtype=np.int64)
     if lengths.sum() == 0:
         return []
     labels = np.concatenate([np.asarray(l, dtype=np.int64).reshape(-1) for l in frames_labels])
     frame_of = np.repeat(np.arange(len(lengths)), lengths)
-    bad = (labels < 0) | (labels >= num_classes)
+    bad = (labels < 0) | (labels >= len(CLASSES))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"frame {frame_of[i]} has label {labels[i]}, outside 0..{num_classes - 1}")
-    pairs = np.unique(frame_of * num_classes + labels)  # one (frame, class) pair per class present
+        raise ValueError(f"frame {frame_of[i]} has label {labels[i]}, outside 0..{len(CLASSES) - 1}")
+    position = np.full(len(CLASSES), -1, dtype=np.int64)  # each label's index in `classes`, -1: not counted
+    position[[CLASS_INDEX[c] for c in classes]] = np.arange(num_classes)
+    label_pos = position[labels]
+    counted = label_pos >= 0
+    pairs = np.unique(frame_of[counted] * num_classes + label_pos[counted])  # one (frame, class) pair per class present
     pair_frame, pair_class = pairs // num_classes, pairs % num_classes
     n_c = np.bincount(pair_class, minlength=num_classes)
     total = int(n_c.sum())
@@ -269,5 +287,39 @@ def class_balanced_indices(
     for c in np.flatnonzero(n_c):
         ratio = frac / (n_c[c] / total)
         out += rng.choice(pair_frame[pair_class == c], int(n_c[c] * ratio)).tolist()
-    log.info("CBGS: %d frames -> %d samples over %d classes present", len(lengths), len(out), int((n_c > 0).sum()))
+    log.info("CBGS: %d frames -> %d samples over %d of %d classes present", len(lengths), len(out),
+             int((n_c > 0).sum()), num_classes)
     return out
+
+
+# ----- the paper's training protocol beyond the global transform (issue 11) --------------------------
+
+
+def drop_invalid_boxes(frame: Frame) -> Frame:
+    """The frame without the GT boxes that no LiDAR and no radar point hits (training only).
+
+    mmdet3d's nuScenes training with `use_valid_flag=True`, as LiRaFusion trains: its info files set
+    valid_flag = num_lidar_pts + num_radar_pts > 0 (the annotation's counts) and the dataset drops the
+    other boxes when it loads the annotations, before any augmentation. Evaluation keeps every box
+    and the devkit's own filters.
+    """
+    gt = frame.gt
+    keep = np.flatnonzero((gt.num_lidar_pts + gt.num_radar_pts) > 0)
+    valid = dataclasses.replace(
+        gt, boxes=gt.boxes.select(keep), tokens=[gt.tokens[i] for i in keep],
+        instance_tokens=[gt.instance_tokens[i] for i in keep], attributes=[gt.attributes[i] for i in keep],
+        num_lidar_pts=gt.num_lidar_pts[keep], num_radar_pts=gt.num_radar_pts[keep], visibility=gt.visibility[keep],
+    )
+    return frame.copy(gt=valid)
+
+
+def shuffle_lidar(frame: Frame, rng: np.random.Generator) -> Frame:
+    """The frame with its LiDAR rows in a random order from `rng` (mmdet3d's PointShuffle; training only).
+
+    Voxelization keeps a full voxel's first points and, over the cap, the first voxels hit, so in the
+    loader's order (keyframe rows first) it would always drop the same, older-sweep points. Radar is
+    not permuted: early fusion stacks it after the LiDAR and the voxelizer reserves its slots
+    (model/voxelize.py). The result no longer has the keyframe rows first, which GT paste relies on:
+    shuffle last, after `GlobalAugment`.
+    """
+    return frame.copy(lidar=np.take(frame.lidar, rng.permutation(len(frame.lidar)), axis=0))

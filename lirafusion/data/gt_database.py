@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -473,6 +473,16 @@ class GTPasteConfig:
         for name, n in self.sample_groups.items():
             if not isinstance(n, (int, np.integer)) or n < 0:
                 raise ValueError(f"GTPasteConfig.sample_groups[{name!r}] must be an integer >= 0, got {n!r}")
+
+    @classmethod
+    def for_classes(cls, classes: Sequence[str], paste_radar: bool = True) -> "GTPasteConfig":
+        """The nuScenes targets of the classes a model predicts (`DetectorConfig.classes`): objects of any
+        other class are never pasted, as mmdet3d's sampler over a 7-class dataset holds none. Existing
+        boxes of every class still block a paste (they are real objects in the scene)."""
+        unknown = [c for c in classes if c not in NUSCENES_SAMPLE_GROUPS]
+        if unknown or not classes:
+            raise ValueError(f"GTPasteConfig.for_classes: need classes out of {CLASSES}, got {tuple(classes)}")
+        return cls({c: n for c, n in NUSCENES_SAMPLE_GROUPS.items() if c in classes}, paste_radar)
 
 
 class GTPaste:

@@ -1,9 +1,11 @@
 """Assemble `Frame`s from a nuScenes dataset folder: multi-sweep LiDAR and radar in the LIDAR_TOP frame.
 
 Table access goes through the devkit (`NuScenes.get`, its reverse indexes, `box_velocity`, its
-category mapping). The point files are read with our own numpy readers (pointfiles.py: the devkit's
-radar reader is ~20x slower) and every sweep is moved with one composed 4x4 transform, as the devkit's
-`from_file_multisweep` does; `benchmarks/bench_frames.py` prints both paths' times.
+category mapping). The tables give each sweep's file, time and sensor -> keyframe-LiDAR transform; the
+points are assembled by `sweeps.py`, the code `main.py detect` runs on a user's files too. It reads
+them with our own numpy readers (pointfiles.py: the devkit's radar reader is ~20x slower) and moves
+every sweep with one composed 4x4 transform, as the devkit's `from_file_multisweep` does;
+`benchmarks/bench_frames.py` prints both paths' times.
 """
 
 from __future__ import annotations
@@ -21,27 +23,20 @@ from nuscenes.utils.splits import create_splits_scenes
 from lirafusion.classes import CLASS_INDEX
 from lirafusion.config import InputConfig
 from lirafusion.data.frame import Boxes, Frame, GroundTruth
-from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
-from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR, select_rows
+from lirafusion.data.pointfiles import RadarFilter
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.data.sweeps import (
+    KeyframeReference, LidarPoints, RadarPoints, SweepFile, assemble_lidar, assemble_radar,
+)
 from lirafusion.errors import DatasetError
-from lirafusion.geometry import global_boxes_to_lidar, invert_transform, transform_matrix
+from lirafusion.geometry import global_boxes_to_lidar, transform_matrix
 
 log = logging.getLogger(__name__)
-
-assert LIDAR.columns[:4] == LIDAR_FILE.columns[:4] and LIDAR.columns[4] == "dt" and LIDAR_FILE.columns[4] == "ring"
 
 NUSCENES_TABLES = (
     "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
     "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
 )
-
-# Sweep points this close to the sensor in x and y are the ego vehicle's own body (docs/design.md §1; the
-# devkit's `remove_close` and mmdet3d's multi-sweep loader use 1 m).
-EGO_RETURN_RADIUS_M = 1.0
-# Radar elevation is unreliable (the ARS 408 has no elevation measurement): every radar point gets this
-# height in the LiDAR frame, as LiRaFusion's and FUTR3D's loaders do.
-RADAR_CONSTANT_Z_M = 1.0
 
 # nuScenes writes the weather into the scene description ("Rain, ..."); "after rain" means wet roads
 # with no precipitation falling, which is not what the rain breakdown is about.
@@ -50,38 +45,6 @@ _RAIN = re.compile(r"(?<!after )\brain", re.IGNORECASE)
 
 def is_rain_description(description: str) -> bool:
     return bool(_RAIN.search(description))
-
-
-def ego_return_free(points: np.ndarray, schema=LIDAR_FILE, radius: float = EGO_RETURN_RADIUS_M) -> np.ndarray:
-    """(N,) bool: False for points with |x| < radius and |y| < radius (in the sweep's own sensor frame)."""
-    return np.maximum(np.abs(schema.col(points, "x")), np.abs(schema.col(points, "y"))) >= radius
-
-
-def remove_ego_returns(points: np.ndarray, schema=LIDAR_FILE, radius: float = EGO_RETURN_RADIUS_M) -> np.ndarray:
-    return select_rows(points, ego_return_free(points, schema, radius))
-
-
-def radar_to_lidar_points(
-    points: np.ndarray, sensor_to_lidar: np.ndarray, dt: float, radar_filter: RadarFilter | None = None
-) -> np.ndarray:
-    """Radar returns (structured RADAR_DTYPE, sensor frame) -> (M, 7) RADAR points in the LiDAR frame.
-
-    Positions take the full transform; the compensated velocities (vx_comp, vy_comp, 0) take its
-    rotation only; z is then set to RADAR_CONSTANT_Z_M; dt is the same for every point of the sweep.
-    """
-    if radar_filter is not None:
-        points = points[radar_filter.mask(points)]
-    out = np.empty((len(points), len(RADAR)), dtype=np.float32)
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
-    rot = sensor_to_lidar[:3, :3]
-    xyz = xyz @ rot.T + sensor_to_lidar[:3, 3]
-    vel = np.stack([points["vx_comp"], points["vy_comp"], np.zeros(len(points), np.float32)], axis=1) @ rot.T
-    out[:, RADAR.indices("x", "y")] = xyz[:, :2]
-    out[:, RADAR.index("z")] = RADAR_CONSTANT_Z_M
-    out[:, RADAR.index("rcs")] = points["rcs"]
-    out[:, RADAR.indices("vx_comp", "vy_comp")] = vel[:, :2]
-    out[:, RADAR.index("dt")] = dt
-    return out
 
 
 @dataclass(frozen=True)
@@ -187,12 +150,6 @@ class NuScenesFrames:
             self._matrices[key] = m
         return m
 
-    def _sensor_to_ref(self, sd: dict, ref_ego_from_global: np.ndarray, ref_lidar_from_ego: np.ndarray) -> np.ndarray:
-        """sensor -> ego(t_sweep) -> global -> ego(t_key) -> LIDAR_TOP(t_key)."""
-        global_from_ego = self._matrix("ego_pose", sd["ego_pose_token"])
-        ego_from_sensor = self._matrix("calibrated_sensor", sd["calibrated_sensor_token"])
-        return ref_lidar_from_ego @ ref_ego_from_global @ global_from_ego @ ego_from_sensor
-
     def _path(self, sd: dict) -> Path:
         return self.dataroot / sd["filename"]
 
@@ -205,11 +162,9 @@ class NuScenesFrames:
         ref_sd = self.nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
         lidar_to_ego = self._matrix("calibrated_sensor", ref_sd["calibrated_sensor_token"])
         ego_to_global = self._matrix("ego_pose", ref_sd["ego_pose_token"])
-        ref_lidar_from_ego = invert_transform(lidar_to_ego)
-        ref_ego_from_global = invert_transform(ego_to_global)
-
-        lidar, n_lidar, bad_l = self._lidar(ref_sd, ref_ego_from_global, ref_lidar_from_ego)
-        radar, channels, n_radar, bad_r = self._radar(sample, ref_ego_from_global, ref_lidar_from_ego)
+        ref = KeyframeReference.at(lidar_to_ego, ego_to_global)
+        lidar = self._lidar(ref_sd, ref)
+        radar = self._radar(sample, ref)
         scene = self.nusc.get("scene", sample["scene_token"])
         info = next(s for s in self._scenes if s.token == scene["token"])
         return Frame(
@@ -218,79 +173,42 @@ class NuScenesFrames:
             scene_description=scene["description"],
             timestamp=int(ref_sd["timestamp"]),
             is_rain=info.is_rain,
-            lidar=lidar,
-            radar=radar,
-            radar_channel=channels,
+            lidar=lidar.points,
+            radar=radar.points,
+            radar_channel=radar.channel,
             gt=self._ground_truth(sample, ego_to_global @ lidar_to_ego),
             lidar_to_ego=lidar_to_ego,
             ego_to_global=ego_to_global,
-            num_lidar_sweeps=n_lidar,
-            num_radar_sweeps=n_radar,
-            num_nonfinite_dropped=bad_l + bad_r,
+            num_lidar_sweeps=lidar.num_sweeps,
+            num_radar_sweeps=radar.num_sweeps,
+            num_nonfinite_dropped=lidar.num_nonfinite + radar.num_nonfinite,
             frame_index=info.sample_tokens.index(sample_token),
         )
 
-    def _lidar(self, ref_sd: dict, ref_ego_from_global, ref_lidar_from_ego) -> tuple[np.ndarray, int, int]:
-        # Read every sweep into one preallocated array, transform each slice in place, drop the ego
-        # returns with one mask at the end: one copy of the points instead of four (measured 1.6x
-        # faster than per-sweep arrays and a concatenate, benchmarks/bench_frames.py).
-        chain, sd = [ref_sd], ref_sd
-        while len(chain) <= self.lidar_sweeps and sd["prev"]:
+    def _chain(self, sd: dict, n_before: int) -> list[dict]:
+        """`sd` and up to `n_before` sweeps before it, newest first."""
+        chain = [sd]
+        while len(chain) <= n_before and sd["prev"]:
             sd = self.nusc.get("sample_data", sd["prev"])
             chain.append(sd)
-        clouds, n_bad = [], 0
-        for sd in chain:
-            pts, bad = drop_nonfinite(read_lidar_bin(self._path(sd)), self._path(sd), "LiDAR")
-            clouds.append(pts)
-            n_bad += bad
-        out = np.empty((sum(len(c) for c in clouds), len(LIDAR)), dtype=np.float32)
-        keep = np.ones(len(out), dtype=bool)
-        start, ref_time = 0, ref_sd["timestamp"]
-        for i, (sd, pts) in enumerate(zip(chain, clouds)):
-            seg = out[start : start + len(pts)]
-            keep_seg = keep[start : start + len(pts)]
-            start += len(pts)
-            dt = (ref_time - sd["timestamp"]) * 1e-6
-            if i == 0:  # the keyframe is already in the reference frame and keeps its near points
-                seg[:] = pts  # LIDAR keeps LIDAR_FILE's column positions (checked at import)
-            else:
-                keep_seg[:] = ego_return_free(pts)
-                # One matmul of the contiguous (N, 5) rows with the ring column set to 1 applies rotation
-                # and translation together (2x faster than x @ R.T + t on the strided xyz columns).
-                m = self._sensor_to_ref(sd, ref_ego_from_global, ref_lidar_from_ego)
-                w = np.zeros((len(LIDAR_FILE), 3), dtype=np.float32)
-                w[LIDAR_FILE.indices("x", "y", "z")] = m[:3, :3].T
-                w[LIDAR_FILE.index("ring")] = m[:3, 3]
-                LIDAR_FILE.col(pts, "ring")[:] = 1.0
-                np.matmul(pts, w, out=LIDAR.cols(seg, "x", "y", "z"))
-                LIDAR.col(seg, "intensity")[:] = LIDAR_FILE.col(pts, "intensity")
-            LIDAR.col(seg, "dt")[:] = dt
-        return (out if keep.all() else select_rows(out, keep)), len(chain), n_bad
+        return chain
 
-    def _radar(self, sample: dict, ref_ego_from_global, ref_lidar_from_ego):
-        parts, channels, counts, n_bad = [], [], {}, 0
-        for ci, channel in enumerate(RADAR_CHANNELS):
-            token = sample["data"].get(channel)
-            counts[channel] = 0
-            if token is None:
-                continue
-            sd = key_sd = self.nusc.get("sample_data", token)
-            for _ in range(self.radar_sweeps + 1):
-                path = self._path(sd)
-                raw = read_radar_pcd(path)
-                m = self._sensor_to_ref(sd, ref_ego_from_global, ref_lidar_from_ego)
-                pts = radar_to_lidar_points(raw, m, (key_sd["timestamp"] - sd["timestamp"]) * 1e-6, self.radar_filter)
-                pts, bad = drop_nonfinite(pts, path, "radar")
-                n_bad += bad
-                parts.append(pts)
-                channels.append(np.full(len(pts), ci, dtype=np.int8))
-                counts[channel] += 1
-                if not sd["prev"]:
-                    break
-                sd = self.nusc.get("sample_data", sd["prev"])
-        if not parts:
-            return RADAR.empty(), np.zeros(0, np.int8), counts, n_bad
-        return np.concatenate(parts), np.concatenate(channels), counts, n_bad
+    def _sweep_file(self, sd: dict, ref: KeyframeReference) -> SweepFile:
+        m = ref.from_sensor(self._matrix("calibrated_sensor", sd["calibrated_sensor_token"]),
+                            self._matrix("ego_pose", sd["ego_pose_token"]))
+        return SweepFile(self._path(sd), sd["timestamp"], m)
+
+    def _lidar(self, ref_sd: dict, ref: KeyframeReference) -> LidarPoints:
+        older = [self._sweep_file(sd, ref) for sd in self._chain(ref_sd, self.lidar_sweeps)[1:]]
+        return assemble_lidar(self._path(ref_sd), ref_sd["timestamp"], older)
+
+    def _radar(self, sample: dict, ref: KeyframeReference) -> RadarPoints:
+        sweeps = {
+            channel: [self._sweep_file(sd, ref)
+                      for sd in self._chain(self.nusc.get("sample_data", sample["data"][channel]), self.radar_sweeps)]
+            for channel in RADAR_CHANNELS if channel in sample["data"]
+        }
+        return assemble_radar(sweeps, self.radar_filter)
 
     def _ground_truth(self, sample: dict, lidar_to_global: np.ndarray) -> GroundTruth:
         anns, labels = [], []

@@ -22,7 +22,6 @@ import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
-
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.eval.bike_racks import RackBoxes
 from lirafusion.eval.config import TP_SHORT_NAMES, DetectionConfig, EmptyClassPolicy
@@ -99,7 +98,8 @@ def breakdowns(
     racks: Mapping[str, RackBoxes] | None = None,
     bands: Sequence[tuple[float, float]] = DISTANCE_BANDS,
 ) -> Breakdown:
-    """Overall metrics (the official protocol) plus the distance and weather breakdowns."""
+    """Overall metrics (the official protocol) plus the distance and weather breakdowns, every subset over
+    `config`'s classes (a model's own: `DetectionConfig.for_classes(model_config.classes)`)."""
     config = config or DetectionConfig.cvpr_2019()
     if isinstance(frames_or_gt, EvalSet):
         es = frames_or_gt.filter(config)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
-from typing import Mapping
+from typing import Mapping, Sequence
 
 from lirafusion.classes import CLASSES
 
@@ -103,6 +103,20 @@ class DetectionConfig:
     @classmethod
     def cvpr_2019(cls) -> "DetectionConfig":
         return cls()
+
+    @classmethod
+    def for_classes(cls, classes: Sequence[str]) -> "DetectionConfig":
+        """The CVPR 2019 protocol over the classes a model predicts (`DetectorConfig.classes`).
+
+        A model trained on a subset (the paper's 7-class CenterHead, Table II) is scored over that
+        subset: the classes it cannot predict would count AP 0 and pull mAP and NDS down by a constant
+        factor. The classes keep the protocol file's order (the order its means run in), so all ten
+        give exactly `cvpr_2019()`.
+        """
+        unknown = [c for c in classes if c not in CVPR_2019_CLASS_RANGE]
+        if unknown or not classes:
+            raise ValueError(f"DetectionConfig.for_classes: need classes out of {CLASSES}, got {tuple(classes)}")
+        return cls(class_range={c: r for c, r in CVPR_2019_CLASS_RANGE.items() if c in classes})
 
     def to_devkit(self) -> dict:
         """The devkit's serialized form (DetectionConfig.deserialize accepts it when all 10 classes are in)."""

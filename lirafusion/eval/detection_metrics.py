@@ -257,8 +257,10 @@ class DetectionMetrics:
         return total / float(self.config.mean_ap_weight + len(scores))
 
     def to_dict(self) -> dict:
-        """JSON-able, with the devkit's metrics_summary.json keys (NaN written as null)."""
+        """JSON-able, with the devkit's metrics_summary.json keys (NaN written as null), plus `classes`: the
+        classes scored, those mAP and NDS average over (all ten, or a model's subset)."""
         return {
+            "classes": list(self.config.classes),
             "label_aps": {c: {str(t): _json_float(v) for t, v in d.items()} for c, d in self.label_aps.items()},
             "mean_dist_aps": {c: _json_float(v) for c, v in self.mean_dist_aps.items()},
             "mean_ap": _json_float(self.mean_ap),
@@ -276,6 +278,8 @@ class DetectionMetrics:
     def table(self) -> str:
         """The devkit's printed summary: headline numbers, then AP and TP errors per class."""
         lines = [f"mAP: {self.mean_ap:.4f}"]
+        if len(self.config.classes) < len(CLASSES):  # a model's subset: say so before its numbers are read as the devkit's
+            lines.insert(0, f"Scored over {len(self.config.classes)} of {len(CLASSES)} classes: {', '.join(self.config.classes)}")
         lines += [f"{TP_SHORT_NAMES[m]}: {v:.4f}" for m, v in self.tp_errors.items()]
         lines += [f"NDS: {self.nd_score:.4f}", f"Eval time: {self.eval_time:.2f}s", "", "Per-class results:"]
         lines.append(f"{'Object Class':<20}\t{'AP':<6}\t{'ATE':<6}\t{'ASE':<6}\t{'AOE':<6}\t{'AVE':<6}\t{'AAE':<6}\t#GT")

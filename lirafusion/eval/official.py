@@ -136,7 +136,9 @@ def gt_from_nuscenes(nusc, eval_split: str | None = None, sample_tokens: Sequenc
 
 
 def devkit_config(config: DetectionConfig):
-    """Our config as the devkit's DetectionConfig (which needs all ten classes)."""
+    """Our config as the devkit's DetectionConfig (which needs all ten classes: a model's subset,
+    `DetectionConfig.for_classes`, has no devkit equivalent, so `eval --official` runs the devkit over ten
+    and reports it beside the model's own classes)."""
     if set(config.classes) != set(CLASSES):
         raise ValueError(f"the devkit evaluates all ten classes; this config has {config.classes}")
     return DevkitConfig.deserialize(config.to_devkit())

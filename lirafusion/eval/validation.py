@@ -31,6 +31,12 @@ class ValidationResult:
     def per_class_ap(self) -> dict[str, float]:
         return dict(self.metrics["mean_dist_aps"])
 
+    @property
+    def classes(self) -> tuple[str, ...]:
+        """The classes mAP and NDS average over: the model's (`DetectionConfig.for_classes`). Results written
+        before the metrics named them (the committed zoo's) scored every class they list APs for."""
+        return tuple(self.metrics.get("classes") or self.metrics["mean_dist_aps"])
+
     def at(self, epoch: int, step: int) -> "ValidationResult":
         return ValidationResult(self.mean_ap, self.nd_score, self.metrics, self.threads, epoch, step)
 
@@ -79,7 +85,10 @@ def write_history(path: str | Path, history: list[ValidationResult]) -> None:
 
 def max_difference(ours: dict, official: dict) -> float:
     """Largest absolute difference over the headline, per-class AP and TP numbers of two metrics dicts
-    (DetectionMetrics.to_dict() or the devkit's summary); NaN pairs agree."""
+    (DetectionMetrics.to_dict() or the devkit's summary); NaN pairs agree. Both must score the same classes."""
+    if set(ours["label_aps"]) != set(official["label_aps"]):
+        raise ValueError(f"cannot compare metrics over different classes: {sorted(ours['label_aps'])} vs "
+                         f"{sorted(official['label_aps'])}")
     pairs = [(ours["mean_ap"], official["mean_ap"]), (ours["nd_score"], official["nd_score"])]
     for c, d in official["label_aps"].items():
         pairs += [(ours["label_aps"][c][str(float(t))], v) for t, v in d.items()]

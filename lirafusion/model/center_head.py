@@ -5,16 +5,22 @@ height (1, box-centre z), dim (3, log l w h), rot (2, sin cos yaw), vel (2). Tra
 CenterNet Gaussians with CenterPoint's radius rule; losses are the Gaussian focal loss on the
 heatmaps and a code-weighted L1 on the regression at object centres; decoding takes the top K
 peaks, thresholds the scores and runs circle NMS per task.
+
+With `HeadConfig.dcn_heads` (the `nuscenes_center` preset) every task's heads read deformably adapted
+features, as CenterPoint's `DCNSeparateHead` does (`DCNHeadInput`); the deformable convolution is
+implemented here in plain torch (`deform_conv2d`, the reason at its definition).
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from lirafusion.classes import CLASSES
 from lirafusion.config import HeadConfig
@@ -165,10 +171,13 @@ class GroupedSeparateHeads(nn.Module):
     one kernel call for all heads instead of one per head: ~36 small convs per layer become one.
     The first layer of every head reads the same input, so it is a plain conv to G x C_h channels.
     The final grouped conv has max(out_g) channels per group; unused ones are sliced away.
+
+    `first_layer` replaces that first conv with a module giving the same (B, G x C_h) output, each
+    head's channels computed from its own input (`DCNHeadInput`); it initialises itself.
     """
 
     def __init__(self, in_channels: int, outputs: list[tuple[str, int]], head_channels: int, num_convs: int,
-                 heatmap_bias: float):
+                 heatmap_bias: float, first_layer: nn.Module | None = None):
         super().__init__()
         if num_convs < 2:
             raise ValueError(f"head_convs must be >= 2 (hidden conv + output conv), got {num_convs}")
@@ -178,8 +187,11 @@ class GroupedSeparateHeads(nn.Module):
         layers: list[nn.Module] = []
         for i in range(num_convs - 1):
             # BN keeps torch defaults: mmdet3d's CenterHead norm_cfg is a plain BN2d.
-            layers += [nn.Conv2d(in_channels if i == 0 else g * hc, g * hc, 3, padding=1, bias=False, groups=1 if i == 0 else g),
-                       nn.BatchNorm2d(g * hc), nn.ReLU(inplace=True)]
+            if i == 0 and first_layer is not None:
+                first: nn.Module = first_layer
+            else:
+                first = nn.Conv2d(in_channels if i == 0 else g * hc, g * hc, 3, padding=1, bias=False, groups=1 if i == 0 else g)
+            layers += [first, nn.BatchNorm2d(g * hc), nn.ReLU(inplace=True)]
         self.hidden = nn.Sequential(*layers)
         self.final = nn.Conv2d(g * hc, g * self.max_out, 3, padding=1, bias=True, groups=g)
         # CenterPoint's SepHead init: Kaiming (fan_out) for the regression heads; the heatmap heads keep
@@ -213,6 +225,129 @@ class GroupedSeparateHeads(nn.Module):
         return list(torch.split(y, [n for _, n in self.outputs], dim=1))
 
 
+# --- deformable convolution (CenterPoint's DCN heads) ---------------------------------------------
+# Why not torchvision.ops.deform_conv2d: measured here (2-core x86_64, torch 2.13.0+cpu), torchvision
+# 0.28.0, the release paired with torch 2.13.0, installs beside the project's CPU torch (`pip install
+# --no-deps torchvision==0.28.0`; the only build on these machines' index is PyPI's) but does not
+# import: "RuntimeError: operator torchvision::nms does not exist" (its compiled operators do not load
+# against this torch build), so `torchvision.ops` is unusable. The convolution below is plain torch:
+# bilinear sampling with `F.grid_sample` at the displaced kernel taps (im2col), then one matmul. It is
+# autograd-correct (offsets included), runs on CUDA unchanged, and is tested against `F.conv2d` and
+# hand-computed shifted samples (tests/test_model_parts.py).
+
+
+def deform_conv2d(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
+                  stride: int = 1, padding: int = 0, dilation: int = 1,
+                  mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Deformable 2D convolution (DCN v1; modulated DCN v2 with `mask`), torchvision / mmcv semantics.
+
+    x (B, C, H, W); weight (O, C / groups, kh, kw), the conv groups read from its shape; offset
+    (B, 2 * dg * kh * kw, Ho, Wo) with dg deformable groups, channel g * 2K + 2k the row (y) and
+    + 1 the column (x) displacement of tap k = i * kw + j of group g, in input cells; mask
+    (B, dg * kh * kw, Ho, Wo) multiplies each sample. A tap of output (oy, ox) samples the input
+    bilinearly at (oy * stride - padding + i * dilation + dy, ox * stride - padding + j * dilation + dx);
+    outside the input it reads zeros (corners outside count 0), as mmcv's and torchvision's kernels do.
+    Sampling runs in fp32 (a bf16 coordinate is off by up to a third of a cell on a 180-cell map);
+    the matmul follows autocast.
+    """
+    b, c, h, w = x.shape
+    o, cg, kh, kw = weight.shape
+    if c % cg or o % (c // cg):
+        raise ValueError(f"weight {tuple(weight.shape)} does not fit {c} input channels")
+    groups, k = c // cg, kh * kw
+    ho = (h + 2 * padding - dilation * (kh - 1) - 1) // stride + 1
+    wo = (w + 2 * padding - dilation * (kw - 1) - 1) // stride + 1
+    if offset.shape[0] != b or offset.shape[1] % (2 * k) or tuple(offset.shape[2:]) != (ho, wo):
+        raise ValueError(f"offset must be (B, 2 * deform_groups * {k}, {ho}, {wo}), got {tuple(offset.shape)}")
+    dg = offset.shape[1] // (2 * k)
+    if c % dg:
+        raise ValueError(f"{dg} deformable groups do not divide {c} input channels")
+    dev = x.device
+    sdt = torch.promote_types(x.dtype, torch.float32)  # bf16 / fp16 sample in fp32, fp64 stays fp64
+    autocast = dev.type in ("cpu", "cuda") and torch.is_autocast_enabled(dev.type)
+    with torch.autocast(dev.type, enabled=False) if autocast else contextlib.nullcontext():
+        tap_y = (torch.arange(kh, device=dev) * dilation).repeat_interleave(kw).to(sdt)  # (K,)
+        tap_x = (torch.arange(kw, device=dev) * dilation).repeat(kh).to(sdt)
+        base_y = (torch.arange(ho, device=dev) * stride - padding).to(sdt)
+        base_x = (torch.arange(wo, device=dev) * stride - padding).to(sdt)
+        off = offset.to(sdt).reshape(b, dg, k, 2, ho, wo)
+        py = base_y[:, None] + tap_y[:, None, None] + off[:, :, :, 0]  # (B, dg, K, Ho, Wo)
+        px = base_x[None, :] + tap_x[:, None, None] + off[:, :, :, 1]
+        # grid_sample's align_corners=False coordinates: input cell centre i sits at (2i + 1) / size - 1.
+        grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1).reshape(b * dg, k * ho, wo, 2)
+        cols = F.grid_sample(x.to(sdt).reshape(b * dg, c // dg, h, w), grid, mode="bilinear",
+                             padding_mode="zeros", align_corners=False)  # (B dg, C / dg, K Ho, Wo)
+        cols = cols.reshape(b, dg, c // dg, k, ho * wo)
+        if mask is not None:
+            cols = cols * mask.to(sdt).reshape(b, dg, 1, k, ho * wo)
+    cols = cols.reshape(b, groups, cg * k, ho * wo)  # rows in weight order: input channel, then tap
+    wmat = weight.reshape(groups, o // groups, cg * k)
+    if not autocast:
+        cols = cols.to(torch.promote_types(wmat.dtype, x.dtype))
+        wmat = wmat.to(cols.dtype)
+    out = torch.matmul(wmat, cols).reshape(b, o, ho, wo)
+    if bias is not None:
+        out = out + bias.reshape(1, -1, 1, 1)
+    return out
+
+
+class DeformConv2d(nn.Module):
+    """mmcv's `DCN` (`DeformConv2dPack`, DCN v1): a conv whose taps are displaced, per output cell, by
+    offsets a plain conv (`conv_offset`, with bias) predicts from the same input; no bias of its own.
+    The offsets start at zero (mmcv's `init_offset`), so an untrained layer is a plain grouped conv."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, padding: int = 1,
+                 groups: int = 1, deform_groups: int = 1):
+        super().__init__()
+        if in_channels % groups or out_channels % groups:
+            raise ValueError(f"groups {groups} must divide in {in_channels} and out {out_channels} channels")
+        self.padding = padding
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels // groups, kernel_size, kernel_size))
+        nn.init.kaiming_uniform_(self.weight, nonlinearity="relu")
+        self.conv_offset = nn.Conv2d(in_channels, deform_groups * 2 * kernel_size * kernel_size, kernel_size,
+                                     padding=padding, bias=True)
+        nn.init.zeros_(self.conv_offset.weight)
+        nn.init.zeros_(self.conv_offset.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return deform_conv2d(x, self.conv_offset(x), self.weight, padding=self.padding)
+
+
+class DCNHeadInput(nn.Module):
+    """The first layer of every head in CenterPoint's `DCNSeparateHead` setting, for all tasks at once.
+
+    Per task t: c_t = DCN_cls,t(x) and r_t = DCN_reg,t(x) (3x3, `dcn_groups` conv groups, no BN or
+    activation after them, as mmdet3d's `feature_adapt_cls` / `feature_adapt_reg`); the heatmap
+    head's first 3x3 conv reads c_t, each of its R regression heads' first conv reads r_t. The
+    heatmap first convs are one grouped conv over the c_t, the regression ones one over the r_t (a
+    group per task, giving its R x C_h channels): two kernel calls, no copy of r_t per head. Out:
+    (B, G x C_h) with the heads ordered all heatmaps (task order), then task 0's regression heads,
+    task 1's, ...; `CenterHead` orders its `GroupedSeparateHeads` outputs so.
+    """
+
+    def __init__(self, in_channels: int, tasks: int, regression_heads: int, head_channels: int, dcn_groups: int):
+        super().__init__()
+        if in_channels % dcn_groups:
+            raise ValueError(f"dcn_groups {dcn_groups} must divide the head's shared channels {in_channels}")
+        self.adapt_cls = nn.ModuleList(DeformConv2d(in_channels, in_channels, 3, 1, dcn_groups) for _ in range(tasks))
+        self.adapt_reg = nn.ModuleList(DeformConv2d(in_channels, in_channels, 3, 1, dcn_groups) for _ in range(tasks))
+        hc, r = head_channels, regression_heads
+        self.cls_conv = nn.Conv2d(tasks * in_channels, tasks * hc, 3, padding=1, bias=False, groups=tasks)
+        self.reg_conv = nn.Conv2d(tasks * in_channels, tasks * r * hc, 3, padding=1, bias=False, groups=tasks)
+        # As GroupedSeparateHeads: Kaiming (fan_out, one head's) for the regression heads, torch's default
+        # for the heatmap heads (their grouped-conv default equals a separate conv's: same fan_in).
+        for j in range(tasks * r):
+            nn.init.kaiming_normal_(self.reg_conv.weight.data[j * hc:(j + 1) * hc], mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # The adapted maps take x's memory format: grouped convs on channels-last run several times faster
+        # on CPU (GroupedSeparateHeads.forward), and the head's later layers then stay channels-last.
+        fmt = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+        cls = torch.cat([dcn(x) for dcn in self.adapt_cls], dim=1).contiguous(memory_format=fmt)
+        reg = torch.cat([dcn(x) for dcn in self.adapt_reg], dim=1).contiguous(memory_format=fmt)
+        return torch.cat([self.cls_conv(cls), self.reg_conv(reg)], dim=1)
+
+
 class CenterHead(nn.Module):
     def __init__(self, in_channels: int, config: HeadConfig, grid: BevGrid):
         super().__init__()
@@ -233,8 +368,14 @@ class CenterHead(nn.Module):
         )
         self.head_outputs = [(t, name, n) for t, task in enumerate(config.tasks)
                              for name, n in {"heatmap": len(task), **HEAD_OUTPUTS}.items()]
+        first = None
+        if config.dcn_heads:
+            # DCNHeadInput's order: every task's heatmap head, then each task's regression heads.
+            self.head_outputs = sorted(self.head_outputs, key=lambda h: h[1] != "heatmap")  # stable
+            first = DCNHeadInput(config.share_channels, len(config.tasks), len(HEAD_OUTPUTS), config.head_channels,
+                                 config.dcn_groups)
         self.heads = GroupedSeparateHeads(config.share_channels, [(name, n) for _, name, n in self.head_outputs],
-                                          config.head_channels, config.head_convs, config.heatmap_init_bias)
+                                          config.head_channels, config.head_convs, config.heatmap_init_bias, first)
         self.register_buffer("code_weights", torch.tensor(config.code_weights, dtype=torch.float32), persistent=False)
 
     def forward(self, x: torch.Tensor) -> list[dict[str, torch.Tensor]]:
@@ -348,5 +489,5 @@ def head_grid(point_range: Sequence[float], voxel_size: Sequence[float], out_siz
                    float(voxel_size[0]) * out_size_factor, float(voxel_size[1]) * out_size_factor)
 
 
-__all__ = ["CenterHead", "GroupedSeparateHeads", "BevGrid", "TaskTargets", "DecodedBoxes", "gaussian_radius",
+__all__ = ["CenterHead", "GroupedSeparateHeads", "DCNHeadInput", "DeformConv2d", "deform_conv2d", "BevGrid", "TaskTargets", "DecodedBoxes", "gaussian_radius",
            "draw_gaussians", "gaussian_focal_loss", "circle_nms", "head_grid", "HEAD_OUTPUTS", "CODE_SIZE"]

@@ -1,39 +1,56 @@
-"""Detection on your own point files (`main.py detect`): reading them into the model's frame, picking
-a zoo checkpoint for them, and writing the boxes.
+"""Detection on your own point files or on one dataset sample (`main.py detect`): the sweeps put
+together by the loader's own code (`lirafusion/data/sweeps.py`), a zoo checkpoint picked for them,
+the boxes written.
 
-The LiDAR file (nuScenes `.pcd.bin`, sensor frame) defines the frame the model works in and the
-boxes come back in. Each radar file (nuScenes radar PCD, sensor frame) is filtered with the
-devkit's default states plus pdh0 (`RadarFilter()`), then placed by nuScenes' standard mounting
-of its channel (the real calibrated_sensor table) — sensor -> ego -> LiDAR — unless a
-calibrated_sensor JSON gives that sensor's (or LIDAR_TOP's) record. A single sweep each: dt is 0
-for every point.
+Files. The newest LiDAR sweep is the keyframe: its sensor frame is the frame the model works in and
+the boxes come back in. A sweep's time is the "timestamp" of its --poses entry, else the number that
+ends a nuScenes-style name (`..._<timestamp_us>.pcd.bin`, `.pcd`); a sensor with several sweeps
+needs every time (they order the sweeps and give dt = keyframe time - sweep time). Given ego poses
+(a JSON object: file name -> {"translation": [x, y, z], "rotation": [w, x, y, z], "timestamp": µs},
+the timestamp optional, as nuScenes' ego_pose records), every sweep goes sensor -> ego(t_sweep) ->
+global -> ego(t_key) -> LiDAR, as in training; without them the ego is taken to stand still. Each
+radar file (nuScenes radar PCD) is filtered with the devkit's default states plus pdh0
+(`RadarFilter()`); sensors are placed by nuScenes' standard mounting of their channel (the real
+calibrated_sensor table) unless a calibrated_sensor JSON gives that sensor's (or LIDAR_TOP's)
+record. Each sensor keeps the newest sweeps up to the model's count (`config.input`).
+
+A sample. `--sample TOKEN` loads the frame with `NuScenesFrames.for_inputs`, exactly as validation.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import re
+from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from lirafusion.config import DetectorConfig
+from lirafusion.config import DetectorConfig, InputConfig
 from lirafusion.data.calibration import load_calibration_json, standard_mounts
-from lirafusion.data.frame import Boxes
-from lirafusion.data.nuscenes_frames import radar_to_lidar_points
-from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
-from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR
-from lirafusion.data.sensors import LIDAR_CHANNEL
-from lirafusion.errors import LiraFusionError
-from lirafusion.geometry import invert_transform, lwh_to_wlh, transform_matrix
+from lirafusion.data.drive import Pose
+from lirafusion.data.frame import Boxes, Frame
+from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.data.pointfiles import RadarFilter
+from lirafusion.data.schema import LIDAR, RADAR
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
+from lirafusion.data.sweeps import KeyframeReference, SweepFile, assemble_lidar, assemble_radar
+from lirafusion.errors import DataFileError, LiraFusionError
+from lirafusion.geometry import lwh_to_wlh, transform_matrix
 from lirafusion.model.checkpoint_files import folder_checkpoint
 from lirafusion.model.detector import Detections
 from lirafusion.model.inputs import Batch, crop_to_range
 
 log = logging.getLogger(__name__)
 
-SINGLE_SWEEP_DT_S = 0.0
+LIDAR_SUFFIX = ".pcd.bin"
+RADAR_SUFFIX = ".pcd"
+# nuScenes names a sweep <log>__<CHANNEL>__<timestamp µs>.pcd(.bin): the number before the suffix.
+NAME_TIMESTAMP = re.compile(r"_(\d+)\.pcd(?:\.bin)?$")
 # Zoo preference: with radar, the fullest fusion; without, the LiDAR-only model first.
 ZOO_ORDER_WITH_RADAR = ("full_cs", "full_cc", "middle_cs", "middle_cc", "early", "lo")
 ZOO_ORDER_LIDAR_ONLY = ("lo", "early", "full_cs", "full_cc", "middle_cs", "middle_cc")
@@ -43,55 +60,220 @@ class UsageError(LiraFusionError):
     """A bad command-line value (exit code 2, no traceback)."""
 
 
+@dataclass(frozen=True)
+class EgoPose:
+    """One --poses entry: the ego vehicle (ego -> global) when the sweep was taken."""
+
+    pose: Pose
+    timestamp_us: int | None
+
+
+@dataclass(frozen=True)
+class EgoPoses:
+    """A --poses file: {file name: EgoPose}."""
+
+    source: Path
+    entries: dict[str, EgoPose]
+
+    def get(self, path: Path) -> EgoPose:
+        entry = self.entries.get(path.name)
+        if entry is None:
+            raise UsageError(f"--poses {self.source}: no entry for {path.name}; every sweep used needs its ego pose")
+        return entry
+
+
+@dataclass(frozen=True)
+class TimedFile:
+    path: Path
+    timestamp_us: int | None  # None only for a sensor's single sweep whose time nothing gives
+
+
 @dataclass
 class DetectInputs:
     lidar: np.ndarray  # (N, 5) LIDAR schema, LiDAR frame
     radar: np.ndarray  # (M, 7) RADAR schema, LiDAR frame
-    radar_counts: dict[str, int]  # channel -> points kept after filtering
+    num_lidar_sweeps: int  # keyframe included
+    num_radar_sweeps: dict[str, int]  # per channel, keyframe sweep included; 0 for a channel not given
+
+    @classmethod
+    def from_frame(cls, frame: Frame) -> "DetectInputs":
+        return cls(frame.lidar, frame.radar, frame.num_lidar_sweeps, dict(frame.num_radar_sweeps))
 
 
 def channel_files(values: list[str], what: str, allowed: tuple[str, ...]) -> dict[str, Path]:
     """`CHANNEL=FILE` arguments -> {channel: path}, refusing unknown or repeated channels."""
     out: dict[str, Path] = {}
+    for channel, path in _channel_pairs(values, what, allowed):
+        if channel in out:
+            raise UsageError(f"--{what}: channel {channel} given twice")
+        out[channel] = path
+    return out
+
+
+def _channel_pairs(values: list[str], what: str, allowed: tuple[str, ...]) -> list[tuple[str, Path]]:
+    out = []
     for v in values:
         channel, sep, file = v.partition("=")
         if not sep or not channel or not file:
             raise UsageError(f"--{what} {v!r}: expected CHANNEL=FILE, e.g. RADAR_FRONT=front.pcd")
         if channel not in allowed:
             raise UsageError(f"--{what} {v!r}: unknown channel {channel!r}; channels are {', '.join(allowed)}")
-        if channel in out:
-            raise UsageError(f"--{what}: channel {channel} given twice")
-        out[channel] = Path(file)
+        out.append((channel, Path(file)))
     return out
 
 
-def sensor_to_lidar(channel: str, calibrations: dict[str, Path]) -> np.ndarray:
-    """4x4 radar sensor -> LiDAR transform: inverse(LiDAR mount) @ radar mount."""
-    mounts = standard_mounts()
+def expand_files(values: Sequence[Path], suffix: str, what: str) -> list[Path]:
+    """Files and folders (each meaning its `*suffix` files) -> the files, each checked to exist once."""
+    out: list[Path] = []
+    for v in values:
+        if v.is_dir():
+            found = sorted(v.glob(f"*{suffix}"))
+            if not found:
+                raise UsageError(f"{v}: folder holds no {suffix} files")
+            out.extend(found)
+        elif v.exists():
+            out.append(v)
+        else:
+            raise DataFileError(v, f"{what} file does not exist")
+    seen: set[Path] = set()
+    for p in out:
+        if p.resolve() in seen:
+            raise UsageError(f"{p}: {what} file given twice")
+        seen.add(p.resolve())
+    return out
 
-    def mount(ch: str) -> np.ndarray:
-        spec = load_calibration_json(calibrations[ch]) if ch in calibrations else mounts[ch]
-        return transform_matrix(spec.mount.translation, spec.mount.rotation)
 
-    return invert_transform(mount(LIDAR_CHANNEL)) @ mount(channel)
+def radar_files(values: list[str]) -> dict[str, list[Path]]:
+    """`CHANNEL=FILE|FOLDER` arguments, repeatable per channel -> {channel: files}."""
+    grouped: dict[str, list[Path]] = {}
+    for channel, path in _channel_pairs(values, "radar", RADAR_CHANNELS):
+        grouped.setdefault(channel, []).append(path)
+    return {ch: expand_files(paths, RADAR_SUFFIX, "radar") for ch, paths in grouped.items()}
 
 
-def read_inputs(lidar_path: Path, radar_paths: dict[str, Path], calibrations: dict[str, Path]) -> DetectInputs:
-    raw = read_lidar_bin(lidar_path)
-    raw, _ = drop_nonfinite(raw, lidar_path, "LiDAR")
-    lidar = np.empty((len(raw), len(LIDAR)), np.float32)
-    lidar[:, LIDAR.indices("x", "y", "z", "intensity")] = LIDAR_FILE.cols(raw, "x", "y", "z", "intensity")
-    lidar[:, LIDAR.index("dt")] = SINGLE_SWEEP_DT_S  # the ring column is not a model input
-    parts, counts = [], {}
-    for channel, path in radar_paths.items():
-        pts = read_radar_pcd(path)
-        r = radar_to_lidar_points(pts, sensor_to_lidar(channel, calibrations), SINGLE_SWEEP_DT_S, RadarFilter())
-        r, _ = drop_nonfinite(r, path, "radar")
-        log.info("%s: %d of %d radar returns kept by the state filter", path, len(r), len(pts))
-        parts.append(r)
-        counts[channel] = len(r)
-    radar = np.concatenate(parts) if parts else RADAR.empty()
-    return DetectInputs(lidar, radar.astype(np.float32, copy=False), counts)
+def _number_list(rec: dict, key: str, n: int, source: Path, name: str) -> list[float]:
+    v = rec.get(key)
+    if not isinstance(v, list) or len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise DataFileError(source, f"entry {name!r}: {key!r} must be a list of {n} numbers, got {v!r}")
+    return v
+
+
+def read_poses(path: Path) -> EgoPoses:
+    """A --poses JSON: {file name: {"translation": [x, y, z], "rotation": [w, x, y, z], "timestamp": µs}}
+    (timestamp optional); a key's folders are ignored, so nuScenes' `filename` works as a key."""
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataFileError(path, "poses file does not exist") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataFileError(path, f"cannot read poses file: {e}") from None
+    except json.JSONDecodeError as e:
+        raise DataFileError(path, f"poses file is not valid JSON: {e}") from None
+    if not isinstance(raw, dict):
+        raise DataFileError(path, "poses must be a JSON object {file name: {translation, rotation, timestamp}}")
+    entries: dict[str, EgoPose] = {}
+    for key, rec in raw.items():
+        name = Path(key).name
+        if not isinstance(rec, dict):
+            raise DataFileError(path, f"entry {key!r} must be an object with translation, rotation (w x y z), timestamp")
+        if name in entries:
+            raise DataFileError(path, f"two entries for the file name {name}")
+        stamp = rec.get("timestamp")
+        if stamp is not None and (not isinstance(stamp, int) or isinstance(stamp, bool)):
+            raise DataFileError(path, f"entry {key!r}: timestamp must be a whole number of µs, got {stamp!r}")
+        pose = Pose(_number_list(rec, "translation", 3, path, key), _number_list(rec, "rotation", 4, path, key))
+        if not np.linalg.norm(pose.rotation) > 0:
+            raise DataFileError(path, f"entry {key!r}: rotation is not a quaternion (w x y z), got {rec['rotation']}")
+        entries[name] = EgoPose(pose, stamp)
+    return EgoPoses(path, entries)
+
+
+def name_timestamp(path: Path) -> int | None:
+    m = NAME_TIMESTAMP.search(path.name)
+    return int(m.group(1)) if m else None
+
+
+def order_sweeps(paths: list[Path], poses: EgoPoses | None, what: str) -> list[TimedFile]:
+    """One sensor's sweeps, newest first, each with its time (--poses entry, else the file name)."""
+    files = []
+    for p in paths:
+        entry = poses.entries.get(p.name) if poses is not None else None
+        stamp = entry.timestamp_us if entry is not None else None
+        files.append(TimedFile(p, stamp if stamp is not None else name_timestamp(p)))
+    if len(files) == 1:
+        return files
+    for f in files:
+        if f.timestamp_us is None:
+            raise UsageError(f"{f.path}: no timestamp: with several {what} sweeps each needs one, in its name "
+                             "(..._<timestamp_us>.pcd.bin or .pcd) or in its --poses entry")
+    files.sort(key=lambda f: f.timestamp_us, reverse=True)
+    for a, b in pairwise(files):
+        if a.timestamp_us == b.timestamp_us:
+            raise UsageError(f"{a.path} and {b.path}: the same timestamp {a.timestamp_us}")
+    return files
+
+
+def _mount(channel: str, calibrations: dict[str, Path]) -> np.ndarray:
+    """4x4 sensor -> ego: the channel's calibration JSON, else its standard nuScenes mount."""
+    spec = load_calibration_json(calibrations[channel]) if channel in calibrations else standard_mounts()[channel]
+    return transform_matrix(spec.mount.translation, spec.mount.rotation)
+
+
+def _newest(files: list[TimedFile], n: int, what: str) -> list[TimedFile]:
+    if len(files) > n:
+        log.info("%s: using the newest %d of %d sweeps (the model's count)", what, n, len(files))
+    return files[:n]
+
+
+def assemble_files(lidar: list[TimedFile], radar: dict[str, list[TimedFile]], inputs: InputConfig,
+                   poses: EgoPoses | None, calibrations: dict[str, Path]) -> DetectInputs:
+    """A user's sweeps (each sensor's newest first) -> the model's points, by the loader's own assembly."""
+    lidar = _newest(lidar, inputs.lidar_sweeps, "LiDAR")
+    radar = {ch: _newest(files, inputs.radar_sweeps, ch) for ch, files in radar.items()}
+
+    def global_from_ego(f: TimedFile) -> np.ndarray:
+        if poses is None:
+            return np.eye(4)  # no poses: the ego stood still
+        p = poses.get(f.path).pose
+        return transform_matrix(p.translation, p.rotation)
+
+    lidar_mount = _mount(LIDAR_CHANNEL, calibrations)
+    ref = KeyframeReference.at(lidar_mount, global_from_ego(lidar[0]))
+
+    def sweep(f: TimedFile, mount: np.ndarray) -> SweepFile:
+        return SweepFile(f.path, f.timestamp_us or 0, ref.from_sensor(mount, global_from_ego(f)))
+
+    n_older = len(lidar) - 1 + sum(len(files) - 1 for files in radar.values())
+    if poses is None and n_older:
+        log.warning("no --poses: %d older sweeps are stacked without ego-motion compensation (the ego is taken "
+                    "to stand still)", n_older)
+    points = assemble_lidar(lidar[0].path, lidar[0].timestamp_us or 0, [sweep(f, lidar_mount) for f in lidar[1:]])
+    returns = assemble_radar(
+        {ch: [sweep(f, _mount(ch, calibrations)) for f in files] for ch, files in radar.items()}, RadarFilter()
+    )
+    per_channel = np.bincount(returns.channel, minlength=len(RADAR_CHANNELS))
+    for ci, ch in enumerate(RADAR_CHANNELS):
+        if returns.num_sweeps[ch]:
+            log.info("%s: %d sweeps, %d returns kept by the state filter", ch, returns.num_sweeps[ch], per_channel[ci])
+    return DetectInputs(points.points, returns.points, points.num_sweeps, returns.num_sweeps)
+
+
+def sample_inputs(dataroot: Path, version: str, sample_token: str, inputs: InputConfig) -> DetectInputs:
+    """One sample of a nuScenes dataset, loaded as validation loads it."""
+    return DetectInputs.from_frame(NuScenesFrames.for_inputs(dataroot, version, inputs).frame(sample_token))
+
+
+def fewer_sweeps_warning(inputs: InputConfig, got: DetectInputs, uses_radar: bool) -> str | None:
+    """A one-line warning when the model gets fewer LiDAR or radar sweeps than it was trained with."""
+    short = []
+    if got.num_lidar_sweeps < inputs.lidar_sweeps:
+        short.append(f"with {inputs.lidar_sweeps} LiDAR sweeps but gets {got.num_lidar_sweeps}")
+    radar = [n for n in got.num_radar_sweeps.values() if n]  # the sensors given; the fewest counts
+    if uses_radar and radar and min(radar) < inputs.radar_sweeps:
+        short.append(f"with {inputs.radar_sweeps} radar sweeps per sensor but gets {min(radar)}")
+    if not short:
+        return None
+    return f"the model was trained {' and '.join(short)} (keyframe included): expect lower accuracy"
 
 
 def default_checkpoint(zoo: Path, with_radar: bool) -> Path:

@@ -31,7 +31,7 @@ from lirafusion.data.schema import LIDAR
 from lirafusion.model.backbone2d import Second2D
 from lirafusion.model.center_head import CenterHead, DecodedBoxes, GroupedSeparateHeads, head_grid
 from lirafusion.model.gated_fusion import GatedFusion, GateMaps
-from lirafusion.model.inputs import Batch, stack_fused_tensors
+from lirafusion.model.inputs import Batch, fused_radar_rows, stack_fused_tensors
 from lirafusion.model.neck import SecondFPN
 from lirafusion.model.radar_stream import PillarFeatureNet, RadarStream
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
@@ -183,15 +183,22 @@ class LiRaFusionDetector(nn.Module):
         return list(batch.lidar)
 
     def voxelize_lidar(self, points: list[torch.Tensor]) -> Voxels:
+        """The sparse encoder's voxels; in early/full the stacked radar rows keep their slots and their
+        voxels against the caps (model/voxelize.py), which the official code lets LiDAR take."""
         v, r = self.config.lidar.voxel, self.config.input.point_range
-        return voxelize_batch(points, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training))
+        radar = [fused_radar_rows(p) for p in points] if self.fusion_mode.early_fusion else None
+        return voxelize_batch(points, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training),
+                              radar=radar, what="LiDAR voxels")
 
     def voxelize_radar(self, radar: list[torch.Tensor]) -> Voxels | None:
         """Radar pillars, or None when no frame of the batch has a radar point."""
         if sum(len(p) for p in radar) == 0:
             return None
         v, r = self.config.radar.pillar, self.config.input.point_range
-        return voxelize_batch(radar, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training))
+        # Every row is radar, so what the caps drop is counted (and logged) as radar.
+        rows = [torch.ones(len(p), dtype=torch.bool, device=p.device) for p in radar]
+        return voxelize_batch(radar, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training),
+                              radar=rows, what="radar pillars")
 
     def radar_canvas(self, pillars: Voxels | None, batch_size: int, like: torch.Tensor) -> torch.Tensor:
         assert self.radar_stream is not None

@@ -103,3 +103,10 @@ def stack_fused_tensors(lidar: torch.Tensor, radar: torch.Tensor) -> torch.Tenso
     out[len(lidar) :, FUSED.indices(*radar_cols)] = radar
     out[len(lidar) :, FUSED.index("sensor_flag")] = RADAR_FLAG
     return out
+
+
+def fused_radar_rows(points: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: the radar rows of FUSED points (voxelization reserves their slots)."""
+    if points.ndim != 2 or points.shape[1] != len(FUSED):
+        raise ValueError(f"expected (N, {len(FUSED)}) {FUSED.name} points {FUSED.columns}, got {tuple(points.shape)}")
+    return points[:, FUSED.index("sensor_flag")] == RADAR_FLAG
