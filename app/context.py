@@ -21,7 +21,8 @@ class AppContext:
     @classmethod
     def create(cls, source: FrameSource, zoo: ModelZoo) -> "AppContext":
         def predict(key: InferenceKey) -> Prediction:
-            return zoo.predict(source.frame(key.sample_token), key.settings)
+            # Each model reads the sample assembled with its own sweep counts, not the displayed ones.
+            return zoo.predict(source.frame(key.sample_token, zoo.input_for(key.settings)), key.settings)
 
         return cls(source, zoo, InferenceWorker(predict))
 

@@ -3,4 +3,5 @@ without loading the app (`main.py --help` stays fast)."""
 
 DEFAULT_HOST = "127.0.0.1"  # this machine only: viser's own default is every interface
 DEFAULT_PORT = 8080
+MAX_PORT = 65535  # the highest TCP port
 DEFAULT_PRESET = "lite"  # the preset that runs interactively on 2 cores (docs/design.md §2)

@@ -275,6 +275,7 @@ def run_desktop(
     app = gui.Application.instance
     app.initialize()
     viewer = DesktopViewer(ctx, source.scene_index(scene) if scene else 0, frame)
+    screenshot_failed = threading.Event()
 
     def background():
         # A screenshot waits for the first detections (at most until the time limit), lets the window
@@ -290,13 +291,16 @@ def run_desktop(
                 try:
                     _grab_window(Path(screenshot), viewer)
                     log.info("desktop screenshot: %s", screenshot)
-                except Exception:
-                    log.exception("desktop screenshot failed")
+                except Exception as e:  # reported by the exit code; the window still closes
+                    log.error("desktop screenshot %s failed: %s", screenshot, e)
+                    screenshot_failed.set()
                 finally:
                     done.set()
 
             app.post_to_main_thread(viewer.window, grab)
-            done.wait(60)
+            if not done.wait(60):
+                log.error("desktop screenshot %s: the window did not answer within 60 s", screenshot)
+                screenshot_failed.set()
         elif quit_after_s is not None:
             time.sleep(max(0.0, quit_after_s - (time.monotonic() - t0)))
         if quit_after_s is not None:
@@ -307,4 +311,4 @@ def run_desktop(
     app.run()
     viewer.controller.close()
     ctx.close()
-    return 0
+    return 1 if screenshot_failed.is_set() else 0

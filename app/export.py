@@ -14,6 +14,7 @@ from PIL import Image
 from app.prediction import Prediction
 from lirafusion.data.frame import Frame
 from lirafusion.eval.results_json import Modality, results_from_boxes
+from lirafusion.files import atomic_write_bytes
 
 
 def results_dict(frames_and_predictions: Sequence[tuple[Frame, Prediction]]) -> dict:
@@ -38,5 +39,4 @@ def png_bytes(img: np.ndarray) -> bytes:
 def save_png(path: str | Path, img: np.ndarray) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(png_bytes(img))
-    return path
+    return atomic_write_bytes(path, png_bytes(img))

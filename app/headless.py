@@ -8,8 +8,8 @@ Detections come through a `DetectionController` and the shared worker, the same 
 
 from __future__ import annotations
 
-import json
 import logging
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +29,11 @@ from app.offscreen import BoxSet, OffscreenRenderer, chase_camera, get_renderer
 from app.prediction import ModelSettings
 from app.scene_draw import filter_boxes
 from lirafusion.config import FusionMode, GateMode
+from lirafusion.files import atomic_write_json, check_inside, safe_name
 
 log = logging.getLogger(__name__)
+
+_FRAME_PART = re.compile(r"(\d+)(?:-(\d+))?")  # an index or a range; no sign, so -1 is refused
 
 
 def parse_settings(text: str) -> ModelSettings:
@@ -61,16 +64,16 @@ def parse_frames(text: str, n_frames: int) -> list[int]:
     if text.strip() == "all":
         return list(range(n_frames))
     out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                out.extend(range(a, b + 1))
-            elif part:
-                out.append(int(part))
-        except ValueError:
-            raise ValueError(f"frames {text!r}: {part!r} is not an index or a range a-b") from None
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        m = _FRAME_PART.fullmatch(part)
+        if m is None:
+            raise ValueError(f"frames {text!r}: {part!r} is not an index or a range a-b (indices start at 0)")
+        a, b = int(m[1]), int(m[2] if m[2] is not None else m[1])
+        if b < a:
+            raise ValueError(f"frames {text!r}: range {part!r} is empty (its start is after its end)")
+        out.extend(range(a, b + 1))
+    if not out:
+        raise ValueError(f"frames {text!r}: no frame named")
     bad = [i for i in out if not 0 <= i < n_frames]
     if bad:
         raise ValueError(f"frames {bad} out of range: the scene has {n_frames} keyframes (0..{n_frames - 1})")
@@ -86,25 +89,31 @@ class RenderOptions:
     show_gt: bool = True
 
 
-def render_frames(
-    source: FrameSource,
-    zoo: ModelZoo,
-    scenes: Sequence[str],
-    frames: str,
-    settings: Sequence[ModelSettings],
-    out_dir: str | Path,
-    options: RenderOptions = RenderOptions(),
-    renderer: OffscreenRenderer | None = None,
-) -> list[Path]:
-    """Render every (scene, frame, settings) combination; returns the files written."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+RenderJob = tuple[int, int, ModelSettings]  # (scene index, frame index, settings)
+
+
+def plan_jobs(source: FrameSource, scenes: Sequence[str], frames: str,
+              settings: Sequence[ModelSettings]) -> list[RenderJob]:
+    """Every (scene, frame, settings) combination, checked before anything is rendered or written."""
     jobs = []
     for name in scenes:
         si = source.scene_index(name)
         for fi in parse_frames(frames, len(source.scenes[si].sample_tokens)):
-            for s in settings:
-                jobs.append((si, fi, s))
+            jobs.extend((si, fi, s) for s in settings)
+    return jobs
+
+
+def render_frames(
+    source: FrameSource,
+    zoo: ModelZoo,
+    jobs: Sequence[RenderJob],
+    out_dir: str | Path,
+    options: RenderOptions = RenderOptions(),
+    renderer: OffscreenRenderer | None = None,
+) -> list[Path]:
+    """Render every job of `plan_jobs`; returns the files written."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     renderer = renderer or get_renderer(options.width, options.height)
     ctx = AppContext.create(source, zoo)
     controller = DetectionController(ctx.worker)
@@ -126,21 +135,24 @@ def render_one(
     frame = source.frame(source.token(scene_index, frame_index))
     pred = controller.compute(frame.sample_token, settings)
     shown = filter_boxes(pred.boxes, options.score_threshold, None)
-    stem = f"{frame.scene_name}_{frame_index:03d}_{pred.settings.slug}"
+    # The scene name comes from the dataset: one safe path component, and the result must stay in out_dir.
+    stem = f"{safe_name(frame.scene_name, 'scene name')}_{frame_index:03d}_{pred.settings.slug}"
+
+    def out(suffix: str) -> Path:
+        return check_inside(out_dir / f"{stem}_{suffix}", out_dir)
+
     gt = frame.gt.boxes if options.show_gt else filter_boxes(frame.gt.boxes, None, frozenset())
     files = []
     img3d = renderer.render(frame, [BoxSet(gt, colormap.GT_COLOR), BoxSet(shown, colormap.PRED_COLOR)],
                             chase_camera(frame, options.width, options.height))
-    files.append(save_png(out_dir / f"{stem}_3d.png", img3d))
+    files.append(save_png(out("3d.png"), img3d))
     bev = render_bev(frame, [BoxLayer(gt, colormap.GT_COLOR), BoxLayer(shown, colormap.PRED_COLOR)],
                      BevView(size_px=options.bev_px), title=f"{frame.scene_name} #{frame_index} - {pred.settings.label}")
-    files.append(save_png(out_dir / f"{stem}_bev.png", bev))
+    files.append(save_png(out("bev.png"), bev))
     if pred.gates is not None:
-        files.append(save_png(out_dir / f"{stem}_gates.png", gate_images.summary_image(pred.gates)))
+        files.append(save_png(out("gates.png"), gate_images.summary_image(pred.gates)))
     report = frame_metrics_dict(frame, pred, options.score_threshold)
     report["files"] = [p.name for p in files]
     report["renderer"] = renderer.backend.value
-    path = out_dir / f"{stem}_metrics.json"
-    path.write_text(json.dumps(report, indent=2) + "\n")
-    files.append(path)
+    files.append(atomic_write_json(out("metrics.json"), report, indent=2))
     return files

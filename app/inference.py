@@ -68,6 +68,7 @@ class InferenceWorker:
         self._cv = threading.Condition()
         self._closed = False
         self.runs = 0  # model runs (cache misses), for the tests and the benchmark
+        self.hits = 0  # requests answered from the cache
         self.failures = 0
         self._thread = threading.Thread(target=self._loop, name="lirafusion-inference", daemon=True)
         self._thread.start()
@@ -91,6 +92,7 @@ class InferenceWorker:
             p = self._cache.get(key)
             if p is not None:
                 self._cache.move_to_end(key)
+                self.hits += 1
                 fut = _done_future(p)
             else:
                 fut = Future()
@@ -143,7 +145,7 @@ class InferenceWorker:
 
     def stats(self) -> dict[str, int]:
         with self._cv:
-            return {"runs": self.runs, "failures": self.failures, "cached": len(self._cache), "cache_bytes": self._bytes}
+            return {"runs": self.runs, "hits": self.hits, "failures": self.failures, "cached": len(self._cache), "cache_bytes": self._bytes}
 
     # ----- worker -----
 

@@ -90,10 +90,14 @@ class ModelZoo:
 
     @property
     def input_config(self) -> InputConfig:
-        """What the frame loader must deliver (every variant of a preset reads the same input)."""
+        """The input the viewers draw: the user's checkpoint's, else the preset's (each model's may differ)."""
         if self._user_config is not None:
             return self._user_config.input
         return preset(self.preset_name).input
+
+    def input_for(self, settings: ModelSettings) -> InputConfig:
+        """What the frame loader must deliver to the model behind `settings`: its own sweep counts."""
+        return self.config(self.spec(settings.canonical())).input
 
     def spec(self, settings: ModelSettings) -> ModelSpec:
         variant = settings.variant

@@ -319,5 +319,10 @@ def get_renderer(width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1], ba
     backend = backend or probe_backends().require()
     key = (width, height, backend)
     if key not in _RENDERERS:
+        if _RENDERERS:
+            # A second Filament renderer cannot be destroyed cleanly: the process would abort at exit
+            # (after all its work, with exit code 134). Say so now instead.
+            raise OffscreenUnavailable(f"this process already renders at {next(iter(_RENDERERS))[:2]}; one "
+                                       f"offscreen size per process, not also {width}x{height}")
         _RENDERERS[key] = OffscreenRenderer(width, height, backend)
     return _RENDERERS[key]

@@ -7,6 +7,7 @@ methods the session calls to fill it. No panel draws into the 3D scene or holds 
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,12 +26,27 @@ BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
 Changes = Callable[..., None]  # called with keyword changes, e.g. on_model(radar=False)
 
 
+def on_value(handle, lock: AbstractContextManager, fn: Callable[[], None]) -> None:
+    """`handle.on_update`, running `fn` (which reads the widgets) under the tab's lock.
+
+    viser runs update callbacks on a thread pool, so two quick edits' callbacks can run in either order;
+    a value read before taking the lock could then be applied last, leaving the tab's state behind its
+    widget. Read under the lock, whichever callback runs last applies the latest value.
+    """
+
+    def callback(_) -> None:
+        with lock:
+            fn()
+
+    handle.on_update(callback)
+
+
 class FramesPanel:
     """Scene, keyframe slider, prev/next, playback."""
 
     def __init__(self, gui, source: FrameSource, state: ClientState, on_scene: Callable[[str], None],
                  on_frame: Callable[[int], None], on_step: Callable[[int], None], on_play: Callable[[bool], None],
-                 on_fps: Callable[[float], None]):
+                 on_fps: Callable[[float], None], lock: AbstractContextManager):
         labels = [s.label for s in source.scenes]
         with gui.add_folder("Frames"):
             self.scene = gui.add_dropdown("scene", labels, initial_value=labels[state.scene_index])
@@ -40,15 +56,16 @@ class FramesPanel:
             self.play = gui.add_checkbox("play", state.playing)
             self.fps = gui.add_number("fps", state.fps, min=0.1, max=MAX_FPS, step=0.1)
             self.info = gui.add_markdown("")
-        self.scene.on_update(lambda _: on_scene(self.scene.value))
-        self.frame.on_update(lambda _: on_frame(int(self.frame.value)))
+        on_value(self.scene, lock, lambda: on_scene(self.scene.value))
+        on_value(self.frame, lock, lambda: on_frame(int(self.frame.value)))
         self.step.on_click(lambda _: on_step(-1 if self.step.value.startswith("◀") else 1))
-        self.play.on_update(lambda _: on_play(bool(self.play.value)))
-        self.fps.on_update(lambda _: on_fps(float(self.fps.value)))
+        on_value(self.play, lock, lambda: on_play(bool(self.play.value)))
+        on_value(self.fps, lock, lambda: on_fps(float(self.fps.value)))
 
-    def show_frame(self, index: int, n_frames: int) -> None:
+    def show_frame(self, index: int, n_frames: int, move_slider: bool = True) -> None:
         """Move the slider (its callback then sees the frame already shown) before changing its range."""
-        self.frame.value = index
+        if move_slider:
+            self.frame.value = index
         self.frame.max = max(n_frames - 1, 1)
 
 
@@ -62,7 +79,7 @@ def _model_widgets(gui, prefix: str, settings) -> tuple:
 class ModelPanel:
     """The model setting (radar, fusion, gating) and what of its output is drawn."""
 
-    def __init__(self, gui, state: ClientState, on_model: Changes, on_boxes: Changes):
+    def __init__(self, gui, state: ClientState, on_model: Changes, on_boxes: Changes, lock: AbstractContextManager):
         with gui.add_folder("Model"):
             self.radar, self.fusion, self.gate = _model_widgets(gui, "", state.model)
             self.info = gui.add_markdown("")
@@ -72,30 +89,30 @@ class ModelPanel:
             self.show_labels = gui.add_checkbox("labels", state.show_labels)
             with gui.add_folder("classes", expand_by_default=False):
                 self.classes = {c: gui.add_checkbox(c, c in state.classes) for c in CLASSES}
-        self.radar.on_update(lambda _: on_model(radar=bool(self.radar.value)))
-        self.fusion.on_update(lambda _: on_model(fusion=FusionMode(self.fusion.value)))
-        self.gate.on_update(lambda _: on_model(gate=GateMode(self.gate.value)))
-        self.threshold.on_update(lambda _: on_boxes(score_threshold=float(self.threshold.value)))
-        self.show_gt.on_update(lambda _: on_boxes(show_gt=bool(self.show_gt.value)))
-        self.show_pred.on_update(lambda _: on_boxes(show_pred=bool(self.show_pred.value)))
-        self.show_labels.on_update(lambda _: on_boxes(show_labels=bool(self.show_labels.value)))
+        on_value(self.radar, lock, lambda: on_model(radar=bool(self.radar.value)))
+        on_value(self.fusion, lock, lambda: on_model(fusion=FusionMode(self.fusion.value)))
+        on_value(self.gate, lock, lambda: on_model(gate=GateMode(self.gate.value)))
+        on_value(self.threshold, lock, lambda: on_boxes(score_threshold=float(self.threshold.value)))
+        on_value(self.show_gt, lock, lambda: on_boxes(show_gt=bool(self.show_gt.value)))
+        on_value(self.show_pred, lock, lambda: on_boxes(show_pred=bool(self.show_pred.value)))
+        on_value(self.show_labels, lock, lambda: on_boxes(show_labels=bool(self.show_labels.value)))
         for box in self.classes.values():
-            box.on_update(lambda _: on_boxes(classes=frozenset(c for c, b in self.classes.items() if b.value)))
+            on_value(box, lock, lambda: on_boxes(classes=frozenset(c for c, b in self.classes.items() if b.value)))
 
 
 class DisplayPanel:
     """How the points look."""
 
-    def __init__(self, gui, state: ClientState, on_points: Changes):
+    def __init__(self, gui, state: ClientState, on_points: Changes, lock: AbstractContextManager):
         with gui.add_folder("Display", expand_by_default=False):
             self.color = gui.add_dropdown("colour by", [m.value for m in ColorMode], initial_value=state.color_mode.value)
             self.point_size = gui.add_slider("point size", 0.01, 0.3, 0.01, state.point_size)
             self.show_radar = gui.add_checkbox("radar points", state.show_radar)
             self.arrows = gui.add_checkbox("radar velocity arrows", state.show_radar_arrows)
-        self.color.on_update(lambda _: on_points(color_mode=ColorMode(self.color.value)))
-        self.point_size.on_update(lambda _: on_points(point_size=float(self.point_size.value)))
-        self.show_radar.on_update(lambda _: on_points(show_radar=bool(self.show_radar.value)))
-        self.arrows.on_update(lambda _: on_points(show_radar_arrows=bool(self.arrows.value)))
+        on_value(self.color, lock, lambda: on_points(color_mode=ColorMode(self.color.value)))
+        on_value(self.point_size, lock, lambda: on_points(point_size=float(self.point_size.value)))
+        on_value(self.show_radar, lock, lambda: on_points(show_radar=bool(self.show_radar.value)))
+        on_value(self.arrows, lock, lambda: on_points(show_radar_arrows=bool(self.arrows.value)))
 
 
 class MetricsPanel:
@@ -112,7 +129,7 @@ class MetricsPanel:
 class GatesPanel:
     """The middle fusion's gates of slot A as an image."""
 
-    def __init__(self, gui, state: ClientState, on_gates: Changes):
+    def __init__(self, gui, state: ClientState, on_gates: Changes, lock: AbstractContextManager):
         with gui.add_folder("Gates", expand_by_default=False):
             self.modality = gui.add_dropdown("modality", [m.value for m in GateModality], initial_value=state.gate_modality.value)
             self.scale = gui.add_dropdown("scale", ("0", "1"), initial_value=str(state.gate_scale))
@@ -121,11 +138,11 @@ class GatesPanel:
             self.caption = gui.add_markdown("")
             self.image = gui.add_image(BLANK_GATES, format="png")
             self.drape = gui.add_checkbox("drape on ground", state.drape_gates)
-        self.modality.on_update(lambda _: on_gates(gate_modality=GateModality(self.modality.value)))
-        self.scale.on_update(lambda _: on_gates(gate_scale=int(self.scale.value)))
-        self.view.on_update(lambda _: on_gates(gate_view=GateView(self.view.value)))
-        self.channel.on_update(lambda _: on_gates(gate_channel=int(self.channel.value)))
-        self.drape.on_update(lambda _: on_gates(drape_gates=bool(self.drape.value)))
+        on_value(self.modality, lock, lambda: on_gates(gate_modality=GateModality(self.modality.value)))
+        on_value(self.scale, lock, lambda: on_gates(gate_scale=int(self.scale.value)))
+        on_value(self.view, lock, lambda: on_gates(gate_view=GateView(self.view.value)))
+        on_value(self.channel, lock, lambda: on_gates(gate_channel=int(self.channel.value)))
+        on_value(self.drape, lock, lambda: on_gates(drape_gates=bool(self.drape.value)))
 
     def show_none(self, fusion: FusionMode) -> None:
         self.caption.content = f"no gates: fusion '{fusion.value}' has no gated middle fusion"
@@ -142,16 +159,17 @@ class GatesPanel:
 class ComparePanel:
     """Slot B's setting and the A/B difference: counts and side-by-side BEV pictures."""
 
-    def __init__(self, gui, state: ClientState, on_compare: Callable[[bool], None], on_compare_model: Changes):
+    def __init__(self, gui, state: ClientState, on_compare: Callable[[bool], None], on_compare_model: Changes,
+                 lock: AbstractContextManager):
         with gui.add_folder("A/B compare", expand_by_default=False):
             self.compare = gui.add_checkbox("compare", state.compare)
             self.radar, self.fusion, self.gate = _model_widgets(gui, "B: ", state.compare_model)
             self.text = gui.add_markdown("")
             self.image = gui.add_image(np.full((8, 16, 3), 255, np.uint8), format="jpeg", visible=False)
-        self.compare.on_update(lambda _: on_compare(bool(self.compare.value)))
-        self.radar.on_update(lambda _: on_compare_model(radar=bool(self.radar.value)))
-        self.fusion.on_update(lambda _: on_compare_model(fusion=FusionMode(self.fusion.value)))
-        self.gate.on_update(lambda _: on_compare_model(gate=GateMode(self.gate.value)))
+        on_value(self.compare, lock, lambda: on_compare(bool(self.compare.value)))
+        on_value(self.radar, lock, lambda: on_compare_model(radar=bool(self.radar.value)))
+        on_value(self.fusion, lock, lambda: on_compare_model(fusion=FusionMode(self.fusion.value)))
+        on_value(self.gate, lock, lambda: on_compare_model(gate=GateMode(self.gate.value)))
 
     def show_text(self, text: str) -> None:
         self.text.content = text

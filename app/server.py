@@ -6,21 +6,70 @@ built in `on_client_connect` on that client's own handles, so tabs never share t
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
 import threading
 import time
 
 import viser
 
 from app.context import AppContext
-from app.defaults import DEFAULT_HOST, DEFAULT_PORT
+from app.defaults import DEFAULT_HOST, DEFAULT_PORT, MAX_PORT
 from app.frame_source import FrameSource
 from app.models import ModelZoo
 from app.viewer_session import ViewerSession
+from lirafusion.errors import LiraFusionError
 
 log = logging.getLogger(__name__)
 
 APP_TITLE = "LiRaFusion inspector"
+
+
+class BindError(LiraFusionError):
+    """A host or port the server cannot bind."""
+
+
+def _addresses(host: str, port: int) -> list[tuple]:
+    try:
+        return [(info[0], info[4]) for info in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)]
+    except (socket.gaierror, UnicodeError) as e:
+        raise BindError(f"--host {host}: cannot resolve it ({e})") from None
+
+
+def _binds(host: str, port: int) -> OSError | None:
+    """None if every address of `host` binds `port` now, else the error of the first that does not."""
+    for family, addr in _addresses(host, port):
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server binds
+            try:
+                s.bind(addr)
+            except OSError as e:
+                return e
+    return None
+
+
+def check_bind(host: str, port: int) -> int:
+    """The port the server will take: `port`, else the next free one as viser would take it.
+
+    viser retries port + 1 forever on any bind error, so a host that can never be bound (not one of
+    this machine's addresses) or no free port up to 65535 would hang its start: refuse those here.
+    """
+    error = _binds(host, 0)
+    if error is not None:
+        raise BindError(f"--host {host}: cannot bind it ({error.strerror or error}); use an address of this machine")
+    first_error = None
+    for candidate in range(port, MAX_PORT + 1):
+        error = _binds(host, candidate)
+        if error is None:
+            return candidate
+        first_error = first_error or error
+    raise BindError(f"--host {host} --port {port}: no port from {port} to {MAX_PORT} binds ({first_error.strerror})")
+
+
+def is_loopback(host: str) -> bool:
+    """Every address `host` resolves to is this machine's loopback."""
+    return all(ipaddress.ip_address(addr[0].split("%")[0]).is_loopback for _, addr in _addresses(host, 0))
 
 
 class InspectionApp:
@@ -42,6 +91,8 @@ class InspectionApp:
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False, show_share_button=False)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+        if self.port and self.server.get_port() != self.port:
+            log.warning("port %d could not be bound: the app is on port %d", self.port, self.server.get_port())
         return self.url
 
     def _on_connect(self, client) -> None:

@@ -98,14 +98,14 @@ class ViewerSession:
             self.client.camera.look_at = tuple(float(v) for v in target)
 
     def _build_panels(self) -> Panels:
-        g, st = self.gui, self.state
+        g, st, lock = self.gui, self.state, self._lock
         return Panels(
-            frames=FramesPanel(g, self.ctx.source, st, self.on_scene, self.on_frame, self.step, self.on_play, self.on_fps),
-            model=ModelPanel(g, st, self.on_model, self.on_boxes),
-            display=DisplayPanel(g, st, self.on_points),
+            frames=FramesPanel(g, self.ctx.source, st, self.on_scene, self.on_frame, self.step, self.on_play, self.on_fps, lock),
+            model=ModelPanel(g, st, self.on_model, self.on_boxes, lock),
+            display=DisplayPanel(g, st, self.on_points, lock),
             metrics=MetricsPanel(g, self.on_scene_metrics),
-            gates=GatesPanel(g, st, self.on_gates),
-            compare=ComparePanel(g, st, self.on_compare, self.on_compare_model),
+            gates=GatesPanel(g, st, self.on_gates, lock),
+            compare=ComparePanel(g, st, self.on_compare, self.on_compare_model, lock),
             export=ExportPanel(g, self.on_screenshot, self.on_export_results),
         )
 
@@ -127,19 +127,22 @@ class ViewerSession:
             self.show_frame()
 
     @_guarded
-    def on_frame(self, index: int) -> None:
+    def on_frame(self, index: int, move_slider: bool = False) -> None:
+        """The slider's callback, and `step`'s (which moves the slider). The slider is not written back on
+        its own edits: it already holds `index` or a newer edit, which writing `index` would clobber."""
         with self._lock:
-            index = min(max(int(index), 0), self._n_frames() - 1)
+            wanted = int(index)
+            index = min(max(wanted, 0), self._n_frames() - 1)
             if self.frame is not None and self.frame.sample_token == self.ctx.source.token(self.state.scene_index, index):
                 return  # already shown (the slider echoing a frame set here)
             self._set_state(frame_index=index)
-            self.show_frame()
+            self.show_frame(move_slider=move_slider or index != wanted)
 
     def step(self, delta: int, wrap: bool = False) -> None:
         """Prev/next (clamped) or playback (wrapping)."""
         with self._lock:
             i = step_frame(self.state, self._n_frames(), delta, wrap)
-        self.on_frame(i)
+        self.on_frame(i, move_slider=True)
 
     @_guarded
     def on_play(self, playing: bool) -> None:
@@ -268,7 +271,7 @@ class ViewerSession:
     def current_token(self) -> str:
         return self.ctx.source.token(self.state.scene_index, self.state.frame_index)
 
-    def show_frame(self) -> None:
+    def show_frame(self, move_slider: bool = True) -> None:
         """Load the state's frame, draw its points, ego, ground truth and (cached) detections, ask for the rest."""
         with self._lock, self._atomic():
             frame = self.ctx.source.frame(self.current_token())
@@ -276,7 +279,7 @@ class ViewerSession:
             self._draw_points()
             scene_draw.draw_ego(self.scene, frame)
             sc = self.ctx.source.scenes[self.state.scene_index]
-            self.panels.frames.show_frame(self.state.frame_index, len(sc.sample_tokens))
+            self.panels.frames.show_frame(self.state.frame_index, len(sc.sample_tokens), move_slider)
             self.panels.frames.info.content = (
                 f"{sc.name} · {'**rain**' if sc.is_rain else 'dry'} · frame {self.state.frame_index + 1}/{len(sc.sample_tokens)}"
                 f"  \n{sc.description}  \n{len(frame.lidar)} LiDAR points ({frame.num_lidar_sweeps} sweeps), "

@@ -8,6 +8,7 @@ torch, viser or Open3D: every heavy import happens inside a command's run functi
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 
@@ -49,6 +50,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except LiraFusionError as e:  # bad input (a file, a folder, a value): one line naming it, no traceback
-        log.error("%s", e)
+    except (LiraFusionError, OSError, ValueError, RecursionError) as e:
+        # Bad input (a file, a folder, a value): one line naming it, no traceback (with -v, at debug).
+        log.debug("traceback of the error below", exc_info=True)
+        log.error("%s", describe_error(e))
         return EXIT_BAD_INPUT
+
+
+def describe_error(e: BaseException) -> str:
+    """One line naming the thing that is wrong."""
+    if isinstance(e, OSError) and e.filename is not None:
+        return f"{e.filename}: {e.strerror or e}"
+    if isinstance(e, json.JSONDecodeError):
+        return f"broken JSON: {e}"
+    if isinstance(e, RecursionError):
+        return "a JSON file nested too deeply to read (a damaged or hostile sidecar)"
+    return str(e).splitlines()[0] if str(e) else type(e).__name__

@@ -36,9 +36,10 @@ import logging
 import sys
 from pathlib import Path
 
-from commands.args import EXIT_BAD_INPUT, add_dataset_args, resolve_dataset
+from commands.args import EXIT_BAD_INPUT, add_dataset_args, check_output_file, resolve_dataset
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import LiraFusionError
+from lirafusion.files import atomic_write_text
 from lirafusion.precision import PRECISION_CHOICES
 from lirafusion.zoo import ZOO_DIR
 
@@ -95,10 +96,18 @@ def _run(args: argparse.Namespace) -> int:
     )
     from lirafusion.model.detector import apply_precision
 
-    if str(args.device).startswith("cuda") and not torch.cuda.is_available():
+    try:
+        device = torch.device(args.device)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"--device {args.device!r}: not a torch device (cpu, cuda, cuda:1)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"--device {args.device}: CUDA is not available here; use --device cpu")
-    if args.out is not None and not args.out.parent.is_dir():
-        raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
+    if args.out is not None:
+        if not args.out.parent.is_dir():
+            raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
+        inputs = [*(args.lidar or ()), args.poses, args.checkpoint,
+                  *(v.split("=", 1)[-1] for v in (*args.radar, *args.calibration))]
+        check_output_file(args.out, "--out", tuple(Path(p) for p in inputs if p is not None))
     # Check every input before the model loads, so a bad one fails at once.
     if args.sample is not None:
         if args.radar or args.poses or args.calibration:
@@ -114,6 +123,9 @@ def _run(args: argparse.Namespace) -> int:
         radar = {ch: order_sweeps(files, poses, ch) for ch, files in radar_files(args.radar).items()}
         calibrations = channel_files(args.calibration, "calibration", (LIDAR_CHANNEL, *RADAR_CHANNELS))
         with_radar = bool(radar)
+        for f in lidar:
+            if f.path.stat().st_size == 0:
+                log.warning("%s: empty LiDAR file (no points); expect no boxes from it", f.path)
     ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, with_radar)
     model, config = load_checkpoint(ckpt, map_location=args.device)
     precision = apply_precision(model, args.precision, args.device)
@@ -134,6 +146,6 @@ def _run(args: argparse.Namespace) -> int:
     sys.stdout.write(format_table(rows) + "\n")
     log.info("%d boxes in %.0f ms (%s)", len(rows), det.timings.total, ", ".join(f"{k} {v:.0f}" for k, v in det.timings))
     if args.out is not None:
-        args.out.write_text(json.dumps(rows, indent=2) + "\n")
+        atomic_write_text(args.out, json.dumps(rows, indent=2) + "\n")
         log.info("wrote %d boxes to %s", len(rows), args.out)
     return 0

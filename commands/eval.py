@@ -17,11 +17,11 @@ folder holds `val_metrics.json`, the largest difference to those committed metri
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import tempfile
 from pathlib import Path
 
-from commands.args import add_dataset_args, positive_int, resolve_dataset
+from commands.args import BadInput, add_dataset_args, check_output_file, positive_int, resolve_dataset
 from lirafusion.errors import LiraFusionError
 
 log = logging.getLogger(__name__)
@@ -57,6 +57,10 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.results is not None and not args.results.is_file():
+        raise BadInput(f"--results {args.results}: {'a folder, not' if args.results.is_dir() else 'no such'} file")
+    if args.output:  # before the (long) evaluation
+        check_output_file(args.output, "--output", tuple(p for p in (args.results, args.checkpoint) if p))
     try:
         out = run_checkpoint(args) if args.checkpoint is not None else run_results(args)
     except (LiraFusionError, ValueError) as e:
@@ -64,9 +68,10 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_EVAL_FAILED
     if args.output:
         from lirafusion.eval.validation import strict_json
+        from lirafusion.files import atomic_write_json
 
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(strict_json(out), indent=2, allow_nan=False))
+        atomic_write_json(args.output, strict_json(out), indent=2, allow_nan=False)
         log.info("wrote metrics to %s", args.output)
     return 0
 
@@ -120,7 +125,7 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
     from lirafusion.eval.detection_metrics import evaluate
     from lirafusion.eval.official import eval_split_for, run_detection_eval
     from lirafusion.eval.results_json import results_from_boxes, write_results
-    from lirafusion.eval.validation import ValidationResult, max_difference
+    from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
     from lirafusion.model.checkpoint import load_checkpoint
     from lirafusion.model.checkpoint_files import checkpoint_stem
     from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
@@ -152,19 +157,29 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
         out.update(report.to_dict())
         print("\nBreakdowns (classes without GT in a subset are left out of its means):")
         print(report.table())
-    if committed is not None and args.radar == "on" and not args.tta:
+    other_data = committed is not None and data_difference(out["overall"], committed.metrics)
+    if other_data:
+        # Like with like only: committed metrics of another dataset say nothing about this run.
+        out["not_compared_to_committed"] = other_data
+        print(f"\nCommitted {committed_path}: not compared, it was computed on other data: {other_data}")
+    elif committed is not None and args.radar == "on" and not args.tta:
         diff = max_difference(out["overall"], committed.metrics)
         out["difference_to_committed"] = diff
         print(f"\nCommitted {committed_path}: mAP {committed.mean_ap:.6f} NDS {committed.nd_score:.6f}; recomputed mAP "
               f"{metrics.mean_ap:.6f} NDS {metrics.nd_score:.6f}; largest difference {diff:.3g}")
     if args.official:
-        results_path = (args.output or Path("results")).with_suffix(".results_nusc.json")
-        write_results(results_path, results_from_boxes(preds, val_frames))
-        ours = out["overall"]
-        if scored != DetectionConfig.cvpr_2019():
-            log.info("the devkit's DetectionEval scores all 10 classes, this model predicts %d: reporting the devkit's "
-                     "10-class numbers beside ours over the model's classes", len(scored.classes))
-            ours = out["overall_all_classes"] = evaluate(val_frames, preds).to_dict()
-            print(f"\nOurs over all 10 classes (the devkit's protocol): mAP {ours['mean_ap']:.4f}  NDS {ours['nd_score']:.4f}")
-        _print_official(out, run_detection_eval(results_path, dataroot, version), ours)
+        with tempfile.TemporaryDirectory(prefix="lirafusion-eval-") as tmp:
+            # The devkit reads a results file: next to --output when one is given, else a temporary one
+            # (never a stray file in the working folder).
+            if args.output:
+                args.output.parent.mkdir(parents=True, exist_ok=True)
+            results_path = (args.output or Path(tmp) / "results").with_suffix(".results_nusc.json")
+            write_results(results_path, results_from_boxes(preds, val_frames))
+            ours = out["overall"]
+            if scored != DetectionConfig.cvpr_2019():
+                log.info("the devkit's DetectionEval scores all 10 classes, this model predicts %d: reporting the "
+                         "devkit's 10-class numbers beside ours over the model's classes", len(scored.classes))
+                ours = out["overall_all_classes"] = evaluate(val_frames, preds).to_dict()
+                print(f"\nOurs over all 10 classes (the devkit's protocol): mAP {ours['mean_ap']:.4f}  NDS {ours['nd_score']:.4f}")
+            _print_official(out, run_detection_eval(results_path, dataroot, version), ours)
     return out

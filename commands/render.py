@@ -6,7 +6,7 @@ import argparse
 import logging
 
 from commands.app_args import add_app_args, open_app
-from commands.args import positive_int
+from commands.args import check_output_dir, positive_int, probability
 
 log = logging.getLogger(__name__)
 
@@ -24,24 +24,25 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=positive_int, default=1280)
     p.add_argument("--height", type=positive_int, default=720)
     p.add_argument("--bev-size", type=positive_int, default=800, help="BEV image side, pixels")
-    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument("--score-threshold", type=probability, default=0.3)
     p.add_argument("--no-gt", action="store_true", help="leave the ground-truth boxes out")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.headless import RenderOptions, parse_settings, render_frames
+    from app.headless import RenderOptions, parse_settings, plan_jobs, render_frames
     from app.offscreen import OffscreenUnavailable, probe_backends
 
     settings = [parse_settings(s) for s in args.settings]  # bad settings fail before anything loads
+    check_output_dir(args.out, "--out")
+    source, zoo = open_app(args)
+    jobs = plan_jobs(source, args.scenes or [source.scenes[0].name], args.frames, settings)
     try:
         probe_backends().require()
     except OffscreenUnavailable as e:
         log.error("%s", e)
         return EXIT_NO_RENDERER
-    source, zoo = open_app(args)
-    scenes = args.scenes or [source.scenes[0].name]
     opts = RenderOptions(args.width, args.height, args.bev_size, args.score_threshold, not args.no_gt)
-    files = render_frames(source, zoo, scenes, args.frames, settings, args.out, opts)
+    files = render_frames(source, zoo, jobs, args.out, opts)
     print(f"wrote {len(files)} files to {args.out}")
     return 0

@@ -14,7 +14,8 @@ import json
 import logging
 from pathlib import Path
 
-from commands.args import add_dataset_args, positive_int, resolve_dataset
+from commands.args import BadOutput, add_dataset_args, check_output_file, positive_int, resolve_dataset
+from lirafusion.files import atomic_write_json, atomic_write_text
 from lirafusion.zoo import ZOO_DIR
 
 log = logging.getLogger(__name__)
@@ -43,18 +44,23 @@ def run(args: argparse.Namespace) -> int:
 
     from lirafusion.report import build_report
 
+    previous_path = args.out.with_suffix(".json")
+    if previous_path == args.out:
+        raise BadOutput(f"--out {args.out}: the report's tables need another name than its JSON ({previous_path})")
+    for path in (args.out, previous_path):  # before the (long) evaluation
+        check_output_file(path, "--out")
     dataroot, version = resolve_dataset(args.dataroot, args.version, REPORT_DATASET)
     torch.set_num_threads(args.threads)
     previous = None
-    previous_path = args.out.with_suffix(".json")
     if args.fresh != [] and previous_path.exists():
         try:
             previous = json.loads(previous_path.read_text())
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):
             log.warning("%s: unreadable previous report; evaluating every variant", previous_path)
     text, results = build_report(args.zoo, dataroot, version, previous, tuple(args.fresh or ()), args.latency_threads)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    previous_path.write_text(json.dumps(results, indent=2, default=lambda x: None))
+    # The JSON first: a crash between the two leaves the new numbers, from which the next run rewrites the tables.
+    atomic_write_json(previous_path, results, indent=2, default=lambda x: None)
+    atomic_write_text(args.out, text)
     log.info("wrote %s and %s", args.out, previous_path)
     return 0

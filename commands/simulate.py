@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from commands.args import positive_int
+from commands.args import check_output_dir, positive_int
 
 # lirafusion.sim.datasets.Preset's values, written out: importing the simulator (OpenCV) would slow --help.
 SIM_PRESETS = ("demo", "bench")
@@ -35,6 +35,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from lirafusion.sim.datasets import generate, preset_config
 
+    check_output_dir(args.out, "--out")
     cfg = preset_config(args.preset, args.scenes, args.seed)
     n_rain = sum(e.rain for e in cfg.scenes)
     log.info("simulating %s: %s, %d scenes of %.0f s (%d rainy), seed %d -> %s", cfg.preset, cfg.version,

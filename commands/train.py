@@ -19,6 +19,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--seven-classes", action="store_true", help="the paper's 7-class CenterHead setting")
     add_dataset_args(p, TRAIN_DATASET)
     p.add_argument("--out", required=True, help="run folder (resumed if it holds a run)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="train into a folder that holds a finished checkpoint and no state to resume, replacing it")
     d = TrainConfig()
     p.add_argument("--epochs", type=positive_int, default=d.epochs)
     p.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="per process")
@@ -50,5 +52,5 @@ def run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps, val_every=args.val_every, train_split=args.train_split, val_split=args.val_split,
     )
     det = preset(args.preset, args.fusion, args.gate, seven_classes=args.seven_classes)
-    train(cfg, det, dataroot, version, args.out)
+    train(cfg, det, dataroot, version, args.out, overwrite=args.overwrite)
     return 0

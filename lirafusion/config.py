@@ -10,12 +10,14 @@ ablation is the same config with another `FusionMode` / `GateMode`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any
 
 from lirafusion.classes import CLASSES, CLASSES_7
+from lirafusion.errors import ConfigError
 
 
 class FusionMode(str, Enum):
@@ -53,6 +55,43 @@ class Preset(str, Enum):
     NUSCENES_CENTER = "nuscenes_center"  # its CenterHead setting (Table II): ±54 m, 0.075 m voxels, DCN heads
 
 
+# --- range checks: a config read from a checkpoint JSON is data; refuse values that would silently give
+# no boxes (NaN threshold, negative caps) or try to allocate terabytes (huge channels, tiny voxels).
+MAX_CHANNELS = 4096
+MAX_COUNT = 1_000_000  # voxels, boxes, candidates
+MAX_GRID_CELLS = 8192  # per axis of the voxel grid
+MAX_SWEEPS = 50
+MIN_VOXEL_M = 0.01
+
+
+def _fail(owner: object, name: str, value: Any, want: str) -> None:
+    raise ConfigError(f"{type(owner).__name__}.{name} must be {want}, got {value!r}")
+
+
+def _check_int(owner: object, name: str, lo: int, hi: int) -> None:
+    v = getattr(owner, name)
+    values = v if isinstance(v, tuple) else (v,)
+    if not values or not all(isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi for x in values):
+        _fail(owner, name, v, f"{'integers' if isinstance(v, tuple) else 'an integer'} in [{lo}, {hi}]")
+
+
+def _check_float(owner: object, name: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False) -> None:
+    v = getattr(owner, name)
+    values = v if isinstance(v, tuple) else (v,)
+    ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+             and (lo < x if lo_open else lo <= x) and x <= hi for x in values)
+    if not ok:
+        bounds = f" in {'(' if lo_open else '['}{lo}, {hi}]" if math.isfinite(lo) or math.isfinite(hi) else ""
+        _fail(owner, name, v, f"finite{bounds}")
+
+
+def _check_range(owner: object, name: str) -> None:
+    r = getattr(owner, name)
+    _check_float(owner, name)
+    if not all(r[i] < r[i + 3] for i in range(3)):
+        _fail(owner, name, r, "x0 y0 z0 x1 y1 z1 with x0 < x1, y0 < y1, z0 < z1")
+
+
 @dataclass(frozen=True)
 class InputConfig:
     """What the frame loader must deliver and the region the model sees (LiDAR frame, metres)."""
@@ -60,6 +99,11 @@ class InputConfig:
     point_range: tuple[float, float, float, float, float, float]  # x0 y0 z0 x1 y1 z1
     lidar_sweeps: int  # keyframe included
     radar_sweeps: int  # per radar sensor, keyframe included
+
+    def __post_init__(self) -> None:
+        _check_range(self, "point_range")
+        _check_int(self, "lidar_sweeps", 1, MAX_SWEEPS)
+        _check_int(self, "radar_sweeps", 1, MAX_SWEEPS)
 
 
 @dataclass(frozen=True)
@@ -70,6 +114,12 @@ class VoxelConfig:
     max_points_per_voxel: int
     max_voxels_train: int
     max_voxels_test: int
+
+    def __post_init__(self) -> None:
+        _check_float(self, "voxel_size", MIN_VOXEL_M, 100.0)
+        _check_int(self, "max_points_per_voxel", 1, 1024)
+        _check_int(self, "max_voxels_train", 1, MAX_COUNT)
+        _check_int(self, "max_voxels_test", 1, MAX_COUNT)
 
     def max_voxels(self, training: bool) -> int:
         return self.max_voxels_train if training else self.max_voxels_test
@@ -88,6 +138,13 @@ class LidarStreamConfig:
     backbone_layers: tuple[int, int]  # 3x3 convs after the first conv of each block
     backbone_strides: tuple[int, int]
 
+    def __post_init__(self) -> None:
+        for name in ("stem_channels", "stage_channels", "sparse_out_channels", "backbone_out"):
+            _check_int(self, name, 1, MAX_CHANNELS)
+        _check_int(self, "blocks_per_stage", 0, 16)
+        _check_int(self, "backbone_layers", 0, 64)
+        _check_int(self, "backbone_strides", 1, 16)
+
 
 @dataclass(frozen=True)
 class RadarStreamConfig:
@@ -98,6 +155,12 @@ class RadarStreamConfig:
     backbone_out: tuple[int, int]
     backbone_layers: tuple[int, int]
     backbone_strides: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        _check_int(self, "pfn_channels", 1, MAX_CHANNELS)
+        _check_int(self, "backbone_out", 1, MAX_CHANNELS)
+        _check_int(self, "backbone_layers", 0, 64)
+        _check_int(self, "backbone_strides", 1, 16)
 
 
 @dataclass(frozen=True)
@@ -112,6 +175,10 @@ class NeckConfig:
 
     out_channels: tuple[int, int]
     upsample_strides: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        _check_int(self, "out_channels", 1, MAX_CHANNELS)
+        _check_int(self, "upsample_strides", 1, 16)
 
 
 @dataclass(frozen=True)
@@ -140,6 +207,30 @@ class HeadConfig:
     dcn_heads: bool = False
     dcn_groups: int = 4
 
+    def __post_init__(self) -> None:
+        if not self.tasks or not all(task and all(c in CLASSES for c in task) for task in self.tasks):
+            _fail(self, "tasks", self.tasks, f"non-empty groups of the classes {CLASSES}")
+        if len(self.classes) != len(set(self.classes)):
+            _fail(self, "tasks", self.tasks, "groups that name each class once")
+        for name in ("share_channels", "head_channels"):
+            _check_int(self, name, 1, MAX_CHANNELS)
+        _check_int(self, "head_convs", 1, 16)
+        _check_float(self, "heatmap_init_bias")
+        _check_float(self, "gaussian_overlap", 0.0, 1.0, lo_open=True)
+        _check_int(self, "min_radius", 0, 1024)
+        for name in ("max_objs", "top_k", "post_max_size"):
+            _check_int(self, name, 1, MAX_COUNT)
+        _check_float(self, "code_weights", 0.0)
+        if len(self.code_weights) != 10:
+            _fail(self, "code_weights", self.code_weights, "10 weights (reg 2, height 1, dim 3, rot 2, vel 2)")
+        _check_float(self, "bbox_loss_weight", 0.0)
+        _check_float(self, "score_threshold", 0.0, 1.0)
+        _check_float(self, "nms_min_radius", 0.0)
+        if len(self.nms_min_radius) != len(self.tasks):
+            _fail(self, "nms_min_radius", self.nms_min_radius, f"one radius per task ({len(self.tasks)})")
+        _check_range(self, "post_center_range")
+        _check_int(self, "dcn_groups", 1, MAX_CHANNELS)
+
     @property
     def classes(self) -> tuple[str, ...]:
         return tuple(c for task in self.tasks for c in task)
@@ -154,6 +245,15 @@ class DetectorConfig:
     fusion: FusionConfig
     neck: NeckConfig
     head: HeadConfig
+
+    def __post_init__(self) -> None:
+        # The dense voxel grid the sparse encoder and the BEV maps are sized by.
+        r = self.input.point_range
+        for stream, cfg in (("lidar.voxel", self.lidar.voxel), ("radar.pillar", self.radar.pillar)):
+            cells = [round((r[i + 3] - r[i]) / cfg.voxel_size[i]) for i in range(3)]
+            if max(cells) > MAX_GRID_CELLS:
+                raise ConfigError(f"{stream}.voxel_size {cfg.voxel_size} over input.point_range {r} gives a "
+                                  f"{' x '.join(map(str, cells))} grid; at most {MAX_GRID_CELLS} cells per axis")
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -365,7 +465,11 @@ def _from_jsonable(tp: Any, value: Any, where: str) -> Any:
         unknown = sorted(value.keys() - names)
         if missing or unknown:
             raise ValueError(f"{where}: {tp.__name__} fields missing {missing}, unknown {unknown}")
-        return tp(**{n: _from_jsonable(hints[n], value[n], f"{where}.{n}") for n in names if n in value})
+        built = {n: _from_jsonable(hints[n], value[n], f"{where}.{n}") for n in names if n in value}
+        try:
+            return tp(**built)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
     if isinstance(tp, type) and issubclass(tp, Enum):
         try:
             return tp(value)

@@ -20,3 +20,15 @@ class DataFileError(LiraFusionError):
 
 class DatasetError(LiraFusionError):
     """A dataset folder or a token in it that cannot be used."""
+
+
+class ConfigError(LiraFusionError, ValueError):
+    """A configuration value out of range; the message names the field. A ValueError for older callers."""
+
+
+class CheckpointError(LiraFusionError, ValueError):
+    """A checkpoint whose weights do not fit its config or are unusable; names the tensors. A ValueError for older callers."""
+
+
+class RunFolderError(LiraFusionError):
+    """A training run folder that cannot be used as asked (it holds another model, or a foreign state file)."""

@@ -33,7 +33,7 @@ from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, Weather, band_name, breakdowns
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.official import eval_split_for
-from lirafusion.eval.validation import ValidationResult, max_difference
+from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.checkpoint_files import folder_checkpoint
 from lirafusion.model.detector import apply_precision
@@ -116,12 +116,15 @@ def fingerprint(stem: Path, dataroot: Path, split: str) -> str:
     return h.hexdigest()
 
 
-def difference_to_committed(stem: Path, radar_on: dict) -> float | None:
-    """Largest difference between recomputed radar-on metrics and the committed val_metrics.json (None: none)."""
+def difference_to_committed(stem: Path, radar_on: dict) -> tuple[float | None, str | None]:
+    """(largest difference between recomputed radar-on metrics and the committed val_metrics.json, why they
+    were not compared): (None, None) without committed metrics, (None, reason) when those are of other data."""
     committed = stem.parent / VAL_METRICS_FILE
     if not committed.exists():
-        return None
-    return max_difference(radar_on["overall"], ValidationResult.read(committed).metrics)
+        return None, None
+    metrics = ValidationResult.read(committed).metrics
+    other = data_difference(radar_on["overall"], metrics)
+    return (None, other) if other else (max_difference(radar_on["overall"], metrics), None)
 
 
 def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None = None,
@@ -154,7 +157,8 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
         entry["fingerprint"] = key
         entry["sensor"] = "LR" if v.fusion.uses_radar else "LO"
         entry["classes"] = list(cfg.classes)
-        entry["difference_to_committed"] = difference_to_committed(stem, entry["radar_on"])
+        diff, other_data = difference_to_committed(stem, entry["radar_on"])
+        entry["difference_to_committed"], entry["committed_other_data"] = diff, other_data
         eval_threads = torch.get_num_threads()
         torch.set_num_threads(latency_threads)
         try:
@@ -245,9 +249,14 @@ def render(results: dict) -> str:
               "comparison.", ""]
     rows = [[name, e.get("evaluated", "-"), str(e.get("threads", "-")), _f(e["radar_on"]["overall"]["mean_ap"], 6),
              _f(e["radar_on"]["overall"]["nd_score"], 6),
+             "not compared (other data)" if e.get("committed_other_data") else
              "-" if e.get("difference_to_committed") is None else f"{e['difference_to_committed']:.3g}"]
             for name, e in variants.items()]
     lines += [_table(["variant", "evaluated", "threads", "mAP", "NDS", "largest difference"], rows), ""]
+    other = {name: e["committed_other_data"] for name, e in variants.items() if e.get("committed_other_data")}
+    if other:
+        lines += ["Not compared: the committed metrics were computed on other data than this report's "
+                  "(" + "; ".join(f"{n}: {why}" for n, why in other.items()) + ").", ""]
     lines += _paper_comparison(variants, head)
     return "\n".join(lines)
 

@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import hashlib
+import io
 import json
 import logging
 import os
+import pickle
 import time
 import warnings
 from dataclasses import asdict, dataclass
@@ -40,15 +43,18 @@ from lirafusion.data.augment import (
 from lirafusion.data.frame import Frame
 from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, GTPaste, GTPasteConfig, build_gt_database
 from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.errors import DatasetError, RunFolderError
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import evaluate
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
+from lirafusion.files import atomic_write_bytes, atomic_write_json
 from lirafusion.model.checkpoint import save_checkpoint
-from lirafusion.model.checkpoint_files import FOLDER_STEM
+from lirafusion.model.checkpoint_files import FOLDER_STEM, folder_checkpoint
 from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import Batch, frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
+from lirafusion.sim.datasets import read_stamp
 
 log = logging.getLogger(__name__)
 
@@ -144,9 +150,19 @@ def epoch_order(n: int, epoch: int, seed: int, info: DistInfo, balanced: list[in
 # ----- the loop -------------------------------------------------------------------------------
 
 
+def dataset_fingerprint(dataroot: Path, version: str) -> str:
+    """A short hash naming one dataset's contents: its resolved path, its generator stamp, and the size and
+    mtime of every table (two datasets in folders of the same name, or one regenerated in place, differ)."""
+    root = Path(dataroot).resolve()
+    tables = sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in (root / version).glob("*.json"))
+    doc = json.dumps([str(root), version, read_stamp(root), tables], sort_keys=True, default=str)
+    return hashlib.sha256(doc.encode()).hexdigest()[:16]
+
+
 def gt_database_for(frames: NuScenesFrames, tokens: list[str], split: str, cache_root: Path):
     """The GT-paste database of a training split, built once and cached (its points depend on the sweeps)."""
-    key = f"{frames.dataroot.resolve().name}-{frames.version}-{split}-{len(tokens)}f-l{frames.lidar_sweeps}r{frames.radar_sweeps}"
+    key = (f"{frames.dataroot.resolve().name}-{frames.version}-{split}-{len(tokens)}f-l{frames.lidar_sweeps}"
+           f"r{frames.radar_sweeps}-{dataset_fingerprint(frames.dataroot, frames.version)}")
     root = cache_root / key
     cache_root.mkdir(parents=True, exist_ok=True)
     # Runs started side by side share the database: the first builds it, the others wait for it.
@@ -176,14 +192,31 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
 
 
 def save_state(path: Path, model, optimizer, epoch: int, step: int) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step}, tmp)
-    tmp.replace(path)
+    buf = io.BytesIO()
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step}, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_state(path: Path) -> dict:
-    # weights_only: never unpickle arbitrary objects, even from our own run folders.
-    return torch.load(path, map_location="cpu", weights_only=True)
+    # weights_only: never unpickle arbitrary objects, even from our own run folders. torch's own message
+    # for a refused file suggests weights_only=False, i.e. running the file's code: not ours to pass on.
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as e:
+        raise RunFolderError(f"{path}: not a training state this code wrote (it holds objects other than tensors "
+                             f"and numbers, or is damaged: {type(e).__name__}); remove it to start the run afresh") from None
+    if not isinstance(state, dict) or not {"model", "optimizer", "epoch", "step"} <= state.keys():
+        raise RunFolderError(f"{path}: not a training state this code wrote (needs model, optimizer, epoch, step)")
+    return state
+
+
+def check_run_folder(run_dir: Path, overwrite: bool) -> None:
+    """Refuse to train over a finished checkpoint (a zoo copy, another run's result) that has no state to resume."""
+    if overwrite or (run_dir / STATE_FILE).exists():
+        return
+    if folder_checkpoint(run_dir) is not None:
+        raise RunFolderError(f"{run_dir}: holds a checkpoint (model.safetensors + model.json) and no {STATE_FILE} "
+                             f"to resume; training would replace it. Choose another --out, or pass --overwrite")
 
 
 def _file_logger(run_dir: Path) -> logging.Handler:
@@ -209,9 +242,12 @@ class TrainData:
 
 
 def split_tokens(frames: NuScenesFrames, split: str, dataroot, version: str) -> list[str]:
-    tokens = frames.sample_tokens(frames.split_scene_names(split)) if split else frames.sample_tokens()
+    try:
+        tokens = frames.sample_tokens(frames.split_scene_names(split)) if split else frames.sample_tokens()
+    except ValueError as e:  # an unknown split name
+        raise DatasetError(f"{dataroot}: {e}") from None
     if not tokens:
-        raise ValueError(f"{dataroot}: no scene of split {split!r} in {version}")
+        raise DatasetError(f"{dataroot}: no scene of split {split!r} in {version}")
     return tokens
 
 
@@ -291,11 +327,16 @@ def train(
     dataroot: str | Path,
     version: str,
     run_dir: str | Path,
+    overwrite: bool = False,
 ) -> ValidationResult | None:
-    """Train (or resume) a detector; returns the last validation result (None without a validation split)."""
+    """Train (or resume) a detector; returns the last validation result (None without a validation split).
+
+    A folder holding a checkpoint but no resumable state is refused unless `overwrite`.
+    """
+    run_dir = Path(run_dir)
+    check_run_folder(run_dir, overwrite)
     info = init_distributed()
     device = device_for(info)
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = _file_logger(run_dir) if info.is_main else None
     torch.manual_seed(cfg.seed)
@@ -316,15 +357,29 @@ def train(
         if info.world_size > 1:
             ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[info.local_rank] if device.type == "cuda" else None)
         if info.is_main:
-            (run_dir / RUN_CONFIG).write_text(json.dumps(
+            atomic_write_json(run_dir / RUN_CONFIG,
                 {"train": asdict(cfg), "detector": detector_config.to_dict(), "dataroot": str(dataroot),
                  "version": version, "world_size": info.world_size, "device": str(device),
-                 "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2))
+                 "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2)
             log.info("training %s/%s on %d frames (%d val), %d steps of %d x %d, device %s",
                      detector_config.preset, detector_config.fusion.mode.value, len(data.train_tokens),
                      len(data.val_tokens), total_steps, cfg.batch_size, info.world_size, device)
         history_path = run_dir / HISTORY_FILE
         history = read_history(history_path) if history_path.exists() else []
+
+        def due(epoch: int) -> bool:  # whether the epoch that ends at `epoch` (1-based) and `step` validates
+            return bool(data.val_tokens) and (epoch % cfg.val_every == 0 or epoch == cfg.epochs or step >= total_steps)
+
+        def validate_epoch(epoch: int) -> None:
+            result = validate(model, data.frames, data.val_tokens, detector_config).at(epoch, step)
+            history.append(result)
+            write_history(history_path, history)
+            log.info("validation epoch %d: mAP %.4f NDS %.4f", epoch, result.mean_ap, result.nd_score)
+
+        # The state is saved before validating: a run killed during a validation redoes it on resume.
+        if info.is_main and start_epoch > 0 and due(start_epoch) and not any(h.epoch == start_epoch for h in history):
+            log.info("epoch %d was not validated (interrupted): validating it now", start_epoch)
+            validate_epoch(start_epoch)
         collate_fn = partial(collate, inputs=detector_config.input)
         for epoch in range(start_epoch, cfg.epochs):
             if step >= total_steps:
@@ -340,11 +395,8 @@ def train(
                 log.info("epoch %d done in %.1f s", epoch + 1, time.perf_counter() - t0)
                 # Resumable per epoch: a killed run repeats at most the epoch it was in.
                 save_state(state_path, model, optimizer, epoch + 1, step)
-                if data.val_tokens and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs or step >= total_steps):
-                    result = validate(model, data.frames, data.val_tokens, detector_config).at(epoch + 1, step)
-                    history.append(result)
-                    write_history(history_path, history)
-                    log.info("validation epoch %d: mAP %.4f NDS %.4f", epoch + 1, result.mean_ap, result.nd_score)
+                if due(epoch + 1):
+                    validate_epoch(epoch + 1)
             if info.world_size > 1:
                 dist.barrier()
         final = history[-1] if history else None

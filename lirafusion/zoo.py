@@ -12,13 +12,13 @@ the data and reports the largest difference to the committed ones.
 from __future__ import annotations
 
 import logging
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from lirafusion.config import FusionMode, GateMode
 from lirafusion.eval.validation import read_history, write_history
-from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoint
+from lirafusion.files import atomic_write_bytes
+from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoint, read_checkpoint_meta
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, VAL_HISTORY_FILE, VAL_METRICS_FILE
 
 log = logging.getLogger(__name__)
@@ -94,11 +94,16 @@ def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR) -> Path:
     history = read_history(run_dir / HISTORY_FILE)
     if not history:
         raise ValueError(f"{run_dir / HISTORY_FILE}: the run was never validated")
+    # The checkpoint records the validation it ended with; an older last entry means that one never finished.
+    val_epoch = read_checkpoint_meta(meta).extra.get("val", {}).get("epoch")
+    if val_epoch != history[-1].epoch:
+        raise ValueError(f"{meta}: the checkpoint's validation (epoch {val_epoch}) is not the run's last "
+                         f"({history[-1].epoch} in {HISTORY_FILE}); resume the run to finish it")
     out = Path(zoo) / name
     out.mkdir(parents=True, exist_ok=True)
     for p in (weights, meta, run_dir / RUN_LOG, run_dir / RUN_CONFIG):
-        if p.exists():
-            shutil.copy2(p, out / p.name)
+        if p.exists():  # atomic copies: an interrupted publish leaves the old variant readable
+            atomic_write_bytes(out / p.name, p.read_bytes())
     history[-1].write(out / VAL_METRICS_FILE)
     write_history(out / VAL_HISTORY_FILE, history)
     log.info("published %s as zoo variant %s", run_dir, out)

@@ -3,7 +3,7 @@
 It speaks just enough of viser's websocket protocol to be a client -- the version subprotocol and one
 camera message (viser counts a client as connected once its first camera pose arrives) -- and drains
 whatever the server sends, so the server runs `on_client_connect` and builds a real per-client session
-exactly as for a browser tab.
+exactly as for a browser tab. `set_value` sends what a browser sends when a widget changes.
 """
 
 from __future__ import annotations
@@ -39,6 +39,14 @@ class HeadlessTab:
                 self.received_bytes += len(msg)
         except (ConnectionClosed, OSError):
             return
+
+    def set_value(self, handle, value) -> None:
+        """A user's edit of the widget behind the server-side `handle` (its uuid is the wire name)."""
+        import msgspec.msgpack
+        from viser import _messages
+
+        msg = _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
+        self._ws.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
 
     def __exit__(self, *exc) -> None:
         self._ws.close()

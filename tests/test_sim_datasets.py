@@ -226,3 +226,44 @@ def test_cli_registers_simulate(tmp_path: Path, monkeypatch) -> None:
     for bad in (["--preset", "nope"], ["--jobs", "0"], ["--jobs", "two"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["simulate", *bad, "--out", str(tmp_path)])
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from lirafusion.sim.datasets import _die_with_parent
+
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_die_with_parent)
+    print(pool.submit(os.getpid).result(), flush=True)
+    pool.submit(time.sleep, 120)
+    time.sleep(120)
+"""
+
+
+def test_killed_parallel_simulation_leaves_no_orphaned_worker(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        os.kill(parent.pid, signal.SIGKILL)  # as a user's kill -9 or an OOM kill: no cleanup runs
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.1)
+        os.kill(worker, signal.SIGKILL)
+        pytest.fail(f"worker {worker} outlived its killed parent")
+    finally:
+        parent.kill()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from drive_factory import write_tiny_dataset
@@ -46,6 +47,16 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
     assert main(["eval", "--checkpoint", str(folder), "--dataroot", str(root), "--version", drive.version,
                  "--radar", "off", "--output", str(out)]) == 0
     assert json.loads(out.read_text())["radar"] == "off"
+    # Committed metrics of other data (here: one GT box more) are not compared: like with like only.
+    other = tmp_path / "zoo_other" / "middle_cc"
+    shutil.copytree(folder, other)
+    doc = json.loads((other / "val_metrics.json").read_text())
+    doc["metrics"]["num_gt"]["car"] += 1
+    (other / "val_metrics.json").write_text(json.dumps(doc))
+    assert main(["eval", "--checkpoint", str(other), "--dataroot", str(root), "--version", drive.version,
+                 "--output", str(out)]) == 0
+    res_other = json.loads(out.read_text())
+    assert "difference_to_committed" not in res_other and "car" in res_other["not_compared_to_committed"]
     # Double-flip TTA is an eval option; it is not compared with the plain committed metrics.
     assert main(["eval", "--checkpoint", str(folder), "--dataroot", str(root), "--version", drive.version,
                  "--tta", "--output", str(out)]) == 0

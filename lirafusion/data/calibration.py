@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from functools import lru_cache
 from pathlib import Path
 
@@ -41,7 +42,20 @@ def load_calibration_json(path: str | Path) -> SensorSpec:
         raise DataFileError(path, f"calibration file is not valid JSON: {e}") from None
     if not isinstance(rec, dict) or "translation" not in rec or "rotation" not in rec:
         raise DataFileError(path, 'calibration must be a JSON object with "translation" [x, y, z] and "rotation" [w, x, y, z]')
-    if len(rec["translation"]) != 3 or len(rec["rotation"]) != 4:
-        raise DataFileError(path, "calibration translation needs 3 numbers and rotation 4 (w, x, y, z)")
-    return SensorSpec(rec.get("channel", ""), rec.get("modality", ""), Pose(rec["translation"], rec["rotation"]),
+    translation = _numbers(path, rec, "translation", 3, "[x, y, z] in metres")
+    rotation = _numbers(path, rec, "rotation", 4, "a quaternion [w, x, y, z]")
+    norm = math.sqrt(sum(q * q for q in rotation))
+    if norm < 1e-6:  # a zero quaternion would send every point to NaN
+        raise DataFileError(path, f'calibration "rotation" {rotation} is not a rotation (quaternion of norm 0)')
+    if abs(norm - 1.0) > 1e-9:  # a hand-written quaternion: make it a rotation (unit ones stay bit-exact)
+        rotation = [q / norm for q in rotation]
+    return SensorSpec(rec.get("channel", ""), rec.get("modality", ""), Pose(translation, rotation),
                       rec.get("camera_intrinsic", []))
+
+
+def _numbers(path: Path, rec: dict, key: str, n: int, what: str) -> list[float]:
+    v = rec[key]
+    if (not isinstance(v, list) or len(v) != n
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+        raise DataFileError(path, f"calibration {key!r} must be {n} finite numbers, {what}; got {v!r}")
+    return [float(x) for x in v]

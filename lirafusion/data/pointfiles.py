@@ -9,6 +9,7 @@ bytes ourselves and a test checks the two agree value for value.
 from __future__ import annotations
 
 import logging
+import stat
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -80,7 +81,12 @@ def read_lidar_bin(path: str | Path) -> np.ndarray:
     """A `.pcd.bin` as (N, 5) float32 in LIDAR_FILE columns (x y z intensity ring), sensor frame."""
     path = Path(path)
     try:
-        size = path.stat().st_size
+        st = path.stat()
+        if stat.S_ISDIR(st.st_mode):
+            raise DataFileError(path, "is a directory, not a LiDAR .pcd.bin file")
+        if not stat.S_ISREG(st.st_mode):
+            raise DataFileError(path, "is not a regular file (a pipe, socket or device), not a LiDAR .pcd.bin file")
+        size = st.st_size
         if size % LIDAR_BYTES_PER_POINT:
             raise DataFileError(
                 path,
@@ -92,7 +98,7 @@ def read_lidar_bin(path: str | Path) -> np.ndarray:
     except FileNotFoundError:
         raise DataFileError(path, "LiDAR file does not exist") from None
     except OSError as e:
-        raise DataFileError(path, f"cannot read LiDAR file: {e.strerror}") from None
+        raise DataFileError(path, f"cannot read LiDAR file: {e.strerror or e}") from None
     if pts.size * 4 != size:
         raise DataFileError(path, f"LiDAR file changed while being read ({size} bytes, read {pts.size * 4})")
     return pts.reshape(-1, len(LIDAR_FILE)).astype(np.float32, copy=False)
@@ -120,11 +126,14 @@ def read_radar_pcd(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     try:
+        # Reading a pipe would block or give a partial file; say what the path is instead.
+        if path.exists() and not path.is_file():
+            raise DataFileError(path, f"is {'a directory' if path.is_dir() else 'not a regular file'}, not a radar PCD file")
         raw = path.read_bytes()
     except FileNotFoundError:
         raise DataFileError(path, "radar file does not exist") from None
     except OSError as e:
-        raise DataFileError(path, f"cannot read radar file: {e.strerror}") from None
+        raise DataFileError(path, f"cannot read radar file: {e.strerror or e}") from None
 
     header: dict[str, list[str]] = {}
     pos = 0

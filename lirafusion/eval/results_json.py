@@ -26,6 +26,7 @@ from lirafusion.data.frame import Boxes, Frame
 from lirafusion.errors import DataFileError
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, CVPR_2019_MAX_BOXES_PER_SAMPLE, NO_ATTRIBUTE
 from lirafusion.eval.eval_set import BoxTable, PredictionSet
+from lirafusion.files import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +120,7 @@ def results_from_boxes(
 def write_results(path: str | Path, results: dict) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(results, f)
+    atomic_write_text(path, json.dumps(results))
     n = sum(len(v) for v in results["results"].values())
     log.info("wrote %d boxes over %d samples to %s", n, len(results["results"]), path)
     return path
@@ -180,6 +180,8 @@ def read_results(path: str | Path, max_boxes: int = CVPR_2019_MAX_BOXES_PER_SAMP
     if not isinstance(results, dict):
         raise DataFileError(path, '"results" must be an object mapping sample tokens to lists of boxes')
     tokens = tuple(results)
+    if not tokens:
+        raise DataFileError(path, '"results" holds no sample; every sample of the evaluated split needs an entry (an empty list where nothing was detected)')
     for tok in tokens:
         boxes = results[tok]
         if not isinstance(boxes, list):
@@ -215,6 +217,8 @@ def _table(entries: list[dict], counts: list[int]) -> BoxTable:
 
     def col(key: str, width: int) -> np.ndarray:
         a = np.array([e[key] for e in entries], dtype=np.float64)
+        if n == 0:  # samples with no box at all: np.array([]) has no columns
+            a = a.reshape(0, width)
         if a.shape != (n, width):
             raise ValueError(key)
         return a

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from lirafusion.errors import DataFileError
+from lirafusion.files import atomic_write_json
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class ValidationResult:
             raise DataFileError(path, f"not valid JSON: {e}") from None
 
     def write(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2))
+        atomic_write_json(path, self.to_json(), indent=2)
 
 
 def read_history(path: str | Path) -> list[ValidationResult]:
@@ -80,7 +81,19 @@ def read_history(path: str | Path) -> list[ValidationResult]:
 
 
 def write_history(path: str | Path, history: list[ValidationResult]) -> None:
-    Path(path).write_text(json.dumps([r.to_json() for r in history], indent=2))
+    atomic_write_json(path, [r.to_json() for r in history], indent=2)
+
+
+def data_difference(ours: dict, committed: dict) -> str | None:
+    """Why two metrics dicts were computed on different data (sample count, GT boxes per class), or None.
+
+    Metrics of different datasets must not be compared: a "largest difference" between them means nothing.
+    """
+    if ours.get("num_samples") != committed.get("num_samples"):
+        return f"{committed.get('num_samples')} samples there, {ours.get('num_samples')} here"
+    a, b = ours.get("num_gt") or {}, committed.get("num_gt") or {}
+    differ = [f"{c} {b.get(c)} vs {a.get(c)}" for c in sorted(set(a) | set(b)) if a.get(c) != b.get(c)]
+    return f"GT boxes differ ({', '.join(differ)})" if differ else None
 
 
 def max_difference(ours: dict, official: dict) -> float:

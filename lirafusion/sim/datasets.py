@@ -10,12 +10,15 @@ cache is removed.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import json
 import logging
 import multiprocessing as mp
 import os
 import shutil
+import signal
+import sys
 import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
@@ -39,6 +42,8 @@ from lirafusion.errors import DatasetError
 from lirafusion.sim.scenes import KEYFRAME_HZ, LIDAR_SWEEPS_PER_KEYFRAME, SceneRequest, SceneSimulator
 
 log = logging.getLogger(__name__)
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 # Bump when the simulator's output changes, so cached datasets are regenerated.
 SIM_VERSION = 1
@@ -289,11 +294,18 @@ def _single_threaded() -> Iterator[None]:
         yield
 
 
+def _die_with_parent() -> None:
+    """Worker initializer: the kernel sends this worker SIGTERM when its parent dies (Linux prctl
+    PR_SET_PDEATHSIG), so a killed `simulate --jobs N` leaves no orphaned simulations running."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def _simulate_parallel(todo: list[SceneEntry], seed: int, duration_s: float, cache: Path, jobs: int, bar,
                        per_scene: int) -> None:
     """Scenes in `jobs` worker processes; the bar advances a scene at a time. A failing scene stops the run
     (the others already cached stay cached for the next, resumed, run)."""
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_die_with_parent) as pool:
         futures = {pool.submit(_simulate_scene_job, e, seed, duration_s, str(cache / e.name)): e for e in todo}
         pending = set(futures)
         try:
