@@ -1,4 +1,5 @@
-"""Writing files without losing what was there, and turning names that come from data into safe paths.
+"""Writing files without losing what was there, reading JSON with errors that name the file, and turning
+names that come from data into safe paths.
 
 Every output the project writes goes through `atomic_write_*`: the bytes go to a temporary file in the
 same folder, are flushed to disk, and replace the target in one `os.replace`, so a crash mid-write
@@ -14,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from lirafusion.errors import LiraFusionError
+from lirafusion.errors import DataFileError, LiraFusionError
 
 # Characters kept in a name that came from data (a scene name, a token); anything else becomes "_".
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]")
@@ -61,3 +62,19 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 def atomic_write_json(path: str | Path, obj: Any, **dumps_kwargs) -> Path:
     return atomic_write_text(path, json.dumps(obj, **dumps_kwargs))
+
+
+def read_json(path: str | Path, what: str, missing_hint: str = "") -> Any:
+    """A JSON file's content, or DataFileError naming the file: missing, unreadable (a folder, bad
+    bytes), not JSON, or nested too deeply for the parser (a damaged or hostile sidecar)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataFileError(path, f"{what} does not exist{missing_hint}") from None
+    except json.JSONDecodeError as e:
+        raise DataFileError(path, f"{what} is not valid JSON: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataFileError(path, f"cannot read {what}: {e}") from None
+    except RecursionError:
+        raise DataFileError(path, f"{what} is nested too deeply to read") from None

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from lirafusion.data.drive import Pose, SensorSpec
 from lirafusion.errors import DataFileError
+from lirafusion.files import read_json
 
 TABLES = Path(__file__).with_name("tables")
 
@@ -34,12 +35,7 @@ def load_calibration_json(path: str | Path) -> SensorSpec:
     """A user's calibrated_sensor JSON record ({"translation": [...], "rotation": [w, x, y, z]}, plus
     optional "channel"/"modality") as a SensorSpec."""
     path = Path(path)
-    try:
-        rec = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataFileError(path, "calibration file does not exist") from None
-    except json.JSONDecodeError as e:
-        raise DataFileError(path, f"calibration file is not valid JSON: {e}") from None
+    rec = read_json(path, "calibration file")
     if not isinstance(rec, dict) or "translation" not in rec or "rotation" not in rec:
         raise DataFileError(path, 'calibration must be a JSON object with "translation" [x, y, z] and "rotation" [w, x, y, z]')
     translation = _numbers(path, rec, "translation", 3, "[x, y, z] in metres")

@@ -35,6 +35,7 @@ from lirafusion.classes import CLASSES
 from lirafusion.data.frame import Boxes, Frame, GroundTruth
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.errors import DataFileError
+from lirafusion.files import read_json
 from lirafusion.geometry import bev_corners, points_in_boxes
 
 log = logging.getLogger(__name__)
@@ -280,12 +281,7 @@ class GTDatabase:
     def load(cls, root: str | Path) -> "GTDatabase":
         root = Path(root)
         index_path = root / INDEX_FILE
-        try:
-            index = json.loads(index_path.read_text())
-        except FileNotFoundError:
-            raise DataFileError(index_path, "GT database index does not exist (build it with build_gt_database)") from None
-        except (OSError, ValueError) as e:
-            raise DataFileError(index_path, f"cannot read the GT database index: {e}") from None
+        index = read_json(index_path, "GT database index", " (build it with build_gt_database)")
         return _from_index(root, index_path, index)
 
 

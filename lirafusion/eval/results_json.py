@@ -26,7 +26,7 @@ from lirafusion.data.frame import Boxes, Frame
 from lirafusion.errors import DataFileError
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, CVPR_2019_MAX_BOXES_PER_SAMPLE, NO_ATTRIBUTE
 from lirafusion.eval.eval_set import BoxTable, PredictionSet
-from lirafusion.files import atomic_write_text
+from lirafusion.files import atomic_write_text, read_json
 
 log = logging.getLogger(__name__)
 
@@ -162,13 +162,7 @@ def _check_entry(entry: Any, token: str) -> str | None:
 def read_results(path: str | Path, max_boxes: int = CVPR_2019_MAX_BOXES_PER_SAMPLE) -> ResultsFile:
     """Read and check a results file; errors name the file, the sample and the entry."""
     path = Path(path)
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise DataFileError(path, "results file does not exist") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataFileError(path, f"results file is not valid JSON: {e}") from None
+    data = read_json(path, "results file")
     if not isinstance(data, dict) or "results" not in data or "meta" not in data:
         raise DataFileError(path, 'a results file is a JSON object with "meta" and "results"')
     meta, results = data["meta"], data["results"]

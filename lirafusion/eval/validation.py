@@ -3,14 +3,13 @@ and the report read and write (`val_metrics.json`, the entries of a run's `metri
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lirafusion.errors import DataFileError
-from lirafusion.files import atomic_write_json
+from lirafusion.files import atomic_write_json, read_json
 
 
 @dataclass(frozen=True)
@@ -62,22 +61,14 @@ class ValidationResult:
 
     @classmethod
     def read(cls, path: str | Path) -> "ValidationResult":
-        path = Path(path)
-        try:
-            return cls.from_json(json.loads(path.read_text()), path)
-        except json.JSONDecodeError as e:
-            raise DataFileError(path, f"not valid JSON: {e}") from None
+        return cls.from_json(read_json(path, "validation result"), path)
 
     def write(self, path: str | Path) -> None:
         atomic_write_json(path, self.to_json(), indent=2)
 
 
 def read_history(path: str | Path) -> list[ValidationResult]:
-    path = Path(path)
-    try:
-        return [ValidationResult.from_json(d, path) for d in json.loads(path.read_text())]
-    except json.JSONDecodeError as e:
-        raise DataFileError(path, f"not valid JSON: {e}") from None
+    return [ValidationResult.from_json(d, path) for d in read_json(path, "validation history")]
 
 
 def write_history(path: str | Path, history: list[ValidationResult]) -> None:

@@ -7,13 +7,13 @@ is the one place that rule is written; `checkpoint.py` saves and loads the weigh
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lirafusion.config import DetectorConfig
 from lirafusion.errors import DataFileError
+from lirafusion.files import read_json
 
 CHECKPOINT_FORMAT = "lirafusion-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -85,12 +85,7 @@ class CheckpointMeta:
 def read_checkpoint_meta(path: str | Path) -> CheckpointMeta:
     """The JSON half of a checkpoint, checked for format and config; raises DataFileError naming the file."""
     _, meta = checkpoint_paths(path)
-    try:
-        doc = json.loads(meta.read_text())
-    except FileNotFoundError:
-        raise DataFileError(meta, "checkpoint JSON does not exist (a checkpoint is <stem>.safetensors + <stem>.json)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataFileError(meta, f"checkpoint JSON is not valid JSON: {e}") from None
+    doc = read_json(meta, "checkpoint JSON", " (a checkpoint is <stem>.safetensors + <stem>.json)")
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
         raise DataFileError(meta, f"not a lirafusion checkpoint (no \"format\": \"{CHECKPOINT_FORMAT}\")")
     if doc.get("version") != CHECKPOINT_VERSION:

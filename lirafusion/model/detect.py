@@ -19,7 +19,6 @@ A sample. `--sample TOKEN` loads the frame with `NuScenesFrames.for_inputs`, exa
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 from collections.abc import Sequence
@@ -40,6 +39,7 @@ from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.sweeps import KeyframeReference, SweepFile, assemble_lidar, assemble_radar
 from lirafusion.errors import DataFileError, LiraFusionError
+from lirafusion.files import read_json
 from lirafusion.geometry import lwh_to_wlh, transform_matrix
 from lirafusion.model.checkpoint_files import folder_checkpoint
 from lirafusion.model.detector import Detections
@@ -161,14 +161,7 @@ def _number_list(rec: dict, key: str, n: int, source: Path, name: str) -> list[f
 def read_poses(path: Path) -> EgoPoses:
     """A --poses JSON: {file name: {"translation": [x, y, z], "rotation": [w, x, y, z], "timestamp": µs}}
     (timestamp optional); a key's folders are ignored, so nuScenes' `filename` works as a key."""
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataFileError(path, "poses file does not exist") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataFileError(path, f"cannot read poses file: {e}") from None
-    except json.JSONDecodeError as e:
-        raise DataFileError(path, f"poses file is not valid JSON: {e}") from None
+    raw = read_json(path, "poses file")
     if not isinstance(raw, dict):
         raise DataFileError(path, "poses must be a JSON object {file name: {translation, rotation, timestamp}}")
     entries: dict[str, EgoPose] = {}
