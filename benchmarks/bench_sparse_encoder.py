@@ -35,6 +35,7 @@ from lirafusion.model.sparse_conv import (
     Triple,
     build_strided_rulebook,
     build_submanifold_rulebook,
+    native_usable,
     set_conv_strategy,
 )
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
@@ -228,14 +229,20 @@ def encoder_case(name, vox: Voxels, channels, repeats, paddings=None):
 
 
 def build_case(points: np.ndarray, vox: Voxels, repeats: int) -> None:
+    """Voxelization and the two rulebook builders, torch and native, with coordinate checks on
+    (the first rulebook over a voxel set checks; the 2-thread stall the issue tracker measured)."""
     grid = second_sparse_shape(vox.grid_shape)
-    t = timed_interleaved({
-        "voxelize": lambda: voxelize(torch.from_numpy(points), NUSCENES_VOXEL, POINT_RANGE, MAX_POINTS, MAX_VOXELS),
-        "subm": lambda: build_submanifold_rulebook(vox.coords, grid, (3, 3, 3)),
-        "down": lambda: build_strided_rulebook(vox.coords, grid, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
-    }, repeats)
-    print(f"\n== {len(points)} points -> {len(vox)} voxels at 0.1 x 0.1 x 0.2 m\n   voxelize {t['voxelize']}\n"
-          f"   SubM 3x3x3 rulebook {t['subm']}\n   stride-2 3x3x3 rulebook {t['down']}", flush=True)
+    fns = {"voxelize": lambda: voxelize(torch.from_numpy(points), NUSCENES_VOXEL, POINT_RANGE, MAX_POINTS, MAX_VOXELS)}
+    builders = {"torch": False, "native": True} if native_usable(vox.coords) else {"torch": False}
+    for name, flag in builders.items():
+        fns[f"subm {name}"] = lambda flag=flag: build_submanifold_rulebook(vox.coords, grid, (3, 3, 3), native_builder=flag)
+        fns[f"down {name}"] = lambda flag=flag: build_strided_rulebook(vox.coords, grid, (3, 3, 3), (2, 2, 2), (1, 1, 1),
+                                                                       native_builder=flag)
+    t = timed_interleaved(fns, repeats)
+    print(f"\n== {len(points)} points -> {len(vox)} voxels at 0.1 x 0.1 x 0.2 m\n   voxelize {t['voxelize']}")
+    for name in builders:
+        print(f"   SubM 3x3x3 rulebook, {name:6s} {t[f'subm {name}']}\n"
+              f"   stride-2 3x3x3 rulebook, {name:6s} {t[f'down {name}']}", flush=True)
 
 
 def stage_sites(vox: Voxels) -> list[tuple[torch.Tensor, Triple]]:

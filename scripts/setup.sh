@@ -7,7 +7,8 @@ cd "$(dirname "$0")/.."
 
 # libusb: Open3D will not import without it. Vulkan (lavapipe): Open3D's OffscreenRenderer.
 # xvfb: the desktop viewer's test. chromium: the real-browser test (never `playwright install`).
-APT_PACKAGES=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers libegl1 libgl1 libosmesa6 libgomp1 xvfb chromium)
+# g++: the native sparse-conv ops (lirafusion/native) compile here once per machine.
+APT_PACKAGES=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers libegl1 libgl1 libosmesa6 libgomp1 xvfb chromium g++)
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -35,4 +36,10 @@ if [[ ! -f $stamp || $(cat "$stamp") != "$want" ]]; then
     .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q -e ".[test]"
     echo "$want" > "$stamp"
+fi
+
+# The native sparse-conv ops: ~1 min on two cores the first time, then a file check. Without a
+# compiler the package still works, on the slower pure-torch path (lirafusion/native/__init__.py).
+if ! .venv/bin/python -m lirafusion.native build; then
+    echo "setup: the native sparse ops did not build; sparse convs will use the pure-torch path" >&2
 fi

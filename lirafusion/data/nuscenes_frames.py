@@ -4,8 +4,9 @@ Table access goes through the devkit (`NuScenes.get`, its reverse indexes, `box_
 category mapping). The tables give each sweep's file, time and sensor -> keyframe-LiDAR transform; the
 points are assembled by `sweeps.py`, the code `main.py detect` runs on a user's files too. It reads
 them with our own numpy readers (pointfiles.py: the devkit's radar reader is ~20x slower) and moves
-every sweep with one composed 4x4 transform, as the devkit's `from_file_multisweep` does;
-`benchmarks/bench_frames.py` prints both paths' times.
+every sweep with one composed 4x4 transform, as the devkit's `from_file_multisweep` does. A frame
+runs numpy's BLAS on one thread (`sweeps.blas_single_thread`: a threaded call leaves a worker
+busy-waiting on a core); `benchmarks/bench_frames.py` prints both paths' times.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from lirafusion.data.frame import Boxes, Frame, GroundTruth
 from lirafusion.data.pointfiles import RadarFilter
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.sweeps import (
-    KeyframeReference, LidarPoints, RadarPoints, SweepFile, assemble_lidar, assemble_radar,
+    KeyframeReference, LidarPoints, RadarPoints, SweepFile, assemble_lidar, assemble_radar, blas_single_thread,
 )
 from lirafusion.errors import DatasetError
 from lirafusion.geometry import global_boxes_to_lidar, transform_matrix
@@ -89,7 +90,10 @@ class NuScenesFrames:
         except Exception as e:  # the devkit asserts or raises KeyError on broken tables
             raise DatasetError(f"{table_root}: the nuScenes devkit cannot load these tables: {type(e).__name__}: {e}") from e
         self._matrices: dict[str, np.ndarray] = {}
+        self._paths: dict[str, Path] = {}
         self._scenes = self._index_scenes()
+        self._scene_by_token = {s.token: s for s in self._scenes}
+        self._frame_index = {t: i for s in self._scenes for i, t in enumerate(s.sample_tokens)}
 
     @classmethod
     def for_inputs(cls, dataroot: str | Path, version: str, inputs: InputConfig, **kw) -> "NuScenesFrames":
@@ -151,11 +155,20 @@ class NuScenesFrames:
         return m
 
     def _path(self, sd: dict) -> Path:
-        return self.dataroot / sd["filename"]
+        # Cached: building a Path costs ~5 µs, 35 files a frame, each file used by up to 10 frames.
+        path = self._paths.get(sd["token"])
+        if path is None:
+            path = self._paths[sd["token"]] = self.dataroot / sd["filename"]
+        return path
 
     # ----- frames -----
 
     def frame(self, sample_token: str) -> Frame:
+        # One BLAS thread for the whole frame, in data-loader workers too (they call this).
+        with blas_single_thread:
+            return self._frame(sample_token)
+
+    def _frame(self, sample_token: str) -> Frame:
         sample = self._sample(sample_token)
         if LIDAR_CHANNEL not in sample["data"]:
             raise DatasetError(f"{self.dataroot / self.version}: sample {sample_token} has no {LIDAR_CHANNEL} data")
@@ -166,7 +179,7 @@ class NuScenesFrames:
         lidar = self._lidar(ref_sd, ref)
         radar = self._radar(sample, ref)
         scene = self.nusc.get("scene", sample["scene_token"])
-        info = next(s for s in self._scenes if s.token == scene["token"])
+        info = self._scene_by_token[scene["token"]]
         return Frame(
             sample_token=sample_token,
             scene_name=scene["name"],
@@ -182,7 +195,7 @@ class NuScenesFrames:
             num_lidar_sweeps=lidar.num_sweeps,
             num_radar_sweeps=radar.num_sweeps,
             num_nonfinite_dropped=lidar.num_nonfinite + radar.num_nonfinite,
-            frame_index=info.sample_tokens.index(sample_token),
+            frame_index=self._frame_index[sample_token],
         )
 
     def _chain(self, sd: dict, n_before: int) -> list[dict]:

@@ -9,18 +9,25 @@ a model is fed at detection what it was trained on.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
-from lirafusion.data.pointfiles import RadarFilter, drop_nonfinite, read_lidar_bin, read_radar_pcd
+from lirafusion.data.pointfiles import (
+    RADAR_DTYPE, RadarFilter, all_finite, lidar_bin_points, nonfinite_rows, read_lidar_bin_into,
+    read_radar_pcd_payload,
+)
 from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR, select_rows
 from lirafusion.data.sensors import RADAR_CHANNELS
 from lirafusion.geometry import invert_transform
 
-assert LIDAR.columns[:4] == LIDAR_FILE.columns[:4] and LIDAR.columns[4] == "dt" and LIDAR_FILE.columns[4] == "ring"
+# The sweep transform (assemble_lidar's 5x5 matrix) relies on these column positions.
+assert LIDAR.columns == ("x", "y", "z", "intensity", "dt") and LIDAR_FILE.columns == ("x", "y", "z", "intensity", "ring")
 
 # Sweep points this close to the sensor in x and y are the ego vehicle's own body (docs/design.md §1; the
 # devkit's `remove_close` and mmdet3d's multi-sweep loader use 1 m).
@@ -78,10 +85,16 @@ class KeyframeReference:
     def at(cls, lidar_to_ego: np.ndarray, ego_to_global: np.ndarray) -> "KeyframeReference":
         return cls(invert_transform(lidar_to_ego), invert_transform(ego_to_global))
 
+    @cached_property
+    def _lidar_from_global(self) -> np.ndarray:
+        return self.lidar_from_ego @ self.ego_from_global
+
     def from_sensor(self, ego_from_sensor: np.ndarray, global_from_ego: np.ndarray) -> np.ndarray:
         """sensor -> ego(t_sweep) -> global -> ego(t_key) -> LIDAR_TOP(t_key), given the sweep's sensor
         mount and ego pose."""
-        return self.lidar_from_ego @ self.ego_from_global @ global_from_ego @ ego_from_sensor
+        # Composed left to right in float64, as the devkit's reduce(np.dot, ...) does; the first
+        # product is the same for every sweep of a frame.
+        return self._lidar_from_global @ global_from_ego @ ego_from_sensor
 
 
 @dataclass(frozen=True)
@@ -108,42 +121,126 @@ class RadarPoints:
     num_nonfinite: int
 
 
+class _BlasSingleThread:
+    """A context in which numpy's BLAS runs on the calling thread only.
+
+    A BLAS call over OpenBLAS's threading threshold (a sweep of more than ~50k points times the
+    5x5 sweep matrix; the devkit's 4x4 @ 4xN point transforms) leaves its worker busy-waiting
+    (sched_yield) after it returns: measured 73-106 ms of CPU burnt in the idle 0.5 s after one
+    call, a core taken from the main thread on a 2-core machine, for a call no faster on two threads
+    (9.9 vs 9.2 ms for 300k x 5 x 5). The limit is process-wide, so concurrent users share one: the
+    first in sets it, the last out restores it.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._controller: ThreadpoolController | None = None
+        self._limiter = None
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._depth == 0:
+                if self._controller is None:
+                    self._controller = ThreadpoolController()  # ~10 ms (scans the loaded libraries): once
+                self._limiter = self._controller.limit(limits=1, user_api="blas")  # ~0.1 ms
+            self._depth += 1
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._depth -= 1
+            if self._depth == 0:
+                self._limiter.restore_original_limits()
+                self._limiter = None
+
+
+blas_single_thread = _BlasSingleThread()
+
+
+class _Scratch(threading.local):
+    """Per-thread buffers reused across frames. Sweeps are read into a buffer kept from frame to frame
+    (~6 MB a thread for 10 nuScenes sweeps): the earlier fresh arrays per file and per frame cost ~2800
+    page faults and 14 ms of kernel time per 10-sweep frame on the 2-core dev machine, as much as the
+    reading and the maths together; now ~30 faults and ~2 ms."""
+
+    def __init__(self) -> None:
+        self.raw = np.empty((0, len(LIDAR_FILE)), dtype="<f4")
+
+    def get(self, name: str, rows: int) -> np.ndarray:
+        buf = getattr(self, name)
+        if len(buf) < rows:
+            buf = np.empty((rows + rows // 8, buf.shape[1]), dtype=buf.dtype)  # headroom for the next frame
+            setattr(self, name, buf)
+        return buf[:rows]
+
+
+_scratch = _Scratch()
+
+
 def assemble_lidar(keyframe: Path, keyframe_us: int, older: Sequence[SweepFile]) -> LidarPoints:
     """The keyframe's points as they are (they define the frame, near points kept), then each older
     sweep without its ego returns, moved by its transform; dt per sweep, 0 on the keyframe."""
-    # Read every sweep into one preallocated array, transform each slice in place, drop the ego
-    # returns with one mask at the end: one copy of the points instead of four (measured 1.6x
-    # faster than per-sweep arrays and a concatenate, benchmarks/bench_frames.py).
-    clouds, n_bad = [], 0
-    for path in (keyframe, *(s.path for s in older)):
-        pts, bad = drop_nonfinite(read_lidar_bin(path), path, "LiDAR")
-        clouds.append(pts)
-        n_bad += bad
-    out = np.empty((sum(len(c) for c in clouds), len(LIDAR)), dtype=np.float32)
-    keep = np.ones(len(out), dtype=bool)
+    with blas_single_thread:
+        return _assemble_lidar(keyframe, keyframe_us, older)
+
+
+def _assemble_lidar(keyframe: Path, keyframe_us: int, older: Sequence[SweepFile]) -> LidarPoints:
+    # Every file is read back to back into one reused buffer; which rows to keep is known before the
+    # output is allocated, so the output is written once, at its final size.
+    paths = [keyframe, *(s.path for s in older)]
+    counts = [lidar_bin_points(path) for path in paths]
+    bounds = np.cumsum([0, *counts]).tolist()
+    raw = _scratch.get("raw", bounds[-1])
+    for path, a, b in zip(paths, bounds[:-1], bounds[1:]):
+        read_lidar_bin_into(path, raw[a:b])
+    finite = all_finite(raw)
+    keeps: list[np.ndarray | None] = []
+    n_bad = 0
+    for i, (path, a, b) in enumerate(zip(paths, bounds[:-1], bounds[1:])):
+        keep = None if finite else nonfinite_rows(raw[a:b], path, "LiDAR")
+        if keep is not None:
+            n_bad += int(np.count_nonzero(keep))
+            keep = ~keep
+        if i:
+            free = ego_return_free(raw[a:b])
+            keep = free if keep is None else keep & free
+        keeps.append(None if keep is None or keep.all() else keep)
+    kept = [b - a if k is None else int(np.count_nonzero(k)) for k, a, b in zip(keeps, bounds[:-1], bounds[1:])]
+    out = np.empty((sum(kept), len(LIDAR)), dtype=np.float32)
+    rows = _rows(raw)
     start = 0
-    for i, pts in enumerate(clouds):
-        seg = out[start : start + len(pts)]
-        keep_seg = keep[start : start + len(pts)]
-        start += len(pts)
+    for i, (keep, a, b, n) in enumerate(zip(keeps, bounds[:-1], bounds[1:], kept)):
+        seg = out[start : start + n]
+        start += n
         if i == 0:
-            seg[:] = pts  # LIDAR keeps LIDAR_FILE's column positions (checked at import)
-            dt = sweep_dt_s(keyframe_us, keyframe_us)
-        else:
-            sweep = older[i - 1]
-            keep_seg[:] = ego_return_free(pts)
-            # One matmul of the contiguous (N, 5) rows with the ring column set to 1 applies rotation
-            # and translation together (2x faster than x @ R.T + t on the strided xyz columns).
-            m = sweep.sensor_to_ref
-            w = np.zeros((len(LIDAR_FILE), 3), dtype=np.float32)
-            w[LIDAR_FILE.indices("x", "y", "z")] = m[:3, :3].T
-            w[LIDAR_FILE.index("ring")] = m[:3, 3]
-            LIDAR_FILE.col(pts, "ring")[:] = 1.0
-            np.matmul(pts, w, out=LIDAR.cols(seg, "x", "y", "z"))
-            LIDAR.col(seg, "intensity")[:] = LIDAR_FILE.col(pts, "intensity")
-            dt = sweep_dt_s(keyframe_us, sweep.timestamp_us)
-        LIDAR.col(seg, "dt")[:] = dt
-    return LidarPoints(out if keep.all() else select_rows(out, keep), len(clouds), n_bad)
+            # The keyframe as it is: LIDAR keeps LIDAR_FILE's column positions (checked at import).
+            seg[:] = raw[a:b] if keep is None else rows[a:b][keep].view(raw.dtype).reshape(n, -1)
+            LIDAR.col(seg, "dt")[:] = sweep_dt_s(keyframe_us, keyframe_us)
+            continue
+        pts = raw[a:b]
+        if keep is not None:
+            # The kept rows as whole 20-byte records: 0.08 ms for 34k points, against 0.3 ms for
+            # np.compress or np.take into a buffer and ~1 ms for raw[keep] on the 2-D array.
+            pts = rows[a:b][keep].view(raw.dtype).reshape(n, -1)
+        # One matmul of the file's (N, 5) rows, ring set to 1, with a 5x5 matrix writes the whole output
+        # row: rotation and translation into x y z, intensity times 1, dt times the ring's 1 (exact:
+        # the points are finite). One pass over the output instead of a 3-column matmul and two
+        # column writes: 2.5 vs 4.7 ms for 10 sweeps.
+        sweep = older[i - 1]
+        m = sweep.sensor_to_ref
+        w = np.zeros((len(LIDAR_FILE), len(LIDAR)), dtype=np.float32)
+        w[:3, :3] = m[:3, :3].T
+        w[4, :3] = m[:3, 3]
+        w[3, 3] = 1.0
+        w[4, 4] = sweep_dt_s(keyframe_us, sweep.timestamp_us)
+        LIDAR_FILE.col(pts, "ring")[:] = 1.0
+        np.matmul(pts, w, out=seg)
+    return LidarPoints(out, len(paths), n_bad)
+
+
+def _rows(points: np.ndarray) -> np.ndarray:
+    """A C-contiguous (N, C) array as (N,) opaque records of one row each."""
+    return points.view(np.dtype((np.void, points.dtype.itemsize * points.shape[1]))).reshape(-1)
 
 
 def assemble_radar(sweeps: Mapping[str, Sequence[SweepFile]], radar_filter: RadarFilter) -> RadarPoints:
@@ -152,17 +249,59 @@ def assemble_radar(sweeps: Mapping[str, Sequence[SweepFile]], radar_filter: Rada
     unknown = set(sweeps) - set(RADAR_CHANNELS)
     if unknown:
         raise ValueError(f"unknown radar channels {sorted(unknown)}; channels are {', '.join(RADAR_CHANNELS)}")
-    parts, channels, counts, n_bad = [], [], {}, 0
+    with blas_single_thread:
+        return _assemble_radar(sweeps, radar_filter)
+
+
+def _assemble_radar(sweeps: Mapping[str, Sequence[SweepFile]], radar_filter: RadarFilter | None) -> RadarPoints:
+    # ~125 returns a sweep, 20 sweeps a frame: per-sweep numpy calls cost more than their maths, so the
+    # sweeps are filtered and converted together and only the transform (its own matrix) goes by sweep.
+    payloads, sizes, files, counts = [], [], [], {}
     for ci, channel in enumerate(RADAR_CHANNELS):
         chain = sweeps.get(channel, ())
         counts[channel] = len(chain)
         for sweep in chain:
-            raw = read_radar_pcd(sweep.path)
-            dt = sweep_dt_s(chain[0].timestamp_us, sweep.timestamp_us)
-            pts, bad = drop_nonfinite(radar_to_lidar_points(raw, sweep.sensor_to_ref, dt, radar_filter), sweep.path, "radar")
-            n_bad += bad
-            parts.append(pts)
-            channels.append(np.full(len(pts), ci, dtype=np.int8))
-    if not parts:
-        return RadarPoints(RADAR.empty(), np.zeros(0, np.int8), counts, n_bad)
-    return RadarPoints(np.concatenate(parts), np.concatenate(channels), counts, n_bad)
+            data, offset, n = read_radar_pcd_payload(sweep.path)
+            payloads.append(memoryview(data)[offset : offset + n * RADAR_DTYPE.itemsize])
+            sizes.append(n)
+            files.append((ci, sweep, sweep_dt_s(chain[0].timestamp_us, sweep.timestamp_us)))
+    if not files:
+        return RadarPoints(RADAR.empty(), np.zeros(0, np.int8), counts, 0)
+    # The points of every file joined as bytes: np.concatenate of 20 structured arrays promotes their
+    # dtypes field by field in Python (measured 2.1 ms, against 0.07 ms for the join).
+    raw = np.frombuffer(b"".join(payloads), dtype=RADAR_DTYPE)
+    bounds = np.cumsum([0, *sizes])
+    if radar_filter is not None:
+        keep = radar_filter.mask(raw)
+        raw = raw[keep]
+        bounds = np.concatenate([[0], np.cumsum(keep)])[bounds]
+    bounds = bounds.tolist()
+    kept = np.diff(bounds)
+    xyz = np.stack([raw["x"], raw["y"], raw["z"]], axis=1).astype(np.float64)
+    vel = np.stack([raw["vx_comp"], raw["vy_comp"], np.zeros(len(raw), np.float32)], axis=1).astype(np.float64)
+    out_xyz = np.empty_like(xyz)
+    out_vel = np.empty_like(vel)
+    for (_, sweep, _), a, b in zip(files, bounds[:-1], bounds[1:]):
+        # Per sweep, the maths of radar_to_lidar_points: the same BLAS calls on the same rows, so the
+        # values are bit for bit its own.
+        m = sweep.sensor_to_ref
+        rot = m[:3, :3]
+        np.add(xyz[a:b] @ rot.T, m[:3, 3], out=out_xyz[a:b])
+        np.matmul(vel[a:b], rot.T, out=out_vel[a:b])
+    out = np.empty((len(raw), len(RADAR)), dtype=np.float32)
+    out[:, RADAR.indices("x", "y")] = out_xyz[:, :2]
+    out[:, RADAR.index("z")] = RADAR_CONSTANT_Z_M
+    out[:, RADAR.index("rcs")] = raw["rcs"]
+    out[:, RADAR.indices("vx_comp", "vy_comp")] = out_vel[:, :2]
+    out[:, RADAR.index("dt")] = np.repeat(np.array([dt for _, _, dt in files], dtype=np.float32), kept)
+    channel = np.repeat(np.array([ci for ci, _, _ in files], dtype=np.int8), kept)
+    n_bad = 0
+    if not all_finite(out):
+        keep = np.ones(len(out), dtype=bool)
+        for (_, sweep, _), a, b in zip(files, bounds[:-1], bounds[1:]):
+            bad = nonfinite_rows(out[a:b], sweep.path, "radar")
+            if bad is not None:
+                keep[a:b] = ~bad
+                n_bad += int(np.count_nonzero(bad))
+        out, channel = out[keep], channel[keep]
+    return RadarPoints(out, channel, counts, n_bad)

@@ -36,6 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from lirafusion import native
+
 Triple = tuple[int, int, int]
 
 # BatchNorm settings of mmdet3d's SparseEncoder: norm_cfg=dict(type='BN1d', eps=1e-3, momentum=0.01)
@@ -57,6 +59,17 @@ class ConvStrategy(enum.Enum):
 
     GATHER_GEMM = "gather_gemm"
     PER_OFFSET = "per_offset"
+    NATIVE = "native"  # lirafusion/native/sparse_ops.cpp, CPU only
+
+
+def native_usable(t: torch.Tensor) -> bool:
+    """The native ops run here: a CPU tensor and a built library (lirafusion.native)."""
+    return t.device.type == "cpu" and native.available()
+
+
+def default_strategy(features: torch.Tensor) -> ConvStrategy:
+    """NATIVE on CPU when built (docs/design.md §5), else the pure-torch GATHER_GEMM (also the GPU path)."""
+    return ConvStrategy.NATIVE if native_usable(features) else ConvStrategy.GATHER_GEMM
 
 
 def _triple(value: int | tuple[int, ...], name: str) -> Triple:
@@ -79,6 +92,8 @@ class Rulebook:
     gather[m, k]: the input row that output row m reads at kernel offset k, or n_in if inactive.
     scatter[n, k]: the output row that input row n feeds at kernel offset k, or n_out if none.
     Offsets k enumerate (kz, ky, kx) row-major, the order of nn.Conv3d's weight[:, :, kz, ky, kx].
+    Tables are int64 from the torch builders, int32 from the native ones; every kernel takes both.
+    A SubM rulebook's scatter is its gather read backwards, made only when a torch kernel asks.
     """
 
     kind: str  # "subm" or "strided": a cache entry must not be reused across kinds
@@ -87,15 +102,31 @@ class Rulebook:
     padding: Triple
     out_coords: torch.Tensor  # (M, 4) int64 batch, z, y, x
     out_shape: Triple
-    gather: torch.Tensor  # (M, K) int64
-    scatter: torch.Tensor  # (N, K) int64
-    # SubM's centre offset maps every site to itself: PER_OFFSET uses a plain GEMM for it.
+    gather: torch.Tensor  # (M, K) int64 or int32
+    _scatter: torch.Tensor | None  # (N, K); None for SubM (see `scatter`)
+    # SubM's centre offset maps every site to itself: PER_OFFSET and NATIVE use a plain GEMM for it.
     identity_offset: int | None = None
     _pairs: list[tuple[torch.Tensor, torch.Tensor]] | None = field(default=None, repr=False)
+    _gather_i32: torch.Tensor | None = field(default=None, repr=False)
+    _scatter_i32: torch.Tensor | None = field(default=None, repr=False)
+
+    @property
+    def scatter(self) -> torch.Tensor:
+        if self._scatter is None:
+            self._scatter = self.gather.flip(1)  # SubM: j feeds i at k exactly when i reads j at K-1-k
+        return self._scatter
+
+    def native_tables(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """int32 gather and (strided only) scatter tables for the native kernels, converted once."""
+        if self._gather_i32 is None:
+            self._gather_i32 = self.gather.to(torch.int32).contiguous()
+            if self.kind != "subm":
+                self._scatter_i32 = self.scatter.to(torch.int32).contiguous()
+        return self._gather_i32, self._scatter_i32
 
     @property
     def n_in(self) -> int:
-        return self.scatter.shape[0]
+        return self.gather.shape[0] if self.kind == "subm" else self.scatter.shape[0]
 
     @property
     def n_out(self) -> int:
@@ -156,18 +187,49 @@ def _check_unique(sorted_keys: torch.Tensor) -> None:
         raise ValueError("sparse voxels have duplicate (batch, z, y, x) coordinates; voxelize merges points per voxel")
 
 
+def _native_error(e: RuntimeError, coords: torch.Tensor, spatial_shape: Triple) -> Exception:
+    """The native builders' coordinate errors as the ValueErrors the torch builders raise."""
+    text = str(e)
+    if "lirafusion:duplicate" in text:
+        return ValueError("sparse voxels have duplicate (batch, z, y, x) coordinates; voxelize merges points per voxel")
+    if "lirafusion:outside" in text:
+        try:
+            _check_in_grid(coords, spatial_shape)
+        except ValueError as err:
+            return err
+    return e
+
+
+def _use_native(coords: torch.Tensor, native_builder: bool | None) -> bool:
+    if native_builder is None:
+        return native_usable(coords)
+    if native_builder:
+        native.require()
+    return native_builder
+
+
 def build_submanifold_rulebook(coords: torch.Tensor, spatial_shape: Triple, kernel_size: Triple,
-                               check: bool = True) -> Rulebook:
+                               check: bool = True, native_builder: bool | None = None) -> Rulebook:
     """Rulebook of a stride-1 submanifold conv: outputs are exactly the input sites (`check`: see
-    build_strided_rulebook; duplicates are found here at no extra cost, the keys are sorted anyway)."""
+    build_strided_rulebook; duplicates are found here at no extra cost, the keys are sorted anyway).
+
+    `native_builder`: None builds natively on CPU when the library is built (int32 tables, the same
+    entries; tests/test_sparse_native.py), True / False force one builder."""
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"submanifold conv needs odd kernel sizes, got {kernel_size}")
+    padding = tuple(k // 2 for k in kernel_size)
+    if _use_native(coords, native_builder):
+        try:
+            gather = torch.ops.lirafusion.subm_rulebook(coords, list(spatial_shape), list(kernel_size), check)
+        except RuntimeError as e:
+            raise _native_error(e, coords, spatial_shape) from None
+        return Rulebook("subm", kernel_size, (1, 1, 1), padding, coords, spatial_shape, gather, None,
+                        identity_offset=math.prod(kernel_size) // 2)
     n = coords.shape[0]
     device = coords.device
     radius = torch.tensor([k // 2 for k in kernel_size], device=device)
     kvol = math.prod(kernel_size)
     centre = kvol // 2
-    padding = tuple(k // 2 for k in kernel_size)
     gather = torch.full((n, kvol), n, dtype=torch.int64, device=device)
     if check:
         _check_in_grid(coords, spatial_shape)
@@ -206,9 +268,9 @@ def build_submanifold_rulebook(coords: torch.Tensor, spatial_shape: Triple, kern
         gather[site, hit_k] = neighbour
         gather[neighbour, kvol - 1 - hit_k] = site
         gather[:, centre] = torch.arange(n, device=device)
-    # The transposed table (which output each input feeds at offset k) is the same table read backwards.
-    scatter = gather.flip(1)
-    return Rulebook("subm", kernel_size, (1, 1, 1), padding, coords, spatial_shape, gather, scatter,
+    # The transposed table (which output each input feeds at offset k) is the same table read
+    # backwards: Rulebook.scatter makes it when a kernel needs it.
+    return Rulebook("subm", kernel_size, (1, 1, 1), padding, coords, spatial_shape, gather, None,
                     identity_offset=centre)
 
 
@@ -224,7 +286,7 @@ def conv_output_shape(spatial_shape: Triple, kernel_size: Triple, stride: Triple
 
 def build_strided_rulebook(
     coords: torch.Tensor, spatial_shape: Triple, kernel_size: Triple, stride: Triple, padding: Triple,
-    check: bool = True,
+    check: bool = True, native_builder: bool | None = None,
 ) -> Rulebook:
     """Rulebook of a regular sparse conv: the outputs are every site any active input reaches.
 
@@ -234,11 +296,19 @@ def build_strided_rulebook(
     Dense conv reads input i = p * stride - padding + k for output p and offset k, so input i feeds
     output p = (i + padding - k) / stride wherever that is a whole number inside the output grid
     (spconv's SparseConv3d semantics; dense output is exactly zero at every other site).
+    `native_builder`: as in build_submanifold_rulebook (outputs in the same sorted-key order).
     """
     device = coords.device
     out_shape = conv_output_shape(spatial_shape, kernel_size, stride, padding)
     kvol = math.prod(kernel_size)
     n = coords.shape[0]
+    if _use_native(coords, native_builder) and n > 0:
+        try:
+            out_coords, gather, scatter = torch.ops.lirafusion.strided_rulebook(
+                coords, list(spatial_shape), list(kernel_size), list(stride), list(padding), list(out_shape), check)
+        except RuntimeError as e:
+            raise _native_error(e, coords, spatial_shape) from None
+        return Rulebook("strided", kernel_size, stride, padding, out_coords, out_shape, gather, scatter)
     if n == 0:
         return Rulebook("strided", kernel_size, stride, padding, coords.new_zeros((0, 4)), out_shape,
                         coords.new_zeros((0, kvol)), coords.new_zeros((0, kvol)))
@@ -387,6 +457,42 @@ class _GatherGemmConv(torch.autograd.Function):
         return grad_features, grad_weight, None, None
 
 
+class _NativeConv(torch.autograd.Function):
+    """Sparse conv through the native kernels (lirafusion/native/sparse_ops.cpp): only active pairs
+    are multiplied, chunk by chunk in cache. Weights enter as (K, C_in, C_out) in their own dtype and
+    are cast to the compute dtype here, so the weight gradient comes back summed in fp32."""
+
+    @staticmethod
+    def forward(ctx, features, weight, rulebook, dtype):  # type: ignore[override]
+        x = features.to(dtype).contiguous()
+        w = weight.to(dtype).contiguous()
+        gather, _ = rulebook.native_tables()
+        identity = -1 if rulebook.identity_offset is None else rulebook.identity_offset
+        ctx.save_for_backward(x, w)
+        ctx.rulebook, ctx.identity = rulebook, identity
+        ctx.dtypes = (features.dtype, weight.dtype)
+        return torch.ops.lirafusion.sparse_conv(x, w, gather, identity)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        rulebook, identity = ctx.rulebook, ctx.identity
+        gather, scatter = rulebook.native_tables()
+        grad_out = grad_out.to(x.dtype).contiguous()
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[0]:
+            if rulebook.kind == "subm":
+                # scatter[n, j] = gather[n, K-1-j]: the same table with the offsets' weights mirrored.
+                grad_x = torch.ops.lirafusion.sparse_conv(grad_out, w.flip(0).transpose(1, 2).contiguous(), gather, identity)
+            else:
+                grad_x = torch.ops.lirafusion.sparse_conv(grad_out, w.transpose(1, 2).contiguous(), scatter, -1)
+            grad_x = grad_x.to(ctx.dtypes[0])
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.ops.lirafusion.sparse_conv_weight_grad(x, grad_out, gather, identity).to(ctx.dtypes[1])
+        return grad_x, grad_w, None, None
+
+
 class _PerOffsetConv(torch.autograd.Function):
     """Sparse conv offset by offset: gather the hitting rows, GEMM with W_k, index_add_ into the output.
 
@@ -456,7 +562,7 @@ class _SparseConvBase(nn.Module):
         self.kernel_size = kernel_size
         self.weight = nn.Parameter(torch.empty(out_channels, in_channels, *kernel_size))
         self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
-        self.strategy = ConvStrategy.GATHER_GEMM
+        self.strategy: ConvStrategy | None = None  # None: default_strategy of the input
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -471,10 +577,19 @@ class _SparseConvBase(nn.Module):
         if x.features.shape[1] != self.in_channels:
             raise ValueError(f"{type(self).__name__} expects {self.in_channels} input channels, got {x.features.shape[1]}")
         kvol = rulebook.kernel_volume
+        strategy = self.strategy or default_strategy(x.features)
+        if strategy is ConvStrategy.NATIVE:
+            native.require()
+            # (out, in, kz, ky, kx) -> (K, in, out). Under autocast the sparse GEMMs run in its dtype
+            # too (bf16 training), as autocast runs the dense convs.
+            dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.features.dtype
+            weight = self.weight.permute(2, 3, 4, 1, 0).reshape(kvol, self.in_channels, self.out_channels)
+            out = _NativeConv.apply(x.features, weight, rulebook, dtype)
+            return out + self.bias if self.bias is not None else out
         # (out, in, kz, ky, kx) -> (K*in, out), row k*in + c, matching the gathered column order.
         weight_mat = self.weight.permute(2, 3, 4, 1, 0).reshape(kvol * self.in_channels, self.out_channels)
         weight_mat = weight_mat.to(x.features.dtype)  # lets a caller run the features in bf16
-        if self.strategy is ConvStrategy.GATHER_GEMM:
+        if strategy is ConvStrategy.GATHER_GEMM:
             out = _GatherGemmConv.apply(x.features.contiguous(), weight_mat, rulebook.gather, rulebook.scatter)
         else:
             out = _PerOffsetConv.apply(x.features.contiguous(), weight_mat, rulebook)
