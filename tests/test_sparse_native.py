@@ -25,6 +25,7 @@ from lirafusion.model.sparse_conv import (
     set_conv_strategy,
 )
 from lirafusion.model.sparse_encoder import SparseEncoder
+from lirafusion.model.voxelize import _voxelize_torch, grid_shape, voxelize
 
 pytestmark = pytest.mark.skipif(
     os.environ.get(native.BACKEND_ENV, "").lower() == "torch", reason=f"{native.BACKEND_ENV}=torch forces the torch path"
@@ -237,3 +238,22 @@ def test_autocast_training_runs_the_sparse_gemms_in_bf16():
     want = torch.cat([p.grad.flatten() for p in ref.parameters()])
     # Gradients through training-mode BN cancel heavily, so bf16 moves them by ~20 %; the direction holds.
     assert float(torch.nn.functional.cosine_similarity(got, want, dim=0)) > 0.95
+
+
+@pytest.mark.parametrize("caps", [(10, 120000), (3, 400), (1, 50)])
+@pytest.mark.parametrize("with_radar", [False, True])
+def test_native_voxelize_equals_the_torch_reference(caps, with_radar):
+    gen = torch.Generator().manual_seed(11)
+    # Clustered points (many per voxel, so the point cap bites), some outside the range, a NaN row.
+    centres = torch.rand(300, 3, generator=gen) * torch.tensor([40.0, 40.0, 4.0]) - torch.tensor([20.0, 20.0, 3.0])
+    points = torch.cat([centres[torch.randint(0, 300, (20000,), generator=gen)]
+                        + 0.15 * torch.randn(20000, 3, generator=gen), torch.rand(20000, 2, generator=gen)], 1)
+    points[7, 0] = float("nan")
+    radar = (torch.rand(20000, generator=gen) < 0.05) if with_radar else None
+    size, prange = (0.2, 0.2, 0.4), (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    got = voxelize(points, size, prange, *caps, batch_index=1, radar=radar)
+    want = _voxelize_torch(points, size, prange, grid_shape(size, prange), *caps, 1, radar)
+    for field in ("points", "num_points", "coords"):
+        assert torch.equal(getattr(got, field), getattr(want, field)), field
+    assert (got.dropped_lidar_points, got.dropped_radar_points, got.dropped_voxels) == (
+        want.dropped_lidar_points, want.dropped_radar_points, want.dropped_voxels)

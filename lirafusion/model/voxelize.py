@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
+from lirafusion import native
 from lirafusion.data.schema import FUSED, LIDAR, RADAR
 
 log = logging.getLogger(__name__)
@@ -99,6 +100,23 @@ def voxelize(
     device = points.device
     n_channels = points.shape[1]
     cap = max_points_per_voxel
+    if device.type == "cpu" and native.available():
+        # The same rules in two linear passes (lirafusion/native/sparse_ops.cpp; tests/test_voxelize.py
+        # holds both paths equal).
+        out, counts, zyx, dropped = torch.ops.lirafusion.hard_voxelize(
+            points, list(voxel_size), list(point_range), list(shape), cap, max_voxels, radar)
+        coords = torch.cat([torch.full((zyx.shape[0], 1), batch_index, dtype=torch.int64), zyx], dim=1)
+        lidar, radar_lost, voxels_lost = dropped.tolist()
+        return Voxels(out, counts, coords, shape, dropped_lidar_points=lidar, dropped_radar_points=radar_lost,
+                      dropped_voxels=voxels_lost)
+    return _voxelize_torch(points, voxel_size, point_range, shape, cap, max_voxels, batch_index, radar)
+
+
+def _voxelize_torch(points: torch.Tensor, voxel_size, point_range, shape: Triple, cap: int, max_voxels: int,
+                    batch_index: int, radar: torch.Tensor | None) -> Voxels:
+    """The reference implementation (also the GPU path): sort by voxel key, then group."""
+    device = points.device
+    n_channels = points.shape[1]
 
     # In float64, so that which voxel a point lands in does not hinge on float32 rounding of (p - min) / size.
     xyz = points[:, XYZ_COLUMNS].double()

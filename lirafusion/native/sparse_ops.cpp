@@ -22,13 +22,12 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <vector>
 
 namespace {
-
-constexpr int64_t kEmpty = -1;
 
 // splitmix64's finaliser: voxel keys are dense and regular, a plain modulo would cluster them.
 inline uint64_t mix(uint64_t x) {
@@ -40,40 +39,64 @@ inline uint64_t mix(uint64_t x) {
   return x;
 }
 
+// One 8-byte slot per entry, key and row packed (key < 2^40, row < 2^24): a probe touches one
+// cache line, where separate key and row arrays cost two misses per hit (SubM rulebook of 120k
+// voxels: the probes are most of its time).
+constexpr int kRowBits = 24;
+constexpr int64_t kMaxRows = int64_t{1} << kRowBits;
+constexpr int64_t kMaxKey = int64_t{1} << (64 - kRowBits);
+constexpr uint64_t kFree = ~uint64_t{0};
+// Output grids up to this many cells (128 MiB of int32) get a dense rank grid in the strided
+// builder: the paper's first downsampling, 21 x 512 x 512, holds 5 frames; larger ones use a hash.
+constexpr int64_t kDenseCells = int64_t{1} << 25;
+
 struct KeyIndex {
-  std::vector<int64_t> keys;
-  std::vector<int32_t> rows;
+  std::vector<uint64_t> slots;
   uint64_t mask = 0;
 
   explicit KeyIndex(int64_t n) {
+    TORCH_CHECK(n < kMaxRows, "lirafusion: more than 2^24 sites in one rulebook");
     uint64_t cap = 16;
     while (cap < static_cast<uint64_t>(n) * 2 + 1) cap <<= 1;  // load <= 0.5: short probe runs
-    keys.assign(cap, kEmpty);
-    rows.assign(cap, -1);
+    slots.assign(cap, kFree);
     mask = cap - 1;
   }
 
-  // Returns the row already stored under `key`, or stores `row` and returns -1.
+  // Returns the row already stored under `key`, or stores `row` and returns -1 (key < kMaxKey).
   int32_t insert(int64_t key, int32_t row) {
     uint64_t slot = mix(static_cast<uint64_t>(key)) & mask;
     while (true) {
-      const int64_t k = keys[slot];
-      if (k == kEmpty) {
-        keys[slot] = key;
-        rows[slot] = row;
+      const uint64_t v = slots[slot];
+      if (v == kFree) {
+        slots[slot] = (static_cast<uint64_t>(key) << kRowBits) | static_cast<uint64_t>(row);
         return -1;
       }
-      if (k == key) return rows[slot];
+      if (static_cast<int64_t>(v >> kRowBits) == key) return static_cast<int32_t>(v & (kMaxRows - 1));
       slot = (slot + 1) & mask;
+    }
+  }
+
+  // Double the table when it passes half full (for callers that cannot size it up front).
+  void reserve_for(int64_t entries) {
+    if (static_cast<uint64_t>(entries) * 2 + 1 <= mask + 1) return;
+    std::vector<uint64_t> old;
+    old.swap(slots);
+    slots.assign((mask + 1) * 2, kFree);
+    mask = slots.size() - 1;
+    for (uint64_t v : old) {
+      if (v == kFree) continue;
+      uint64_t slot = mix(v >> kRowBits) & mask;
+      while (slots[slot] != kFree) slot = (slot + 1) & mask;
+      slots[slot] = v;
     }
   }
 
   int32_t find(int64_t key) const {
     uint64_t slot = mix(static_cast<uint64_t>(key)) & mask;
     while (true) {
-      const int64_t k = keys[slot];
-      if (k == key) return rows[slot];
-      if (k == kEmpty) return -1;
+      const uint64_t v = slots[slot];
+      if (v == kFree) return -1;
+      if (static_cast<int64_t>(v >> kRowBits) == key) return static_cast<int32_t>(v & (kMaxRows - 1));
       slot = (slot + 1) & mask;
     }
   }
@@ -130,6 +153,9 @@ at::Tensor subm_rulebook(const at::Tensor& coords_in, at::IntArrayRef spatial_sh
   // Keys in the grid padded by the kernel radius: a neighbour is key + delta(k), never wrapping.
   const int64_t rz = ks[0] / 2, ry = ks[1] / 2, rx = ks[2] / 2;
   const int64_t d = shape[0] + 2 * rz, h = shape[1] + 2 * ry, w = shape[2] + 2 * rx;
+  int64_t batches = 0;
+  for (int64_t i = 0; i < n; ++i) batches = std::max(batches, c[4 * i] + 1);
+  TORCH_CHECK(batches * d * h * w < kMaxKey, "lirafusion: grid too large for native voxel keys");
   std::vector<int64_t> keys(n);
   KeyIndex index(n);
   for (int64_t i = 0; i < n; ++i) {
@@ -192,76 +218,122 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> strided_rulebook(const at::Tensor
                   r[1], ", ", r[2], ", ", r[3], ")");
     }
   }
-  // Per input and offset, the output key or -1 (input i feeds output p = (i + pad - k) / stride
-  // where that is whole and inside the output grid: spconv's SparseConv3d semantics).
+  if (n == 0) {
+    return {at::empty({0, 4}, coords.options()), at::empty({0, kvol}, coords.options().dtype(at::kInt)),
+            at::empty({0, kvol}, coords.options().dtype(at::kInt))};
+  }
   for (int a = 0; a < 3; ++a) TORCH_CHECK(ks[a] <= 8, "lirafusion: kernel sizes above 8 are not supported natively");
-  std::vector<int64_t> out_key(static_cast<size_t>(n * kvol), -1);
-  at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t* r = c + 4 * i;
-      int64_t pos[3][8];  // per axis: output index per kernel position, or -1 (kernel <= 8 per axis)
-      for (int a = 0; a < 3; ++a) {
-        for (int64_t k = 0; k < ks[a]; ++k) {
-          const int64_t numer = r[1 + a] + pad[a] - k;
-          pos[a][k] = (numer >= 0 && numer % st[a] == 0 && numer < out_shape[a] * st[a]) ? numer / st[a] : -1;
+  int64_t batches = 0;
+  for (int64_t i = 0; i < n; ++i) batches = std::max(batches, c[4 * i] + 1);
+  const int64_t cells = batches * out_shape[0] * out_shape[1] * out_shape[2];
+  TORCH_CHECK(cells < kMaxKey, "lirafusion: grid too large for native voxel keys");
+  // Calls fn(k, output key) for every offset k through which input i reaches an output: input i feeds
+  // p = (i + pad - k) / stride where that is whole and inside the output grid (spconv's SparseConv3d).
+  auto for_each_output = [&](int64_t i, auto&& fn) {
+    const int64_t* r = c + 4 * i;
+    int64_t pos[3][8];
+    for (int a = 0; a < 3; ++a) {
+      for (int64_t k = 0; k < ks[a]; ++k) {
+        const int64_t numer = r[1 + a] + pad[a] - k;
+        pos[a][k] = (numer >= 0 && numer % st[a] == 0 && numer < out_shape[a] * st[a]) ? numer / st[a] : -1;
+      }
+    }
+    for (int64_t kz = 0; kz < ks[0]; ++kz) {
+      if (pos[0][kz] < 0) continue;
+      for (int64_t ky = 0; ky < ks[1]; ++ky) {
+        if (pos[1][ky] < 0) continue;
+        for (int64_t kx = 0; kx < ks[2]; ++kx) {
+          if (pos[2][kx] < 0) continue;
+          fn((kz * ks[1] + ky) * ks[2] + kx,
+             linear_key(r[0], pos[0][kz], pos[1][ky], pos[2][kx], out_shape[0], out_shape[1], out_shape[2]));
         }
       }
-      for (int64_t kz = 0; kz < ks[0]; ++kz) {
-        if (pos[0][kz] < 0) continue;
-        for (int64_t ky = 0; ky < ks[1]; ++ky) {
-          if (pos[1][ky] < 0) continue;
-          for (int64_t kx = 0; kx < ks[2]; ++kx) {
-            if (pos[2][kx] < 0) continue;
-            out_key[i * kvol + (kz * ks[1] + ky) * ks[2] + kx] =
-                linear_key(r[0], pos[0][kz], pos[1][ky], pos[2][kx], out_shape[0], out_shape[1], out_shape[2]);
+    }
+  };
+  auto decode = [&](int64_t key, int64_t* o) {
+    o[3] = key % out_shape[2];
+    key /= out_shape[2];
+    o[2] = key % out_shape[1];
+    key /= out_shape[1];
+    o[1] = key % out_shape[0];
+    o[0] = key / out_shape[0];
+  };
+  at::Tensor out_coords, gather, scatter;
+  auto fill_tables = [&](int64_t m, auto&& rank_of) {
+    TORCH_CHECK(m < (int64_t{1} << 31) - 1, "lirafusion: more than 2^31 output sites");
+    gather = at::full({m, kvol}, n, coords.options().dtype(at::kInt));
+    scatter = at::full({n, kvol}, m, coords.options().dtype(at::kInt));
+    int32_t* g = gather.data_ptr<int32_t>();
+    int32_t* s = scatter.data_ptr<int32_t>();
+    // One (output, offset) pair has exactly one input (the offset fixes it): no two writers.
+    at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) {
+        for_each_output(i, [&](int64_t k, int64_t key) {
+          const int32_t o = rank_of(key);
+          s[i * kvol + k] = o;
+          g[static_cast<int64_t>(o) * kvol + k] = static_cast<int32_t>(i);
+        });
+      }
+    });
+  };
+  if (cells <= kDenseCells) {
+    // A dense rank grid over the output: mark, number the marks in key order (the sorted order the
+    // torch builder's unique gives), look up. No hash, no sort; 4 bytes per output cell.
+    std::vector<int32_t> grid(static_cast<size_t>(cells), 0);
+    int32_t* gp = grid.data();
+    at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i)
+        for_each_output(i, [&](int64_t, int64_t key) { __atomic_store_n(gp + key, 1, __ATOMIC_RELAXED); });
+    });
+    constexpr int64_t kBlock = int64_t{1} << 16;
+    const int64_t blocks = (cells + kBlock - 1) / kBlock;
+    std::vector<int64_t> first(blocks + 1, 0);
+    at::parallel_for(0, blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        int64_t count = 0;
+        for (int64_t cell = b * kBlock, stop = std::min(cells, cell + kBlock); cell < stop; ++cell) count += gp[cell] != 0;
+        first[b + 1] = count;
+      }
+    });
+    for (int64_t b = 0; b < blocks; ++b) first[b + 1] += first[b];
+    const int64_t m = first[blocks];
+    out_coords = at::empty({m, 4}, coords.options());
+    int64_t* oc = out_coords.data_ptr<int64_t>();
+    at::parallel_for(0, blocks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        int64_t r = first[b];
+        for (int64_t cell = b * kBlock, stop = std::min(cells, cell + kBlock); cell < stop; ++cell) {
+          if (gp[cell] != 0) {
+            gp[cell] = static_cast<int32_t>(r + 1);
+            decode(cell, oc + 4 * r);
+            ++r;
           }
         }
       }
-    }
-  });
-  // Unique output keys, sorted (the reference's torch.unique order), then each key's rank.
-  int64_t candidates = 0;
-  for (int64_t key : out_key) candidates += key >= 0;
-  KeyIndex index(candidates);
-  std::vector<int64_t> unique;
-  unique.reserve(static_cast<size_t>(candidates));
-  for (int64_t key : out_key) {
-    if (key >= 0 && index.insert(key, 0) < 0) unique.push_back(key);
+    });
+    fill_tables(m, [&](int64_t key) { return gp[key] - 1; });
+  } else {
+    // Too large a grid to hold densely: unique keys through a hash, sorted, then ranked.
+    int64_t candidates = 0;
+    for (int64_t i = 0; i < n; ++i) for_each_output(i, [&](int64_t, int64_t) { ++candidates; });
+    KeyIndex seen(candidates);
+    std::vector<int64_t> unique;
+    unique.reserve(static_cast<size_t>(candidates));
+    for (int64_t i = 0; i < n; ++i)
+      for_each_output(i, [&](int64_t, int64_t key) {
+        if (seen.insert(key, 0) < 0) unique.push_back(key);
+      });
+    std::sort(unique.begin(), unique.end());
+    const int64_t m = static_cast<int64_t>(unique.size());
+    KeyIndex rank(m);
+    for (int64_t r = 0; r < m; ++r) rank.insert(unique[r], static_cast<int32_t>(r));
+    out_coords = at::empty({m, 4}, coords.options());
+    int64_t* oc = out_coords.data_ptr<int64_t>();
+    at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) decode(unique[r], oc + 4 * r);
+    });
+    fill_tables(m, [&](int64_t key) { return rank.find(key); });
   }
-  std::sort(unique.begin(), unique.end());
-  const int64_t m = static_cast<int64_t>(unique.size());
-  TORCH_CHECK(m < (int64_t{1} << 31) - 1, "lirafusion: more than 2^31 output sites");
-  KeyIndex rank(m);
-  for (int64_t r = 0; r < m; ++r) rank.insert(unique[r], static_cast<int32_t>(r));
-  at::Tensor out_coords = at::empty({m, 4}, coords.options());
-  int64_t* oc = out_coords.data_ptr<int64_t>();
-  at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      int64_t key = unique[r];
-      oc[4 * r + 3] = key % out_shape[2];
-      key /= out_shape[2];
-      oc[4 * r + 2] = key % out_shape[1];
-      key /= out_shape[1];
-      oc[4 * r + 1] = key % out_shape[0];
-      oc[4 * r + 0] = key / out_shape[0];
-    }
-  });
-  at::Tensor gather = at::full({m, kvol}, n, coords.options().dtype(at::kInt));
-  at::Tensor scatter = at::full({n, kvol}, m, coords.options().dtype(at::kInt));
-  int32_t* g = gather.data_ptr<int32_t>();
-  int32_t* s = scatter.data_ptr<int32_t>();
-  // One (output, offset) pair has exactly one input (the offset fixes it), so rows never collide.
-  at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      for (int64_t k = 0; k < kvol; ++k) {
-        const int64_t key = out_key[i * kvol + k];
-        if (key < 0) continue;
-        const int32_t o = rank.find(key);
-        s[i * kvol + k] = o;
-        g[static_cast<int64_t>(o) * kvol + k] = static_cast<int32_t>(i);
-      }
-    }
-  });
   return {out_coords, gather, scatter};
 }
 
@@ -437,6 +509,139 @@ at::Tensor sparse_conv_weight_grad(const at::Tensor& features_in, const at::Tens
   return grad_weight;
 }
 
+
+// Hard voxelization with mmdet3d's rules and the radar slot reservation (lirafusion/model/voxelize.py
+// holds the torch reference and the rules). One pass numbers voxels in first-hit order through a
+// hash of voxel keys, a second places each point in its slot: two linear walks over the points
+// instead of the reference's sort, group scans and scatters.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hard_voxelize(
+    const at::Tensor& points_in, at::ArrayRef<double> voxel_size, at::ArrayRef<double> point_range,
+    at::IntArrayRef grid, int64_t max_points, int64_t max_voxels, const c10::optional<at::Tensor>& radar_in) {
+  TORCH_CHECK(points_in.device().is_cpu() && points_in.dim() == 2 && points_in.size(1) >= 3,
+              "lirafusion: voxelize needs (N, C >= 3) CPU points");
+  TORCH_CHECK(voxel_size.size() == 3 && point_range.size() == 6 && grid.size() == 3, "lirafusion: bad voxel geometry");
+  TORCH_CHECK(max_points >= 1 && max_voxels >= 1, "lirafusion: caps must be >= 1");
+  at::Tensor points = points_in.contiguous();
+  const int64_t n = points.size(0), channels = points.size(1);
+  at::Tensor radar_t;
+  const bool* radar = nullptr;
+  if (radar_in.has_value()) {
+    radar_t = radar_in->contiguous();
+    TORCH_CHECK(radar_t.scalar_type() == at::kBool && radar_t.numel() == n, "lirafusion: radar must be an (N,) bool mask");
+    radar = radar_t.data_ptr<bool>();
+  }
+  const int64_t d = grid[0], h = grid[1], w = grid[2];
+  TORCH_CHECK(d * h * w < kMaxKey, "lirafusion: grid too large for native voxel keys");
+  TORCH_CHECK(n < kMaxRows, "lirafusion: more than 2^24 points in one sample");
+  std::vector<int32_t> group_of(n, -1);
+  std::vector<int64_t> group_key;
+  std::vector<int32_t> n_lidar, n_radar;
+  int64_t in_lidar = 0, in_radar = 0;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, points.scalar_type(), "hard_voxelize_keys", [&] {
+    const scalar_t* p = points.data_ptr<scalar_t>();
+    // Sized for the voxels, not the points (a 665k-point frame hits ~120k voxels): a table that
+    // stays in cache; LiDAR points in scan order often repeat the previous point's voxel.
+    KeyIndex index(std::min<int64_t>(n, 1 << 16));
+    int64_t last_key = -1;
+    int32_t last_group = -1;
+    const double grid_xyz[3] = {static_cast<double>(w), static_cast<double>(h), static_cast<double>(d)};
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t cell[3];
+      bool inside = true;
+      for (int a = 0; a < 3; ++a) {
+        // float64, as the reference: which voxel a point lands in must not hinge on float32 rounding.
+        const double rel = (static_cast<double>(p[i * channels + a]) - point_range[a]) / voxel_size[a];
+        if (!(rel >= 0 && rel < grid_xyz[a])) {  // also drops NaN and inf
+          inside = false;
+          break;
+        }
+        cell[a] = static_cast<int64_t>(std::floor(rel));
+      }
+      if (!inside) continue;
+      const int64_t key = (cell[2] * h + cell[1]) * w + cell[0];
+      int32_t grp = last_group;
+      if (key != last_key) {
+        const int32_t g = static_cast<int32_t>(group_key.size());
+        index.reserve_for(g + 1);
+        const int32_t prev = index.insert(key, g);
+        grp = prev < 0 ? g : prev;
+        if (prev < 0) {
+          group_key.push_back(key);
+          n_lidar.push_back(0);
+          n_radar.push_back(0);
+        }
+        last_key = key;
+        last_group = grp;
+      }
+      group_of[i] = grp;
+      if (radar != nullptr && radar[i]) {
+        ++n_radar[grp];
+        ++in_radar;
+      } else {
+        ++n_lidar[grp];
+        ++in_lidar;
+      }
+    }
+  });
+  const int64_t groups = static_cast<int64_t>(group_key.size());
+  const int64_t n_voxels = std::min(groups, max_voxels);
+  // Groups are numbered in first-hit order. Over the cap, voxels holding radar are kept first, then
+  // LiDAR-only ones by first hit; the kept ones keep their first-hit order.
+  std::vector<int32_t> voxel_of(groups, -1);
+  if (groups > max_voxels && radar != nullptr) {
+    int64_t with_radar = 0;
+    for (int64_t g = 0; g < groups; ++g) with_radar += n_radar[g] > 0;
+    int64_t lidar_only_left = std::max<int64_t>(0, n_voxels - with_radar);
+    int64_t radar_left = std::min(with_radar, n_voxels);
+    int64_t v = 0;
+    for (int64_t g = 0; g < groups; ++g) {
+      if (n_radar[g] > 0 ? radar_left-- > 0 : lidar_only_left-- > 0) voxel_of[g] = static_cast<int32_t>(v++);
+    }
+  } else {
+    for (int64_t g = 0; g < n_voxels; ++g) voxel_of[g] = static_cast<int32_t>(g);
+  }
+  at::Tensor out = at::zeros({n_voxels, max_points, channels}, points.options());
+  at::Tensor counts = at::empty({n_voxels}, points.options().dtype(at::kLong));
+  at::Tensor coords = at::empty({n_voxels, 3}, points.options().dtype(at::kLong));  // z, y, x
+  std::vector<int32_t> radar_kept(groups), lidar_kept(groups), lidar_used(groups, 0), radar_used(groups, 0);
+  int64_t* cnt = counts.data_ptr<int64_t>();
+  int64_t* crd = coords.data_ptr<int64_t>();
+  for (int64_t g = 0; g < groups; ++g) {
+    radar_kept[g] = static_cast<int32_t>(std::min<int64_t>(n_radar[g], max_points));
+    lidar_kept[g] = static_cast<int32_t>(std::min<int64_t>(n_lidar[g], max_points - radar_kept[g]));
+    const int32_t v = voxel_of[g];
+    if (v < 0) continue;
+    cnt[v] = lidar_kept[g] + radar_kept[g];
+    const int64_t key = group_key[g];
+    crd[3 * v + 2] = key % w;
+    crd[3 * v + 1] = (key / w) % h;
+    crd[3 * v + 0] = key / (w * h);
+  }
+  int64_t kept_lidar = 0, kept_radar = 0;
+  const size_t row_bytes = points.element_size() * channels;
+  const char* src = static_cast<const char*>(points.data_ptr());
+  char* dst = static_cast<char*>(out.data_ptr());
+  for (int64_t i = 0; i < n; ++i) {
+    const int32_t g = group_of[i];
+    if (g < 0 || voxel_of[g] < 0) continue;
+    int64_t slot;
+    if (radar != nullptr && radar[i]) {
+      const int32_t r = radar_used[g]++;
+      if (r >= radar_kept[g]) continue;
+      slot = lidar_kept[g] + r;
+      ++kept_radar;
+    } else {
+      const int32_t l = lidar_used[g]++;
+      if (l >= lidar_kept[g]) continue;
+      slot = l;
+      ++kept_lidar;
+    }
+    std::memcpy(dst + (static_cast<int64_t>(voxel_of[g]) * max_points + slot) * row_bytes, src + i * row_bytes, row_bytes);
+  }
+  at::Tensor dropped = at::tensor({in_lidar - kept_lidar, in_radar - kept_radar, groups - n_voxels}, at::kLong);
+  return {out, counts, coords, dropped};
+}
+
 TORCH_LIBRARY(lirafusion, m) {
   m.def("subm_rulebook(Tensor coords, int[] spatial_shape, int[] kernel_size, bool check) -> Tensor");
   m.def(
@@ -444,6 +649,9 @@ TORCH_LIBRARY(lirafusion, m) {
       "int[] out_shape, bool check) -> (Tensor, Tensor, Tensor)");
   m.def("sparse_conv(Tensor features, Tensor weight, Tensor table, int identity) -> Tensor");
   m.def("sparse_conv_weight_grad(Tensor features, Tensor grad_out, Tensor table, int identity) -> Tensor");
+  m.def(
+      "hard_voxelize(Tensor points, float[] voxel_size, float[] point_range, int[] grid, int max_points, "
+      "int max_voxels, Tensor? radar) -> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(lirafusion, CPU, m) {
@@ -451,4 +659,5 @@ TORCH_LIBRARY_IMPL(lirafusion, CPU, m) {
   m.impl("strided_rulebook", strided_rulebook);
   m.impl("sparse_conv", sparse_conv);
   m.impl("sparse_conv_weight_grad", sparse_conv_weight_grad);
+  m.impl("hard_voxelize", hard_voxelize);
 }
