@@ -245,6 +245,24 @@ def build_case(points: np.ndarray, vox: Voxels, repeats: int) -> None:
               f"   stride-2 3x3x3 rulebook, {name:6s} {t[f'down {name}']}", flush=True)
 
 
+def tail_case(vox: Voxels, runs: int) -> None:
+    """The first rulebook over fresh voxels (coordinate checks on), run after run: the 2-thread
+    stalls show in the tail (p90, max), not in the median."""
+    grid = second_sparse_shape(vox.grid_shape)
+    builders = {"torch": False, "native": True} if native_usable(vox.coords) else {"torch": False}
+    print(f"\n== first SubM rulebook with checks, {runs} runs, {torch.get_num_threads()} threads (wall ms)")
+    for name, flag in builders.items():
+        times = []
+        for _ in range(runs):
+            coords = vox.coords.clone()  # fresh tensor, as each frame brings
+            t0 = time.perf_counter()
+            build_submanifold_rulebook(coords, grid, (3, 3, 3), check=True, native_builder=flag)
+            times.append((time.perf_counter() - t0) * 1e3)
+        times.sort()
+        print(f"   {name:6s} p50 {times[len(times) // 2]:7.1f}  p90 {times[int(len(times) * 0.9)]:7.1f}  "
+              f"max {times[-1]:7.1f}", flush=True)
+
+
 def stage_sites(vox: Voxels) -> list[tuple[torch.Tensor, Triple]]:
     """The active sites at each of the paper encoder's four resolutions."""
     grid = second_sparse_shape(vox.grid_shape)
@@ -330,6 +348,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 repeats, no chunk sweep, no single-street case")
     parser.add_argument("--chunk-sweep", action="store_true", help="also time GATHER_GEMM chunk sizes")
     parser.add_argument("--encoders-only", action="store_true", help="skip the rulebook and per-layer timings")
+    parser.add_argument("--tail", type=int, default=0, metavar="RUNS",
+                        help="only time the first checked SubM rulebook RUNS times (p50 / p90 / max)")
     parser.add_argument("--malloc-tuning", action="store_true",
                         help="raise glibc's mmap/trim thresholds first (a process-wide setting; measures page-fault cost)")
     args = parser.parse_args()
@@ -344,6 +364,9 @@ def main() -> None:
 
     crossing = crossing_scene()
     vox = voxelize(torch.from_numpy(crossing), NUSCENES_VOXEL, POINT_RANGE, MAX_POINTS, MAX_VOXELS)
+    if args.tail:
+        tail_case(vox, args.tail)
+        return
     if not args.encoders_only:
         build_case(crossing, vox, repeats)
         layer_case(vox, repeats)
