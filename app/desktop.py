@@ -246,7 +246,7 @@ class DesktopViewer:
             if len(b):
                 scene.add_geometry("pred", self._lineset(BoxSet(b, colormap.PRED_COLOR)), self._material(LINE_WIDTH_PX, True))
                 order = np.argsort(-b.scores)[:MAX_DESKTOP_LABELS]
-                texts, pos = scene_draw.box_label_texts(b), scene_draw.label_positions(b)
+                texts, pos = scene_draw.box_label_texts(b), scene_draw.label_positions(b, "pred")
                 for i in order:
                     lab = self.widget.add_3d_label(pos[i], texts[i])
                     lab.color = gui.Color(0.6, 0.3, 0.0)

@@ -13,12 +13,12 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
 
 from app.prediction import ModelSettings, Prediction
 from lirafusion.data.frame import Frame
-from lirafusion.eval.detection_metrics import evaluate
+from lirafusion.eval.breakdowns import breakdowns
 from lirafusion.eval.per_frame import per_frame_metrics as compute
 
 log = logging.getLogger(__name__)
@@ -67,10 +67,11 @@ class FrameSummary:
     total_ms: float
     lidar_points_in: int
     radar_points_in: int
+    input_text: str = ""  # the prediction's own description (sweeps and points), when it has one
 
     @property
     def model_input(self) -> str:
-        return f"model input: {self.lidar_points_in} LiDAR, {self.radar_points_in} radar points"
+        return self.input_text or f"model input: {self.lidar_points_in} LiDAR, {self.radar_points_in} radar points"
 
 
 def per_frame_metrics(frame: Frame, pred: Prediction, score_threshold: float):
@@ -93,7 +94,7 @@ def frame_summary(frame: Frame, pred: Prediction, score_threshold: float) -> Fra
     return FrameSummary(
         pred.model_name, pred.settings.label, table, problem,
         tuple(LatencyRow(stage, ms) for stage, ms in pred.timings), pred.timings.total,
-        pred.lidar_points_in, pred.radar_points_in,
+        pred.lidar_points_in, pred.radar_points_in, pred.model_input,
     )
 
 
@@ -153,6 +154,9 @@ class SceneMetrics:
     nds: float
     num_samples: int
     table: str
+    # mAP per distance band (`lirafusion.eval.breakdowns.DISTANCE_BANDS`: 0-20, 20-30, 30-50 m), NaN where a
+    # band holds no GT; () where not computed.
+    distance_map: tuple[tuple[str, float], ...] = ()
 
 
 class SceneMetricsCache:
@@ -192,7 +196,10 @@ class SceneMetricsCache:
             try:
                 result = _evaluate(tokens, load_frame, predict, on_progress)
             except Exception as e:
-                log.exception("scene metrics failed for %s", scene)
+                if isinstance(e, CancelledError):  # its requester moved on (the live ablation left the scene)
+                    log.debug("scene metrics for %s (%s) cancelled", scene, settings.label)
+                else:
+                    log.exception("scene metrics failed for %s", scene)
                 with self._lock:
                     self._futures.pop(key, None)
                 fut.set_exception(e)
@@ -209,8 +216,11 @@ def _evaluate(tokens, load_frame, predict, on_progress) -> SceneMetrics:
         frames.append(load_frame(t))
         preds[t] = predict(t).boxes
         on_progress(i + 1, len(tokens))
-    m = evaluate(frames, preds)
-    return SceneMetrics(float(m.mean_ap), float(m.nd_score), int(m.num_samples), m.table())
+    b = breakdowns(frames, preds)  # its overall metrics are `evaluate`'s (the devkit's protocol)
+    m = b.overall
+    log.info("evaluated %d samples: mAP %.4f NDS %.4f", m.num_samples, m.mean_ap, m.nd_score)
+    return SceneMetrics(float(m.mean_ap), float(m.nd_score), int(m.num_samples), m.table(),
+                        tuple((band, float(d.mean_ap)) for band, d in b.by_distance.items()))
 
 
 def scene_metrics_markdown(result: Future | None, scene: str, settings: ModelSettings) -> str:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from app.defaults import DEFAULT_PRESET
+from app.inference import check_preempted
 from app.prediction import GateArrays, ModelSettings, Prediction
 from lirafusion import zoo as model_zoo
 from lirafusion.config import DetectorConfig, InputConfig, preset
@@ -149,6 +150,7 @@ class ModelZoo:
             self._configs[spec] = cfg
             m = m.to(self.device).eval()
             apply_precision(m, self.precision, self.device)
+            _add_yield_points(m)
             self._models[spec] = m
             self.builds += 1
             log.info("built model %s in %.1f s", spec.name, time.perf_counter() - t0)
@@ -161,6 +163,7 @@ class ModelZoo:
         spec = self.spec(s)
         model = self.model(spec)
         cfg = self.config(spec)
+        check_preempted()  # a background run that just built its model gives way before the forward
         batch = frames_to_batch([frame], cfg.input)
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -177,7 +180,22 @@ class ModelZoo:
             radar_points_in=det.radar_points,
             wall_ms=wall,
             point_range=tuple(cfg.input.point_range),
+            lidar_sweeps_in=frame.num_lidar_sweeps,
+            radar_sweeps_in=max(frame.num_radar_sweeps.values(), default=0) if s.radar and s.fusion.uses_radar else 0,
+            lidar_sweeps_wanted=cfg.input.lidar_sweeps,
+            radar_sweeps_wanted=cfg.input.radar_sweeps if s.fusion.uses_radar else 0,
         )
+
+
+def _yield_point(module, args) -> None:
+    check_preempted()
+
+
+def _add_yield_points(model: torch.nn.Module) -> None:
+    """Before every layer a low-priority run may give way to a user's request (`app.inference`): the
+    worker then answers a toggle after one layer of background work, not a whole forward."""
+    for m in model.modules():
+        m.register_forward_pre_hook(_yield_point)
 
 
 def _gate_arrays(gates) -> GateArrays | None:

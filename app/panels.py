@@ -181,6 +181,30 @@ class ComparePanel:
         self.image.visible = True
 
 
+class AblationPanel:
+    """The live ablation: a switch, its progress, the table, the bar chart, and "show this variant"."""
+
+    def __init__(self, gui, live: bool, labels: list[str], on_live: Callable[[bool], None],
+                 on_show: Callable[[str], None], lock: AbstractContextManager):
+        with gui.add_folder("Ablation (live)", expand_by_default=False):
+            self.live = gui.add_checkbox("run ablation toggles live", live,
+                                         hint="evaluate every variant on this scene in the background")
+            self.progress = gui.add_progress_bar(0.0, animated=False)  # animated: a CSS loop, costly in software GL
+            self.table = gui.add_markdown("")
+            self.chart = gui.add_image(BLANK_GATES, format="png", visible=False)
+            self.choice = gui.add_dropdown("variant", labels, initial_value=labels[0])
+            self.show_button = gui.add_button("show this variant")
+        on_value(self.live, lock, lambda: on_live(bool(self.live.value)))
+        self.show_button.on_click(lambda _: on_show(str(self.choice.value)))
+
+    def show(self, table: str, fraction: float, chart: np.ndarray | None) -> None:
+        self.table.content = table
+        self.progress.value = float(np.clip(100.0 * fraction, 0.0, 100.0))
+        if chart is not None:
+            self.chart.image = chart
+            self.chart.visible = True
+
+
 class ExportPanel:
     def __init__(self, gui, on_screenshot: Callable[[], None], on_export_results: Callable[[], None]):
         with gui.add_folder("Export", expand_by_default=False):
@@ -205,4 +229,5 @@ class Panels:
     metrics: MetricsPanel
     gates: GatesPanel
     compare: ComparePanel
+    ablation: AblationPanel
     export: ExportPanel

@@ -84,3 +84,33 @@ class Prediction:
     radar_points_in: int
     wall_ms: float = 0.0
     point_range: tuple[float, ...] = field(default_factory=tuple)
+    # Sweeps the model read (keyframe included; fewer than wanted at a scene's start; radar 0 when off) and
+    # those its input config asks for; 0 where unknown (stub predictions).
+    lidar_sweeps_in: int = 0
+    radar_sweeps_in: int = 0
+    lidar_sweeps_wanted: int = 0
+    radar_sweeps_wanted: int = 0
+
+    @property
+    def model_input(self) -> str:
+        """What the model was fed, e.g. `model input: 2 LiDAR sweeps (34,012 pts), 4 radar sweeps (120 pts)`."""
+        return "model input: " + describe_input(self.lidar_points_in, self.radar_points_in, self.lidar_sweeps_in,
+                                                self.radar_sweeps_in, self.lidar_sweeps_wanted, self.radar_sweeps_wanted,
+                                                self.settings)
+
+
+def _sweeps(n_in: int, n_wanted: int, what: str) -> str:
+    if n_in and n_wanted and n_in < n_wanted:
+        return f"{n_in} of {n_wanted} {what} sweeps"  # a scene's first keyframes have fewer
+    n = n_in or n_wanted
+    return f"{n} {what} sweep{'s' if n != 1 else ''}" if n else what
+
+
+def describe_input(lidar_points: int, radar_points: int, lidar_sweeps: int = 0, radar_sweeps: int = 0,
+                   lidar_wanted: int = 0, radar_wanted: int = 0, settings: ModelSettings | None = None) -> str:
+    lidar = f"{_sweeps(lidar_sweeps, lidar_wanted, 'LiDAR')} ({lidar_points:,} pts)"
+    if settings is not None and not settings.fusion.uses_radar:
+        return f"{lidar}, no radar (LiDAR-only model)"
+    if settings is not None and not settings.radar:
+        return f"{lidar}, radar off (0 pts)"
+    return f"{lidar}, {_sweeps(radar_sweeps, radar_wanted, 'radar')} ({radar_points:,} pts)"

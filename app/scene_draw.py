@@ -129,11 +129,28 @@ def box_label_texts(boxes: Boxes) -> list[str]:
     return [f"{n} {s:.2f}" for n, s in zip(names, boxes.scores)]
 
 
-def label_positions(boxes: Boxes) -> np.ndarray:
-    """(N, 3) float32 points just above each box's top centre."""
+# Where each kind's labels sit, so a GT box's label and its prediction's never overprint: ground truth
+# above the box (text rising from its top), slot A's prediction below it (text hanging from its bottom),
+# slot B's at mid-height (text running right). (height fraction of the box from its centre, metres beyond
+# that, viser anchor).
+LABEL_PLACEMENT: dict[str, tuple[float, float, str]] = {
+    "gt": (0.5, LABEL_HEIGHT_OFFSET_M, "bottom-center"),
+    "pred": (-0.5, -LABEL_HEIGHT_OFFSET_M, "top-center"),
+    "pred_b": (0.0, 0.0, "center-left"),
+}
+
+
+def label_positions(boxes: Boxes, kind: str = "gt") -> np.ndarray:
+    """(N, 3) float32 anchor points of `kind`'s labels (see LABEL_PLACEMENT): above the top centre for
+    ground truth, under the bottom centre for predictions."""
+    frac, offset, _ = LABEL_PLACEMENT.get(kind, LABEL_PLACEMENT["gt"])
     p = boxes.center.copy()
-    p[:, 2] += boxes.lwh[:, 2] / 2 + LABEL_HEIGHT_OFFSET_M
+    p[:, 2] += frac * boxes.lwh[:, 2] + offset
     return p.astype(np.float32)
+
+
+def label_anchor(kind: str) -> str:
+    return LABEL_PLACEMENT.get(kind, LABEL_PLACEMENT["gt"])[2]
 
 
 def ego_box_in_lidar(frame: Frame) -> Boxes:
@@ -226,10 +243,11 @@ def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labe
         order = np.argsort(-boxes.scores) if boxes.scores is not None else np.arange(len(boxes))
         order = order[:MAX_LABELS]
         texts = box_label_texts(boxes)
-        pos = label_positions(boxes)
+        pos = label_positions(boxes, kind)
+        anchor = label_anchor(kind)
         scene.add_frame(label_root, show_axes=False)
         for j, i in enumerate(order):
-            scene.add_label(f"{label_root}/{j}", texts[i], position=tuple(pos[i]), anchor="bottom-center",
+            scene.add_label(f"{label_root}/{j}", texts[i], position=tuple(pos[i]), anchor=anchor,
                             font_screen_scale=0.8)
         n_labels = len(order)
     return DrawCounts(len(seg), n_labels)

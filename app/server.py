@@ -73,8 +73,12 @@ def is_loopback(host: str) -> bool:
 
 
 class InspectionApp:
-    def __init__(self, source: FrameSource, zoo: ModelZoo, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT):
-        self.ctx = AppContext.create(source, zoo)
+    def __init__(self, source: FrameSource, zoo: ModelZoo, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 warmup: bool = True, live_ablation: bool = True):
+        """`warmup`: build and run every zoo model once at start (background); `live_ablation`: whether a
+        new tab's ablation panel starts evaluating the scene's variants at once."""
+        self.ctx = AppContext.create(source, zoo, live_ablation=live_ablation)
+        self.warmup = warmup
         self.host, self.port = host, port
         self.server = None
         self.sessions: dict[int, ViewerSession] = {}
@@ -93,6 +97,8 @@ class InspectionApp:
         self.server.on_client_disconnect(self._on_disconnect)
         if self.port and self.server.get_port() != self.port:
             log.warning("port %d could not be bound: the app is on port %d", self.port, self.server.get_port())
+        if self.warmup:
+            self.ctx.start_warmup()
         return self.url
 
     def _on_connect(self, client) -> None:

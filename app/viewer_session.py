@@ -23,6 +23,15 @@ import numpy as np
 
 from app import colormap, scene_draw
 from app import gates as gate_images
+from app.ablation import (
+    ABLATION_SETTINGS,
+    AblationRunner,
+    Throttle,
+    ablation_chart,
+    ablation_markdown,
+    row_label,
+    settings_of_label,
+)
 from app.bev import BevView, BoxLayer, render_bev
 from app.client_state import ClientState, step_frame
 from app.compare import compare
@@ -32,6 +41,7 @@ from app.export import png_bytes, results_json_bytes
 from app.metrics_panel import frame_summary, scene_metrics_markdown, summary_markdown
 from app.panels import (
     BLANK_GATES,
+    AblationPanel,
     ComparePanel,
     DisplayPanel,
     ExportPanel,
@@ -50,6 +60,7 @@ PREFETCH_FRAMES = 3  # keyframes ahead whose detections are computed while playi
 PLAY_WAIT_S = 120.0  # playback waits this long at most for a frame's detections before moving on
 SCREENSHOT_PX = (720, 1280)  # (height, width) asked of the browser's renderer
 SCREENSHOT_TIMEOUT_S = 15.0
+ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress changes every model run
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
 BOX_COLORS = {Slot.A: colormap.PRED_COLOR, Slot.B: colormap.PRED_B_COLOR}
 
@@ -86,10 +97,24 @@ class ViewerSession:
         self._player: threading.Thread | None = None
         self._closed = False
         self.last_draw_latency_s: float | None = None  # wanted key changed -> boxes drawn, server side (benchmarks)
+        self.points_drawn = 0  # point-cloud sends (the tests check that box-only changes send none)
+        self._frame_info = ""
+        self._chart_rows: tuple | None = None  # the ablation rows the chart shows (redrawn when they change)
+        self._ablation_refresh = Throttle(self._on_ablation_change, ABLATION_REFRESH_S)
+        self.ablation = AblationRunner(ctx.worker, ctx.scene_metrics, ctx.source.frame, self._ablation_refresh)
         self.scene.set_up_direction("+z")
+        # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
+        # after load (the first toggle's click waited for it); the default lights, without shadow maps,
+        # light the one lit mesh (the ego box) well enough.
+        self.scene.configure_environment_map(None)
+        self.scene.configure_default_lights(True, cast_shadow=False)
         self.status = self.gui.add_markdown("loading…")
+        self.warm_line = self.gui.add_markdown("", visible=False)
         self.panels = self._build_panels()
         add_legend(self.gui)
+        if ctx.warmup is not None and ctx.warmup.started:
+            ctx.warmup.subscribe(self._on_warmup)
+            self._on_warmup(*ctx.warmup.progress())
         self.show_frame()
         if self.client is not None and self.frame is not None:
             eye, target = scene_draw.chase_view(self.frame)
@@ -106,6 +131,8 @@ class ViewerSession:
             metrics=MetricsPanel(g, self.on_scene_metrics),
             gates=GatesPanel(g, st, self.on_gates, lock),
             compare=ComparePanel(g, st, self.on_compare, self.on_compare_model, lock),
+            ablation=AblationPanel(g, self.ctx.live_ablation, [row_label(s) for s in ABLATION_SETTINGS],
+                                   self.on_ablation_live, self.on_ablation_show, lock),
             export=ExportPanel(g, self.on_screenshot, self.on_export_results),
         )
 
@@ -174,8 +201,10 @@ class ViewerSession:
             self._set_state(model=replace(self.state.model, **changes))
             self.controller.set_settings(Slot.A, self.state.model)
             self._update_model_info()
+            self._update_frame_info()
             self._update_scene_metrics()
             self._report_pending()
+            self.ablation.set_frame(self.current_token(), self.state.model)
 
     @_guarded
     def on_compare(self, on: bool) -> None:
@@ -240,6 +269,7 @@ class ViewerSession:
         if slot is not Slot.B:
             self._update_metrics()
             self._update_gates()
+            self._update_frame_info()
 
     def _report_pending(self) -> None:
         pending = self.controller.pending()
@@ -280,10 +310,12 @@ class ViewerSession:
             scene_draw.draw_ego(self.scene, frame)
             sc = self.ctx.source.scenes[self.state.scene_index]
             self.panels.frames.show_frame(self.state.frame_index, len(sc.sample_tokens), move_slider)
-            self.panels.frames.info.content = (
+            radar_sweeps = max(frame.num_radar_sweeps.values(), default=0)
+            self._frame_info = (
                 f"{sc.name} · {'**rain**' if sc.is_rain else 'dry'} · frame {self.state.frame_index + 1}/{len(sc.sample_tokens)}"
-                f"  \n{sc.description}  \n{len(frame.lidar)} LiDAR points ({frame.num_lidar_sweeps} sweeps), "
-                f"{len(frame.radar)} radar points, {len(frame.gt)} annotated boxes"
+                f"  \n{sc.description}  \nshown: {len(frame.lidar):,} LiDAR points ({_plural(frame.num_lidar_sweeps, 'sweep')}), "
+                f"{len(frame.radar):,} radar points ({_plural(radar_sweeps, 'sweep')}), "
+                f"{len(frame.gt)} annotated boxes"
             )
             self._update_model_info()
             self._loading_frame = True
@@ -294,12 +326,29 @@ class ViewerSession:
             self._draw_detections()
             self._report_pending()
             self._update_scene_metrics()
+            if self.panels.ablation.live.value:
+                self.ablation.start(sc.name, sc.sample_tokens, self.state.model, frame.sample_token)
 
     def _draw_points(self) -> None:
         if self.frame is None:
             return
         st = self.state
         scene_draw.draw_points(self.scene, self.frame, st.color_mode, st.point_size, st.show_radar, st.show_radar_arrows)
+        self.points_drawn += 1
+
+    def _update_frame_info(self) -> None:
+        """The frame's text: what is drawn, then what slot A's model read (its own sweeps, not the drawn ones)."""
+        if self.frame is None:
+            return
+        p = self.controller.shown(Slot.A)
+        if p is not None:
+            model = p.model_input
+        else:
+            # Not "model input:" yet: frontends and benchmarks wait for that text as the detections' arrival.
+            inputs, s = self.ctx.zoo.input_for(self.state.model), self.state.model.canonical()
+            radar = _plural(inputs.radar_sweeps, "radar sweep") if s.fusion.uses_radar and s.radar else "no radar"
+            model = f"model reads {_plural(inputs.lidar_sweeps, 'LiDAR sweep')}, {radar}: computing …"
+        self.panels.frames.info.content = f"{self._frame_info}  \n{model}"
 
     def _update_model_info(self) -> None:
         spec = self.ctx.zoo.spec(self.state.model)
@@ -432,6 +481,54 @@ class ViewerSession:
             sep = np.zeros((COMPARE_BEV.size_px, 4, 3), np.uint8)
             panel.show_image(np.concatenate([img_a, sep, img_b], axis=1))
 
+    # ----- warm-up and the live ablation -----
+
+    def _on_warmup(self, done: int, total: int) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            failed = self.ctx.warmup.failed if self.ctx.warmup is not None else []
+            if done < total:
+                self.warm_line.content = f"warming models {done}/{total} …"
+                self.warm_line.visible = True
+            elif failed:
+                self.warm_line.content = f"⚠ warm-up: {len(failed)} of {total} models failed: {'; '.join(failed)}"
+            else:
+                self.warm_line.visible = False
+
+    @_guarded
+    def on_ablation_live(self, on: bool) -> None:
+        with self._lock:
+            if on:
+                sc = self.ctx.source.scenes[self.state.scene_index]
+                self.ablation.start(sc.name, sc.sample_tokens, self.state.model, self.current_token())
+            else:
+                self.ablation.stop()
+
+    @_guarded
+    def on_ablation_show(self, label: str) -> None:
+        """"Show this variant": the row's setting becomes the tab's (the model panel's widgets follow)."""
+        s = settings_of_label(label)
+        with self._lock:
+            radar = s.radar if s.fusion.uses_radar else self.state.model.radar
+            gate = s.gate if s.fusion.middle_fusion else self.state.model.gate
+            self.on_model(radar=radar, fusion=s.fusion, gate=gate)
+            m = self.panels.model  # their callbacks now find the state already set: no extra request
+            m.radar.value, m.fusion.value, m.gate.value = radar, s.fusion.value, gate.value
+
+    def _on_ablation_change(self) -> None:
+        """The runner's callback, throttled: refresh the table and progress; the chart when a row finished."""
+        with self._lock:
+            if self._closed:
+                return
+            st = self.ablation.status()
+            done = tuple((r.settings, r.state) for r in st.rows if r.metrics is not None or r.state == "failed")
+            chart = None
+            if done != self._chart_rows:
+                self._chart_rows = done
+                chart = ablation_chart(st)
+            self.panels.ablation.show(ablation_markdown(st), st.fraction, chart)
+
     # ----- exports -----
 
     @_guarded
@@ -460,4 +557,12 @@ class ViewerSession:
         with self._lock:
             self._closed = True
             self._set_state(playing=False)
+        if self.ctx.warmup is not None:
+            self.ctx.warmup.unsubscribe(self._on_warmup)
+        self._ablation_refresh.close()
+        self.ablation.stop()
         self.controller.close()
+
+
+def _plural(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"

@@ -1,8 +1,13 @@
-"""Benchmark of the inspection app: toggle-to-new-boxes latency in a real browser, frame-stepping rate
-with cached detections, and memory with several tabs open. Prints numbers; asserts nothing.
+"""Benchmark of the inspection app: first page load to first detections (after the start-up warm-up),
+toggle-to-new-boxes latency in a real browser (computed and cached), frame-stepping rate with cached
+detections, memory with several tabs open, and (--ablation) the live ablation panel. Prints numbers;
+asserts nothing.
 
     python benchmarks/bench_app.py [--preset lite] [--dataroot D --version V] [--tabs 4] [--step-frames 8]
+                                   [--computed-toggles 3] [--cold] [--ablation]
 
+The toggles run with the live ablation off, so a "computed" toggle really runs the model (with it on, the
+current frame's other settings are computed in the background and toggles become cache hits).
 Needs Debian `chromium` and the `playwright` package (docs/design.md §3). Uses the demo data by default.
 """
 
@@ -69,6 +74,35 @@ def save_screenshots(page, session, out: Path) -> None:
     print(f"saved browser screenshots to {out}")
 
 
+# The model-input line of the frame text and the metrics panel, radar off / on.
+RADAR_OFF_TEXT = re.compile(r"radar off \(0 pts\)|LiDAR, 0 radar points")
+RADAR_ON_TEXT = re.compile(r"radar sweeps? \([1-9][0-9,]* pts\)|LiDAR, [1-9][0-9]* radar points")
+
+
+def ablation_phase(page, session, timeout_s: float) -> None:
+    """Switch the live ablation on in the browser; time computed frame steps while it runs, and the whole run."""
+    from app.controller import Slot
+
+    page.get_by_text("Ablation (live)", exact=True).click()
+    t0 = time.monotonic()
+    page.get_by_label("run ablation toggles live", exact=True).click()
+    n = len(session.ctx.source.scenes[session.state.scene_index].sample_tokens)
+    for idx in (n - 1, n - 2):  # frames no one computed yet: each step is a model run that must preempt
+        time.sleep(3)  # the ablation is running
+        before = session.ctx.worker.stats()["preemptions"]
+        session.panels.frames.frame.value = idx  # what a slider edit sends
+        session.controller.wait_for_predictions(TIMEOUT_MS / 1000)
+        shown = session.controller.shown(Slot.A)
+        print(f"computed frame step during the live ablation: server side request -> drawn "
+              f"{session.last_draw_latency_s:.2f} s (model run {shown.wall_ms / 1e3:.2f} s, "
+              f"{session.ctx.worker.stats()['preemptions'] - before} background runs preempted)")
+    done = session.ablation.wait(timeout_s)
+    st = session.ablation.status()
+    print(f"live ablation: {st.frames_done}/{st.frames_total} detections, {sum(r.metrics is not None for r in st.rows)}"
+          f"/{len(st.rows)} rows in {time.monotonic() - t0:.1f} s{'' if done else ' (timed out)'}")
+    page.get_by_text("mAP 0-20m", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="lite")
@@ -77,6 +111,12 @@ def main() -> int:
     ap.add_argument("--tabs", type=int, default=4)
     ap.add_argument("--step-frames", type=int, default=8, help="keyframes to step through with cached detections")
     ap.add_argument("--toggles", type=int, default=4, help="radar toggles timed (the first computes, the rest hit the cache)")
+    ap.add_argument("--computed-toggles", type=int, default=3,
+                    help="more computed radar toggles, one on each of the next keyframes")
+    ap.add_argument("--cold", action="store_true", help="open the page at once instead of after the models' warm-up")
+    ap.add_argument("--ablation", action="store_true",
+                    help="also switch the live ablation on in the browser, time it, and time a toggle while it runs")
+    ap.add_argument("--ablation-timeout", type=float, default=1200.0)
     ap.add_argument("--screenshots", default=None, help="also save browser screenshots (viewer, A/B compare, gates) here")
     ap.add_argument("--screenshots-only", action="store_true", help="save the screenshots and skip the measurements")
     args = ap.parse_args()
@@ -94,10 +134,17 @@ def main() -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     zoo = ModelZoo(args.preset)
     source = open_dataset(*resolve_dataset(args.dataroot, args.version, APP_DATASET), zoo.input_config)
-    app = InspectionApp(source, zoo, port=0)
+    app = InspectionApp(source, zoo, port=0, live_ablation=False)
+    t_start = time.monotonic()
     url = app.start()
-    print(f"app {url}, preset {args.preset}, data {source.name}, {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}")
+    print(f"app {url}, preset {args.preset}, data {source.name}, {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    warm = getattr(app.ctx, "warmup", None)
+    if warm is not None and not args.cold:
+        warm.wait(TIMEOUT_MS / 1000)
+        print(f"warm-up: {warm.total} models built and run once in {time.monotonic() - t_start:.1f} s")
     rss0 = rss_mb(os.getpid())
+    computed_browser, computed_server, computed_model, cached_browser, cached_server = [], [], [], [], []
 
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path=CHROMIUM, args=FLAGS,
@@ -108,8 +155,9 @@ def main() -> int:
         page.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
         session = next(iter(app.sessions.values()))
         first = session.controller.shown(Slot.A)
-        print(f"first page load to first detections: {time.monotonic() - t0:.2f} s "
-              f"({first.model_name}, model {first.timings.total:.0f} ms)")
+        first_s = time.monotonic() - t0
+        print(f"first page load to first detections: {first_s:.2f} s "
+              f"({first.model_name}, model {first.timings.total:.0f} ms, {'cold' if args.cold or warm is None else 'warm'} start)")
 
         if args.screenshots_only:
             save_screenshots(page, session, Path(args.screenshots or "assets/screenshots"))
@@ -120,17 +168,37 @@ def main() -> int:
         # 1. Toggle radar in the browser; time until the metrics panel shows the new model input
         #    (the panel is updated in the same step that draws the new boxes).
         lat = []
-        for i in range(args.toggles):
-            want_off = i % 2 == 0
-            t0 = time.monotonic()
+        radar_on = True
+
+        def toggle_radar(label: str, computed: bool) -> None:
+            nonlocal radar_on
+            radar_on = not radar_on
+            t0, p0 = time.monotonic(), time.perf_counter()
             page.get_by_label("radar", exact=True).click()
             # The metrics panel changes in the same step that draws the new boxes.
-            radar_text = re.compile(r"LiDAR, 0 radar points" if want_off else r"LiDAR, [1-9][0-9]* radar points")
-            page.get_by_text(radar_text).first.wait_for(timeout=TIMEOUT_MS)
-            lat.append(time.monotonic() - t0)
-            kind = "computed" if i == 0 else "cached"  # radar on was computed for the first page load
-            print(f"toggle {i + 1} (radar {'off' if want_off else 'on'}, {kind}): {lat[-1]:.2f} s click -> new boxes "
-                  f"in the browser (server side request -> drawn {session.last_draw_latency_s:.2f} s)")
+            page.get_by_text(RADAR_ON_TEXT if radar_on else RADAR_OFF_TEXT).first.wait_for(timeout=TIMEOUT_MS)
+            browser_s, server_s = time.monotonic() - t0, session.last_draw_latency_s
+            click_s = session.controller.requested_at - p0  # click -> the tab's callback ran on the server
+            shown = session.controller.shown(Slot.A)
+            (computed_browser if computed else cached_browser).append(browser_s)
+            (computed_server if computed else cached_server).append(server_s)
+            if computed:
+                computed_model.append(shown.wall_ms / 1e3)
+            print(f"toggle {label} (radar {'on' if radar_on else 'off'}, {'computed' if computed else 'cached'}): "
+                  f"{browser_s:.2f} s click -> new boxes in the browser (click reached the server after {click_s:.2f} s; "
+                  f"server side request -> drawn {server_s:.2f} s"
+                  + (f", model run {shown.wall_ms / 1e3:.2f} s)" if computed else ")"))
+
+        for i in range(args.toggles):
+            toggle_radar(str(i + 1), computed=i == 0)  # radar on was computed for the first page load
+            lat.append(computed_browser[-1] if i == 0 else cached_browser[-1])
+        sc0 = source.scenes[session.state.scene_index]
+        for j in range(1, min(args.computed_toggles, len(sc0.sample_tokens) - 1) + 1):
+            session.panels.frames.frame.value = j  # the new frame's detections compute here, untimed
+            page.get_by_text(f"frame {j + 1}/{len(sc0.sample_tokens)}", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+            session.controller.wait_for_predictions(TIMEOUT_MS / 1000)
+            page.get_by_text(RADAR_ON_TEXT if radar_on else RADAR_OFF_TEXT).first.wait_for(timeout=TIMEOUT_MS)
+            toggle_radar(f"on frame {j + 1}", computed=True)
 
         # 2. Frame stepping with cached detections: compute the detections first, then click "next".
         sc = source.scenes[session.state.scene_index]
@@ -160,6 +228,9 @@ def main() -> int:
         if args.screenshots:
             save_screenshots(page, session, Path(args.screenshots))
 
+        if args.ablation and hasattr(session, "ablation"):
+            ablation_phase(page, session, args.ablation_timeout)
+
         # 3. Memory with several tabs open.
         pages = [page]
         for _ in range(args.tabs - 1):
@@ -172,9 +243,13 @@ def main() -> int:
               f"(was {rss0:.0f} MB after start, before any tab), Chromium total RSS {chromium_rss_mb():.0f} MB")
         stats = app.ctx.worker.stats()
         print(f"worker: {stats['runs']} model runs, {stats['cached']} cached results, {stats['cache_bytes'] / 2**20:.1f} MB cached")
-        if lat:
-            print(f"toggle latency: computed {lat[0]:.2f} s, "
-                  f"cached median {statistics.median(lat[1:]) if len(lat) > 1 else float('nan'):.2f} s")
+        def med(v: list[float]) -> float:
+            return statistics.median(v) if v else float("nan")
+
+        print(f"SUMMARY first detections {first_s:.2f} s | computed toggle median {med(computed_browser):.2f} s browser, "
+              f"{med(computed_server):.2f} s server (model run {med(computed_model):.2f} s; n={len(computed_browser)}) | "
+              f"cached toggle median {med(cached_browser):.2f} s browser, {med(cached_server):.2f} s server "
+              f"(n={len(cached_browser)}) | load average {os.getloadavg()[0]:.1f}")
         ctx.close()
     app.stop()
     return 0

@@ -67,7 +67,7 @@ def test_toggle_radar_in_the_browser(app, browser_context, tmp_path):
     assert session.controller.shown(Slot.A).radar_points_in > 0
     t0 = time.monotonic()
     page.get_by_label("radar", exact=True).click()
-    page.get_by_text(" 0 radar points", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    page.get_by_text("radar off (0 pts)", exact=False).first.wait_for(timeout=TIMEOUT_MS)
     latency = time.monotonic() - t0
     assert session.state.model.radar is False and session.controller.shown(Slot.A).radar_points_in == 0
     page.wait_for_timeout(500)  # let WebGL draw the new boxes

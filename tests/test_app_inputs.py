@@ -61,3 +61,34 @@ def test_each_model_reads_its_own_sweeps(setup):
     assert len(source.frame(token).lidar) == len(single.lidar)
     assert source.input_configs == [(2, 3)]
     assert source.cached(token, zoo_cfg.input)
+
+
+def test_frame_text_says_what_the_model_read(setup):
+    """The viewer draws the 1-sweep frame; its text says the zoo model read 2 LiDAR / 3 radar sweeps."""
+    import viser
+
+    from app.controller import Slot
+    from app.viewer_session import ViewerSession
+
+    ctx = setup[2]
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        s = ViewerSession(server, ctx)
+        assert s.state.model == ZOO
+        s.panels.frames.frame.value = 3  # late in the scene: every asked sweep exists
+        assert s.controller.wait_for_predictions(WAIT_S)
+        p = s.controller.shown(Slot.A)
+        text = s.panels.frames.info.content
+        assert "shown: " in text and "(1 sweep)" in text  # the drawn frame: the display config's one sweep
+        want = (f"model input: 2 LiDAR sweeps ({p.lidar_points_in:,} pts), "
+                f"3 radar sweeps ({p.radar_points_in:,} pts)")
+        assert want in text and want in s.panels.metrics.frame.content
+        s.panels.frames.frame.value = 0  # the scene's first keyframe has no earlier sweeps
+        assert s.controller.wait_for_predictions(WAIT_S)
+        assert "model input: 1 of 2 LiDAR sweeps" in s.panels.frames.info.content
+        s.panels.model.radar.value = False
+        assert s.controller.wait_for_predictions(WAIT_S)
+        assert "radar off (0 pts)" in s.panels.frames.info.content
+        s.close()
+    finally:
+        server.stop()

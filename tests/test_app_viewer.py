@@ -178,7 +178,7 @@ def test_gui_toggles_change_model_and_radar_input(session, server):
     assert session.controller.wait_for_predictions(WAIT_S)
     p = session.controller.shown(Slot.A)
     assert p.radar_points_in == 0 and p.lidar_points_in > 0, "radar off must feed the model no radar points"
-    assert "radar OFF" in session.panels.metrics.frame.content and "0 radar points" in session.panels.metrics.frame.content
+    assert "radar OFF" in session.panels.metrics.frame.content and "radar off (0 pts)" in session.panels.metrics.frame.content
     session.panels.model.fusion.value = "lo"
     assert session.controller.wait_for_predictions(WAIT_S)
     assert session.controller.shown(Slot.A).model_name.startswith("tiny/lo")
