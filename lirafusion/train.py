@@ -11,6 +11,8 @@ A run folder holds `train.log` (loss components per step, validation metrics per
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
 import fcntl
 import hashlib
@@ -21,6 +23,7 @@ import os
 import pickle
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
@@ -293,29 +296,77 @@ def resume(state_path: Path, model, optimizer, scheduler, total_steps: int) -> t
     return epoch, step
 
 
+# glibc's mallopt parameters (malloc.h).
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+RETAINED_ALLOCATION_LIMIT = 1 << 30  # bytes: larger blocks still get their own mmap
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed memory in the process for reuse instead of unmapping it (glibc only; True if applied).
+
+    glibc gives every allocation above its mmap threshold (at most 32 MiB by default) its own mmap and
+    unmaps it on free, so each large tensor of a training step -- the grouped head's hidden maps are
+    (B, 36 x 16, 64, 64) fp32 = 38 MB in `lite`, 151 MB per frame in `nuscenes` -- is page-faulted in
+    afresh: measured here (2 threads, shared machine), allocating and filling a 151 MB tensor took
+    240-310 ms against 37 ms with the threshold raised, a training-mode BatchNorm of it 340-400 ms
+    against 215 ms, and the lite head's forward + loss + backward 1.8 s against 1.3 s (median of 3
+    interleaved runs). Process-wide: training calls it once; peak RSS is what the step needs anyway.
+    """
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    ok = mallopt(M_MMAP_THRESHOLD, RETAINED_ALLOCATION_LIMIT) == 1
+    ok = ok and mallopt(M_TRIM_THRESHOLD, 2**31 - 1) == 1
+    if not ok:
+        log.info("mallopt refused the allocation thresholds; large tensors stay mmap-backed")
+    return ok
+
+
+StageTimer = Callable[[str], contextlib.AbstractContextManager]
+
+
+def _untimed(stage: str) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext()
+
+
+def train_step(ddp, model, batch: Batch, optimizer, scheduler, cfg: TrainConfig, device, step: int,
+               timer: StageTimer = _untimed) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """One optimizer step on a batch -> (losses, gradient norm before clipping). `ddp` runs the forward
+    (the DDP wrapper, or the model itself), `model` owns the parameters. `timer(stage)` wraps the
+    step's parts (to_device, forward, backward, clip, optimizer) for benchmarks/bench_train.py."""
+    with timer("to_device"):
+        batch = batch.to(device)
+    with timer("forward"), torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+        losses = ddp(batch)
+    loss = losses["total"]
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v) for k, v in losses.items()})}")
+    with timer("backward"):
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+    with timer("clip"):
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    with timer("optimizer"):
+        optimizer.step()
+        scheduler.step()
+    return losses, grad_norm
+
+
 def train_epoch(ddp, model, loader, optimizer, scheduler, cfg: TrainConfig, device, info: DistInfo, epoch: int,
                 step: int, total_steps: int) -> int:
     """One epoch of optimizer steps (stopping at `total_steps`); returns the step reached."""
     model.train()
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not info.is_main, leave=False)
     for batch in bar:
-        batch = batch.to(device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            losses = ddp(batch)
-        loss = losses["total"]
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v) for k, v in losses.items()})}")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        scheduler.step()
+        losses, grad_norm = train_step(ddp, model, batch, optimizer, scheduler, cfg, device, step)
         step += 1
         if info.is_main and step % cfg.log_every == 0:
             parts = " ".join(f"{k}={v.item():.4f}" for k, v in losses.items())
             log.info("step %d epoch %d lr %.3g grad_norm %.3f %s", step, epoch + 1,
                      scheduler.get_last_lr()[0], float(grad_norm), parts)
-            bar.set_postfix(loss=f"{loss.item():.3f}")
+            bar.set_postfix(loss=f"{losses['total'].item():.3f}")
         if step >= total_steps:
             break
     return step
@@ -339,6 +390,7 @@ def train(
     device = device_for(info)
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = _file_logger(run_dir) if info.is_main else None
+    retain_freed_memory()
     torch.manual_seed(cfg.seed)
     try:
         data = load_train_data(cfg, detector_config, dataroot, version, run_dir)

@@ -58,6 +58,19 @@ class TaskTargets:
 
 
 @dataclass
+class HeadTargets:
+    """Every task's targets at once: the heatmap channels of all tasks in task order (task t's are its
+    classes' channels), per-task box codes, cells and weights stacked on dim 1, counts per task."""
+
+    heatmap: torch.Tensor  # (B, classes of all tasks, H, W)
+    box: torch.Tensor  # (B, T, M, 10)
+    index: torch.Tensor  # (B, T, M)
+    weight: torch.Tensor  # (B, T, M, 10)
+    num_objects: torch.Tensor  # (T,) float
+    num_pos: torch.Tensor  # (T,) int64: heatmap peaks (target == 1) per task
+
+
+@dataclass
 class DecodedBoxes:
     """One frame's detections as tensors: (N, 9) x y z l w h yaw vx vy, scores, labels into CLASSES."""
 
@@ -137,30 +150,57 @@ def gaussian_focal_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tenso
 def circle_nms(centers: torch.Tensor, scores: torch.Tensor, min_dist_sq: float, max_keep: int) -> torch.Tensor:
     """Greedy NMS by BEV centre distance: a box is dropped when its squared distance to a kept,
     higher-scoring box is <= `min_dist_sq` (CenterPoint's `circle_nms`). Returns kept indices,
-    best first, at most `max_keep`.
-
-    The pairwise test is one vectorized matrix; the greedy pass then takes one step per KEPT box, so
-    it is bounded by `max_keep` (83) whatever the candidate count. It runs in numpy: per-step
-    overhead is ~1 us there against ~10 us for the same tiny torch ops. (Cluster-NMS's matrix
-    iteration needs as many passes as the longest suppression chain: hundreds on an untrained
-    model's flat heatmap.)
-    """
-    n = len(scores)
-    if n == 0:
+    best first, at most `max_keep`."""
+    if len(scores) == 0:
         return torch.zeros(0, dtype=torch.long, device=scores.device)
     order = scores.argsort(descending=True)
-    c = centers[order].detach().double().cpu().numpy()
-    dx, dy = c[:, None, 0] - c[None, :, 0], c[:, None, 1] - c[None, :, 1]
-    close = dx * dx + dy * dy <= min_dist_sq
-    alive = np.ones(n, dtype=bool)
-    keep: list[int] = []
-    while len(keep) < max_keep:
-        i = int(alive.argmax())
-        if not alive[i]:
+    keep = greedy_circle_nms([centers[order]], [min_dist_sq], max_keep)[0]
+    return order[torch.from_numpy(keep).to(order.device)]
+
+
+def greedy_circle_nms(sorted_centers: Sequence[torch.Tensor], min_dist_sq: Sequence[float], max_keep: int) -> list[np.ndarray]:
+    """Circle NMS of several independent candidate lists at once; each (n_r, 2) list is best first.
+    Returns, per list, the kept positions (ascending: the greedy pass keeps best first).
+
+    One greedy step per KEPT box for all lists together, so at most `max_keep` (83) steps whatever the
+    candidate count and however many lists (a decode has tasks x frames of them), each testing the
+    boxes just kept against every candidate of its list: `max_keep` x n distances per list instead of
+    the n x n matrix (measured here, 1 thread, 6 lists of 300 random candidates as an untrained lite
+    frame gives: 28 ms for one n x n matrix and loop per list, 5.6 ms so). It runs in numpy: per-step overhead is ~1 us there against ~10 us for the same
+    tiny torch ops. The distances are the same float64 expression as a pairwise matrix, so the kept
+    set is that of CenterPoint's greedy `circle_nms`. (Cluster-NMS's matrix iteration needs as many
+    passes as the longest suppression chain: hundreds on an untrained model's flat heatmap.)
+    """
+    rows = len(sorted_centers)
+    sizes = [len(c) for c in sorted_centers]
+    n = max(sizes, default=0)
+    if n == 0:
+        return [np.zeros(0, dtype=np.int64) for _ in range(rows)]
+    cx, cy = np.zeros((rows, n)), np.zeros((rows, n))
+    alive = np.zeros((rows, n), dtype=bool)
+    for r, cr in enumerate(sorted_centers):
+        c = cr.detach().double().cpu().numpy()
+        cx[r, : sizes[r]], cy[r, : sizes[r]] = c[:, 0], c[:, 1]
+        alive[r, : sizes[r]] = True
+    radius_sq = np.asarray(min_dist_sq, dtype=np.float64)[:, None]
+    flat_x, flat_y, flat_alive = cx.ravel(), cy.ravel(), alive.ravel()
+    base = np.arange(rows) * n
+    picks = []
+    for _ in range(max_keep):
+        at = base + alive.argmax(1)  # each list's best remaining candidate; its first slot in a list with none
+        has = flat_alive[at]
+        if not has.any():
             break
-        keep.append(i)
-        alive &= ~close[i]
-    return order[torch.tensor(keep, dtype=torch.long, device=order.device)]
+        picks.append(at[has])
+        dx = flat_x[at][:, None] - cx
+        dy = flat_y[at][:, None] - cy
+        # A list with none left is all False: clearing its row changes nothing.
+        alive &= ~(dx * dx + dy * dy <= radius_sq)
+    kept = np.zeros(rows * n, dtype=bool)
+    if picks:
+        kept[np.concatenate(picks)] = True
+    kept = kept.reshape(rows, n)
+    return [np.flatnonzero(k) for k in kept]
 
 
 class GroupedSeparateHeads(nn.Module):
@@ -219,10 +259,36 @@ class GroupedSeparateHeads(nn.Module):
         """One tensor per output, in `outputs` order."""
         # Channels-last whatever the caller uses: measured here (2-core Xeon, torch 2.13), the grouped
         # final conv on contiguous fp32 maps is ~4x slower than on channels-last, never faster.
-        y = self.final(self.hidden(x.contiguous(memory_format=torch.channels_last)))
-        if len(self.keep) != y.shape[1]:
-            y = y.index_select(1, self.keep)
-        return list(torch.split(y, [n for _, n in self.outputs], dim=1))
+        x = x.contiguous(memory_format=torch.channels_last)
+        if self.training or torch.is_grad_enabled():
+            y = self.final(self.hidden(x))
+            if len(self.keep) != y.shape[1]:  # one gather: its backward is one scatter, not one per head
+                y = y.index_select(1, self.keep)
+            return list(torch.split(y, [n for _, n in self.outputs], dim=1))
+        # Inference: each head's channels as a view of the final conv's output, no copy (the gather of
+        # the used channels cost ~20 ms per nuscenes frame here).
+        y = self.final(_eval_in_place(self.hidden, x))
+        return [y.narrow(1, k * self.max_out, n) for k, (_, n) in enumerate(self.outputs)]
+
+
+def _eval_in_place(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """`layers(x)` without autograd, each BatchNorm (eval: running statistics) written over its input.
+
+    Every BN here reads the fresh output of the conv before it, so overwriting it is safe, and the
+    kernel is the one `F.batch_norm` runs (the result is bitwise the same; tests/test_head_speed_paths.py).
+    What it saves is the allocation of the largest map of the detector: the hidden heads' (B, 36 x C_h,
+    H, W), 151 MB per frame in fp32 at `nuscenes`, above glibc's 32 MiB mmap threshold, so each new one
+    is page-faulted in: measured here (1 thread, fp32, together with the views below) the nuscenes head's
+    forward went from 1974 to 1483 ms, lite's from 64 to 50 ms.
+    """
+    empty = x.new_empty(0, dtype=torch.float32)
+    for layer in layers:
+        if isinstance(layer, nn.BatchNorm2d) and not layer.training and layer.running_mean is not None:
+            torch.ops.aten.native_batch_norm.out(x, layer.weight, layer.bias, layer.running_mean, layer.running_var,
+                                                 False, 0.0, layer.eps, out=x, save_mean=empty, save_invstd=empty)
+        else:
+            x = layer(x)
+    return x
 
 
 # --- deformable convolution (CenterPoint's DCN heads) ---------------------------------------------
@@ -361,6 +427,15 @@ class CenterHead(nn.Module):
         if len(config.nms_min_radius) != len(config.tasks):
             raise ValueError(f"nms_min_radius needs one value per task ({len(config.tasks)}), got {len(config.nms_min_radius)}")
         self.task_labels = [torch.tensor([CLASSES.index(c) for c in t], dtype=torch.long) for t in config.tasks]
+        # The heatmap channels of all tasks side by side: channel -> class label and task, class -> channel
+        # (-1: no task predicts it). Built from Python lists: checkpoints build models on the meta device.
+        labels = [CLASSES.index(c) for t in config.tasks for c in t]
+        self.num_classes = len(labels)
+        self.register_buffer("class_labels", torch.tensor(labels, dtype=torch.long), persistent=False)
+        self.register_buffer("channel_task", torch.tensor([t for t, task in enumerate(config.tasks) for _ in task],
+                                                          dtype=torch.long), persistent=False)
+        self.register_buffer("label_channel", torch.tensor([labels.index(c) if c in labels else -1 for c in range(len(CLASSES))],
+                                                           dtype=torch.long), persistent=False)
         self.shared = nn.Sequential(
             nn.Conv2d(in_channels, config.share_channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(config.share_channels),
@@ -385,103 +460,165 @@ class CenterHead(nn.Module):
         return outs
 
     # --- training -------------------------------------------------------------------------------
+    # Targets and losses run for all tasks and frames at once: the per-(task, frame) loops cost ~40 small
+    # ops each (6 tasks x 4 frames), and small ops are what 2 threads on a shared 2-core machine pay for
+    # most (an OpenMP region waits for the descheduled thread; benchmarks/bench_train.py).
 
     @torch.no_grad()
-    def targets(self, gt: Sequence[GtBoxes], height: int, width: int, device: torch.device) -> list[TaskTargets]:
+    def stacked_targets(self, gt: Sequence[GtBoxes], height: int, width: int, device: torch.device) -> HeadTargets:
+        """Every task's targets in one set of tensors (`HeadTargets`); `targets` slices them per task."""
         cfg, g = self.config, self.grid
-        out = []
+        nt, nc, m = len(self.task_labels), self.num_classes, cfg.max_objs
+        bsz = len(gt)
+        heat = torch.zeros((bsz, nc, height, width), device=device)
+        box = torch.zeros((bsz, nt, m, CODE_SIZE), device=device)
+        index = torch.zeros((bsz, nt, m), dtype=torch.long, device=device)
+        weight = torch.zeros((bsz, nt, m, CODE_SIZE), device=device)
+        if bsz and sum(len(f.labels) for f in gt):
+            boxes = torch.cat([f.boxes.to(device) for f in gt])
+            labels = torch.cat([f.labels.to(device) for f in gt])
+            frame = torch.cat([torch.full((len(f.labels),), b, dtype=torch.long, device=device) for b, f in enumerate(gt)])
+            channel = self.label_channel.to(device)[labels]  # -1: a class no task predicts
+            task = self.channel_task.to(device)[channel.clamp(min=0)]
+            cx = (boxes[:, GT_X] - g.x0) / g.cell_x
+            cy = (boxes[:, GT_Y] - g.y0) / g.cell_y
+            ix, iy = cx.floor().long(), cy.floor().long()
+            ok = (channel >= 0) & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
+            ok &= (boxes[:, GT_L] > 0) & (boxes[:, GT_W] > 0)
+            # Rank of each box among its (frame, task)'s eligible boxes in input order: the first max_objs
+            # get targets, as the per-task loop's `[: max_objs]` kept them.
+            key = torch.where(ok, frame * nt + task, bsz * nt)
+            rank = (F.one_hot(key, bsz * nt + 1).cumsum(0) - 1).gather(1, key[:, None])[:, 0]
+            ok &= rank < m
+            boxes, channel, task, frame, cx, cy, ix, iy, rank = (
+                v[ok] for v in (boxes, channel, task, frame, cx, cy, ix, iy, rank))
+            radius = gaussian_radius(boxes[:, GT_L] / g.cell_y, boxes[:, GT_W] / g.cell_x, cfg.gaussian_overlap)
+            radius = radius.floor().long().clamp(min=cfg.min_radius)
+            draw_gaussians(heat.view(bsz * nc, height, width), frame * nc + channel, ix, iy, radius)
+            vel = boxes[:, [GT_VX, GT_VY]]
+            known = torch.isfinite(vel).all(1)
+            code = torch.cat([
+                torch.stack([cx - ix, cy - iy], 1), boxes[:, [GT_Z]], boxes[:, [GT_L, GT_W, GT_H]].log(),
+                torch.stack([boxes[:, GT_YAW].sin(), boxes[:, GT_YAW].cos()], 1), torch.nan_to_num(vel, nan=0.0),
+            ], 1)
+            box[frame, task, rank] = code
+            index[frame, task, rank] = iy * width + ix
+            w = self.code_weights.to(device).expand(len(boxes), -1).clone()
+            w[~known, -2:] = 0.0  # unknown velocity (a track's only annotation): no velocity loss
+            weight[frame, task, rank] = w
+        num_objects = (weight[..., 0] > 0).sum((0, 2)).float()
+        pos = heat.eq(1)
+        per_channel = pos.sum((0, 2, 3))
+        num_pos = per_channel.new_zeros(nt).index_add_(0, self.channel_task.to(device), per_channel)
+        return HeadTargets(heat, box, index, weight, num_objects, num_pos)
+
+    def targets(self, gt: Sequence[GtBoxes], height: int, width: int, device: torch.device) -> list[TaskTargets]:
+        tg = self.stacked_targets(gt, height, width, device)
+        out, c0 = [], 0
         for t, labels in enumerate(self.task_labels):
-            labels = labels.to(device)
-            heat = torch.zeros((len(gt), len(labels), height, width), device=device)
-            box = torch.zeros((len(gt), cfg.max_objs, CODE_SIZE), device=device)
-            index = torch.zeros((len(gt), cfg.max_objs), dtype=torch.long, device=device)
-            weight = torch.zeros((len(gt), cfg.max_objs, CODE_SIZE), device=device)
-            for b, frame_gt in enumerate(gt):
-                boxes, lab = frame_gt.boxes.to(device), frame_gt.labels.to(device)
-                cls = (lab[:, None] == labels[None, :]).long().argmax(1)
-                sel = (lab[:, None] == labels[None, :]).any(1)
-                boxes, cls = boxes[sel], cls[sel]
-                cx = (boxes[:, GT_X] - g.x0) / g.cell_x
-                cy = (boxes[:, GT_Y] - g.y0) / g.cell_y
-                ix, iy = cx.floor().long(), cy.floor().long()
-                inside = (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
-                inside &= (boxes[:, GT_L] > 0) & (boxes[:, GT_W] > 0)
-                boxes, cls, cx, cy, ix, iy = (v[inside][: cfg.max_objs] for v in (boxes, cls, cx, cy, ix, iy))
-                radius = gaussian_radius(boxes[:, GT_L] / g.cell_y, boxes[:, GT_W] / g.cell_x, cfg.gaussian_overlap)
-                radius = radius.floor().long().clamp(min=cfg.min_radius)
-                draw_gaussians(heat[b], cls, ix, iy, radius)
-                n = len(boxes)
-                vel = boxes[:, [GT_VX, GT_VY]]
-                known = torch.isfinite(vel).all(1)
-                code = torch.cat([
-                    torch.stack([cx - ix, cy - iy], 1), boxes[:, [GT_Z]], boxes[:, [GT_L, GT_W, GT_H]].log(),
-                    torch.stack([boxes[:, GT_YAW].sin(), boxes[:, GT_YAW].cos()], 1), torch.nan_to_num(vel, nan=0.0),
-                ], 1)
-                box[b, :n] = code
-                index[b, :n] = iy * width + ix
-                w = self.code_weights.to(device).expand(n, -1).clone()
-                w[~known, -2:] = 0.0  # unknown velocity (a track's only annotation): no velocity loss
-                weight[b, :n] = w
-            out.append(TaskTargets(heat, box, index, weight, (weight[..., 0] > 0).sum().float()))
+            c1 = c0 + len(labels)
+            out.append(TaskTargets(tg.heatmap[:, c0:c1].contiguous(), tg.box[:, t].contiguous(), tg.index[:, t].contiguous(),
+                                   tg.weight[:, t].contiguous(), tg.num_objects[t]))
+            c0 = c1
         return out
 
     def loss(self, preds: list[dict[str, torch.Tensor]], gt: Sequence[GtBoxes]) -> dict[str, torch.Tensor]:
         """Per task: Gaussian focal heatmap loss / max(#peaks, 1) and weighted L1 / #objects; plus `total`."""
-        h, w = preds[0]["heatmap"].shape[-2:]
-        targets = self.targets(gt, h, w, preds[0]["heatmap"].device)
+        bsz, _, h, w = preds[0]["heatmap"].shape
+        nt = len(preds)
+        tg = self.stacked_targets(gt, h, w, preds[0]["heatmap"].device)
+        task_of = self.channel_task.to(tg.heatmap.device)
+        # Gaussian focal loss (gaussian_focal_loss) on all tasks' heatmaps at once, in two parts: the
+        # negative term over the full maps, the positive term only at the peaks (target == 1), the one
+        # place its factor is non-zero. The +1e-12 inside the logs is dropped: after the 1e-4 clamp it is
+        # below half an fp32 ulp of any value it is added to, so the sums are the same.
+        heat = torch.cat([p["heatmap"] for p in preds], 1).float().sigmoid().clamp(SIGMOID_CLAMP, 1 - SIGMOID_CLAMP)
+        with torch.no_grad():
+            neg_w = (1 - tg.heatmap).pow(FOCAL_GAMMA)
+            pos_at = tg.heatmap.eq(1).flatten().nonzero()[:, 0]
+        per_channel = (-(1 - heat).log() * (heat * heat * neg_w)).sum((0, 2, 3))
+        hp = heat.flatten()[pos_at]
+        pos_ch = pos_at // (h * w) % heat.shape[1]
+        per_channel = per_channel.index_add(0, pos_ch, -hp.log() * (1 - hp).pow(FOCAL_ALPHA))
+        l_heat = per_channel.new_zeros(nt).index_add(0, task_of, per_channel)
+        l_heat = l_heat / global_normalizer(tg.num_pos, floor=1.0)
+        # Regression: one gather of every task's 10-value code at its objects' cells.
+        code = torch.cat([p[k] for p in preds for k in HEAD_OUTPUTS], 1).float()  # (B, T*10, H, W)
+        code = code.permute(0, 2, 3, 1).reshape(bsz, h * w, nt, CODE_SIZE)
+        b_idx = torch.arange(bsz, device=code.device)[:, None, None]
+        t_idx = torch.arange(nt, device=code.device)[None, :, None]
+        pred_box = code[b_idx, tg.index, t_idx]  # (B, T, M, 10)
+        l_box = ((pred_box - tg.box).abs() * tg.weight).sum((0, 2, 3))
+        l_box = l_box / global_normalizer(tg.num_objects, eps=1e-4) * self.config.bbox_loss_weight
         losses: dict[str, torch.Tensor] = {}
-        total = preds[0]["heatmap"].new_zeros(())
-        for t, (p, tg) in enumerate(zip(preds, targets)):
-            heat = p["heatmap"].float().sigmoid().clamp(SIGMOID_CLAMP, 1 - SIGMOID_CLAMP)
-            num_pos = global_normalizer(tg.heatmap.eq(1).sum(), floor=1.0)
-            l_heat = gaussian_focal_loss(heat, tg.heatmap) / num_pos
-            code = torch.cat([p[k] for k in HEAD_OUTPUTS], dim=1).float()  # (B, 10, H, W)
-            code = code.flatten(2).transpose(1, 2)  # (B, H*W, 10)
-            pred_box = code.gather(1, tg.index[..., None].expand(-1, -1, CODE_SIZE))
-            l_box = ((pred_box - tg.box).abs() * tg.weight).sum() / global_normalizer(tg.num_objects, eps=1e-4)
-            l_box = l_box * self.config.bbox_loss_weight
-            losses[f"task{t}.heatmap"] = l_heat
-            losses[f"task{t}.bbox"] = l_box
-            total = total + l_heat + l_box
-        losses["total"] = total
+        for t in range(nt):
+            losses[f"task{t}.heatmap"] = l_heat[t]
+            losses[f"task{t}.bbox"] = l_box[t]
+        losses["total"] = l_heat.sum() + l_box.sum()
         return losses
 
     # --- inference ------------------------------------------------------------------------------
 
     @torch.no_grad()
     def decode(self, preds: list[dict[str, torch.Tensor]]) -> list[DecodedBoxes]:
+        """Top K per task and frame, score and range filter, circle NMS; one frame's boxes in task order,
+        each task's best first. The per-task sigmoid, top-K and sort calls are kept on the same tensors as
+        one call per (task, frame) used (their tie order is part of the result); the regression gather, box
+        arithmetic, filters and the NMS run once for all tasks and frames."""
         cfg, g = self.config, self.grid
-        batch = preds[0]["heatmap"].shape[0]
-        per_frame: list[list[DecodedBoxes]] = [[] for _ in range(batch)]
-        lo = torch.tensor(cfg.post_center_range[:3])
-        hi = torch.tensor(cfg.post_center_range[3:])
-        for t, p in enumerate(preds):
-            heat = p["heatmap"].float().sigmoid()
-            b_, c_, h, w = heat.shape
-            k = min(cfg.top_k, c_ * h * w)
+        batch, _, h, w = preds[0]["heatmap"].shape
+        nt = len(preds)
+        scores_t, cls_t, pix_t = [], [], []
+        for p in preds:
+            # Contiguous first: fp32 sigmoid of a strided view (the inference head's outputs are views) runs
+            # another loop whose results differ in the last bit, and the scores' ties decide the NMS.
+            heat = p["heatmap"].float().contiguous().sigmoid()
+            k = min(cfg.top_k, heat.shape[1] * h * w)
             scores, flat = heat.flatten(1).topk(k, dim=1)  # (B, K)
-            cls, pix = flat // (h * w), flat % (h * w)
-            ys, xs = (pix // w).float(), (pix % w).float()
+            scores_t.append(scores)
+            cls_t.append(flat // (h * w))
+            pix_t.append(flat % (h * w))
+        k = max(s.shape[1] for s in scores_t)  # a task with fewer cells than top_k has fewer candidates
+        valid = torch.stack([(torch.arange(k, device=s.device) < s.shape[1]).expand(batch, k) for s in scores_t], 1)
+        scores, cls, pix = (torch.stack([_pad_last(v, k) for v in vs], 1) for vs in (scores_t, cls_t, pix_t))  # (B, T, K)
+        row, col = pix // w, pix % w
+        ys, xs = row.float(), col.float()
+        # The 10 regression values at the candidates only, read from each map where it lies (in inference
+        # the maps are views of the head's output; concatenating them first cost ~6 ms of a lite decode).
+        frame = torch.arange(batch, device=pix.device)[:, None]
+        code = torch.stack([torch.cat([p[name][frame, :, row[:, t], col[:, t]] for name in HEAD_OUTPUTS], -1)
+                            for t, p in enumerate(preds)], 1).float()  # (B, T, K, 10)
+        reg, height, dim, rot, vel = torch.split(code, list(HEAD_OUTPUTS.values()), dim=3)
+        x = g.x0 + (xs + reg[..., 0]) * g.cell_x
+        y = g.y0 + (ys + reg[..., 1]) * g.cell_y
+        yaw = torch.atan2(rot[..., 0], rot[..., 1])
+        boxes = torch.cat([x[..., None], y[..., None], height, dim.exp(), yaw[..., None], vel], dim=-1)
+        offsets = torch.tensor([0] + [len(t) for t in self.task_labels], device=cls.device).cumsum(0)[:-1]
+        labels = self.class_labels.to(cls.device)[offsets[None, :, None] + cls]
+        lo = torch.tensor(cfg.post_center_range[:3], device=boxes.device)
+        hi = torch.tensor(cfg.post_center_range[3:], device=boxes.device)
+        centre = boxes[..., :3]
+        keep = valid & (scores > cfg.score_threshold) & (centre >= lo).all(-1) & (centre <= hi).all(-1)
+        # Circle NMS per (frame, task): candidates sorted by score with the same argsort call on the same
+        # filtered scores as one circle_nms call per (frame, task), then one greedy pass for all.
+        order = []
+        for b in range(batch):
+            for t in range(nt):
+                cand = keep[b, t].nonzero()[:, 0]
+                order.append(cand[scores[b, t][cand].argsort(descending=True)])
+        kept = greedy_circle_nms([boxes[i // nt, i % nt, o, :2] for i, o in enumerate(order)],
+                                 [cfg.nms_min_radius[i % nt] for i in range(len(order))], cfg.post_max_size)
+        flat_boxes, flat_scores, flat_labels = boxes.reshape(batch, nt * k, -1), scores.reshape(batch, -1), labels.reshape(batch, -1)
+        out = []
+        for b in range(batch):
+            rows = range(b * nt, (b + 1) * nt)
+            sel = torch.cat([(i % nt) * k + order[i][torch.from_numpy(kept[i]).to(cls.device)] for i in rows])
+            out.append(DecodedBoxes(flat_boxes[b, sel], flat_scores[b, sel], flat_labels[b, sel]))
+        return out
 
-            code = torch.cat([p[k] for k in HEAD_OUTPUTS], dim=1).float().flatten(2)  # (B, 10, H*W)
-            code = code.gather(2, pix[:, None, :].expand(-1, CODE_SIZE, -1)).transpose(1, 2)  # (B, K, 10)
-            reg, height, dim, rot, vel = torch.split(code, list(HEAD_OUTPUTS.values()), dim=2)
-            x = g.x0 + (xs + reg[..., 0]) * g.cell_x
-            y = g.y0 + (ys + reg[..., 1]) * g.cell_y
-            yaw = torch.atan2(rot[..., 0], rot[..., 1])
-            boxes = torch.cat([x[..., None], y[..., None], height, dim.exp(), yaw[..., None], vel], dim=-1)
-            labels = self.task_labels[t].to(cls.device)[cls]
-            for b in range(batch):
-                centre = boxes[b, :, :3]
-                keep = (scores[b] > cfg.score_threshold)
-                keep &= (centre >= lo.to(centre.device)).all(1) & (centre <= hi.to(centre.device)).all(1)
-                bx, sc, lb = boxes[b][keep], scores[b][keep], labels[b][keep]
-                sel = circle_nms(bx[:, :2], sc, cfg.nms_min_radius[t], cfg.post_max_size)
-                per_frame[b].append(DecodedBoxes(bx[sel], sc[sel], lb[sel]))
-        return [
-            DecodedBoxes(torch.cat([d.boxes for d in f]), torch.cat([d.scores for d in f]), torch.cat([d.labels for d in f]))
-            for f in per_frame
-        ]
+
+def _pad_last(v: torch.Tensor, k: int) -> torch.Tensor:
+    return v if v.shape[-1] == k else torch.cat([v, v.new_zeros((*v.shape[:-1], k - v.shape[-1]))], -1)
 
 
 def head_grid(point_range: Sequence[float], voxel_size: Sequence[float], out_size_factor: int) -> BevGrid:
@@ -490,4 +627,4 @@ def head_grid(point_range: Sequence[float], voxel_size: Sequence[float], out_siz
 
 
 __all__ = ["CenterHead", "GroupedSeparateHeads", "DCNHeadInput", "DeformConv2d", "deform_conv2d", "BevGrid", "TaskTargets", "DecodedBoxes", "gaussian_radius",
-           "draw_gaussians", "gaussian_focal_loss", "circle_nms", "head_grid", "HEAD_OUTPUTS", "CODE_SIZE"]
+           "draw_gaussians", "gaussian_focal_loss", "circle_nms", "greedy_circle_nms", "HeadTargets", "head_grid", "HEAD_OUTPUTS", "CODE_SIZE"]

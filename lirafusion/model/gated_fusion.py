@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from lirafusion.config import GateMode
 
@@ -41,8 +42,13 @@ class GatedFusionScale(nn.Module):
 
     def forward(self, lidar: torch.Tensor, radar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = torch.cat([lidar, radar], dim=1)
-        g_l = torch.sigmoid(self.lidar_gate(x))
-        g_r = torch.sigmoid(self.radar_gate(x))
+        # Both gates read the same input: one conv with both weight sets (the copies are a few hundred KB)
+        # instead of two. Measured here (1 thread, lite sizes, forward + backward, CPU time): channel-specific
+        # 267 -> 246 ms (128 -> 2 x 64 at 64^2), channel-constant 124 -> 60 ms (2 x 1 output).
+        weight = torch.cat([self.lidar_gate.weight, self.radar_gate.weight])
+        bias = torch.cat([self.lidar_gate.bias, self.radar_gate.bias])
+        g_l, g_r = torch.sigmoid(F.conv2d(x, weight, bias, padding=1)).split(
+            [self.lidar_gate.out_channels, self.radar_gate.out_channels], dim=1)
         # (B, 1, H, W) gates broadcast over C: the paper's `.repeat(1, C, 1, 1)` without the copy.
         return torch.cat([lidar * g_l, radar * g_r], dim=1), g_l, g_r
 
