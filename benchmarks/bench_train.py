@@ -294,7 +294,8 @@ def main() -> int:
     args = ap.parse_args()
     base = schedule()
     retained = retain_freed_memory() if args.malloc == "retain" else False
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    with open("/proc/cpuinfo") as f:
+        cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
     print(f"torch {torch.__version__}, {cpu}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; "
           f"malloc: {'freed memory retained' if retained else 'glibc defaults'}; zoo schedule: {ZOO_SCHEDULE}")
 
@@ -386,7 +387,8 @@ def main() -> int:
             data_s = steps_per_epoch * base.epochs * d_med / 1e3
             val_s = validations * val_frames * val_ms / 1e3
             note = " (the schedule's mode)" if m == mode else ""
-            print(f"{threads} thread(s) {m}{note}: steps {train_s / 60:.1f} min + validation {val_s / 60:.1f} min "
+            print(f"{threads} thread(s) {m}{note}: steps {train_s / 60:.1f} min + validation (fp32, {val_ms:.0f} ms per "
+                  f"frame on random weights) {val_s / 60:.1f} min "
                   f"= {(train_s + val_s) / 60:.1f} min; with the data loading not overlapped "
                   f"{(train_s + val_s + data_s) / 60:.1f} min (target <= 12 min on 2 threads)")
     return 0

@@ -342,7 +342,7 @@ def train_step(ddp, model, batch: Batch, optimizer, scheduler, cfg: TrainConfig,
         losses = ddp(batch)
     loss = losses["total"]
     if not torch.isfinite(loss):
-        raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v) for k, v in losses.items()})}")
+        raise FloatingPointError(f"loss is {loss.item()} at step {step}: {({k: float(v.detach()) for k, v in losses.items()})}")
     with timer("backward"):
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -140,7 +140,7 @@ def _old_decode(head, preds):
     hi = torch.tensor(cfg.post_center_range[3:])
     for t, p in enumerate(preds):
         heat = p["heatmap"].float().sigmoid()
-        b_, c_, h, w = heat.shape
+        _, c_, h, w = heat.shape
         k = min(cfg.top_k, c_ * h * w)
         scores, flat = heat.flatten(1).topk(k, dim=1)
         cls, pix = flat // (h * w), flat % (h * w)
@@ -177,7 +177,7 @@ def _head(name="tiny", in_channels=8, **head_changes):
     return CenterHead(in_channels, cfg, BevGrid(-half, -half, 1.6, 1.6))
 
 
-def _random_gt(rng, n, half, classes=len(CLASSES)):
+def _random_gt(rng, n, half):
     boxes = np.zeros((n, 9), np.float32)
     boxes[:, :2] = rng.uniform(-half * 1.1, half * 1.1, (n, 2))  # some outside the map
     boxes[:, 2] = rng.uniform(-2, 1, n)
@@ -186,7 +186,7 @@ def _random_gt(rng, n, half, classes=len(CLASSES)):
     boxes[:, 6] = rng.uniform(-np.pi, np.pi, n)
     boxes[:, 7:9] = rng.normal(0, 3, (n, 2))
     boxes[rng.random(n) < 0.2, 7:9] = np.nan  # unknown velocity
-    return GtBoxes(torch.from_numpy(boxes), torch.from_numpy(rng.integers(0, classes, n)))
+    return GtBoxes(torch.from_numpy(boxes), torch.from_numpy(rng.integers(0, len(CLASSES), n)))
 
 
 def _assert_same_decoded(got, want):

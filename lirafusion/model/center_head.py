@@ -626,5 +626,22 @@ def head_grid(point_range: Sequence[float], voxel_size: Sequence[float], out_siz
                    float(voxel_size[0]) * out_size_factor, float(voxel_size[1]) * out_size_factor)
 
 
-__all__ = ["CenterHead", "GroupedSeparateHeads", "DCNHeadInput", "DeformConv2d", "deform_conv2d", "BevGrid", "TaskTargets", "DecodedBoxes", "gaussian_radius",
-           "draw_gaussians", "gaussian_focal_loss", "circle_nms", "greedy_circle_nms", "HeadTargets", "head_grid", "HEAD_OUTPUTS", "CODE_SIZE"]
+__all__ = [
+    "CODE_SIZE",
+    "HEAD_OUTPUTS",
+    "BevGrid",
+    "CenterHead",
+    "DCNHeadInput",
+    "DecodedBoxes",
+    "DeformConv2d",
+    "GroupedSeparateHeads",
+    "HeadTargets",
+    "TaskTargets",
+    "circle_nms",
+    "deform_conv2d",
+    "draw_gaussians",
+    "gaussian_focal_loss",
+    "gaussian_radius",
+    "greedy_circle_nms",
+    "head_grid",
+]
