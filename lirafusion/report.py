@@ -305,20 +305,32 @@ def _base(variants: dict) -> dict | None:
     return variants["lo"]["radar_on"] if "lo" in variants else None
 
 
-def _table_v(variants: dict) -> list[str]:
-    bands = [band_name(a, b) for a, b in DISTANCE_BANDS]
+def _gain_rows(variants: dict, breakdown: str, cells: list[tuple[str, str]]) -> list[list]:
+    """One row per variant: its radar-on value of each (group, metric) cell of a breakdown
+    ("by_distance", "by_weather"), with the gain over LiDAR-only (Tables V and VI)."""
     base = _base(variants)
     rows = []
     for name, e in variants.items():
-        d = e["radar_on"]["by_distance"]
-        ref = None if base is None or name == "lo" else base["by_distance"]
-        rows.append([name, e["sensor"], *(_pct_gain(d.get(b, {}).get("mean_ap"),
-                                                    None if ref is None else ref.get(b, {}).get("mean_ap"))
-                                          for b in bands)])
+        got = e["radar_on"][breakdown]
+        ref = None if base is None or name == "lo" else base[breakdown]
+        rows.append([name, e["sensor"], *(_pct_gain(got.get(group, {}).get(metric),
+                                                    None if ref is None else ref.get(group, {}).get(metric))
+                                          for group, metric in cells)])
+    return rows
+
+
+def _paper_gain_rows(table: PaperTable, columns: list[str]) -> list[list]:
+    """The paper's rows of a breakdown table, each with its gain over the table's first (LiDAR-only) row."""
+    lo_row = table.rows[0]
+    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
+            for r in table.rows]
+
+
+def _table_v(variants: dict) -> list[str]:
+    bands = [band_name(a, b) for a, b in DISTANCE_BANDS]
+    rows = _gain_rows(variants, "by_distance", [(b, "mean_ap") for b in bands])
     columns = [f"[{a:g},{b:g}] m" for a, b in DISTANCE_BANDS]  # the paper's band names
-    lo_row = TABLE_V.rows[0]
-    rows += [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
-             for r in TABLE_V.rows]
+    rows += _paper_gain_rows(TABLE_V, columns)
     return ["## Table V: mAP by object distance from the ego", "",
             "In parentheses: the gain over LiDAR-only (`lo`; the paper's FUTR3D-LO) in points. A class with no "
             f"GT in a band is left out of that band's mean. {_published_note(TABLE_V)}", "",
@@ -326,20 +338,11 @@ def _table_v(variants: dict) -> list[str]:
 
 
 def _table_vi(variants: dict) -> list[str]:
-    base = _base(variants)
     keys = [(metric, key, paper, weather) for metric, key in (("NDS", "nd_score"), ("mAP", "mean_ap"))
             for paper, weather in WEATHER_COLUMNS]
-    rows = []
-    for name, e in variants.items():
-        w = e["radar_on"]["by_weather"]
-        ref = None if base is None or name == "lo" else base["by_weather"]
-        rows.append([name, e["sensor"], *(_pct_gain(w.get(weather, {}).get(key),
-                                                    None if ref is None else ref.get(weather, {}).get(key))
-                                          for _, key, _, weather in keys)])
+    rows = _gain_rows(variants, "by_weather", [(weather, key) for _, key, _, weather in keys])
     columns = [f"{metric} {paper}" for metric, _, paper, _ in keys]
-    lo_row = TABLE_VI.rows[0]
-    rows += [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
-             for r in TABLE_VI.rows]
+    rows += _paper_gain_rows(TABLE_VI, columns)
     return ["## Table VI: by weather", "",
             "Sunny: frames whose scene description does not mention rain; rainy: those that do. In parentheses: "
             f"the gain over LiDAR-only in points. {_published_note(TABLE_VI)}", "",
