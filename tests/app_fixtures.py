@@ -10,6 +10,12 @@ from __future__ import annotations
 
 import threading
 
+import pytest
+
+from app.context import AppContext
+from app.frame_source import open_dataset
+from app.models import ModelZoo
+
 
 class HeadlessTab:
     """`with HeadlessTab(url): ...` keeps one websocket client connected for the block."""
@@ -64,3 +70,24 @@ def _camera_message() -> bytes:
         image_height=720, image_width=1280, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0),
     )
     return msgspec.msgpack.encode(msg.as_serializable_dict())
+
+
+# Module fixtures the viewer tests share: import them into a test module that defines `dataset`
+# (root, drive) and pytest finds them there.
+@pytest.fixture(scope="module")
+def ctx(dataset):
+    """The tiny preset at random init over the module's dataset: no test depends on committed weights."""
+    root, drive = dataset
+    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    c = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def server():
+    import viser
+
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()

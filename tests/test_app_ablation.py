@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from app_fixtures import ctx, server  # noqa: F401 (pytest fixtures)
 from drive_factory import write_tiny_dataset
 
 from app import inference, scene_draw
@@ -23,7 +24,7 @@ from app.ablation import (
     paper_numbers,
     row_label,
 )
-from app.context import AppContext, Warmup
+from app.context import Warmup
 from app.controller import Slot
 from app.frame_source import open_dataset
 from app.inference import (
@@ -143,24 +144,6 @@ def test_throttle_defers_and_keeps_the_last_call():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return write_tiny_dataset(tmp_path_factory.mktemp("ablation"), n_scenes=2, n_keyframes=3, rain_scene=1)
-
-
-@pytest.fixture(scope="module")
-def ctx(dataset):
-    root, drive = dataset
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
-    c = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
-    yield c
-    c.close()
-
-
-@pytest.fixture(scope="module")
-def server():
-    import viser
-
-    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield s
-    s.stop()
 
 
 @pytest.fixture

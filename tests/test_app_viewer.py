@@ -8,11 +8,11 @@ import time
 
 import numpy as np
 import pytest
+from app_fixtures import ctx, server  # noqa: F401 (pytest fixtures)
 from drive_factory import write_tiny_dataset
 
 from app import scene_draw
 from app.compare import compare
-from app.context import AppContext
 from app.controller import Slot
 from app.export import results_dict
 from app.frame_source import open_dataset
@@ -29,24 +29,6 @@ WAIT_S = 120  # tiny models take well under a second alone; the shared 2-core ma
 def dataset(tmp_path_factory):
     root, drive = write_tiny_dataset(tmp_path_factory.mktemp("app"), n_scenes=2, n_keyframes=3, rain_scene=1)
     return root, drive
-
-
-@pytest.fixture(scope="module")
-def ctx(dataset):
-    root, drive = dataset
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")  # random init: the test must not depend on committed weights
-    c = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
-    yield c
-    c.close()
-
-
-@pytest.fixture(scope="module")
-def server():
-    import viser
-
-    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield s
-    s.stop()
 
 
 @pytest.fixture
