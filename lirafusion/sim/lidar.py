@@ -1,8 +1,13 @@
 """LIDAR_TOP: a spinning 32-beam sensor like nuScenes' Velodyne HDL-32E.
 
-One sweep is a 32 x 1084 grid of rays cast at the sweep's instant (the sensor's own rotation during
-the 50 ms sweep is not simulated). A ray returns when the power from the surface it hits clears the
-detector threshold:
+One sweep is a 32 x 1084 grid of rays. The simulator casts it against triangle meshes
+(`Lidar.sweep_rolling`, Embree through mesh_cast.py) as the sensor records it: each column fires at
+its own time within the 50 ms rotation from the sensor's pose at that time, moving agents are where
+they are when the beam passes them, and the points are expressed in the sensor frame at the sweep's
+timestamp, the end of the rotation (ego-motion compensated, object motion not: docs/design.md §6
+"Motion as the sensors record it"). `Lidar.sweep` casts one instant against upright boxes
+(raycast.py), the reference the tests compare with. A ray returns when the power from the surface it
+hits clears the detector threshold:
 
     P ~ rho * cos(theta)^k * exp(-2 alpha r) / r^2
 
@@ -19,7 +24,9 @@ import numpy as np
 
 from lirafusion.data.schema import LIDAR_FILE
 from lirafusion.sim.materials import Material, REFLECTANCE_TABLE, WET_FACTOR_TABLE
-from lirafusion.sim.raycast import HIT_GROUND, HIT_NONE, HIT_SELF, RayGrid, RayHits, Solids, cast_grid
+from lirafusion.sim.mesh import TriMesh
+from lirafusion.sim.mesh_cast import OWNER_GROUND, OWNER_NONE, MeshCaster, SurfaceHits
+from lirafusion.sim.raycast import STATIC_OWNER, HIT_GROUND, HIT_NONE, HIT_SELF, RayGrid, RayHits, Solids, cast_grid
 from lirafusion.sim.weather import (
     SPURIOUS_RETURN_MEAN_RANGE_M,
     SPURIOUS_RETURN_MIN_RANGE_M,
@@ -42,6 +49,12 @@ HDL32E_MAX_RANGE_M = 100.0
 HDL32E_MIN_RANGE_M = 0.3
 HDL32E_RANGE_NOISE_M = 0.02  # "+-2 cm" taken as one sigma
 NUSCENES_LIDAR_HZ = 20.0
+SWEEP_DURATION_S = 1.0 / NUSCENES_LIDAR_HZ
+# The HDL-32E spins clockwise seen from above (its manual); a nuScenes sweep's timestamp is the end
+# of its rotation (nuscenes-devkit issue 160, the maintainers' answer). Where a rotation starts is not
+# published; here it starts and ends looking straight back from the car, where nothing is annotated
+# that the cut could split into two halves 50 ms apart ahead of the car.
+ROTATION_START_EGO_AZIMUTH_RAD = np.pi
 
 # Detector threshold: a 10 %-reflective surface at normal incidence is detected half the time at
 # the manual's 100 m maximum range. The threshold is soft: return energy fluctuates (speckle,
@@ -63,10 +76,11 @@ FOLIAGE_MAX_DEPTH_M = 2.5
 INTENSITY_NOISE = 1.5  # reflectivity counts, one sigma; the sensor reports integers
 RETRO_INTENSITY_MIN = 101.0
 
-# Hit codes in LidarSweep.source beyond solid indices.
+# Hit codes in LidarSweep.source beyond solid indices (Lidar.sweep) or agent indices (sweep_rolling).
 SOURCE_GROUND = -1
 SOURCE_SELF = -2  # the ego vehicle's own body
 SOURCE_RAIN = -3
+SOURCE_STATIC = -4  # sweep_rolling: static structure (Lidar.sweep gives its solid index instead)
 
 
 @dataclass(frozen=True)
@@ -90,8 +104,10 @@ class LidarSweep:
     """One sweep's returns in the sensor frame, and where each came from."""
 
     points: np.ndarray  # (N, 5) float32 LIDAR_FILE columns
-    source: np.ndarray  # (N,) int32: solid index, SOURCE_GROUND, or SOURCE_RAIN
+    source: np.ndarray  # (N,) int32: solid (Lidar.sweep) or agent (sweep_rolling) index, or a SOURCE_ code
     true_range: np.ndarray  # (N,) float32 noise-free range (for tests)
+    material: np.ndarray | None = None  # (N,) int16 Material of the surface (-1 for rain)
+    time: np.ndarray | None = None  # (N,) float32 s, firing time relative to the sweep's timestamp (<= 0)
     n_rays: int = 0
     info: dict = field(default_factory=dict)
 
@@ -128,39 +144,122 @@ class Lidar:
 
     def sweep(self, sensor_to_world: np.ndarray, solids: Solids, ground: GroundMap, weather: WeatherState,
               rng: np.random.Generator) -> LidarSweep:
+        """One instantaneous sweep against upright boxes (the reference path)."""
         hits = self.cast(sensor_to_world, solids)
-        return self.returns(hits, sensor_to_world, solids, ground, weather, rng)
+        surf = self._box_surfaces(hits, sensor_to_world, solids, ground)
+        return self.returns(surf, None, self.dirs, weather, rng)
 
-    def returns(self, hits: RayHits, sensor_to_world: np.ndarray, solids: Solids, ground: GroundMap,
-                weather: WeatherState, rng: np.random.Generator) -> LidarSweep:
-        spec = self.spec
+    def _box_surfaces(self, hits: RayHits, sensor_to_world: np.ndarray, solids: Solids, ground: GroundMap) -> SurfaceHits:
         n = len(hits.t)
-        hit = hits.solid != HIT_NONE
+        material = np.full(n, Material.VEHICLE_PAINT, np.int16)
+        refl = np.full(n, self.self_reflectance, np.float32)
+        on_ground = hits.solid == HIT_GROUND
+        if on_ground.any():
+            xyz_w = sensor_to_world[:3, 3][None] + hits.t[on_ground, None] * (self.dirs[on_ground] @ sensor_to_world[:3, :3].T)
+            gm = ground.lookup(xyz_w[:, :2]).astype(np.int16)
+            material[on_ground] = gm
+            refl[on_ground] = REFLECTANCE_TABLE[gm]
+        on_solid = hits.solid >= 0
+        material[on_solid] = solids.material[hits.solid[on_solid]]
+        refl[on_solid] = solids.reflectance[hits.solid[on_solid]]
+        owner = np.where(on_ground, SOURCE_GROUND, np.where(hits.solid == HIT_SELF, SOURCE_SELF, hits.solid)).astype(np.int32)
+        owner[hits.solid == HIT_NONE] = OWNER_NONE
+        return SurfaceHits(hits.t, material, refl, hits.cos_incidence, owner)
+
+    # --- the rolling-shutter mesh path ------------------------------------------------------------
+
+    def column_times(self, sensor_to_ego: np.ndarray) -> np.ndarray:
+        """(n_cols,) firing time of each azimuth column relative to the sweep's timestamp, in (-T, 0]."""
+        rear = sensor_to_ego[:3, :3].T @ np.array([np.cos(ROTATION_START_EGO_AZIMUTH_RAD),
+                                                    np.sin(ROTATION_START_EGO_AZIMUTH_RAD), 0.0])
+        az_start = np.arctan2(rear[1], rear[0])
+        az = 2 * np.pi * np.arange(self.grid.n_cols) / self.grid.n_cols
+        frac = ((az_start - az) % (2 * np.pi)) / (2 * np.pi)  # clockwise: azimuth decreases with time
+        return (frac - 1.0) * SWEEP_DURATION_S
+
+    def azimuth_times(self, sensor_to_world_end: np.ndarray, sensor_to_ego: np.ndarray, xy_world: np.ndarray) -> np.ndarray:
+        """(N,) time (relative to the sweep's timestamp) at which the beam passes world points xy."""
+        rear = sensor_to_ego[:3, :3].T @ np.array([np.cos(ROTATION_START_EGO_AZIMUTH_RAD),
+                                                    np.sin(ROTATION_START_EGO_AZIMUTH_RAD), 0.0])
+        az_start = np.arctan2(rear[1], rear[0])
+        d = np.c_[xy_world - sensor_to_world_end[:2, 3], np.zeros(len(xy_world))] @ sensor_to_world_end[:3, :3]
+        frac = ((az_start - np.arctan2(d[:, 1], d[:, 0])) % (2 * np.pi)) / (2 * np.pi)
+        return (frac - 1.0) * SWEEP_DURATION_S
+
+    def sweep_rolling(self, caster: MeshCaster, column_poses: np.ndarray, sensor_to_world_end: np.ndarray,
+                      dynamic: TriMesh, agent_velocity: np.ndarray, agent_time: np.ndarray, column_time: np.ndarray,
+                      ground: GroundMap, weather: WeatherState, rng: np.random.Generator) -> LidarSweep:
+        """One sweep as the sensor records it.
+
+        column_poses (n_cols, 4, 4): sensor-to-world at each column's firing time; sensor_to_world_end:
+        at the sweep's timestamp (the frame the points come out in); `dynamic`: the agents' meshes, agent
+        k posed at its position at `agent_time[k]` (s, relative to the timestamp), moving at
+        `agent_velocity[k]` (world xyz, m/s), so a point fired at time t on agent k is moved by
+        v_k (t - agent_time[k]); column_time (n_cols,) from column_times().
+        """
+        g = self.grid
+        n_rows = g.n_rows
+        col = np.repeat(np.arange(g.n_cols), n_rows)
+        rows = np.tile(np.arange(n_rows), g.n_cols)
+        live = np.flatnonzero(rows >= self.self_first_row)  # rows below are the car's own body all round
+        rot = column_poses[:, :3, :3].astype(np.float32)
+        dirs_w = np.einsum("rij,rj->ri", rot[col[live]], self.dirs[live])
+        orig_w = column_poses[col[live], :3, 3]
+        hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup)
+        n = len(self.dirs)
+        surf = SurfaceHits(np.full(n, np.inf, np.float32), np.zeros(n, np.int16), np.zeros(n, np.float32),
+                           np.zeros(n, np.float32), np.full(n, OWNER_NONE, np.int32))
+        for f in ("t", "material", "reflectance", "cos_incidence", "owner"):
+            getattr(surf, f)[live] = getattr(hits_live, f)
+        o = surf.owner.copy()
+        surf.owner[o == OWNER_GROUND] = SOURCE_GROUND
+        surf.owner[o == STATIC_OWNER] = SOURCE_STATIC
+        if self.self_hits is not None:  # the sensor's own car, fixed in the sensor frame
+            own = self.self_hits.t < surf.t
+            surf.t[own] = self.self_hits.t[own]
+            surf.cos_incidence[own] = self.self_hits.cos_incidence[own]
+            surf.material[own] = Material.VEHICLE_PAINT
+            surf.reflectance[own] = self.self_reflectance
+            surf.owner[own] = SOURCE_SELF
+        # Into the sensor frame at the sweep's timestamp: origins and directions per column.
+        end_inv = np.linalg.inv(sensor_to_world_end)
+        rel = end_inv[None] @ column_poses  # (n_cols, 4, 4) sensor(t_col) -> sensor(t_end)
+        dirs_out = np.einsum("rij,rj->ri", rel[col, :3, :3].astype(np.float32), self.dirs)
+        orig_out = rel[col, :3, 3].astype(np.float32)
+        ray_time = column_time[col].astype(np.float32)
+        motion = None
+        on_agent = surf.owner >= 0
+        if on_agent.any():
+            k = surf.owner[on_agent]
+            v_out = agent_velocity[k] @ end_inv[:3, :3].T
+            motion = np.zeros((n, 3), np.float32)
+            motion[on_agent] = v_out * (ray_time[on_agent] - agent_time[k])[:, None]
+        sw = self.returns(surf, orig_out, dirs_out, weather, rng, motion=motion, ray_time=ray_time)
+        return sw
+
+    # --- what comes back ---------------------------------------------------------------------------
+
+    def returns(self, surf: SurfaceHits, origins: np.ndarray | None, dirs: np.ndarray, weather: WeatherState,
+                rng: np.random.Generator, motion: np.ndarray | None = None, ray_time: np.ndarray | None = None
+                ) -> LidarSweep:
+        """Detection, noise, foliage depth and rain over the nearest surfaces of every ray. Points are
+        origins[ray] + range * dirs[ray] (+ motion[ray]) in the output frame (origins None: 0)."""
+        spec = self.spec
+        n = len(surf.t)
+        hit = surf.owner != OWNER_NONE
         idx = np.flatnonzero(hit)
         # Random numbers per hit ray (detection, dropout, range and intensity noise).
         m = len(idx)
         u_detect = rng.standard_normal(m, dtype=np.float32)
         u_drop = rng.random(m, dtype=np.float32)
         noise = rng.standard_normal((2, m), dtype=np.float32)
-        t = hits.t[idx]
-        src = hits.solid[idx]
-        on_ground = src == HIT_GROUND
-        on_self = src == HIT_SELF
-        # Material and reflectance of each hit.
-        mat = np.full(len(idx), Material.VEHICLE_PAINT, np.int16)
-        refl = np.full(len(idx), self.self_reflectance, np.float32)
-        if on_ground.any():
-            xyz_w = sensor_to_world[:3, 3][None] + t[on_ground, None] * (self.dirs[idx[on_ground]] @ sensor_to_world[:3, :3].T)
-            gm = ground.lookup(xyz_w[:, :2]).astype(np.int16)
-            mat[on_ground] = gm
-            refl[on_ground] = REFLECTANCE_TABLE[gm]
-        on_solid = ~on_ground & ~on_self
-        mat[on_solid] = solids.material[src[on_solid]]
-        refl[on_solid] = solids.reflectance[src[on_solid]]
+        t = surf.t[idx]
+        mat = surf.material[idx]
+        refl = surf.reflectance[idx]
         if weather.is_rain:
             refl = refl * WET_FACTOR_TABLE[mat]
         retro = mat == Material.RETROREFLECTOR
-        cos_term = np.maximum(hits.cos_incidence[idx], 1e-3) ** BACKSCATTER_COS_EXPONENT
+        cos_term = np.maximum(surf.cos_incidence[idx], 1e-3) ** BACKSCATTER_COS_EXPONENT
         alpha = lidar_extinction_per_m(weather.rain_rate_mm_h) if weather.is_rain else 0.0
         trans = np.exp(-2.0 * alpha * t) if alpha > 0 else np.ones_like(t)
         echo = refl * cos_term * trans  # apparent reflectance
@@ -168,20 +267,22 @@ class Lidar:
         keep = (snr_db + DETECTION_SPREAD_DB * u_detect > 0) & (u_drop >= spec.dropout)
         keep &= (t >= spec.min_range_m) & (t <= spec.max_range_m)
 
-        # Foliage: returns from inside the crown.
+        # Foliage boxes: returns from inside the crown (porous vegetation meshes need no such depth).
         leaf = mat == Material.VEGETATION
         if leaf.any():
             t = t.copy()
             t[leaf] += np.minimum(rng.exponential(FOLIAGE_MEAN_DEPTH_M, int(leaf.sum())), FOLIAGE_MAX_DEPTH_M).astype(np.float32)
         ray = idx[keep]
         rng_true = t[keep]
-        source = np.where(on_ground[keep], SOURCE_GROUND, np.where(on_self[keep], SOURCE_SELF, src[keep])).astype(np.int32)
+        source = surf.owner[idx][keep].astype(np.int32)
+        material = mat[keep].astype(np.int16)
         intensity = np.where(
             retro[keep],
             np.clip(RETRO_INTENSITY_MIN + 77.0 * echo[keep], RETRO_INTENSITY_MIN, 255.0),
             np.clip(100.0 * echo[keep], 0.0, 100.0),
         ) + INTENSITY_NOISE * noise[1, keep]
         measured = rng_true + spec.range_noise_m * noise[0, keep]
+        moved = None if motion is None else motion[ray]
 
         # Rain: spurious returns from drops near the window replace the ray's return (or fill an empty ray).
         n_spur = 0
@@ -190,7 +291,7 @@ class Lidar:
             rain_ray = np.sort(rng.choice(n, size=int(rng.binomial(n, frac)), replace=False))
             u_glint = rng.random(len(rain_ray))
             d = SPURIOUS_RETURN_MIN_RANGE_M + rng.exponential(SPURIOUS_RETURN_MEAN_RANGE_M, len(rain_ray)).astype(np.float32)
-            d_hit = np.where(hit[rain_ray], hits.t[rain_ray], np.inf)
+            d_hit = np.where(hit[rain_ray], surf.t[rain_ray], np.inf)
             near_drop = d < d_hit
             rain_ray, d, u_glint = rain_ray[near_drop], d[near_drop], u_glint[near_drop]
             if len(rain_ray):
@@ -200,16 +301,27 @@ class Lidar:
                 rng_true = np.concatenate([rng_true[keep_mask], d])
                 measured = np.concatenate([measured[keep_mask], d])
                 source = np.concatenate([source[keep_mask], np.full(len(rain_ray), SOURCE_RAIN, np.int32)])
+                material = np.concatenate([material[keep_mask], np.full(len(rain_ray), -1, np.int16)])
                 # A drop's glint is weak: a few reflectivity counts.
                 intensity = np.concatenate([intensity[keep_mask], 1.0 + 4.0 * u_glint])
+                if moved is not None:
+                    moved = np.concatenate([moved[keep_mask], np.zeros((len(rain_ray), 3), np.float32)])
 
-        # Points come in firing order, as the sensor writes them: rays are indexed that way, so only
-        # the rain returns appended above need sorting in.
+        # Points come in ray order (column by column, as the sensor fires them): rays are indexed that
+        # way, so only the rain returns appended above need sorting in.
         if n_spur:
             order = np.argsort(ray, kind="stable")
-            ray, rng_true, measured, source, intensity = (a[order] for a in (ray, rng_true, measured, source, intensity))
+            ray, rng_true, measured, source, intensity, material = (
+                a[order] for a in (ray, rng_true, measured, source, intensity, material))
+            if moved is not None:
+                moved = moved[order]
         pts = np.empty((len(ray), len(LIDAR_FILE)), np.float32)
-        pts[:, 0:3] = measured[:, None] * self.dirs[ray]
+        pts[:, 0:3] = measured[:, None] * dirs[ray]
+        if origins is not None:
+            pts[:, 0:3] += origins[ray]
+        if moved is not None:
+            pts[:, 0:3] += moved
         pts[:, LIDAR_FILE.index("intensity")] = np.clip(np.round(intensity), 0.0, 255.0)
         pts[:, LIDAR_FILE.index("ring")] = self.ring[ray]
-        return LidarSweep(pts, source, rng_true.astype(np.float32), n, {"spurious": n_spur})
+        return LidarSweep(pts, source, rng_true.astype(np.float32), n, {"spurious": n_spur}, material,
+                          None if ray_time is None else ray_time[ray])

@@ -1,0 +1,121 @@
+"""LiDAR ray casting against triangle meshes with Embree (`open3d.t.geometry.RaycastingScene`).
+
+Two scenes: the static world (its boxes as 12 triangles each, plus the clutter and vegetation
+meshes) is built once per simulated scene; the agents' meshes are built into a second, small scene
+every sweep. Each ray is cast into both and the nearer hit wins; the ground is the plane z = ground_z
+(tested analytically, it is not a mesh). Rays carry their own origins, so a sweep can be cast from
+the sensor's pose at each column's firing time (rolling shutter, docs/design.md §6 "Motion as the
+sensors record it").
+
+Why Embree and not the box caster of raycast.py: vehicles and people are now surfaces with slopes
+(hoods, windshields, swinging legs) that upright boxes cannot describe, and Embree casts one
+HDL-32E sweep against a few thousand triangles in ~1-3 ms on two threads where the numpy box caster
+takes ~5 ms against 200 boxes (benchmarks/bench_simulator.py measures the whole sweep).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from lirafusion.sim.materials import REFLECTANCE_TABLE, Material
+from lirafusion.sim.mesh import TriMesh
+
+# Owner codes of hits that are no triangle (agent indices are >= 0; raycast.STATIC_OWNER = -1 is
+# structure, raycast.EGO_OWNER = -2 the ego's own body).
+OWNER_GROUND = -4
+OWNER_NONE = -5
+# Embree's threads: the simulator runs one scene per process (datasets.py), two processes on two cores.
+EMBREE_THREADS = 1
+
+
+@dataclass
+class SurfaceHits:
+    """The nearest surface per ray: what lidar.Lidar.returns needs, whatever the caster."""
+
+    t: np.ndarray  # (R,) float32 distance along the unit ray; inf where nothing was hit
+    material: np.ndarray  # (R,) int16 materials.Material (ground hits: the ground map's material)
+    reflectance: np.ndarray  # (R,) float32
+    cos_incidence: np.ndarray  # (R,) float32 |cos| between ray and surface normal
+    owner: np.ndarray  # (R,) int32 agent index, raycast.STATIC_OWNER, OWNER_GROUND or OWNER_NONE
+
+
+def _scene(mesh: TriMesh) -> o3d.t.geometry.RaycastingScene | None:
+    if not len(mesh):
+        return None
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    return scene
+
+
+class MeshCaster:
+    """Casts rays against a static mesh (built once), a per-call dynamic mesh and the ground plane."""
+
+    def __init__(self, static: TriMesh, ground_z: float = 0.0, threads: int = EMBREE_THREADS):
+        self.static = static
+        self.ground_z = float(ground_z)
+        self.threads = int(threads)
+        self._static_scene = _scene(static)
+
+    def _cast_one(self, scene, mesh: TriMesh, rays: o3d.core.Tensor, t_best: np.ndarray, tri_best: np.ndarray,
+                  from_static: np.ndarray, is_static: bool) -> np.ndarray | None:
+        if scene is None:
+            return None
+        out = scene.cast_rays(rays, nthreads=self.threads)
+        t = out["t_hit"].numpy()
+        closer = t < t_best
+        t_best[closer] = t[closer]
+        tri_best[closer] = out["primitive_ids"].numpy()[closer].astype(np.int64)
+        from_static[closer] = is_static
+        return out["primitive_normals"].numpy()
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
+             ground_material=None) -> SurfaceHits:
+        """Nearest hit per ray. `origins`, `dirs` (R, 3) world frame, dirs unit. `ground_material(xy)` gives
+        the ground's material per hit xy (e.g. world.GroundMap.lookup); default asphalt."""
+        origins = np.ascontiguousarray(origins, np.float32).reshape(-1, 3)
+        dirs = np.ascontiguousarray(dirs, np.float32).reshape(-1, 3)
+        n = len(dirs)
+        rays = o3d.core.Tensor(np.concatenate([origins, dirs], axis=1))
+        t_best = np.full(n, np.inf, np.float32)
+        tri = np.full(n, -1, np.int64)
+        from_static = np.zeros(n, bool)
+        n_static = self._cast_one(self._static_scene, self.static, rays, t_best, tri, from_static, True)
+        dyn_scene = _scene(dynamic)
+        n_dyn = self._cast_one(dyn_scene, dynamic, rays, t_best, tri, from_static, False)
+
+        material = np.zeros(n, np.int16)
+        refl = np.zeros(n, np.float32)
+        cos = np.zeros(n, np.float32)
+        owner = np.full(n, OWNER_NONE, np.int32)
+        for mesh, normals, sel in ((self.static, n_static, from_static & np.isfinite(t_best)),
+                                   (dynamic, n_dyn, ~from_static & np.isfinite(t_best))):
+            if normals is None or not sel.any():
+                continue
+            k = tri[sel]
+            material[sel] = mesh.material[k]
+            refl[sel] = mesh.reflectance[k]
+            owner[sel] = mesh.owner[k]
+            cos[sel] = np.abs(np.einsum("ij,ij->i", normals[sel], dirs[sel]))
+
+        # Ground plane: nearer than any triangle and within range.
+        dz = dirs[:, 2]
+        down = dz < -1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tg = np.where(down, (self.ground_z - origins[:, 2]) / dz, np.inf).astype(np.float32)
+        g = down & (tg > 0) & (tg < t_best)
+        t_best[g] = tg[g]
+        owner[g] = OWNER_GROUND
+        cos[g] = -dz[g]
+        if g.any():
+            xy = origins[g, :2] + tg[g, None] * dirs[g, :2]
+            gm = (np.full(int(g.sum()), Material.ASPHALT, np.int16) if ground_material is None
+                  else np.asarray(ground_material(xy.astype(np.float64)), np.int16))
+            material[g] = gm
+            refl[g] = REFLECTANCE_TABLE[gm]
+        far = t_best > max_range
+        t_best[far] = np.inf
+        owner[far] = OWNER_NONE
+        return SurfaceHits(t_best, material, refl, cos, owner)
