@@ -39,17 +39,23 @@ def main() -> None:
         t0 = time.perf_counter()
         sim = SceneSimulator(SceneRequest(e.name, e.rain, scene_seed(0, e.name), cfg.duration_s, e.location))
         plan_t.append(time.perf_counter() - t0)
-        # Ray casting alone, at the ego's poses of the LiDAR sweeps.
+        # Ray casting alone (agent meshes posed per sweep + Embree casts of every column from its own
+        # pose), at the ego's poses of the LiDAR sweeps.
         sc = sim.scenario
         casts = 0
         t0 = time.perf_counter()
+        dirs = sim.lidar.dirs
+        col = np.repeat(np.arange(sim.lidar.grid.n_cols), sim.lidar.grid.n_rows)
         for ev in sim.events:
             if ev.channel != LIDAR_CHANNEL:
                 continue
             t = (ev.t_us - sim.t0_us) * 1e-6
             xy, yaw, _, _ = sc.ego_pose(t)
             s2w = transform_matrix([xy[0], xy[1], 0.0], yaw_to_quaternion(yaw)) @ sim.mount_tf[LIDAR_CHANNEL]
-            sim.lidar.cast(s2w, Solids.concat([sim.world.solids, sc.agents.solids(sc.agents.states(t))]))
+            mesh, _, _ = sim._agent_meshes(sc.agents.states(t), s2w)
+            poses = sim._column_poses(t)
+            d = np.einsum("rij,rj->ri", poses[col, :3, :3].astype(np.float32), dirs)
+            sim.caster.cast(poses[col, :3, 3], d, mesh, sim.lidar.spec.max_range_m)
             casts += 1
         cast_t.append((time.perf_counter() - t0) / casts)
         t0 = time.perf_counter()
@@ -66,7 +72,7 @@ def main() -> None:
 
     total_sim = sum(sim_t)
     print(f"plan a scene (world raster, structure, traffic): {np.mean(plan_t):.2f} s")
-    print(f"LiDAR ray casting alone: {1e3 * np.mean(cast_t):.1f} ms per sweep (32 x 1084 rays)")
+    print(f"LiDAR ray casting alone (agent meshes + Embree, rolling shutter): {1e3 * np.mean(cast_t):.1f} ms per sweep (32 x 1084 rays)")
     cpu = sum(sim_cpu)
     print(f"sensor simulation: {n_lidar} LiDAR + {n_radar} radar sweeps in {total_sim:.1f} s wall = "
           f"{n_lidar / total_sim:.1f} LiDAR sweeps/s (radar included); {cpu:.1f} s CPU = {n_lidar / cpu:.1f} sweeps per "

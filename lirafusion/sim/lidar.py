@@ -198,19 +198,22 @@ class Lidar:
         v_k (t - agent_time[k]); column_time (n_cols,) from column_times().
         """
         g = self.grid
-        n_rows = g.n_rows
-        col = np.repeat(np.arange(g.n_cols), n_rows)
-        rows = np.tile(np.arange(n_rows), g.n_cols)
-        live = np.flatnonzero(rows >= self.self_first_row)  # rows below are the car's own body all round
+        n_rows, n_cols = g.n_rows, g.n_cols
+        r0 = self.self_first_row  # rows below are the car's own body all round: not cast
+        dirs_grid = self.dirs.reshape(n_cols, n_rows, 3)
         rot = column_poses[:, :3, :3].astype(np.float32)
-        dirs_w = np.einsum("rij,rj->ri", rot[col[live]], self.dirs[live])
-        orig_w = column_poses[col[live], :3, 3]
+        # Per column one rotation: a batched (n_cols, rows, 3) @ (n_cols, 3, 3) product.
+        dirs_w = np.matmul(dirs_grid[:, r0:], rot.transpose(0, 2, 1)).reshape(-1, 3)
+        orig_w = np.repeat(column_poses[:, :3, 3], n_rows - r0, axis=0)
         hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup)
         n = len(self.dirs)
-        surf = SurfaceHits(np.full(n, np.inf, np.float32), np.zeros(n, np.int16), np.zeros(n, np.float32),
-                           np.zeros(n, np.float32), np.full(n, OWNER_NONE, np.int32))
+        surf = SurfaceHits(np.full((n_cols, n_rows), np.inf, np.float32), np.zeros((n_cols, n_rows), np.int16),
+                           np.zeros((n_cols, n_rows), np.float32), np.zeros((n_cols, n_rows), np.float32),
+                           np.full((n_cols, n_rows), OWNER_NONE, np.int32))
         for f in ("t", "material", "reflectance", "cos_incidence", "owner"):
-            getattr(surf, f)[live] = getattr(hits_live, f)
+            a = getattr(surf, f)
+            a[:, r0:] = getattr(hits_live, f).reshape(n_cols, n_rows - r0)
+            setattr(surf, f, a.reshape(-1))
         o = surf.owner.copy()
         surf.owner[o == OWNER_GROUND] = SOURCE_GROUND
         surf.owner[o == STATIC_OWNER] = SOURCE_STATIC
@@ -224,9 +227,9 @@ class Lidar:
         # Into the sensor frame at the sweep's timestamp: origins and directions per column.
         end_inv = np.linalg.inv(sensor_to_world_end)
         rel = end_inv[None] @ column_poses  # (n_cols, 4, 4) sensor(t_col) -> sensor(t_end)
-        dirs_out = np.einsum("rij,rj->ri", rel[col, :3, :3].astype(np.float32), self.dirs)
-        orig_out = rel[col, :3, 3].astype(np.float32)
-        ray_time = column_time[col].astype(np.float32)
+        dirs_out = np.matmul(dirs_grid, rel[:, :3, :3].astype(np.float32).transpose(0, 2, 1)).reshape(-1, 3)
+        orig_out = np.repeat(rel[:, :3, 3].astype(np.float32), n_rows, axis=0)
+        ray_time = np.repeat(column_time.astype(np.float32), n_rows)
         motion = None
         on_agent = surf.owner >= 0
         if on_agent.any():
@@ -323,5 +326,5 @@ class Lidar:
             pts[:, 0:3] += moved
         pts[:, LIDAR_FILE.index("intensity")] = np.clip(np.round(intensity), 0.0, 255.0)
         pts[:, LIDAR_FILE.index("ring")] = self.ring[ray]
-        return LidarSweep(pts, source, rng_true.astype(np.float32), n, {"spurious": n_spur}, material,
-                          None if ray_time is None else ray_time[ray])
+        return LidarSweep(pts, source, rng_true.astype(np.float32), n_rays=n, info={"spurious": n_spur}, material=material,
+                          time=None if ray_time is None else ray_time[ray])

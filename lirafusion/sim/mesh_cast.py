@@ -59,17 +59,17 @@ class MeshCaster:
         self.threads = int(threads)
         self._static_scene = _scene(static)
 
-    def _cast_one(self, scene, mesh: TriMesh, rays: o3d.core.Tensor, t_best: np.ndarray, tri_best: np.ndarray,
-                  from_static: np.ndarray, is_static: bool) -> np.ndarray | None:
+    def _cast_one(self, scene, rays: o3d.core.Tensor, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
+                  from_static: np.ndarray, is_static: bool) -> None:
         if scene is None:
-            return None
+            return
         out = scene.cast_rays(rays, nthreads=self.threads)
         t = out["t_hit"].numpy()
-        closer = t < t_best
+        closer = np.flatnonzero(t < t_best)
         t_best[closer] = t[closer]
-        tri_best[closer] = out["primitive_ids"].numpy()[closer].astype(np.int64)
+        tri_best[closer] = out["primitive_ids"].numpy()[closer]
+        normal[closer] = out["primitive_normals"].numpy()[closer]
         from_static[closer] = is_static
-        return out["primitive_normals"].numpy()
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
              ground_material=None) -> SurfaceHits:
@@ -80,25 +80,26 @@ class MeshCaster:
         n = len(dirs)
         rays = o3d.core.Tensor(np.concatenate([origins, dirs], axis=1))
         t_best = np.full(n, np.inf, np.float32)
-        tri = np.full(n, -1, np.int64)
+        tri = np.zeros(n, np.uint32)
+        normal = np.zeros((n, 3), np.float32)
         from_static = np.zeros(n, bool)
-        n_static = self._cast_one(self._static_scene, self.static, rays, t_best, tri, from_static, True)
-        dyn_scene = _scene(dynamic)
-        n_dyn = self._cast_one(dyn_scene, dynamic, rays, t_best, tri, from_static, False)
+        self._cast_one(self._static_scene, rays, t_best, tri, normal, from_static, True)
+        self._cast_one(_scene(dynamic), rays, t_best, tri, normal, from_static, False)
 
         material = np.zeros(n, np.int16)
         refl = np.zeros(n, np.float32)
         cos = np.zeros(n, np.float32)
         owner = np.full(n, OWNER_NONE, np.int32)
-        for mesh, normals, sel in ((self.static, n_static, from_static & np.isfinite(t_best)),
-                                   (dynamic, n_dyn, ~from_static & np.isfinite(t_best))):
-            if normals is None or not sel.any():
+        hit = np.isfinite(t_best)
+        for mesh, sel in ((self.static, np.flatnonzero(hit & from_static)), (dynamic, np.flatnonzero(hit & ~from_static))):
+            if not len(sel):
                 continue
             k = tri[sel]
             material[sel] = mesh.material[k]
             refl[sel] = mesh.reflectance[k]
             owner[sel] = mesh.owner[k]
-            cos[sel] = np.abs(np.einsum("ij,ij->i", normals[sel], dirs[sel]))
+        h = np.flatnonzero(hit)
+        cos[h] = np.abs(np.einsum("ij,ij->i", normal[h], dirs[h]))
 
         # Ground plane: nearer than any triangle and within range.
         dz = dirs[:, 2]

@@ -7,6 +7,7 @@ are complete once the generator is exhausted.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import logging
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from lirafusion.data.drive import Annotation, Pose, Scene, SensorSpec, Sweep
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import transform_matrix, yaw_to_quaternion
 from lirafusion.sim.agents import AgentStates
-from lirafusion.sim.lidar import NUSCENES_LIDAR_HZ, Lidar
+from lirafusion.sim.lidar import NUSCENES_LIDAR_HZ, SWEEP_DURATION_S, Lidar
 from lirafusion.sim.materials import Material
 from lirafusion.sim.radar import (
     FAR_RANGE_M,
@@ -32,6 +33,8 @@ from lirafusion.sim.radar import (
     sensor_velocity,
     static_targets,
 )
+from lirafusion.sim.mesh import TriMesh, boxes_mesh
+from lirafusion.sim.mesh_cast import MeshCaster
 from lirafusion.sim.raycast import EGO_OWNER, Solids, segments_blocked
 from lirafusion.sim.scenario import LOCATIONS, Scenario, ScenarioSpec, build_scenario, draw_spec
 
@@ -49,6 +52,10 @@ ANNOTATION_RANGE_M = 70.0
 # Visibility probes: box centre, footprint corners and edge midpoints at mid height.
 _VIS_PROBES = np.array([[0, 0], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5], [0.5, 0], [-0.5, 0], [0, 0.5], [0, -0.5]])
 VISIBILITY_LEVELS = (0.4, 0.6, 0.8)  # nuScenes visibility bins 0-40, 40-60, 60-80, 80-100 %
+# Ego poses are evaluated this many times over a LiDAR rotation and interpolated per column (the ego's
+# path is smooth on 6 ms scales: at 15 m/s and the tightest turns here, linear interpolation between
+# samples is off by well under a millimetre).
+EGO_POSE_SAMPLES_PER_SWEEP = 9
 
 # The ego vehicle, a Renault ZOE (nuScenes' car): 4.084 x 1.730 x 1.562 m, wheelbase 2.588 m; the ego
 # frame's origin is the rear axle (nuScenes), so the body spans x -0.657 .. 3.427 m. Boxes: the lower
@@ -128,6 +135,8 @@ class SceneSimulator:
         self.radar = Radar()
         self.world = self.scenario.world
         self._static_occluders = self.world.solids.select(self.world.solids.material == Material.FACADE)
+        self.caster = MeshCaster(self._static_mesh())
+        self._column_time = self.lidar.column_times(self.mount_tf[LIDAR_CHANNEL])
         self._plan_time()
         self._kf = [_KeyframeRecord() for _ in self.keyframe_timestamps]
         self._done = False
@@ -173,6 +182,45 @@ class SceneSimulator:
     def _t(self, t_us: int) -> float:
         return (t_us - self.t0_us) * 1e-6
 
+    def _static_mesh(self) -> TriMesh:
+        """What the LiDAR sees of the static world: its boxes and its meshes (clutter, vegetation)."""
+        ws = self.world.solids
+        parts = [boxes_mesh(ws.center, ws.half, ws.yaw, ws.material, ws.reflectance)]
+        extra = getattr(self.world, "meshes", None)
+        if extra is not None:
+            parts.append(extra)
+        return TriMesh.concat(parts)
+
+    def _column_poses(self, t: float) -> np.ndarray:
+        """(n_cols, 4, 4) LIDAR_TOP-to-world at each column's firing time of the sweep ending at t."""
+        ts = t + np.linspace(-SWEEP_DURATION_S, 0.0, EGO_POSE_SAMPLES_PER_SWEEP)
+        poses = [self.scenario.ego_pose(float(tk)) for tk in ts]
+        xy = np.array([p[0] for p in poses])
+        yaw = np.unwrap(np.array([p[1] for p in poses]))
+        tc = t + self._column_time
+        cx, cy, cyaw = np.interp(tc, ts, xy[:, 0]), np.interp(tc, ts, xy[:, 1]), np.interp(tc, ts, yaw)
+        ego = np.zeros((len(tc), 4, 4))
+        c, s = np.cos(cyaw), np.sin(cyaw)
+        ego[:, 0, 0], ego[:, 0, 1], ego[:, 1, 0], ego[:, 1, 1] = c, -s, s, c
+        ego[:, 2, 2] = ego[:, 3, 3] = 1.0
+        ego[:, 0, 3], ego[:, 1, 3] = cx, cy
+        return ego @ self.mount_tf[LIDAR_CHANNEL]
+
+    def _agent_meshes(self, st: AgentStates, s2w: np.ndarray) -> tuple[TriMesh, np.ndarray, np.ndarray]:
+        """The agents' meshes, each where it is when the beam passes it; its time and velocity."""
+        agents = self.scenario.agents
+        t_pass = self.lidar.azimuth_times(s2w, self.mount_tf[LIDAR_CHANNEL], st.xy) if len(st.xy) else np.zeros(0)
+        moved = dataclasses.replace(st, xy=st.xy + st.velocity * t_pass[:, None])
+        if hasattr(moved, "travelled"):
+            moved.travelled = moved.travelled + st.speed * t_pass
+        if hasattr(agents, "meshes"):
+            mesh = agents.meshes(moved)
+        else:
+            sol = agents.solids(moved)
+            mesh = boxes_mesh(sol.center, sol.half, sol.yaw, sol.material, sol.reflectance, sol.owner)
+        vel = np.concatenate([st.velocity, np.zeros((len(st.xy), 1))], axis=1)
+        return mesh, vel, t_pass
+
     def sweeps(self) -> Iterator[Sweep]:
         sc = self.scenario
         agents = sc.agents
@@ -184,13 +232,15 @@ class SceneSimulator:
             s2w = ego_tf @ self.mount_tf[ev.channel]
             st = agents.states(t)
             if ev.channel == LIDAR_CHANNEL:
-                solids = Solids.concat([self.world.solids, agents.solids(st)])
-                sw = self.lidar.sweep(s2w, solids, self.world.ground, self.spec.weather, self.rng_lidar)
+                mesh, vel, t_pass = self._agent_meshes(st, s2w)
+                sw = self.lidar.sweep_rolling(self.caster, self._column_poses(t), s2w, mesh, vel, t_pass,
+                                              self._column_time, self.world.ground, self.spec.weather, self.rng_lidar)
                 pts = sw.points
                 if ev.keyframe is not None:
                     rec = self._kf[ev.keyframe]
                     rec.lidar_world = pts[:, :3].astype(np.float64) @ s2w[:3, :3].T + s2w[:3, 3]
                     rec.states, rec.ego_xy = st, ego_xy
+                    solids = Solids.concat([self.world.solids, agents.solids(st)])
                     rec.visibility = self._visibility(st, s2w[:3, 3], solids)
             else:
                 pts = self._radar_sweep(ev.channel, s2w, ego_v, ego_w, ego_yaw, st).points
