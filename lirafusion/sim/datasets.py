@@ -45,8 +45,9 @@ log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
-# Bump when the simulator's output changes, so cached datasets are regenerated.
-SIM_VERSION = 1
+# Bump when the simulator's output changes, so cached datasets are regenerated. 2: mesh agents and
+# clutter cast by Embree with a rolling shutter, a quarter of bench val rainy (issue 14).
+SIM_VERSION = 2
 STAMP_NAME = "lirafusion_sim.json"
 CACHE_DIR_NAME = ".sim_cache"
 DATA_ENV = "LIRAFUSION_DATA"
@@ -66,10 +67,12 @@ DEMO_SCENE_SECONDS = 8.0
 # bench: scene names from the devkit's official train and val splits, so DetectionEval(eval_set="val")
 # evaluates its val part officially. 28 train x 20 s = 1120 training keyframes, enough for a small
 # detector to learn from in about an hour on two CPU cores (a few epochs); 12 val scenes = 480 frames,
-# 2 of them rainy: 1 in 6 val frames, as in nuScenes val. Train rain share ~20 % (nuScenes train's).
+# at least a quarter of them rainy (3 scenes, 120 frames): nuScenes val has 968 rainy frames of 6019
+# (16 %), but at 1 in 6 this val would have 80 rainy frames from 2 scenes, too few for the weather
+# table to say anything. Train rain share ~20 % (nuScenes train's).
 BENCH_TRAIN_SCENES = 28
 BENCH_VAL_SCENES = 12
-BENCH_VAL_RAIN_FRACTION = 1 / 6
+BENCH_VAL_RAIN_FRACTION = 0.25
 BENCH_TRAIN_RAIN_FRACTION = 0.2
 
 
@@ -119,11 +122,11 @@ def preset_config(preset: Preset | str, n_scenes: int | None = None, seed: int =
     rng = np.random.default_rng([seed, 0xBE7C])
     train = sorted(rng.choice(sorted(splits["train"]), n_train, replace=False).tolist())
     val = sorted(rng.choice(sorted(splits["val"]), n_val, replace=False).tolist())
-    # Rain on a fixed share of each split, spread over the list by the seed.
-    def rainy(names: list[str], frac: float) -> set[str]:
-        k = int(round(len(names) * frac))
+    # Rain on a fixed share of each split, spread over the list by the seed (val: at least that share).
+    def rainy(names: list[str], frac: float, at_least: bool = False) -> set[str]:
+        k = int(np.ceil(len(names) * frac - 1e-9)) if at_least else int(round(len(names) * frac))
         return set(rng.choice(names, k, replace=False).tolist()) if k else set()
-    wet_train, wet_val = rainy(train, BENCH_TRAIN_RAIN_FRACTION), rainy(val, BENCH_VAL_RAIN_FRACTION)
+    wet_train, wet_val = rainy(train, BENCH_TRAIN_RAIN_FRACTION), rainy(val, BENCH_VAL_RAIN_FRACTION, at_least=True)
     entries = [SceneEntry(n, n in wet_train, "train") for n in train] + [SceneEntry(n, n in wet_val, "val") for n in val]
     return SimConfig(preset.value, "v1.0-trainval", tuple(entries), SCENE_SECONDS)
 
