@@ -183,7 +183,7 @@ def test_presets_follow_the_devkit_splits_and_rain_shares() -> None:
     train = [e for e in bench.scenes if e.split == "train"]
     val = [e for e in bench.scenes if e.split == "val"]
     assert all(e.name in splits["train"] for e in train) and all(e.name in splits["val"] for e in val)
-    assert sum(e.rain for e in val) / len(val) == pytest.approx(1 / 6, abs=0.01)
+    assert sum(e.rain for e in val) / len(val) >= 0.25  # enough rainy val frames for the weather table
     assert 0.1 < sum(e.rain for e in train) / len(train) < 0.3
     assert preset_config("bench", seed=0) == preset_config("bench", seed=0)
     assert preset_config("bench", seed=1) != preset_config("bench", seed=0)
