@@ -28,13 +28,16 @@ def main() -> None:
     from lirafusion.data.sensors import LIDAR_CHANNEL
     from lirafusion.geometry import transform_matrix, yaw_to_quaternion
     from lirafusion.sim.datasets import generate, preset_config, scene_seed, with_duration
-    from lirafusion.sim.raycast import Solids
+    from threadpoolctl import threadpool_limits
     from lirafusion.sim.scenes import SceneRequest, SceneSimulator
 
     cfg = with_duration(preset_config("demo", n_scenes=args.scenes), args.seconds)
     print(f"demo scenes: {[e.name + (' (rain)' if e.rain else '') for e in cfg.scenes]}, {args.seconds:.1f} s each")
 
     plan_t, cast_t, sim_t, sim_cpu, n_lidar, n_radar, n_points = [], [], [], [], 0, 0, []
+    # One thread, as each worker process of `generate` runs (Open3D's OpenMP and BLAS would otherwise
+    # spin a second core on this one process).
+    limit = threadpool_limits(1)
     for e in cfg.scenes:
         t0 = time.perf_counter()
         sim = SceneSimulator(SceneRequest(e.name, e.rain, scene_seed(0, e.name), cfg.duration_s, e.location))
@@ -70,11 +73,12 @@ def main() -> None:
         sim_t.append(time.perf_counter() - t0)
         sim_cpu.append(time.process_time() - c0)
 
+    limit.unregister()
     total_sim = sum(sim_t)
     print(f"plan a scene (world raster, structure, traffic): {np.mean(plan_t):.2f} s")
     print(f"LiDAR ray casting alone (agent meshes + Embree, rolling shutter): {1e3 * np.mean(cast_t):.1f} ms per sweep (32 x 1084 rays)")
     cpu = sum(sim_cpu)
-    print(f"sensor simulation: {n_lidar} LiDAR + {n_radar} radar sweeps in {total_sim:.1f} s wall = "
+    print(f"sensor simulation, one process, one thread: {n_lidar} LiDAR + {n_radar} radar sweeps in {total_sim:.1f} s wall = "
           f"{n_lidar / total_sim:.1f} LiDAR sweeps/s (radar included); {cpu:.1f} s CPU = {n_lidar / cpu:.1f} sweeps per "
           f"CPU second; {np.mean(n_points):.0f} LiDAR points per sweep")
 
