@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from dataclasses import dataclass, field, fields
 from enum import Enum
@@ -48,6 +49,13 @@ class GateMode(str, Enum):
     CHANNEL_CONSTANT = "channel_constant"  # B x 1 x H x W gates, broadcast over C
 
 
+class HeadKind(str, Enum):
+    """Which detection head a model has (docs/design.md §1 "Neck and heads")."""
+
+    CENTER = "center"  # SECONDFPN + CenterHead (CenterPoint): the paper's Table II setting
+    TRANS = "trans"  # FPN + TransHead (FUTR3D's query decoder): the paper's main table
+
+
 class Preset(str, Enum):
     TINY = "tiny"
     LITE = "lite"
@@ -62,6 +70,7 @@ MAX_COUNT = 1_000_000  # voxels, boxes, candidates
 MAX_GRID_CELLS = 8192  # per axis of the voxel grid
 MAX_SWEEPS = 50
 MIN_VOXEL_M = 0.01
+MAX_QUERIES = 10_000  # TransHead self-attention memory grows with the square
 
 
 def _fail(owner: object, name: str, value: Any, want: str) -> None:
@@ -237,16 +246,91 @@ class HeadConfig:
 
 
 @dataclass(frozen=True)
+class TransHeadConfig:
+    """FPN + TransHead (FUTR3D's `DeformableFUTR3DHead` with box refinement; docs/design.md §1).
+
+    The box code is cx cy cz (metres, LiDAR frame) log-l log-w log-h sin-yaw cos-yaw vx vy; `code_weights`
+    weight its L1 loss (FUTR3D: 1, velocity 0.2). Matching cost: cls_cost_weight x focal cost +
+    bbox_cost_weight x L1 over the first 8 code values.
+    """
+
+    classes: tuple[str, ...]  # label order of the classification outputs (names in CLASSES)
+    fpn_channels: int  # every FPN level's width = the decoder's embedding width
+    fpn_levels: int  # the 2 fused scales plus stride-2 extra levels
+    num_queries: int
+    decoder_layers: int
+    num_heads: int  # self-attention and deformable cross-attention heads
+    num_points: int  # cross-attention samples per head per level
+    ffn_channels: int
+    dropout: float  # on every residual branch and inside the FFN
+    attention_dropout: float  # on the self-attention weights (mmcv's MultiheadAttention drops both)
+    focal_alpha: float
+    focal_gamma: float
+    cls_loss_weight: float
+    bbox_loss_weight: float
+    cls_cost_weight: float
+    bbox_cost_weight: float
+    code_weights: tuple[float, ...]  # cx cy cz, log l w h, sin cos, vx vy
+    top_k: int  # decode: best (query, class) pairs per frame, no NMS
+    score_threshold: float
+    post_center_range: tuple[float, float, float, float, float, float]
+
+    def __post_init__(self) -> None:
+        if not self.classes or not all(c in CLASSES for c in self.classes):
+            _fail(self, "classes", self.classes, f"a non-empty selection of {CLASSES}")
+        if len(self.classes) != len(set(self.classes)):
+            _fail(self, "classes", self.classes, "classes named once each")
+        _check_int(self, "fpn_channels", 1, MAX_CHANNELS)
+        _check_int(self, "fpn_levels", 2, 8)
+        _check_int(self, "num_queries", 1, MAX_QUERIES)
+        _check_int(self, "decoder_layers", 1, 32)
+        _check_int(self, "num_heads", 1, 64)
+        _check_int(self, "num_points", 1, 64)
+        _check_int(self, "ffn_channels", 1, 4 * MAX_CHANNELS)
+        if self.fpn_channels % self.num_heads:
+            _fail(self, "num_heads", self.num_heads, f"a divisor of fpn_channels ({self.fpn_channels})")
+        _check_float(self, "dropout", 0.0, 0.99)
+        _check_float(self, "attention_dropout", 0.0, 0.99)
+        _check_float(self, "focal_alpha", 0.0, 1.0)
+        _check_float(self, "focal_gamma", 0.0, 10.0)
+        for name in ("cls_loss_weight", "bbox_loss_weight", "cls_cost_weight", "bbox_cost_weight", "code_weights"):
+            _check_float(self, name, 0.0)
+        if len(self.code_weights) != 10:
+            _fail(self, "code_weights", self.code_weights, "10 weights (cx cy cz, log l w h, sin cos, vx vy)")
+        _check_int(self, "top_k", 1, MAX_COUNT)
+        _check_float(self, "score_threshold", 0.0, 1.0)
+        _check_range(self, "post_center_range")
+
+
+@dataclass(frozen=True)
 class DetectorConfig:
     preset: str
     input: InputConfig
     lidar: LidarStreamConfig
     radar: RadarStreamConfig
     fusion: FusionConfig
-    neck: NeckConfig
-    head: HeadConfig
+    # SECONDFPN + CenterHead: set exactly when head_kind is CENTER. A TRANS model has no use for them (its
+    # FPN and head numbers are in `trans_head`), so they are null there: a config describes what is built.
+    neck: NeckConfig | None
+    head: HeadConfig | None
+    # Added with the TransHead; configs saved before (the zoo's) load as CenterHead models (`_from_jsonable`).
+    head_kind: HeadKind = HeadKind.CENTER
+    trans_head: TransHeadConfig | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.head_kind, HeadKind):
+            _fail(self, "head_kind", self.head_kind, f"one of {[k.value for k in HeadKind]}")
+        if self.head_kind is HeadKind.CENTER:
+            if self.neck is None or self.head is None:
+                raise ConfigError("DetectorConfig: head_kind 'center' needs neck (SECONDFPN) and head (CenterHead) settings")
+            if self.trans_head is not None:
+                raise ConfigError("DetectorConfig: trans_head must be null for head_kind 'center'")
+        else:
+            if self.trans_head is None:
+                raise ConfigError("DetectorConfig: head_kind 'trans' needs trans_head settings")
+            if self.neck is not None or self.head is not None:
+                raise ConfigError("DetectorConfig: neck and head (SECONDFPN / CenterHead settings) must be null for "
+                                  "head_kind 'trans'; its FPN and head sizes are in trans_head")
         # The dense voxel grid the sparse encoder and the BEV maps are sized by.
         r = self.input.point_range
         for stream, cfg in (("lidar.voxel", self.lidar.voxel), ("radar.pillar", self.radar.pillar)):
@@ -257,6 +341,9 @@ class DetectorConfig:
 
     @property
     def classes(self) -> tuple[str, ...]:
+        if self.trans_head is not None:
+            return self.trans_head.classes
+        assert self.head is not None
         return self.head.classes
 
     def to_dict(self) -> dict[str, Any]:
@@ -412,7 +499,50 @@ def _tiny(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
     )
 
 
+# --- TransHead settings (docs/design.md §1; LiRaFusion `lidar_radar_lirafusion_futr3d.py`: FPNV2 to 4 x 256,
+# DeformableFUTR3DHead with 600 queries, 6 layers, 8 heads, FFN 512, dropout 0.1, box refinement, focal
+# loss 2.0 (alpha 0.25, gamma 2) + L1 0.25 with velocity code weight 0.2, matching costs 2.0 / 0.25,
+# NMSFreeCoder top 300 with post_center_range +-61.2 m, z +-10, no score threshold) ---
+
+
+def _trans_head(classes: tuple[str, ...], channels: int, queries: int, layers: int, heads: int, points: int,
+                ffn: int, dropout: float, attention_dropout: float) -> TransHeadConfig:
+    return TransHeadConfig(
+        classes=classes, fpn_channels=channels, fpn_levels=4, num_queries=queries, decoder_layers=layers,
+        num_heads=heads, num_points=points, ffn_channels=ffn, dropout=dropout, attention_dropout=attention_dropout,
+        focal_alpha=0.25, focal_gamma=2.0, cls_loss_weight=2.0, bbox_loss_weight=0.25,
+        cls_cost_weight=2.0, bbox_cost_weight=0.25, code_weights=CODE_WEIGHTS,
+        top_k=300, score_threshold=0.0, post_center_range=POST_CENTER_RANGE,
+    )
+
+
+def _trans_nuscenes(classes: tuple[str, ...]) -> TransHeadConfig:
+    # 4 sampling points per head and level: Deformable DETR's default. (FUTR3D's LiDAR cross-attention
+    # reads each level at the reference point only, with sigmoid weights: docs/design.md §1 says why not.)
+    return _trans_head(classes, channels=256, queries=600, layers=6, heads=8, points=4, ffn=512, dropout=0.1,
+                       attention_dropout=0.1)
+
+
+def _trans_lite(classes: tuple[str, ...]) -> TransHeadConfig:
+    # Measured here (2-core Xeon, no AMX, 1 thread, load ~1.5-2; FPN + head forward, loss and backward on
+    # lite full-fusion maps, batch 4, 30 boxes a frame, min of 5): SECONDFPN + CenterHead 1226 ms; at 128
+    # channels (the lite neck's width, as FUTR3D's 256 is the paper's) 150 / 300 / 600 queries x 3 layers
+    # 867 / 1152 / 2041 ms, 300 x 6 1928 ms, 600 x 6 3264 ms; 64 channels x 300 x 3 951 ms. 300 queries x
+    # 3 layers costs what the CenterHead costs (inference, batch 1: 148 against 99 ms) and still exceeds
+    # the objects of a frame several times. The self-attention's weight dropout is off: its random mask
+    # over B x heads x Q x Q weights took ~70 ms a layer at batch 4 (a third of the head's forward).
+    return _trans_head(classes, channels=128, queries=300, layers=3, heads=8, points=4, ffn=256, dropout=0.1,
+                       attention_dropout=0.0)
+
+
+def _trans_tiny(classes: tuple[str, ...]) -> TransHeadConfig:
+    # The smallest that still overfits one frame (tests/test_trans_head.py); no dropout, so it does so fast.
+    return _trans_head(classes, channels=32, queries=50, layers=2, heads=4, points=2, ffn=64, dropout=0.0,
+                       attention_dropout=0.0)
+
+
 _PRESETS = {Preset.TINY: _tiny, Preset.LITE: _lite, Preset.NUSCENES: _nuscenes, Preset.NUSCENES_CENTER: _nuscenes_center}
+_TRANS_PRESETS = {Preset.TINY: _trans_tiny, Preset.LITE: _trans_lite, Preset.NUSCENES: _trans_nuscenes}
 PRESET_NAMES: tuple[str, ...] = tuple(p.value for p in Preset)
 
 
@@ -421,9 +551,11 @@ def preset(
     fusion: FusionMode | str = FusionMode.FULL,
     gate: GateMode | str = GateMode.CHANNEL_SPECIFIC,
     seven_classes: bool = False,
+    head: HeadKind | str = HeadKind.CENTER,
 ) -> DetectorConfig:
     """A named preset with the given fusion variant; `seven_classes` gives the 7 classes of the paper's
-    CenterHead models (with `nuscenes_center`: the Table II setting)."""
+    CenterHead models (with `nuscenes_center`: the Table II setting); `head` picks CenterHead or TransHead
+    (`nuscenes` + TRANS is the paper's Table I setting)."""
     try:
         p = Preset(name)
     except ValueError:
@@ -434,7 +566,18 @@ def preset(
         raise ValueError(
             f"{e}; fusion is one of {[m.value for m in FusionMode]}, gate one of {[g.value for g in GateMode]}"
         ) from None
-    return _PRESETS[p](TASKS_7 if seven_classes else TASKS_10, fc)
+    try:
+        kind = HeadKind(head)
+    except ValueError:
+        raise ValueError(f"unknown head {head!r}; choose one of {[k.value for k in HeadKind]}") from None
+    tasks = TASKS_7 if seven_classes else TASKS_10
+    cfg = _PRESETS[p](tasks, fc)
+    if kind is HeadKind.CENTER:
+        return cfg
+    if p not in _TRANS_PRESETS:
+        raise ValueError(f"preset {p.value!r} is the paper's CenterHead setting; its TransHead setting is 'nuscenes'")
+    classes = tuple(c for t in tasks for c in t)
+    return cfg.replace(neck=None, head=None, head_kind=HeadKind.TRANS, trans_head=_TRANS_PRESETS[p](classes))
 
 
 # --- JSON round trip -------------------------------------------------------------------------------
@@ -453,6 +596,16 @@ def _to_jsonable(obj: Any) -> Any:
 def _from_jsonable(tp: Any, value: Any, where: str) -> Any:
     """Rebuild a value of (resolved) type `tp` from JSON, naming the field on any mismatch."""
     origin = typing.get_origin(tp)
+    if origin is typing.Union or origin is types.UnionType:
+        # `X | None`: null, or an X (the only unions the configs use).
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            if len(args) < len(typing.get_args(tp)):
+                return None
+            raise ValueError(f"{where}: must not be null")
+        if len(args) != 1:
+            raise ValueError(f"{where}: unsupported union type {tp}")
+        return _from_jsonable(args[0], value, where)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ValueError(f"{where}: expected an object for {tp.__name__}, got {type(value).__name__}")
@@ -519,8 +672,9 @@ def config_differences(a: DetectorConfig, b: DetectorConfig) -> list[str]:
 
 
 __all__ = [
-    "FusionMode", "GateMode", "Preset", "InputConfig", "VoxelConfig", "LidarStreamConfig", "RadarStreamConfig",
-    "FusionConfig", "NeckConfig", "HeadConfig", "DetectorConfig", "preset", "PRESET_NAMES", "config_differences",
+    "FusionMode", "GateMode", "HeadKind", "Preset", "InputConfig", "VoxelConfig", "LidarStreamConfig",
+    "RadarStreamConfig", "FusionConfig", "NeckConfig", "HeadConfig", "TransHeadConfig", "DetectorConfig", "preset",
+    "PRESET_NAMES", "config_differences",
 
 ]
 

@@ -3,7 +3,8 @@
 Stage order (LiRaFusion `centerpoint_voxel_fusion_middle.py`, `extract_lidar_radar_feat_middle_fusion`):
 voxelize -> voxel encoder -> sparse encoder -> BEV -> SECOND 2D (two scales)
 [radar: pillars -> pillar feature net -> scatter -> SECOND strides [4, 2]] -> gated fusion at both
-scales -> SECONDFPN -> CenterHead. Per fusion mode (the paper's ablation):
+scales -> SECONDFPN -> CenterHead, or (head_kind TRANS) -> FPN -> TransHead (FUTR3D's query decoder; the
+radar reaches it only through the fused BEV maps, as in the official code). Per fusion mode (the paper's ablation):
 - lo: LiDAR points, mean voxel encoder, no radar.
 - early: FUSED points (LiDAR + radar rows) through the joint voxel encoder; no radar BEV stream
   (`centerpoint_voxel_fusion.py`).
@@ -25,17 +26,19 @@ import torch
 from torch import nn
 
 from lirafusion.classes import CLASSES
-from lirafusion.config import DetectorConfig, FusionMode
+from lirafusion.config import DetectorConfig, FusionMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.data.schema import LIDAR
 from lirafusion.model.backbone2d import Second2D
 from lirafusion.model.center_head import CenterHead, DecodedBoxes, GroupedSeparateHeads, head_grid
+from lirafusion.model.fpn import FPN
 from lirafusion.model.gated_fusion import GatedFusion, GateMaps
 from lirafusion.model.inputs import Batch, fused_radar_rows, stack_fused_tensors
 from lirafusion.model.neck import SecondFPN
 from lirafusion.model.radar_stream import PillarFeatureNet, RadarStream
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
 from lirafusion.model.timings import StageTimings
+from lirafusion.model.trans_head import TransHead
 from lirafusion.model.voxel_encoders import JointVoxelEncoder, MeanVoxelEncoder
 from lirafusion.model.voxelize import Voxels, grid_shape, voxelize_batch
 from lirafusion.precision import AUTO, Precision, check_precision_choice
@@ -111,8 +114,8 @@ class LiRaFusionDetector(nn.Module):
         voxel_encoder: nn.Module,
         sparse_encoder: SparseEncoder,
         lidar_backbone: Second2D,
-        neck: SecondFPN,
-        head: CenterHead,
+        neck: SecondFPN | FPN,
+        head: CenterHead | TransHead,
         radar_stream: RadarStream | None = None,
         fusion: GatedFusion | None = None,
     ):
@@ -325,9 +328,19 @@ def build_detector(config: DetectorConfig) -> LiRaFusionDetector:
                              "change the pillar size or radar backbone strides")
         fusion = GatedFusion(lidar_backbone.out_channels, radar_backbone.out_channels, config.fusion.gate)
         neck_in = fusion.out_channels
-    neck = SecondFPN(neck_in, config.neck.out_channels, config.neck.upsample_strides)
-    out_size_factor = _head_stride(config, sparse)
-    head = CenterHead(neck.out_channels, config.head, head_grid(config.input.point_range, lc.voxel.voxel_size, out_size_factor))
+    neck: SecondFPN | FPN
+    head: CenterHead | TransHead
+    if config.head_kind is HeadKind.TRANS:
+        # FPN over the two (fused) scales -> TransHead; every level spans the whole point range.
+        tc = config.trans_head
+        assert tc is not None  # DetectorConfig checks it
+        neck = FPN(neck_in, tc.fpn_channels, tc.fpn_levels)
+        head = TransHead(tc, config.input.point_range)
+    else:
+        assert config.neck is not None and config.head is not None  # DetectorConfig checks it
+        neck = SecondFPN(neck_in, config.neck.out_channels, config.neck.upsample_strides)
+        out_size_factor = _head_stride(config, sparse)
+        head = CenterHead(neck.out_channels, config.head, head_grid(config.input.point_range, lc.voxel.voxel_size, out_size_factor))
     return LiRaFusionDetector(config, voxel_encoder, sparse, lidar_backbone, neck, head, radar_stream, fusion)
 
 
@@ -343,6 +356,7 @@ def _head_stride(config: DetectorConfig, sparse: SparseEncoder) -> int:
     """LiDAR voxels per head cell: sparse encoder x-stride x the first backbone stride / the first neck upsampling."""
     sparse_stride = sparse.grid_shape[2] // sparse.out_spatial_shape[2]
     first = config.lidar.backbone_strides[0]
+    assert config.neck is not None
     up = config.neck.upsample_strides[0]
     if (sparse_stride * first) % up:
         raise ValueError(f"neck upsampling {up} does not divide the first map's stride {sparse_stride * first}")
