@@ -211,7 +211,7 @@ class SceneSimulator:
         agents = self.scenario.agents
         t_pass = self.lidar.azimuth_times(s2w, self.mount_tf[LIDAR_CHANNEL], st.xy) if len(st.xy) else np.zeros(0)
         moved = dataclasses.replace(st, xy=st.xy + st.velocity * t_pass[:, None])
-        if hasattr(moved, "travelled"):
+        if getattr(moved, "travelled", None) is not None:  # the gait phase at the same instant
             moved.travelled = moved.travelled + st.speed * t_pass
         if hasattr(agents, "meshes"):
             mesh = agents.meshes(moved)
