@@ -1,31 +1,31 @@
 """Agents: what kinds of objects there are (nuScenes categories, sizes, radar cross sections,
-coarse shapes) and how they move (along paths at constant speed, or standing)."""
+coarse box shapes for radar and visibility, surface meshes for the LiDAR) and how they move (along
+paths at constant speed, or standing)."""
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
 
+# Shape (the silhouette families) lives with the meshes and is used here for the box parts.
+from lirafusion.sim.agent_meshes import (
+    AgentTemplate,
+    LimbTable,
+    LookSpec,
+    PedalParams,
+    RigKind,
+    Shape,
+    TwoWheeler,
+    WalkParams,
+    build_template,
+)
 from lirafusion.sim.materials import REFLECTANCE, Material
+from lirafusion.sim.mesh import TriMesh
 from lirafusion.sim.raycast import Solids
 from lirafusion.sim.roads import Polyline
-
-
-class Shape(Enum):
-    """Coarse silhouettes; each is a few boxes inside the annotated box (see PARTS)."""
-
-    CAR = "car"
-    TRUCK = "truck"
-    BUS = "bus"
-    TRAILER = "trailer"
-    CONSTRUCTION = "construction"
-    CYCLE_WITH_RIDER = "cycle_with_rider"
-    CYCLE = "cycle"
-    PEDESTRIAN = "pedestrian"
-    CONE = "cone"
-    BARRIER = "barrier"
 
 
 class Role(Enum):
@@ -183,6 +183,7 @@ class AgentStates:
     velocity: np.ndarray  # (N, 2)
     z_base: np.ndarray  # (N,)
     wlh: np.ndarray  # (N, 3)
+    travelled: np.ndarray | None = None  # (N,) m moved along the path since t = 0 (gait phase); None: all 0
 
     @property
     def center(self) -> np.ndarray:
@@ -211,6 +212,7 @@ class AgentSet:
         self.is_vehicle = np.array([a.role == Role.VEHICLE for a in agents], bool)
         self._bank_paths(agents)
         self._build_parts()
+        self._build_meshes()
 
     def _bank_paths(self, agents: list[Agent]) -> None:
         """Concatenate all paths into one bank so a single np.interp moves every agent: path k's arc
@@ -290,7 +292,7 @@ class AgentSet:
             vel[idx, 0] = v * np.cos(head)
             vel[idx, 1] = v * np.sin(head)
             active[idx] = inside | ~self._leave[idx]
-        return AgentStates(active, xy, yaw, vel, self.z_base.copy(), self.wlh.copy())
+        return AgentStates(active, xy, yaw, vel, self.z_base.copy(), self.wlh.copy(), travelled)
 
     def solids(self, st: AgentStates) -> Solids:
         """The agents' parts as world solids (inactive agents left out)."""
@@ -305,6 +307,99 @@ class AgentSet:
                            st.z_base[ag] + f[:, 2] * lwh[:, 2]], axis=1)
         half = f[:, 3:6] * lwh
         return Solids(center, half, yaw, self._part_refl[keep], self._part_mat[keep], ag.astype(np.int32))
+
+    def _look(self, a: Agent) -> LookSpec:
+        spec = CLASS_SPECS[a.cls]
+        shape = spec.shape
+        if a.role == Role.PARKED and shape == Shape.CYCLE_WITH_RIDER:
+            shape = Shape.CYCLE
+        moves = a.path is not None and (a.speed > 0 or a.profile is not None)
+        cruise = a.speed if a.profile is None else float(np.max(a.profile.v, initial=0.0))
+        return LookSpec(shape, tuple(float(x) for x in a.wlh), float(a.reflectance), spec.material,
+                        two_wheeler=_TWO_WHEELERS.get(a.cls),
+                        walking_speed=cruise if shape == Shape.PEDESTRIAN and moves else 0.0,
+                        pedalling=shape == Shape.CYCLE_WITH_RIDER and moves, hi_vis=a.category == WORKER_CATEGORY)
+
+    def _build_meshes(self) -> None:
+        """One template per agent (docs/design.md §6), concatenated so `meshes` poses all rigid vertices
+        in one shot; walkers' and pedallers' limb vertices are re-posed per call."""
+        temps = [build_template(self._look(a), template_rng(a)) for a in self.agents]
+        self.templates: list[AgentTemplate] = temps
+        n = len(temps)
+        nv = np.array([len(t.mesh.vertices) for t in temps], np.int64)
+        nt = np.array([len(t.mesh) for t in temps], np.int64)
+        self._vert_off = np.concatenate([[0], np.cumsum(nv)])
+        self._nv = nv
+        self._vert_agent = np.repeat(np.arange(n), nv)
+        self._tri_agent = np.repeat(np.arange(n, dtype=np.int32), nt)
+        if n:
+            self._local = np.concatenate([t.mesh.vertices.astype(np.float64) for t in temps])
+            self._tris = np.concatenate([t.mesh.triangles + o for t, o in zip(temps, self._vert_off)]).astype(np.int32)
+            self._tri_mat = np.concatenate([t.mesh.material for t in temps])
+            self._tri_refl = np.concatenate([t.mesh.reflectance for t in temps])
+        else:
+            self._local, self._tris = np.zeros((0, 3)), np.zeros((0, 3), np.int32)
+            self._tri_mat, self._tri_refl = np.zeros(0, np.int16), np.zeros(0, np.float32)
+        self._selections: dict[bytes, tuple] = {}  # active mask -> what `meshes` keeps (see _selection)
+        # Articulated agents per kind: their indices, their limb vertices' slots, their pose table.
+        self._rigs: list[tuple[RigKind, np.ndarray, np.ndarray, LimbTable]] = []
+        for kind in RigKind:
+            idx = np.array([i for i, t in enumerate(temps) if t.rig == kind], np.int64)
+            if not len(idx):
+                continue
+            slots = np.stack([self._vert_off[i] + np.arange(temps[i].limb_start, nv[i]) for i in idx])
+            table = (LimbTable.walkers(WalkParams.stack([temps[i].walk for i in idx])) if kind == RigKind.WALK
+                     else LimbTable.pedallers(PedalParams.stack([temps[i].pedal for i in idx])))
+            self._rigs.append((kind, idx, slots, table))
+
+    def meshes(self, st: AgentStates) -> TriMesh:
+        """The active agents' surfaces in the world frame (owner = agent index), posed at st.xy, st.yaw,
+        st.z_base; walkers' and pedallers' limbs at the gait phase of st.travelled."""
+        n = len(self.agents)
+        if n == 0:
+            return TriMesh.empty()
+        local = self._local
+        travelled = st.travelled if st.travelled is not None else np.zeros(n)
+        for _, idx, slots, table in self._rigs:
+            # Only limb slots change, so the rigid vertices stay as built.
+            local[slots] = table.pose(travelled[idx], st.speed[idx] > MOVING_SPEED_MPS)
+        vidx, ag, tris, mat, refl, owner = self._selection(st.active)
+        loc = local if vidx is None else local.take(vidx, axis=0)  # take: several times faster than [] here
+        # One rotation and shift for every vertex: each vertex carries its agent's cos, sin and position.
+        cv, sv = np.cos(st.yaw).take(ag), np.sin(st.yaw).take(ag)
+        x, y = loc[:, 0], loc[:, 1]
+        v = np.empty((len(loc), 3), np.float32)
+        v[:, 0] = cv * x - sv * y + st.xy[:, 0].take(ag)
+        v[:, 1] = sv * x + cv * y + st.xy[:, 1].take(ag)
+        v[:, 2] = loc[:, 2] + st.z_base.take(ag)
+        return TriMesh(v, tris, mat, refl, owner)
+
+    def _selection(self, active: np.ndarray) -> tuple:
+        """The active agents' vertex indices (None: all), their vertices' agents, re-indexed triangles,
+        materials, reflectances and owners. The active set changes only when an agent enters or leaves,
+        so the last few are kept (read-only: meshes share them)."""
+        key = np.asarray(active, bool).tobytes()
+        hit = self._selections.get(key)
+        if hit is not None:
+            return hit
+        if active.all():
+            sel = (None, self._vert_agent, self._tris, self._tri_mat, self._tri_refl, self._tri_agent)
+        else:
+            # Inactive agents' vertex blocks go; later blocks shift down by what went before them.
+            keep_t = np.flatnonzero(active[self._tri_agent])
+            new_off = np.concatenate([[0], np.cumsum(np.where(active, self._nv, 0))])
+            shift = (self._vert_off[:-1] - new_off[:-1]).astype(np.int32)
+            ta = self._tri_agent[keep_t]
+            vidx = np.flatnonzero(active[self._vert_agent])
+            sel = (vidx, self._vert_agent[vidx], self._tris[keep_t] - shift[ta][:, None], self._tri_mat[keep_t],
+                   self._tri_refl[keep_t], ta)
+        for a in sel:
+            if a is not None:
+                a.flags.writeable = False
+        if len(self._selections) >= 8:
+            self._selections.clear()
+        self._selections[key] = sel
+        return sel
 
     def attribute(self, i: int, speed: float) -> str | None:
         a = self.agents[i]
@@ -330,3 +425,14 @@ def draw_size(spec: ClassSpec, rng: np.random.Generator, scale: float = 1.0) -> 
 
 def draw_paint(rng: np.random.Generator) -> float:
     return float(np.clip(np.exp(rng.normal(PAINT_LOG_MEAN, PAINT_LOG_STD)), *PAINT_RANGE))
+
+
+_TWO_WHEELERS = {"bicycle": TwoWheeler.BICYCLE, "motorcycle": TwoWheeler.MOTORCYCLE}
+
+
+def template_rng(a: Agent) -> np.random.Generator:
+    """The generator an agent's mesh template is drawn from (body type, proportions): seeded by its track
+    id, class and box (mm), so a scene's meshes are the same every time it is built from the same seed,
+    and the same track id in another scene (another box) does not get the same car."""
+    box_mm = [round(float(x) * 1000) & 0xFFFFFFFF for x in a.wlh]
+    return np.random.default_rng([int(a.track_id) & 0xFFFFFFFF, zlib.crc32(a.cls.encode()), *box_mm])
