@@ -47,7 +47,11 @@ HDL32E_MAX_RANGE_M = 100.0
 # Returns closer than this come from the sensor's own housing (the manual's minimum is 5 cm;
 # nuScenes sweeps keep ego-roof returns from ~0.3 m).
 HDL32E_MIN_RANGE_M = 0.3
-HDL32E_RANGE_NOISE_M = 0.02  # "+-2 cm" taken as one sigma
+# The manual's "+-2 cm typical accuracy" bounds bias and noise together; the firing-to-firing noise is
+# smaller: along a scan line, the real fixture sweep's ranges on the ground and on façades jitter by
+# 0.4-0.5 cm (assets/sim_look, `python -m lirafusion.sim.look`; with 2 cm here the simulated jitter was
+# 1.8 cm). One sigma of 0.5 cm.
+HDL32E_RANGE_NOISE_M = 0.005
 NUSCENES_LIDAR_HZ = 20.0
 SWEEP_DURATION_S = 1.0 / NUSCENES_LIDAR_HZ
 # The HDL-32E spins clockwise seen from above (its manual); a nuScenes sweep's timestamp is the end
