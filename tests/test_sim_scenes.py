@@ -90,7 +90,9 @@ def test_timeline_keyframes_and_sensor_rates(short_scene) -> None:
         assert 1e6 / np.mean(np.diff(ts)) == pytest.approx(13.0, abs=0.3)
         keys = [s.keyframe for s in sweeps if s.channel == ch and s.keyframe is not None]
         assert keys == list(range(len(scene.keyframe_timestamps)))
-    assert all(s.ego_pose.translation[2] == 0.0 for s in sweeps)
+    # The ego rides on the road's crown (docs/design.md §6): its pose's z is the ground height under
+    # it, between the kerb line's 0 and the crown's cap (nuScenes' own poses are flat, z = 0).
+    assert all(0.0 <= s.ego_pose.translation[2] <= 0.1 + 1e-9 for s in sweeps)
 
 
 def test_annotations_count_the_generated_returns(short_scene) -> None:

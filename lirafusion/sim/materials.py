@@ -28,6 +28,8 @@ class Material(IntEnum):
     CLOTHING = 10
     PLASTIC = 11  # cones, plastic barriers
     RETROREFLECTOR = 12  # sign faces, cone collars, barrier stripes
+    FOLIAGE = 13  # leaf clumps of mesh trees, hedges and bushes: porous by their geometry (sim/clutter.py)
+    WOOD = 14  # bark of mesh trunks and branches, timber benches and fences
 
 
 # Diffuse reflectance at 905 nm (see the module docstring for the sources of the ranges).
@@ -45,6 +47,12 @@ REFLECTANCE: dict[Material, float] = {
     Material.CLOTHING: 0.30,
     Material.PLASTIC: 0.45,
     Material.RETROREFLECTOR: 2.0,
+    # Green leaves sit on the near-infrared plateau (~0.45-0.5 at 905 nm in the USGS/ASTER vegetation
+    # spectra); the same value as VEGETATION, but a mesh's leaves let rays through their gaps, so the
+    # random-depth trick lidar.py plays on VEGETATION boxes must not apply to them.
+    Material.FOLIAGE: 0.45,
+    # Bark and weathered timber: ~0.25-0.4 at 905 nm (bark is brighter in the NIR than in the visible).
+    Material.WOOD: 0.30,
 }
 
 # A water film darkens a rough surface (Lekner & Dorf 1988, "Why some things are darker when wet",
@@ -65,6 +73,8 @@ WET_REFLECTANCE_FACTOR: dict[Material, float] = {
     Material.CLOTHING: 0.7,
     Material.PLASTIC: 0.8,
     Material.RETROREFLECTOR: 0.7,  # water on the beads spoils the retroreflection
+    Material.FOLIAGE: 0.85,  # as vegetation: water beads up and runs off leaves
+    Material.WOOD: 0.7,  # porous and rough like soil: a water film darkens it much
 }
 
 _N = len(Material)

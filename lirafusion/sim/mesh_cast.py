@@ -27,6 +27,7 @@ from lirafusion.sim.mesh import TriMesh
 # structure, raycast.EGO_OWNER = -2 the ego's own body).
 OWNER_GROUND = -4
 OWNER_NONE = -5
+GROUND_ITERATIONS = 3
 # Embree's threads: the simulator runs one scene per process (datasets.py), two processes on two cores.
 EMBREE_THREADS = 1
 
@@ -53,10 +54,13 @@ def _scene(mesh: TriMesh) -> o3d.t.geometry.RaycastingScene | None:
 class MeshCaster:
     """Casts rays against a static mesh (built once), a per-call dynamic mesh and the ground plane."""
 
-    def __init__(self, static: TriMesh, ground_z: float = 0.0, threads: int = EMBREE_THREADS):
+    def __init__(self, static: TriMesh, ground_z: float = 0.0, threads: int = EMBREE_THREADS, ground_height=None):
+        """`ground_height(xy) -> z` (e.g. clutter.GroundHeight.height): a gently varying ground (road
+        crown, ~2 %) on top of the plane z = ground_z; None: flat."""
         self.static = static
         self.ground_z = float(ground_z)
         self.threads = int(threads)
+        self.ground_height = ground_height
         self._static_scene = _scene(static)
 
     def _cast_one(self, scene, rays: o3d.core.Tensor, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
@@ -106,6 +110,8 @@ class MeshCaster:
         down = dz < -1e-6
         with np.errstate(divide="ignore", invalid="ignore"):
             tg = np.where(down, (self.ground_z - origins[:, 2]) / dz, np.inf).astype(np.float32)
+        if self.ground_height is not None:
+            tg = self._on_height_field(origins, dirs, down, tg)
         g = down & (tg > 0) & (tg < t_best)
         t_best[g] = tg[g]
         owner[g] = OWNER_GROUND
@@ -120,3 +126,18 @@ class MeshCaster:
         t_best[far] = np.inf
         owner[far] = OWNER_NONE
         return SurfaceHits(t_best, material, refl, cos, owner)
+
+    def _on_height_field(self, origins: np.ndarray, dirs: np.ndarray, down: np.ndarray, tg: np.ndarray) -> np.ndarray:
+        """Ray/ground distances over a height field by fixed-point iteration from the flat plane: the ground
+        slopes by a few per cent at most, so at the grazing angles here each step shrinks the error ~10x
+        and three steps reach the millimetre. Steps (kerbs) are solids in the static mesh, not ground."""
+        idx = np.flatnonzero(down & np.isfinite(tg))
+        if not len(idx):
+            return tg
+        o, d, t = origins[idx].astype(np.float64), dirs[idx].astype(np.float64), tg[idx].astype(np.float64)
+        for _ in range(GROUND_ITERATIONS):
+            xy = o[:, :2] + t[:, None] * d[:, :2]
+            t = (self.ground_z + self.ground_height(xy) - o[:, 2]) / d[:, 2]
+        out = tg.copy()
+        out[idx] = np.where(t > 0, t, np.inf).astype(np.float32)
+        return out

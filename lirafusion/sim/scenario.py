@@ -10,11 +10,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lirafusion.sim.agents import AgentSet, SpeedProfile
+from lirafusion.sim.agents import CLASS_SPECS, Agent, AgentSet, Role, SpeedProfile, draw_size
 from lirafusion.sim.roads import Layout, LayoutKind, Polyline, Road, straight, straight_arc_straight
 from lirafusion.sim.traffic import TrafficPlanner
 from lirafusion.sim.weather import RAIN_RATE_RANGE_MM_H, WeatherState
-from lirafusion.sim.world import World, build_world, stop_line_offset, world_bounds
+from lirafusion.sim.world import World, build_world, clutter_in_boxes, remove_clutter, stop_line_offset, world_bounds
 
 # Locations as nuScenes names them, with their traffic side and the vehicle that recorded there.
 LOCATIONS: dict[str, tuple[bool, str, str]] = {  # name: (left-hand traffic, vehicle, UTC offset)
@@ -32,6 +32,10 @@ EGO_FRONT_M = 3.427  # the Renault ZOE's front bumper ahead of its rear axle (th
 # Extent of the main road beyond the ego's drive, so traffic and structure exist around it all along.
 ROAD_MARGIN_M = 110.0
 SCENE_SECONDS = 20.0
+# Bicycle racks (world.bike_racks): the share of a rack's slots taken, drawn per rack. nuScenes
+# annotates bicycles in racks as bicycles without rider and the rack as static_object.bicycle_rack;
+# the detection benchmark then drops the bicycles inside it (lirafusion/eval/bike_racks.py).
+RACK_OCCUPANCY = (0.3, 1.0)
 
 
 @dataclass(frozen=True)
@@ -147,13 +151,56 @@ def build_scenario(spec: ScenarioSpec, rng: np.random.Generator, origin: np.ndar
         cross = Road(cross_c, cross_lanes, left_hand, False, cross_parking, cross_sw)
     layout = Layout(spec.layout, main, cross, inter_s, back)
     layout = _shift_positive(layout)
-    world = build_world(layout, rng, guard_rail_side=(1 if rng.random() < 0.5 else -1) if spec.guard_rail else 0)
+    rail_side = (1 if rng.random() < 0.5 else -1) if spec.guard_rail else 0
+    # The world draws from a generator of its own: how many numbers its clutter takes must not move
+    # the traffic drawn after it.
+    world = build_world(layout, np.random.default_rng(int(rng.integers(0, 2**63))), guard_rail_side=rail_side)
     ego_lane = int(rng.integers(0, spec.lanes_per_direction))
     ego_path = layout.main.lane(True, ego_lane)
     planner = TrafficPlanner(spec, world, rng, profile, ego_path, back, ego_lane)
     agents = planner.populate()
+    _clear_clutter_under_standing_agents(world, agents)
+    _park_bicycles_in_racks(world, planner, rng)
     features = _features(spec, world, planner)
     return Scenario(spec, world, ego_path, profile, back, AgentSet(agents), features)
+
+
+def _clear_clutter_under_standing_agents(world: World, agents: list[Agent]) -> None:
+    """Remove the clutter pieces a standing agent's box would cut into. Vehicles drawn wider than the
+    parking lane (trailers, buses at a stop) overhang the kerb zone where the furniture stands; the
+    furniture gives way, the annotated agent stays."""
+    rows = []
+    for a in agents:
+        if a.speed != 0.0 or a.profile is not None:
+            continue
+        if a.pose is not None:
+            x, y, yaw = a.pose
+        else:
+            p, h = a.path.at(np.array([a.s0]))
+            x, y, yaw = float(p[0, 0]), float(p[0, 1]), float(h[0])
+        w, l, h_ = a.wlh
+        rows.append((x, y, a.z_base + h_ / 2, l, w, h_, yaw))
+    if rows:
+        r = np.array(rows)
+        remove_clutter(world, clutter_in_boxes(world, r[:, 0:3], r[:, 3:6], r[:, 6]))
+
+
+def _park_bicycles_in_racks(world: World, planner: TrafficPlanner, rng: np.random.Generator) -> None:
+    """Parked bicycles (no rider) in the world's bicycle racks, each no larger than its slot. Drawn
+    after the traffic, so racks do not change where the rest of the traffic goes."""
+    spec = CLASS_SPECS["bicycle"]
+    for rack in world.bike_racks:
+        share = float(rng.uniform(*RACK_OCCUPANCY))
+        for x, y, yaw in rack.slots:
+            if rng.random() > share:
+                continue
+            size = draw_size(spec, rng)
+            size[0] = min(size[0], rack.max_wl[0])
+            size[1] = min(size[1], rack.max_wl[1])
+            # The planner's own constructor, so the bicycle gets its reflectance and RCS as any other agent.
+            planner._add("bicycle", Role.PARKED, None, 0.0, pose=(float(x), float(y), float(yaw)), z_base=rack.base_z,
+                         wlh=size)
+            planner._count("rack_bicycles")
 
 
 def _shift_positive(layout: Layout) -> Layout:

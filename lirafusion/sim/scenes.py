@@ -20,6 +20,7 @@ from lirafusion.data.drive import Annotation, Pose, Scene, SensorSpec, Sweep
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import transform_matrix, yaw_to_quaternion
 from lirafusion.sim.agents import AgentStates
+from lirafusion.sim.clutter import rack_annotations
 from lirafusion.sim.lidar import NUSCENES_LIDAR_HZ, SWEEP_DURATION_S, Lidar
 from lirafusion.sim.materials import Material
 from lirafusion.sim.radar import (
@@ -36,6 +37,7 @@ from lirafusion.sim.radar import (
 from lirafusion.sim.mesh import TriMesh, boxes_mesh
 from lirafusion.sim.mesh_cast import MeshCaster
 from lirafusion.sim.raycast import EGO_OWNER, Solids, segments_blocked
+from lirafusion.sim.roads import KERB_HEIGHT_M
 from lirafusion.sim.scenario import LOCATIONS, Scenario, ScenarioSpec, build_scenario, draw_spec
 
 log = logging.getLogger(__name__)
@@ -134,8 +136,9 @@ class SceneSimulator:
         self.lidar.mount_on(_ego_body_solids(np.zeros(2), 0.0), self.mount_tf[LIDAR_CHANNEL], EGO_BODY_REFLECTANCE)
         self.radar = Radar()
         self.world = self.scenario.world
-        self._static_occluders = self.world.solids.select(self.world.solids.material == Material.FACADE)
-        self.caster = MeshCaster(self._static_mesh())
+        self._static_occluders = self.world.occluders  # buildings and walls as boxes (radar occlusion)
+        gh = self.world.ground_height
+        self.caster = MeshCaster(self._static_mesh(), ground_height=None if gh is None else gh.height)
         self._column_time = self.lidar.column_times(self.mount_tf[LIDAR_CHANNEL])
         self._plan_time()
         self._kf = [_KeyframeRecord() for _ in self.keyframe_timestamps]
@@ -186,10 +189,21 @@ class SceneSimulator:
         """What the LiDAR sees of the static world: its boxes and its meshes (clutter, vegetation)."""
         ws = self.world.solids
         parts = [boxes_mesh(ws.center, ws.half, ws.yaw, ws.material, ws.reflectance)]
-        extra = getattr(self.world, "meshes", None)
-        if extra is not None:
-            parts.append(extra)
-        return TriMesh.concat(parts)
+        return TriMesh.concat(parts + [self.world.meshes])
+
+    def _ground_z(self, xy: np.ndarray) -> np.ndarray:
+        """The ground's height at world xy (N, 2): the road's crown (docs/design.md §6)."""
+        gh = self.world.ground_height
+        return np.zeros(len(xy)) if gh is None else gh.height(xy)
+
+    def _on_ground(self, st: AgentStates) -> AgentStates:
+        """Agents on the carriageway (z_base 0) stand on its crown; those on sidewalks are at kerb height
+        already."""
+        road = st.z_base < 0.5 * KERB_HEIGHT_M
+        if road.any() and self.world.ground_height is not None:
+            st.z_base = st.z_base.copy()
+            st.z_base[road] += self._ground_z(st.xy[road])
+        return st
 
     def _column_poses(self, t: float) -> np.ndarray:
         """(n_cols, 4, 4) LIDAR_TOP-to-world at each column's firing time of the sweep ending at t."""
@@ -197,13 +211,15 @@ class SceneSimulator:
         poses = [self.scenario.ego_pose(float(tk)) for tk in ts]
         xy = np.array([p[0] for p in poses])
         yaw = np.unwrap(np.array([p[1] for p in poses]))
+        z = self._ground_z(xy)
         tc = t + self._column_time
         cx, cy, cyaw = np.interp(tc, ts, xy[:, 0]), np.interp(tc, ts, xy[:, 1]), np.interp(tc, ts, yaw)
+        cz = np.interp(tc, ts, z)
         ego = np.zeros((len(tc), 4, 4))
         c, s = np.cos(cyaw), np.sin(cyaw)
         ego[:, 0, 0], ego[:, 0, 1], ego[:, 1, 0], ego[:, 1, 1] = c, -s, s, c
         ego[:, 2, 2] = ego[:, 3, 3] = 1.0
-        ego[:, 0, 3], ego[:, 1, 3] = cx, cy
+        ego[:, 0, 3], ego[:, 1, 3], ego[:, 2, 3] = cx, cy, cz
         return ego @ self.mount_tf[LIDAR_CHANNEL]
 
     def _agent_meshes(self, st: AgentStates, s2w: np.ndarray) -> tuple[TriMesh, np.ndarray, np.ndarray]:
@@ -227,10 +243,11 @@ class SceneSimulator:
         for ev in self.events:
             t = self._t(ev.t_us)
             ego_xy, ego_yaw, ego_v, ego_w = sc.ego_pose(t)
-            ego_tf = transform_matrix([ego_xy[0], ego_xy[1], 0.0], yaw_to_quaternion(ego_yaw))
-            pose = Pose([ego_xy[0], ego_xy[1], 0.0], yaw_to_quaternion(ego_yaw))
+            ego_z = float(self._ground_z(ego_xy[None])[0])
+            ego_tf = transform_matrix([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
+            pose = Pose([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
             s2w = ego_tf @ self.mount_tf[ev.channel]
-            st = agents.states(t)
+            st = self._on_ground(agents.states(t))
             if ev.channel == LIDAR_CHANNEL:
                 mesh, vel, t_pass = self._agent_meshes(st, s2w)
                 sw = self.lidar.sweep_rolling(self.caster, self._column_poses(t), s2w, mesh, vel, t_pass,
@@ -240,7 +257,7 @@ class SceneSimulator:
                     rec = self._kf[ev.keyframe]
                     rec.lidar_world = pts[:, :3].astype(np.float64) @ s2w[:3, :3].T + s2w[:3, 3]
                     rec.states, rec.ego_xy = st, ego_xy
-                    solids = Solids.concat([self.world.solids, agents.solids(st)])
+                    solids = Solids.concat([self.world.solids, self.world.occluders, agents.solids(st)])
                     rec.visibility = self._visibility(st, s2w[:3, 3], solids)
             else:
                 pts = self._radar_sweep(ev.channel, s2w, ego_v, ego_w, ego_yaw, st).points
@@ -302,8 +319,13 @@ class SceneSimulator:
             seen[idx[(n_lidar + n_radar) > 0]] = True
             per_kf.append((idx, center, yaw, n_lidar, n_radar))
         out: list[list[Annotation]] = []
+        # Bicycle racks are annotated (static_object.bicycle_rack) so that the evaluation's rack filter
+        # drops the bicycles parked in them, as nuScenes does; their track ids follow the agents'.
+        rack_base = 1 + max((a.track_id for a in agents.agents), default=0)
         for rec, (idx, center, yaw, n_lidar, n_radar) in zip(self._kf, per_kf):
-            anns = []
+            radar = np.concatenate(rec.radar_world) if rec.radar_world else np.zeros((0, 3))
+            anns = rack_annotations(self.world, rack_base, ego_xy=rec.ego_xy, max_range=ANNOTATION_RANGE_M,
+                                    lidar_world=rec.lidar_world, radar_world=radar)
             st = rec.states
             for j, i in enumerate(idx):
                 if not seen[i]:

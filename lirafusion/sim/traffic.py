@@ -318,8 +318,12 @@ class TrafficPlanner:
         # Keep the machine inside the zone for the whole scene.
         if a.s0 + speed * self.T + a.wlh[1] / 2 > s0 + length - 2.0:
             a.speed = max((s0 + length - 2.0 - a.wlh[1] / 2 - a.s0) / self.T, 0.0)
-        for _ in range(int(self.rng.integers(1, 4))):
-            s = float(self.rng.uniform(a.s0 + a.wlh[1] / 2 + 3.0, s0 + length - 1.0))
+        # Workers stand where the machine never comes: ahead of where its front ends up, else behind it.
+        ahead = (a.s0 + a.speed * self.T + a.wlh[1] / 2 + 1.5, s0 + length - 1.0)
+        behind = (s0 + 1.0, a.s0 - a.wlh[1] / 2 - 1.5)
+        spot = ahead if ahead[1] - ahead[0] >= 1.0 else behind
+        for _ in range(int(self.rng.integers(1, 4)) if spot[1] > spot[0] else 0):
+            s = float(self.rng.uniform(*spot))
             p, h = zone_path.at(np.array([s]))
             off = float(self.rng.uniform(-0.6, 0.6))
             n = np.array([-np.sin(h[0]), np.cos(h[0])])
@@ -335,14 +339,15 @@ class TrafficPlanner:
         offset = main.carriageway_half_width + main.sidewalk_width + BARRIER_VERGE_GAP_M
         line = main.center.offset(side * offset)
         n = int(self.rng.integers(6, 21))
-        width = CLASS_SPECS["barrier"].mean_wlh[0]
+        sizes = [draw_size(CLASS_SPECS["barrier"], self.rng) for _ in range(n)]
+        width = np.array([w[0] for w in sizes])  # a barrier's long side is its width
         s0 = self.ego_s0 + float(self.rng.uniform(-30.0, 60.0))
-        s = s0 + (np.arange(n) + 0.5) * (width + 0.1)
+        s = s0 + np.cumsum(width + 0.1) - width / 2 - 0.1  # end to end with 0.1 m gaps, whatever each one's width
         pos, head = line.at(s)
         if not np.all(self.world.ground.lookup(pos) == Material.TERRAIN):
             return  # something is built there
-        for (x, y), h in zip(pos, head):
-            self._add("barrier", Role.STATIC_OBJECT, None, 0.0, pose=(x, y, float(h) + np.pi / 2))
+        for (x, y), h, size in zip(pos, head, sizes):
+            self._add("barrier", Role.STATIC_OBJECT, None, 0.0, pose=(x, y, float(h) + np.pi / 2), wlh=size)
         for x, y in pos[:: max(n // 3, 1)] + side * 0.8 * np.stack([-np.sin(head), np.cos(head)], axis=1)[:: max(n // 3, 1)]:
             if self.world.ground.lookup(np.array([[x, y]]))[0] == Material.TERRAIN:
                 self._add("traffic_cone", Role.STATIC_OBJECT, None, 0.0, pose=(x, y, float(self.rng.uniform(-np.pi, np.pi))))
