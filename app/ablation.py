@@ -1,6 +1,7 @@
-"""The live ablation, GUI-free: for a tab's current scene, every zoo variant's scene mAP / NDS (with radar on
-and off where the variant reads radar) computed in the background as the user browses, beside the paper's
-published numbers, plus its table and bar chart.
+"""The live ablation, GUI-free: for a tab's current scene, every selectable zoo variant's scene mAP / NDS (with
+radar on and off where the variant reads radar) computed in the background as the user browses, beside the
+paper's published numbers, plus its table and bar chart. Variants without weights (not trained yet) have no
+row: the table names them below it (`AppContext.ablation_settings`, docs/design.md §4 "The app").
 
 Every model run goes through the one `InferenceWorker` at `Priority.ABLATION` (a user's toggle preempts
 it mid-forward), and the evaluations are `SceneMetricsCache` entries, so the *scene mAP/NDS* button and
@@ -27,33 +28,41 @@ from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetrics, SceneMetricsCache
 from app.prediction import ModelSettings
 from lirafusion.data.frame import Frame
-from lirafusion.paper_tables import TABLE_VII, TABLE_VIII, PaperTable
-from lirafusion.zoo import VARIANTS
+from lirafusion.paper_tables import TABLE_II, TABLE_VII, TABLE_VIII, PaperTable
+from lirafusion.zoo import VARIANTS, Variant
 
 log = logging.getLogger(__name__)
 
 
-def ablation_settings() -> tuple[ModelSettings, ...]:
-    """The zoo's variants in the paper's order, each with radar on then off (`lo` once: it reads no radar)."""
+def ablation_settings(variants: Sequence[Variant] = VARIANTS) -> tuple[ModelSettings, ...]:
+    """The variants in the zoo's order (the paper's ablation rows, per head, then its baselines), each with
+    radar on then off (a LiDAR-only one once: it reads no radar)."""
     out: list[ModelSettings] = []
-    for v in VARIANTS:
+    for v in variants:
         for radar in (True, False):
-            s = ModelSettings(radar, v.fusion, v.gate).canonical()
+            s = ModelSettings.of_variant(v, radar).canonical()
             if s not in out:
                 out.append(s)
     return tuple(out)
 
 
-ABLATION_SETTINGS = ablation_settings()
+ABLATION_SETTINGS = ablation_settings()  # the six committed CenterHead variants'
 
-# Which published row each variant is (Tables VII and VIII: the paper's fusion and gate ablations, radar
-# on). `full_cc` has none: the paper's full model is channel-specific.
-PAPER_ROWS: dict[str, tuple[PaperTable, str]] = {
+# Which published row each variant is (radar on): Tables VII and VIII, the paper's fusion and gate
+# ablations (TransHead; the CenterHead rows are set beside them too), and Table II's CenterPoint-7. The
+# channel-constant full models have none (the paper's full model is channel-specific), nor do the
+# baselines whose rows `lirafusion.paper_tables` does not quote (FUTR3D-LR, EZFusion-LR*).
+_ABLATION_ROWS: dict[str, tuple[PaperTable, str]] = {
     "lo": (TABLE_VII, "FUTR3D-LO"),
     "early": (TABLE_VII, "LiRaFusion-early"),
     "middle_cs": (TABLE_VIII, "LiRaFusion-middle (channel-specific)"),
     "middle_cc": (TABLE_VIII, "LiRaFusion-middle (channel-constant)"),
     "full_cs": (TABLE_VII, "LiRaFusion"),
+}
+PAPER_ROWS: dict[str, tuple[PaperTable, str]] = {
+    **_ABLATION_ROWS,
+    **{f"trans_{name}": row for name, row in _ABLATION_ROWS.items()},
+    "centerpoint_7": (TABLE_II, "CenterPoint-7"),
 }
 
 
@@ -86,8 +95,8 @@ def row_label(settings: ModelSettings) -> str:
     return f"{s.variant.name}, radar {'on' if s.radar else 'off'}"
 
 
-def settings_of_label(label: str) -> ModelSettings:
-    for s in ABLATION_SETTINGS:
+def settings_of_label(label: str, settings: Sequence[ModelSettings] = ABLATION_SETTINGS) -> ModelSettings:
+    for s in settings:
         if row_label(s) == label:
             return s
     raise ValueError(f"no ablation row {label!r}")
@@ -131,10 +140,13 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def ablation_markdown(status: AblationStatus) -> str:
-    """The panel's table: ours per setting (with the distance split) and the paper's, `–` where none (yet)."""
+def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = ()) -> str:
+    """The panel's table: ours per setting (with the distance split) and the paper's, `–` where none (yet);
+    then the variants left out because they have no weights."""
+    skipped = (f"\n\nNot trained, so not in the table: {', '.join(untrained)} (the model panel gives the command "
+               "that trains each).") if untrained else ""
     if status.scene is None:
-        return "live ablation: off"
+        return "live ablation: off" + skipped
     bands = next((tuple(b for b, _ in r.metrics.distance_map) for r in status.rows if r.metrics and r.metrics.distance_map), ())
     head = ["variant", "radar", "mAP", "NDS", *(f"mAP {b}" for b in bands), "paper mAP", "paper NDS"]
     lines = [f"**scene {status.scene}**: {status.frames_done}/{status.frames_total} detections", "",
@@ -152,9 +164,17 @@ def ablation_markdown(status: AblationStatus) -> str:
             ours = [note, ""] + [""] * len(bands)
         paper = [_fmt(r.paper.mean_ap), _fmt(r.paper.nds)] if r.paper is not None else ["–", "–"]
         lines.append("| " + " | ".join([s.variant.name, radar, *ours, *paper]) + " |")
-    lines += ["", ("Paper: Tables VII / VIII (TransHead, nuScenes val, radar on); ours: this scene's keyframes, "
-                   "nuScenes protocol.")]
-    return "\n".join(lines)
+    if not status.rows:
+        lines.append("| no variant with weights | | | |" + " |" * (len(head) - 4))
+    tables = sorted({r.paper.table for r in status.rows if r.paper is not None}, key=_ROMAN.index)
+    quoted = ", ".join(f"{t} ({_TABLE_HEADS[t]})" for t in tables)
+    paper = f"Paper: Table{'s' if len(tables) > 1 else ''} {quoted}, nuScenes val, radar on; " if tables else ""
+    lines += ["", f"{paper}ours: this scene's keyframes, nuScenes protocol."]
+    return "\n".join(lines) + skipped
+
+
+_ROMAN = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII", "IX")
+_TABLE_HEADS = {table.number: table.head for table, _ in PAPER_ROWS.values()}
 
 
 # ----- bar chart -----

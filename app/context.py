@@ -1,5 +1,6 @@
 """What every frontend of one process shares: the data, the models, the inference worker, the scene metrics,
-and the warm-up that builds and runs every zoo model once at start."""
+which variants have weights (warm-up and the live ablation run those only), and the warm-up that builds and
+runs each of them once at start."""
 
 from __future__ import annotations
 
@@ -10,28 +11,30 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
+from app.ablation import ablation_settings
 from app.frame_source import FrameSource
 from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetricsCache
 from app.models import ModelZoo
 from app.prediction import ModelSettings, Prediction
-from lirafusion.zoo import VARIANTS
+from lirafusion.zoo import APP_VARIANTS, VARIANTS, Variant
 
 log = logging.getLogger(__name__)
 
 
 class Warmup:
-    """Every zoo variant's model built and run once (on `token`, the frame a new tab opens on), as
+    """Every given variant's model built and run once (on `token`, the frame a new tab opens on), as
     background work on the one worker: a user's request preempts it, and its results are cached, so the
-    first tab's detections of any variant are ready. Listeners hear `(done, total)` after each model."""
+    first tab's detections of any variant are ready. Listeners hear `(done, total)` after each model.
+    `variants`: those with weights (an untrained one has no model to warm)."""
 
-    def __init__(self, worker: InferenceWorker, default: ModelSettings | None = None):
+    def __init__(self, worker: InferenceWorker, default: ModelSettings | None = None,
+                 variants: tuple[Variant, ...] = VARIANTS):
         self._worker = worker
         # The default setting's variant first: it is what every tab asks for first.
         first = (default or ModelSettings()).canonical()
-        settings = [first] + [s for s in (ModelSettings(True, v.fusion, v.gate).canonical() for v in VARIANTS)
-                              if s.variant != first.variant]
-        self.settings: tuple[ModelSettings, ...] = tuple(settings)
+        others = [ModelSettings.of_variant(v).canonical() for v in variants if v != first.variant]
+        self.settings: tuple[ModelSettings, ...] = tuple(([first] if first.variant in variants else []) + others)
         self._done = 0
         self._failed: list[str] = []
         self._listeners: list[Callable[[int, int], None]] = []
@@ -77,6 +80,9 @@ class Warmup:
             self.started = True
             self._t0 = time.perf_counter()
         log.info("warming %d models on %s", self.total, token)
+        if not self.settings:  # nothing has weights: done at once, so nobody waits for it
+            self.seconds = 0.0
+            self._finished.set()
         for s in self.settings:
             fut = self._worker.background(InferenceKey.of(token, s), Priority.WARMUP, owner=self)
             fut.add_done_callback(lambda f, s=s: self._one_done(s, f))
@@ -107,6 +113,9 @@ class AppContext:
     scene_metrics: SceneMetricsCache = field(default_factory=SceneMetricsCache)
     warmup: Warmup | None = None
     live_ablation: bool = False  # whether a new tab's live ablation panel starts running
+    # The live ablation's rows: every selectable variant with weights, radar on and off (`ablation_settings`).
+    ablation_settings: tuple[ModelSettings, ...] = ()
+    untrained: tuple[str, ...] = ()  # the selectable variants without weights, which warm-up and ablation skip
 
     @classmethod
     def create(cls, source: FrameSource, zoo: ModelZoo, live_ablation: bool = False) -> AppContext:
@@ -115,7 +124,14 @@ class AppContext:
             return zoo.predict(source.frame(key.sample_token, zoo.input_for(key.settings)), key.settings)
 
         worker = InferenceWorker(predict)
-        return cls(source, zoo, worker, warmup=Warmup(worker), live_ablation=live_ablation)
+        # Decided once at start (docs/design.md §4 "The app"): a checkpoint published while the app runs
+        # backs its toggle at once, and joins warm-up and the ablation at the next start.
+        runnable = zoo.runnable_variants(APP_VARIANTS)
+        untrained = tuple(v.name for v in APP_VARIANTS if v not in runnable)
+        if untrained:
+            log.info("not trained (no detections, skipped by warm-up and the live ablation): %s", ", ".join(untrained))
+        return cls(source, zoo, worker, warmup=Warmup(worker, variants=runnable), live_ablation=live_ablation,
+                   ablation_settings=ablation_settings(runnable), untrained=untrained)
 
     def start_warmup(self) -> Warmup:
         """Build and run every zoo model once in the background, on the frame a new tab opens on."""

@@ -2,7 +2,8 @@
 
 The same data, models, background worker, detection controller and per-frame metrics as the web viewer:
 a 3D scene widget (points, boxes with 3D labels, radar, ego) and a side panel (scene, frame slider,
-prev/next, radar / fusion / gating toggles, score threshold, GT / prediction switches, the metrics text).
+prev/next, radar / head / fusion / gating toggles, score threshold, GT / prediction switches, the metrics text;
+an untrained variant's text there is the command that trains it).
 Left/right arrow keys step through keyframes. Inference runs on the worker thread; the controller hands
 its results to the GUI thread (`post_to_main_thread`) and this window only draws what it shows.
 """
@@ -30,7 +31,8 @@ from app.frame_source import FrameSource
 from app.metrics_panel import frame_summary, summary_text
 from app.models import ModelZoo
 from app.offscreen import LINE_WIDTH_PX, POINT_SIZE_PX, RADAR_POINT_SIZE_PX, BoxSet, box_lineset_arrays
-from lirafusion.config import FusionMode, GateMode
+from app.prediction import ModelSettings
+from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.schema import LIDAR, RADAR
 
 log = logging.getLogger(__name__)
@@ -51,7 +53,7 @@ class DesktopViewer:
         self.app = app
         self.window = app.create_window("LiRaFusion inspector (desktop)", *WINDOW_SIZE)
         self.controller = DetectionController(ctx.worker, self._on_detections, dispatch=self._on_gui_thread)
-        self.controller.set_settings(Slot.A, self.state.model)
+        self.controller.set_settings(Slot.A, self._slot_settings(self.state.model))
         w = self.window
         em = w.theme.font_size
         self.widget = gui.SceneWidget()
@@ -96,6 +98,12 @@ class DesktopViewer:
         self.radar_check.checked = st.model.radar
         self.radar_check.set_on_checked(lambda on: self.set_model(radar=bool(on)))
         p.add_child(self.radar_check)
+        self.head_combo = gui.Combobox()
+        for h in HeadKind:
+            self.head_combo.add_item(h.value)
+        self.head_combo.selected_text = st.model.head.value
+        self.head_combo.set_on_selection_changed(lambda text, i: self.set_model(head=HeadKind(text)))
+        p.add_child(self.head_combo)
         self.fusion_combo = gui.Combobox()
         for m in FusionMode:
             self.fusion_combo.add_item(m.value)
@@ -157,8 +165,16 @@ class DesktopViewer:
         self.set_frame(self.state.frame_index + delta)
 
     def set_model(self, **changes) -> None:
-        self.state = replace(self.state, model=replace(self.state.model, **changes))
-        self.controller.set_settings(Slot.A, self.state.model)
+        model = replace(self.state.model, **changes).normalized()
+        self.state = replace(self.state, model=model)
+        if self.head_combo.selected_text != model.head.value:  # a `query` fusion takes the TransHead
+            self.head_combo.selected_text = model.head.value
+        self.controller.set_settings(Slot.A, self._slot_settings(model))
+        self.draw_boxes()  # the metrics text says what there is now
+
+    def _slot_settings(self, settings: ModelSettings) -> ModelSettings | None:
+        """Nothing is asked of the worker for an untrained variant (its text says how to train it)."""
+        return settings if self.ctx.zoo.spec(settings).runnable else None
 
     def set_display(self, **changes) -> None:
         self.state = replace(self.state, **changes)
@@ -251,8 +267,11 @@ class DesktopViewer:
                     lab = self.widget.add_3d_label(pos[i], texts[i])
                     lab.color = gui.Color(0.6, 0.3, 0.0)
                     self._labels.append(lab)
-        self.metrics.text = ("computing detections ..." if shown is None
-                             else summary_text(frame_summary(f, shown, st.score_threshold)))
+        if not self.ctx.zoo.spec(st.model).runnable:
+            self.metrics.text = self.ctx.zoo.describe(st.model).untrained_text
+        else:
+            self.metrics.text = ("computing detections ..." if shown is None
+                                 else summary_text(frame_summary(f, shown, st.score_threshold)))
         self.window.set_needs_layout()  # the metrics text changes height
 
 

@@ -4,6 +4,8 @@ Per (frame, settings) it writes `<scene>_<frame>_<settings>_3d.png` (Open3D, cha
 `_bev.png` (the exact BEV raster), `_gates.png` (the gate grid, models with middle fusion) and
 `_metrics.json` (per-frame metrics, latency, what the model was fed, which files were written).
 Detections come through a `DetectionController` and the shared worker, the same path as the viewers'.
+Every setting must name a variant with weights: an untrained one is refused before anything is rendered,
+with the command that trains it.
 """
 
 from __future__ import annotations
@@ -24,27 +26,46 @@ from app.controller import DetectionController
 from app.export import save_png
 from app.frame_source import FrameSource
 from app.metrics_panel import frame_metrics_dict
-from app.models import ModelZoo
+from app.models import ModelZoo, UntrainedVariant
 from app.offscreen import BoxSet, OffscreenRenderer, chase_camera, get_renderer
 from app.prediction import ModelSettings
 from app.scene_draw import filter_boxes
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.files import atomic_write_json, check_inside, safe_name
+from lirafusion.zoo import APP_VARIANTS
 
 log = logging.getLogger(__name__)
 
 _FRAME_PART = re.compile(r"(\d+)(?:-(\d+))?")  # an index or a range; no sign, so -1 is refused
 
 
+SETTINGS_SYNTAX = "[HEAD:]FUSION[:GATE][:radar|:no-radar] or VARIANT[:radar|:no-radar]"
+
+
 def parse_settings(text: str) -> ModelSettings:
-    """`FUSION[:GATE][:radar|:no-radar]`, e.g. `lo`, `middle:channel_constant`, `full:channel_specific:no-radar`."""
+    """`[HEAD:]FUSION[:GATE][:radar|:no-radar]`, e.g. `lo`, `middle:channel_constant`, `trans:full:no-radar`,
+    or a zoo variant's name in place of head, fusion and gate (`centerpoint_7`, `futr3d_lr:radar`)."""
     parts = [p.strip() for p in text.split(":") if p.strip()]
     if not parts:
-        raise ValueError("empty settings; expected FUSION[:GATE][:radar|:no-radar]")
+        raise ValueError(f"empty settings; expected {SETTINGS_SYNTAX}")
+    variants = {v.name: v for v in APP_VARIANTS}
+    head = HeadKind.CENTER
+    if parts[0] in variants and parts[0] not in {m.value for m in FusionMode}:
+        v = variants[parts[0]]
+        base, rest = ModelSettings.of_variant(v), parts[1:]
+        if any(p not in ("radar", "no-radar") for p in rest):
+            raise ValueError(f"settings {text!r}: after a variant's name only radar / no-radar may follow")
+        return ModelSettings(rest[-1] == "radar" if rest else True, base.fusion, base.gate, base.head, base.seven_classes)
+    if parts[0] in {h.value for h in HeadKind}:
+        head, parts = HeadKind(parts[0]), parts[1:]
+        if not parts:
+            raise ValueError(f"settings {text!r}: a fusion must follow the head; expected {SETTINGS_SYNTAX}")
     try:
         fusion = FusionMode(parts[0])
     except ValueError:
-        raise ValueError(f"settings {text!r}: fusion must be one of {[m.value for m in FusionMode]}") from None
+        raise ValueError(f"settings {text!r}: fusion must be one of {[m.value for m in FusionMode]} (after an optional "
+                         f"head {[h.value for h in HeadKind]}), or the settings a zoo variant's name "
+                         f"{sorted(variants)}") from None
     gate, radar = GateMode.CHANNEL_SPECIFIC, True
     for p in parts[1:]:
         if p in ("radar", "no-radar"):
@@ -56,7 +77,18 @@ def parse_settings(text: str) -> ModelSettings:
                 raise ValueError(
                     f"settings {text!r}: {p!r} is neither a gate mode {[g.value for g in GateMode]} nor radar / no-radar"
                 ) from None
-    return ModelSettings(radar, fusion, gate)
+    return ModelSettings(radar, fusion, gate, head).normalized()
+
+
+def require_trained(zoo: ModelZoo, settings: Sequence[ModelSettings]) -> None:
+    """Raise `UntrainedVariant` naming every setting whose variant has no weights, with its training command."""
+    missing = {}
+    for s in settings:
+        if not zoo.spec(s).runnable:
+            info = zoo.describe(s)
+            missing[info.variant.name] = info.untrained_text
+    if missing:
+        raise UntrainedVariant("cannot render without detections: " + "; ".join(missing.values()))
 
 
 def parse_frames(text: str, n_frames: int) -> list[int]:
@@ -112,6 +144,7 @@ def render_frames(
     renderer: OffscreenRenderer | None = None,
 ) -> list[Path]:
     """Render every job of `plan_jobs`; returns the files written."""
+    require_trained(zoo, [s for _, _, s in jobs])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     renderer = renderer or get_renderer(options.width, options.height)

@@ -1,12 +1,14 @@
 """The one adapter between the app's toggles and the detector: which weights back each combination.
 
-The toggles are radar on/off, fusion (`FusionMode`: lo / early / middle / full) and gating (channel-specific
-/ channel-constant). Each (fusion, gate) pair is a separately trained model of the paper's ablation, a zoo
-`Variant`; the radar toggle changes only what the detector is fed (`radar_enabled`). A variant is backed,
-in order, by: the user's `--checkpoint` when its config has that fusion and gate; the committed zoo
-checkpoint (`lirafusion.zoo`); else a randomly initialised model of the preset (seeded, so every process
-shows the same boxes), clearly labelled "random init". Outputs are always the model's own: nothing here
-invents boxes.
+The toggles are radar on/off, the head (`HeadKind`: CenterHead / TransHead), fusion (`FusionMode`: lo / early /
+middle / full and the baselines' paint / query), gating (channel-specific / channel-constant) and, through
+the baseline selector, the classes (CenterPoint-7's seven). Each combination is one separately trained model,
+a zoo `Variant` (`lirafusion.zoo.variant_for`); the radar toggle changes only what the detector is fed
+(`radar_enabled`). A variant is backed, in order, by: the user's `--checkpoint` when its config is that
+variant's; the committed zoo checkpoint (`lirafusion.zoo`); a seeded random init where asked for
+(`random_init`: tests and demos of the machinery, clearly labelled); else nothing: the variant is untrained,
+the app shows no detections for it and says how to train it (docs/design.md §4 "The app"). Outputs are
+always the model's own: nothing here invents boxes.
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +28,10 @@ from app.defaults import DEFAULT_PRESET
 from app.inference import check_preempted
 from app.prediction import GateArrays, ModelSettings, Prediction
 from lirafusion import zoo as model_zoo
+from lirafusion.classes import CLASSES_7
 from lirafusion.config import DetectorConfig, InputConfig, preset
 from lirafusion.data.frame import Frame
+from lirafusion.errors import LiraFusionError
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.checkpoint_files import (
     checkpoint_label,
@@ -45,19 +51,82 @@ log = logging.getLogger(__name__)
 RANDOM_INIT_SEED = 0
 
 
+class Weights(str, Enum):
+    """What backs a variant."""
+
+    CHECKPOINT = "checkpoint"  # trained weights: the user's --checkpoint or the committed zoo's
+    RANDOM_INIT = "random init"  # seeded random weights, asked for (`ModelZoo(random_init=...)`, --random-init)
+    UNTRAINED = "untrained"  # nothing: no detections; the app says how to train it
+
+
+class UntrainedVariant(LiraFusionError):
+    """A model was asked of a variant that has no checkpoint (and no random init was asked for)."""
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """Which weights back one zoo variant."""
 
     preset: str
     variant: Variant
-    checkpoint: Path | None  # a checkpoint stem; None: randomly initialised with `seed`
+    checkpoint: Path | None  # a checkpoint stem; None: random init (`random_init`) or untrained
     seed: int = RANDOM_INIT_SEED
+    random_init: bool = False  # without a checkpoint: randomly initialised with `seed`, else untrained
+
+    @property
+    def weights(self) -> Weights:
+        if self.checkpoint is not None:
+            return Weights.CHECKPOINT
+        return Weights.RANDOM_INIT if self.random_init else Weights.UNTRAINED
+
+    @property
+    def runnable(self) -> bool:
+        """It has weights: a checkpoint or a random init."""
+        return self.weights is not Weights.UNTRAINED
 
     @property
     def name(self) -> str:
-        where = f"random init, seed {self.seed}" if self.checkpoint is None else checkpoint_label(self.checkpoint)
-        return f"{self.preset}/{self.variant.name} ({where})"
+        where = {Weights.RANDOM_INIT: f"random init, seed {self.seed}", Weights.UNTRAINED: "not trained"}.get(self.weights)
+        return f"{self.preset}/{self.variant.name} ({where or checkpoint_label(self.checkpoint)})"
+
+
+@dataclass(frozen=True)
+class VariantInfo:
+    """What the app says about the variant behind a setting: its name, its folder, what backs it, how to train it."""
+
+    spec: ModelSpec
+    folder: Path  # the zoo folder its checkpoint is (or would be) committed in
+    train_command: str  # `lirafusion.zoo.train_command`, for this zoo's preset
+    publish_command: str
+    note: str = ""  # why the zoo's folder does not back it although it exists (a checkpoint of another preset)
+
+    @property
+    def variant(self) -> Variant:
+        return self.spec.variant
+
+    @property
+    def trained(self) -> bool:
+        return self.spec.weights is Weights.CHECKPOINT
+
+    @property
+    def untrained_text(self) -> str:
+        """One line: the variant has no checkpoint, and the command that trains it."""
+        where = self.note or f"no checkpoint in {display_path(self.folder)}"
+        return f"zoo variant {self.variant.name} is not trained ({where}); train it with: {self.train_command}"
+
+
+def display_path(path: Path) -> str:
+    """A path as the user typed it from the repository root: relative to the working folder when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def variant_of_config(cfg: DetectorConfig) -> Variant:
+    """The zoo variant a checkpoint's config is (head, fusion, gate, 7 or 10 classes)."""
+    seven = set(cfg.classes) == set(CLASSES_7)
+    return model_zoo.variant_for(cfg.fusion.mode, cfg.fusion.gate, cfg.head_kind, seven_classes=seven)
 
 
 class ModelZoo:
@@ -70,9 +139,19 @@ class ModelZoo:
         zoo_dir: str | Path = model_zoo.ZOO_DIR,
         device: str = "cpu",
         precision: str = "fp32",
+        random_init: bool | Collection[str] = False,
     ):
+        """`random_init`: the variants (names; True: every one) that a seeded random init backs when they have
+        no checkpoint; the others are untrained there (no detections)."""
         preset(preset_name)  # validates the name with a clear error
         check_precision_choice(precision)
+        known = {v.name for v in model_zoo.KNOWN_VARIANTS}
+        if isinstance(random_init, bool):
+            self.random_init = frozenset(known if random_init else ())
+        else:
+            self.random_init = frozenset(random_init)
+            if self.random_init - known:
+                raise ValueError(f"random_init: unknown zoo variants {sorted(self.random_init - known)}")
         self.preset_name = preset_name
         self.precision = precision
         self.zoo_dir = Path(zoo_dir)
@@ -101,11 +180,37 @@ class ModelZoo:
         return self.config(self.spec(settings.canonical())).input
 
     def spec(self, settings: ModelSettings) -> ModelSpec:
-        variant = settings.variant
+        return self.variant_spec(settings.variant)
+
+    def variant_spec(self, variant: Variant) -> ModelSpec:
         uc = self._user_config
-        if uc is not None and model_zoo.variant_for(uc.fusion.mode, uc.fusion.gate) == variant:
+        if uc is not None and variant_of_config(uc) == variant:
             return ModelSpec(uc.preset, variant, self._user_checkpoint)
-        return ModelSpec(self.preset_name, variant, self._zoo_checkpoint(variant))
+        stem = self._zoo_checkpoint(variant)
+        return ModelSpec(self.preset_name, variant, stem, random_init=stem is None and variant.name in self.random_init)
+
+    def runnable_variants(self, variants: tuple[Variant, ...] = model_zoo.APP_VARIANTS) -> tuple[Variant, ...]:
+        """Those of `variants` with weights (checkpoint or random init): what warm-up and the live ablation run."""
+        return tuple(v for v in variants if self.variant_spec(v).runnable)
+
+    def describe(self, settings: ModelSettings) -> VariantInfo:
+        return self.describe_variant(settings.variant)
+
+    def describe_variant(self, variant: Variant) -> VariantInfo:
+        spec = self.variant_spec(variant)
+        v = spec.variant
+        folder = self.zoo_dir / v.name
+        note = ""
+        stem = folder_checkpoint(folder)
+        if spec.checkpoint is None and stem is not None:
+            note = f"{display_path(folder)} holds a {self._zoo_preset(stem)} checkpoint, not {self.preset_name}"
+        return VariantInfo(spec, folder, model_zoo.train_command(v, self.preset_name), model_zoo.publish_command(v), note)
+
+    def _zoo_preset(self, stem: Path) -> str:
+        with self._lock:
+            if stem not in self._zoo_presets:
+                self._zoo_presets[stem] = read_checkpoint_meta(stem).preset
+            return self._zoo_presets[stem]
 
     def _zoo_checkpoint(self, variant: Variant) -> Path | None:
         """The committed zoo checkpoint of this variant when it exists and is of this zoo's preset."""
@@ -113,11 +218,8 @@ class ModelZoo:
         stem = folder_checkpoint(folder) if folder is not None else None
         if stem is None:
             return None
-        with self._lock:
-            if stem not in self._zoo_presets:
-                self._zoo_presets[stem] = read_checkpoint_meta(stem).preset
-        if self._zoo_presets[stem] != self.preset_name:
-            log.debug("zoo checkpoint %s is preset %s, not %s: using random init", stem, self._zoo_presets[stem], self.preset_name)
+        if self._zoo_preset(stem) != self.preset_name:
+            log.debug("zoo checkpoint %s is preset %s, not %s: not used", stem, self._zoo_preset(stem), self.preset_name)
             return None
         return stem
 
@@ -125,14 +227,16 @@ class ModelZoo:
         with self._lock:
             if spec not in self._configs:
                 self._configs[spec] = (
-                    read_checkpoint_config(spec.checkpoint) if spec.checkpoint is not None
-                    else preset(spec.preset, fusion=spec.variant.fusion, gate=spec.variant.gate)
+                    read_checkpoint_config(spec.checkpoint) if spec.checkpoint is not None else _preset_of(spec)
                 )
             return self._configs[spec]
 
     # ----- building and running -----
 
     def model(self, spec: ModelSpec):
+        if not spec.runnable:
+            # The viewers never ask (they show the training command instead); a caller that does learns how.
+            raise UntrainedVariant(self.describe_variant(spec.variant).untrained_text)
         with self._lock:
             m = self._models.get(spec)
             if m is not None:
@@ -141,8 +245,7 @@ class ModelZoo:
             if spec.checkpoint is not None:
                 m, cfg = load_checkpoint(spec.checkpoint, map_location=self.device)
             else:
-
-                cfg = preset(spec.preset, fusion=spec.variant.fusion, gate=spec.variant.gate)
+                cfg = _preset_of(spec)
                 # Seeded from a private generator state so building never disturbs the caller's RNG.
                 with torch.random.fork_rng():
                     torch.manual_seed(spec.seed)
@@ -185,6 +288,12 @@ class ModelZoo:
             lidar_sweeps_wanted=cfg.input.lidar_sweeps,
             radar_sweeps_wanted=cfg.input.radar_sweeps if s.fusion.uses_radar else 0,
         )
+
+
+def _preset_of(spec: ModelSpec) -> DetectorConfig:
+    """The preset's config of the spec's variant (what a random init builds; an untrained one's inputs)."""
+    v = spec.variant
+    return preset(spec.preset, fusion=v.fusion, gate=v.gate, seven_classes=v.seven_classes, head=v.head)
 
 
 def _yield_point(module, args) -> None:

@@ -13,12 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lirafusion.classes import CLASSES
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
+from lirafusion.zoo import BASELINES, heads_for
 
 from app import gates as gate_images, scene_draw
 from app.client_state import MAX_FPS, ClientState, ColorMode, GateModality, GateView
 from app.frame_source import FrameSource
-from app.prediction import GateArrays
+from app.models import VariantInfo, Weights, display_path
+from app.prediction import GateArrays, ModelSettings
 
 NO_GATES_IMAGE_PX = 64
 BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
@@ -69,19 +71,53 @@ class FramesPanel:
         self.frame.max = max(n_frames - 1, 1)
 
 
-def _model_widgets(gui, prefix: str, settings) -> tuple:
+NO_BASELINE = "none"  # the baseline selector's entry for LiRaFusion's own variants
+
+
+def baseline_label(settings: ModelSettings) -> str:
+    """What the baseline selector shows for a setting: the paper's name of its variant, or `none`."""
+    return settings.variant.baseline or NO_BASELINE
+
+
+def _model_widgets(gui, prefix: str, settings: ModelSettings) -> tuple:
     radar = gui.add_checkbox(f"{prefix}radar", settings.radar)
+    head = gui.add_dropdown(f"{prefix}head", [h.value for h in HeadKind], initial_value=settings.head.value,
+                            hint="center: CenterHead (CenterPoint); trans: TransHead (FUTR3D)")
     fusion = gui.add_dropdown(f"{prefix}fusion", [m.value for m in FusionMode], initial_value=settings.fusion.value)
     gate = gui.add_dropdown(f"{prefix}gating", [m.value for m in GateMode], initial_value=settings.gate.value)
-    return radar, fusion, gate
+    return radar, head, fusion, gate
+
+
+def variant_markdown(info: VariantInfo, settings: ModelSettings) -> str:
+    """The model panel's text: which variant the toggles name, where its checkpoint is, and, when it has
+    none, that it is not trained and the commands that train and publish it."""
+    v, spec = info.variant, info.spec
+    lines = [f"model: `{spec.name}`  ", f"{settings.label}  "]
+    only = heads_for(v.fusion)
+    if len(only) == 1:
+        lines.append(f"fusion `{v.fusion.value}` exists with the {only[0].value} head only  ")
+    if spec.weights is Weights.CHECKPOINT:
+        lines.append(f"variant `{v.name}`, checkpoint `{display_path(spec.checkpoint.parent)}`")
+        return "\n".join(lines)
+    where = info.note or f"no checkpoint in `{display_path(info.folder)}`"
+    if spec.weights is Weights.RANDOM_INIT:
+        lines.append(f"variant `{v.name}`: **random init** (seed {spec.seed}), {where}. Train it with:")
+    else:
+        lines.append(f"**variant `{v.name}` is not trained**: {where}, so no detections are shown. Train it with:")
+    return "\n".join(lines) + f"\n\n```\n{info.train_command}\n{info.publish_command}\n```"
 
 
 class ModelPanel:
-    """The model setting (radar, fusion, gating) and what of its output is drawn."""
+    """The model setting (radar, head, fusion, gating, a baseline of the paper), which zoo variant it is, and
+    what of its output is drawn."""
 
-    def __init__(self, gui, state: ClientState, on_model: Changes, on_boxes: Changes, lock: AbstractContextManager):
+    def __init__(self, gui, state: ClientState, on_model: Changes, on_baseline: Callable[[str], None],
+                 on_boxes: Changes, lock: AbstractContextManager):
         with gui.add_folder("Model"):
-            self.radar, self.fusion, self.gate = _model_widgets(gui, "", state.model)
+            self.radar, self.head, self.fusion, self.gate = _model_widgets(gui, "", state.model)
+            self.baseline = gui.add_dropdown(
+                "baseline", [NO_BASELINE] + [v.baseline for v in BASELINES], initial_value=baseline_label(state.model),
+                hint="one of the paper's baselines: sets head, fusion (and classes); none: LiRaFusion")
             self.info = gui.add_markdown("")
             self.threshold = gui.add_slider("score threshold", 0.0, 1.0, 0.01, state.score_threshold)
             self.show_gt = gui.add_checkbox("show ground truth", state.show_gt)
@@ -90,8 +126,10 @@ class ModelPanel:
             with gui.add_folder("classes", expand_by_default=False):
                 self.classes = {c: gui.add_checkbox(c, c in state.classes) for c in CLASSES}
         on_value(self.radar, lock, lambda: on_model(radar=bool(self.radar.value)))
+        on_value(self.head, lock, lambda: on_model(head=HeadKind(self.head.value)))
         on_value(self.fusion, lock, lambda: on_model(fusion=FusionMode(self.fusion.value)))
         on_value(self.gate, lock, lambda: on_model(gate=GateMode(self.gate.value)))
+        on_value(self.baseline, lock, lambda: on_baseline(str(self.baseline.value)))
         on_value(self.threshold, lock, lambda: on_boxes(score_threshold=float(self.threshold.value)))
         on_value(self.show_gt, lock, lambda: on_boxes(show_gt=bool(self.show_gt.value)))
         on_value(self.show_pred, lock, lambda: on_boxes(show_pred=bool(self.show_pred.value)))
@@ -148,6 +186,10 @@ class GatesPanel:
         self.caption.content = f"no gates: fusion '{fusion.value}' has no gated middle fusion"
         self.image.image = BLANK_GATES
 
+    def show_untrained(self, name: str) -> None:
+        self.caption.content = f"no gates: variant `{name}` is not trained"
+        self.image.image = BLANK_GATES
+
     def show(self, gates: GateArrays, state: ClientState, scale: int) -> None:
         channels = gate_images.gate_tensor(gates, state.gate_modality, scale).shape[0]
         self.channel.max = max(channels - 1, 1)
@@ -163,11 +205,12 @@ class ComparePanel:
                  lock: AbstractContextManager):
         with gui.add_folder("A/B compare", expand_by_default=False):
             self.compare = gui.add_checkbox("compare", state.compare)
-            self.radar, self.fusion, self.gate = _model_widgets(gui, "B: ", state.compare_model)
+            self.radar, self.head, self.fusion, self.gate = _model_widgets(gui, "B: ", state.compare_model)
             self.text = gui.add_markdown("")
             self.image = gui.add_image(np.full((8, 16, 3), 255, np.uint8), format="jpeg", visible=False)
         on_value(self.compare, lock, lambda: on_compare(bool(self.compare.value)))
         on_value(self.radar, lock, lambda: on_compare_model(radar=bool(self.radar.value)))
+        on_value(self.head, lock, lambda: on_compare_model(head=HeadKind(self.head.value)))
         on_value(self.fusion, lock, lambda: on_compare_model(fusion=FusionMode(self.fusion.value)))
         on_value(self.gate, lock, lambda: on_compare_model(gate=GateMode(self.gate.value)))
 
@@ -181,6 +224,9 @@ class ComparePanel:
         self.image.visible = True
 
 
+NO_TRAINED_VARIANT = "(no trained variant)"
+
+
 class AblationPanel:
     """The live ablation: a switch, its progress, the table, the bar chart, and "show this variant"."""
 
@@ -188,12 +234,13 @@ class AblationPanel:
                  on_show: Callable[[str], None], lock: AbstractContextManager):
         with gui.add_folder("Ablation (live)", expand_by_default=False):
             self.live = gui.add_checkbox("run ablation toggles live", live,
-                                         hint="evaluate every variant on this scene in the background")
+                                         hint="evaluate every trained variant on this scene in the background")
             self.progress = gui.add_progress_bar(0.0, animated=False)  # animated: a CSS loop, costly in software GL
             self.table = gui.add_markdown("")
             self.chart = gui.add_image(BLANK_GATES, format="png", visible=False)
-            self.choice = gui.add_dropdown("variant", labels, initial_value=labels[0])
-            self.show_button = gui.add_button("show this variant")
+            # A dropdown needs an option: without trained variants it holds a placeholder, and the button is off.
+            self.choice = gui.add_dropdown("variant", labels or [NO_TRAINED_VARIANT], initial_value=(labels or [NO_TRAINED_VARIANT])[0])
+            self.show_button = gui.add_button("show this variant", disabled=not labels)
         on_value(self.live, lock, lambda: on_live(bool(self.live.value)))
         self.show_button.on_click(lambda _: on_show(str(self.choice.value)))
 

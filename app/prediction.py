@@ -5,11 +5,11 @@ Plain data shared by the zoo adapter (`models`), the worker, the controller and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.model.timings import StageTimings
 from lirafusion.zoo import Variant, variant_for
@@ -17,27 +17,43 @@ from lirafusion.zoo import Variant, variant_for
 
 @dataclass(frozen=True)
 class ModelSettings:
-    """What decides a frame's detections: the model variant (fusion, gate) and whether it is fed radar."""
+    """What decides a frame's detections: the model variant (head, fusion, gate, classes) and whether it is
+    fed radar."""
 
     radar: bool = True
     fusion: FusionMode = FusionMode.FULL
     gate: GateMode = GateMode.CHANNEL_SPECIFIC
+    head: HeadKind = HeadKind.CENTER
+    seven_classes: bool = False  # CenterPoint-7's classes (the baseline selector sets it)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fusion", FusionMode(self.fusion))
         object.__setattr__(self, "gate", GateMode(self.gate))
+        object.__setattr__(self, "head", HeadKind(self.head))
 
-    def canonical(self) -> "ModelSettings":
-        """Settings that run the same weights on the same input compare equal (one cache entry).
+    @classmethod
+    def of_variant(cls, variant: Variant, radar: bool = True) -> ModelSettings:
+        return cls(radar, variant.fusion, variant.gate, variant.head, variant.seven_classes)
 
-        The gate only exists with middle fusion; a LiDAR-only model reads no radar either way.
+    def canonical(self) -> ModelSettings:
+        """Settings that run the same weights on the same input compare equal (one cache entry): the
+        variant's own, and radar only where it reads any.
+
+        The gate only exists with middle fusion; a LiDAR-only model reads no radar either way; a fusion only
+        the TransHead reads takes it, and seven classes exist only where trained (`variant_for`).
         """
-        gate = self.gate if self.fusion.middle_fusion else GateMode.CHANNEL_SPECIFIC
-        return ModelSettings(self.radar and self.fusion.uses_radar, self.fusion, gate)
+        v = self.variant
+        return ModelSettings(self.radar and v.fusion.uses_radar, v.fusion, v.gate, v.head, v.seven_classes)
+
+    def normalized(self) -> ModelSettings:
+        """These settings with the head and classes their variant has, the radar and gate choices kept: what
+        a viewer's state holds after a toggle (its head widget then shows the head a `query` fusion forces)."""
+        v = self.variant
+        return replace(self, head=v.head, seven_classes=v.seven_classes)
 
     @property
     def variant(self) -> Variant:
-        return variant_for(self.fusion, self.gate)
+        return variant_for(self.fusion, self.gate, self.head, self.seven_classes)
 
     @property
     def label(self) -> str:

@@ -5,7 +5,9 @@ Built on a tab's own `client.gui` / `client.scene` in `on_client_connect` (viser
 viser's thread pool and may overlap: every one takes this session's lock, which its
 `DetectionController` shares, so a result arriving from the worker and a toggle never interleave.
 Inference never runs on a callback thread; the controller drops stale boxes and calls `_on_detections`,
-and redraws that touch several scene nodes go out in one `atomic()` batch.
+and redraws that touch several scene nodes go out in one `atomic()` batch. A setting whose zoo variant is
+not trained asks nothing of the worker: its slot is off, the scene keeps points and ground truth, and the
+model panel names the variant, its folder and the command that trains it (docs/design.md §4 "The app").
 
 Tests drive a session without a browser by building it on a `ViserServer` (whose `gui` / `scene`
 stand in for a tab's) and assigning GUI values (viser runs update callbacks synchronously on assignment).
@@ -24,7 +26,6 @@ import numpy as np
 from app import colormap, scene_draw
 from app import gates as gate_images
 from app.ablation import (
-    ABLATION_SETTINGS,
     AblationRunner,
     Throttle,
     ablation_chart,
@@ -41,6 +42,7 @@ from app.export import png_bytes, results_json_bytes
 from app.metrics_panel import frame_summary, scene_metrics_markdown, summary_markdown
 from app.panels import (
     BLANK_GATES,
+    NO_BASELINE,
     AblationPanel,
     ComparePanel,
     DisplayPanel,
@@ -51,8 +53,13 @@ from app.panels import (
     ModelPanel,
     Panels,
     add_legend,
+    baseline_label,
+    variant_markdown,
 )
+from app.prediction import ModelSettings
+from lirafusion.config import FusionMode
 from lirafusion.data.frame import Frame
+from lirafusion.zoo import baseline_variant
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +99,7 @@ class ViewerSession:
         self.counts: dict[str, scene_draw.DrawCounts] = {}
         self._lock = threading.RLock()
         self.controller = DetectionController(ctx.worker, self._on_detections, lock=self._lock)
-        self.controller.set_settings(Slot.A, self.state.model)
+        self.controller.set_settings(Slot.A, self._slot_settings(self.state.model))
         self._loading_frame = False  # show_frame draws the detections once, after the controller's calls
         self._player: threading.Thread | None = None
         self._closed = False
@@ -101,7 +108,8 @@ class ViewerSession:
         self._frame_info = ""
         self._chart_rows: tuple | None = None  # the ablation rows the chart shows (redrawn when they change)
         self._ablation_refresh = Throttle(self._on_ablation_change, ABLATION_REFRESH_S)
-        self.ablation = AblationRunner(ctx.worker, ctx.scene_metrics, ctx.source.frame, self._ablation_refresh)
+        self.ablation = AblationRunner(ctx.worker, ctx.scene_metrics, ctx.source.frame, self._ablation_refresh,
+                                       settings=ctx.ablation_settings)
         self.scene.set_up_direction("+z")
         # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
         # after load (the first toggle's click waited for it); the default lights, without shadow maps,
@@ -126,12 +134,12 @@ class ViewerSession:
         g, st, lock = self.gui, self.state, self._lock
         return Panels(
             frames=FramesPanel(g, self.ctx.source, st, self.on_scene, self.on_frame, self.step, self.on_play, self.on_fps, lock),
-            model=ModelPanel(g, st, self.on_model, self.on_boxes, lock),
+            model=ModelPanel(g, st, self.on_model, self.on_baseline, self.on_boxes, lock),
             display=DisplayPanel(g, st, self.on_points, lock),
             metrics=MetricsPanel(g, self.on_scene_metrics),
             gates=GatesPanel(g, st, self.on_gates, lock),
             compare=ComparePanel(g, st, self.on_compare, self.on_compare_model, lock),
-            ablation=AblationPanel(g, self.ctx.live_ablation, [row_label(s) for s in ABLATION_SETTINGS],
+            ablation=AblationPanel(g, self.ctx.live_ablation, [row_label(s) for s in self.ctx.ablation_settings],
                                    self.on_ablation_live, self.on_ablation_show, lock),
             export=ExportPanel(g, self.on_screenshot, self.on_export_results),
         )
@@ -141,6 +149,18 @@ class ViewerSession:
 
     def _n_frames(self) -> int:
         return len(self.ctx.source.scenes[self.state.scene_index].sample_tokens)
+
+    def _untrained(self, settings: ModelSettings | None) -> str | None:
+        """The name of the setting's variant when nothing backs it (no checkpoint, no random init), else None."""
+        if settings is None:
+            return None
+        spec = self.ctx.zoo.spec(settings)
+        return None if spec.runnable else spec.variant.name
+
+    def _slot_settings(self, settings: ModelSettings) -> ModelSettings | None:
+        """What a slot asks the worker for: the setting, or nothing (slot off) when its variant is untrained, so
+        no request fails and nothing waits for it."""
+        return None if self._untrained(settings) else settings
 
     # ----- callbacks: data -----
 
@@ -197,29 +217,75 @@ class ViewerSession:
 
     @_guarded
     def on_model(self, **changes) -> None:
+        """A model widget's edit (radar, head, fusion, gating)."""
         with self._lock:
-            self._set_state(model=replace(self.state.model, **changes))
-            self.controller.set_settings(Slot.A, self.state.model)
-            self._update_model_info()
-            self._update_frame_info()
-            self._update_scene_metrics()
-            self._report_pending()
-            self.ablation.set_frame(self.current_token(), self.state.model)
+            self._apply_model(changes, echo=False)
+
+    @_guarded
+    def on_baseline(self, label: str) -> None:
+        """The baseline selector: a baseline sets head, fusion and classes; `none` returns to LiRaFusion (full
+        fusion) on the current head. Its own echo (the selector following a hand-made setting) changes nothing."""
+        with self._lock:
+            if label == baseline_label(self.state.model):
+                return
+            if label == NO_BASELINE:
+                self._apply_model({"fusion": FusionMode.FULL, "seven_classes": False}, echo=True)
+            else:
+                v = baseline_variant(label)
+                self._apply_model({"head": v.head, "fusion": v.fusion, "seven_classes": v.seven_classes}, echo=True)
+
+    def _apply_model(self, changes: dict, echo: bool) -> None:
+        """(Under the lock.) Change the tab's model setting, normalised to its variant's head and classes, and
+        make the widgets show it. `echo`: write the changed fields' widgets too (a change made here, not by
+        them). A widget the user edited is not written back (a newer edit of theirs may be waiting for the
+        lock), except where the variant overrides it (a `query` fusion takes the TransHead)."""
+        old = self.state.model
+        wanted = replace(old, **changes)
+        model = wanted.normalized()
+        self._set_state(model=model)
+        m = self.panels.model
+        # Their callbacks find the state already set: no extra request. An edit the variant overrides (the
+        # CenterHead with `query`) is written back even when nothing else changes.
+        for name, widget, value in (("radar", m.radar, model.radar), ("head", m.head, model.head.value),
+                                    ("fusion", m.fusion, model.fusion.value), ("gate", m.gate, model.gate.value)):
+            if getattr(model, name) != getattr(wanted, name) or (echo and name in changes):
+                widget.value = value
+        if model == old:
+            return
+        if baseline_label(model) != baseline_label(old):
+            m.baseline.value = baseline_label(model)
+        self.controller.set_settings(Slot.A, self._slot_settings(model))
+        # The controller drew what changed in the scene; the panels also say when there is nothing to wait for.
+        with self._atomic():
+            self._update_metrics()
+            self._update_gates()
+            self._update_compare()
+        self._update_model_info()
+        self._update_frame_info()
+        self._update_scene_metrics()
+        self._report_pending()
+        self.ablation.set_frame(self.current_token(), self.state.model)
 
     @_guarded
     def on_compare(self, on: bool) -> None:
         with self._lock, self._atomic():
             self._set_state(compare=on)
-            self.controller.set_settings(Slot.B, self.state.compare_model if on else None)
+            self.controller.set_settings(Slot.B, self._slot_settings(self.state.compare_model) if on else None)
             self._draw_predictions((Slot.B,))
             self._report_pending()
 
     @_guarded
     def on_compare_model(self, **changes) -> None:
         with self._lock:
-            self._set_state(compare_model=replace(self.state.compare_model, **changes))
+            wanted = replace(self.state.compare_model, **changes)
+            model = wanted.normalized()
+            self._set_state(compare_model=model)
+            if model.head != wanted.head:  # a `query` fusion took the TransHead: the B head widget shows it
+                self.panels.compare.head.value = model.head.value
             if self.state.compare:
-                self.controller.set_settings(Slot.B, self.state.compare_model)
+                self.controller.set_settings(Slot.B, self._slot_settings(model))
+                with self._atomic():
+                    self._draw_predictions((Slot.B,))
                 self._report_pending()
 
     @_guarded
@@ -278,7 +344,11 @@ class ViewerSession:
                 self.controller.wanted(s).settings.label for s in pending) + " …"
             return
         p = self.controller.shown(Slot.A)
-        if p is not None:
+        untrained = self._untrained(self.state.model)
+        if untrained is not None:
+            self.status.content = (f"no detections: zoo variant `{untrained}` is not trained "
+                                   "(the Model panel gives the command that trains it)")
+        elif p is not None:
             self.status.content = (f"detections: {p.model_name}, {len(p.boxes)} boxes before the threshold, "
                                    f"{p.timings.total:.0f} ms")
 
@@ -341,7 +411,10 @@ class ViewerSession:
         if self.frame is None:
             return
         p = self.controller.shown(Slot.A)
-        if p is not None:
+        untrained = self._untrained(self.state.model)
+        if untrained is not None:
+            model = f"model: none, zoo variant `{untrained}` is not trained"
+        elif p is not None:
             model = p.model_input
         else:
             # Not "model input:" yet: frontends and benchmarks wait for that text as the detections' arrival.
@@ -351,8 +424,7 @@ class ViewerSession:
         self.panels.frames.info.content = f"{self._frame_info}  \n{model}"
 
     def _update_model_info(self) -> None:
-        spec = self.ctx.zoo.spec(self.state.model)
-        self.panels.model.info.content = f"model: `{spec.name}`  \n{self.state.model.label}"
+        self.panels.model.info.content = variant_markdown(self.ctx.zoo.describe(self.state.model), self.state.model)
 
     def redraw_boxes(self) -> None:
         """Ground truth and every shown slot's boxes, filtered by threshold and classes (no inference)."""
@@ -386,6 +458,10 @@ class ViewerSession:
     def _update_metrics(self) -> None:
         p, f = self.controller.shown(Slot.A), self.frame
         md = self.panels.metrics.frame
+        untrained = self._untrained(self.state.model)
+        if untrained is not None:
+            md.content = f"metrics: no detections, zoo variant `{untrained}` is not trained"
+            return
         if p is None or f is None:
             md.content = "metrics: waiting for detections"
             return
@@ -393,6 +469,10 @@ class ViewerSession:
 
     def _update_scene_metrics(self) -> None:
         sc = self.ctx.source.scenes[self.state.scene_index]
+        untrained = self._untrained(self.state.model)
+        if untrained is not None:
+            self.panels.metrics.scene.content = f"scene {sc.name}: no scene metrics, `{untrained}` is not trained"
+            return
         self.panels.metrics.scene.content = scene_metrics_markdown(
             self.ctx.scene_metrics.get(sc.name, self.state.model), sc.name, self.state.model)
 
@@ -401,6 +481,9 @@ class ViewerSession:
         with self._lock:
             sc = self.ctx.source.scenes[self.state.scene_index]
             settings = self.state.model.canonical()
+            if self._untrained(settings) is not None:
+                self._update_scene_metrics()  # says it is not trained; nothing to evaluate
+                return
         md = self.panels.metrics.scene
 
         def still_wanted() -> bool:
@@ -427,6 +510,11 @@ class ViewerSession:
 
     def _update_gates(self) -> None:
         p, st, panel = self.controller.shown(Slot.A), self.state, self.panels.gates
+        untrained = self._untrained(st.model)
+        if untrained is not None:
+            panel.show_untrained(untrained)
+            self.scene.remove_by_name(scene_draw.NODE_GATE_GROUND)
+            return
         if p is None or p.gates is None:
             if p is None:
                 panel.caption.content = "waiting for detections …"
@@ -460,6 +548,12 @@ class ViewerSession:
             panel.show_text("")
             return
         a, b = self.visible_boxes(Slot.A), self.visible_boxes(Slot.B)
+        untrained = [f"{slot} = `{name}`" for slot, name in (("A", self._untrained(self.state.model)),
+                                                             ("B", self._untrained(self.state.compare_model))) if name]
+        if untrained:
+            self._clear_compare_highlights()
+            panel.show_text(f"nothing to compare: {' and '.join(untrained)} not trained")
+            return
         if a is None or b is None:
             self._clear_compare_highlights()
             panel.show_text("waiting for both settings' detections …")
@@ -508,13 +602,12 @@ class ViewerSession:
     @_guarded
     def on_ablation_show(self, label: str) -> None:
         """"Show this variant": the row's setting becomes the tab's (the model panel's widgets follow)."""
-        s = settings_of_label(label)
+        s = settings_of_label(label, self.ctx.ablation_settings)
         with self._lock:
             radar = s.radar if s.fusion.uses_radar else self.state.model.radar
             gate = s.gate if s.fusion.middle_fusion else self.state.model.gate
-            self.on_model(radar=radar, fusion=s.fusion, gate=gate)
-            m = self.panels.model  # their callbacks now find the state already set: no extra request
-            m.radar.value, m.fusion.value, m.gate.value = radar, s.fusion.value, gate.value
+            self._apply_model({"radar": radar, "head": s.head, "fusion": s.fusion, "gate": gate,
+                               "seven_classes": s.seven_classes}, echo=True)
 
     def _on_ablation_change(self) -> None:
         """The runner's callback, throttled: refresh the table and progress; the chart when a row finished."""
@@ -527,7 +620,7 @@ class ViewerSession:
             if done != self._chart_rows:
                 self._chart_rows = done
                 chart = ablation_chart(st)
-            self.panels.ablation.show(ablation_markdown(st), st.fraction, chart)
+            self.panels.ablation.show(ablation_markdown(st, self.ctx.untrained), st.fraction, chart)
 
     # ----- exports -----
 
@@ -545,6 +638,9 @@ class ViewerSession:
             raise RuntimeError("downloads need a connected browser tab")
         with self._lock:
             p, frame = self.controller.shown(Slot.A), self.frame
+            untrained = self._untrained(self.state.model)
+            if untrained is not None:
+                raise RuntimeError(f"no detections to export: zoo variant {untrained} is not trained")
             if p is None or frame is None:
                 raise RuntimeError("no detections of this frame yet")
             boxes = scene_draw.filter_boxes(p.boxes, self.state.score_threshold, self.state.classes)

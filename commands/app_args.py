@@ -21,6 +21,9 @@ def add_app_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="fp32",
                    help="inference arithmetic: fp32 (default: detections and metrics equal `main.py eval`'s), bf16 "
                         "(faster on CPUs with AMX or AVX512-BF16 and on GPUs; scores move by ~1e-2), auto (bf16 where native)")
+    p.add_argument("--random-init", action="store_true",
+                   help="back the variants without a trained checkpoint by a seeded random init (labelled as such; "
+                        "for trying the app's machinery) instead of showing no detections for them")
 
 
 def open_app(args: argparse.Namespace):
@@ -28,6 +31,6 @@ def open_app(args: argparse.Namespace):
     from app.frame_source import open_dataset
     from app.models import ModelZoo
 
-    zoo = ModelZoo(args.preset, checkpoint=args.checkpoint, precision=args.precision)
+    zoo = ModelZoo(args.preset, checkpoint=args.checkpoint, precision=args.precision, random_init=args.random_init)
     dataroot, version = resolve_dataset(args.dataroot, args.version, APP_DATASET)
     return open_dataset(dataroot, version, zoo.input_config), zoo

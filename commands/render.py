@@ -19,7 +19,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--scenes", nargs="*", default=None, help="scene names (default: the first scene)")
     p.add_argument("--frames", default="0", help="keyframe indices: 'all', '0,5', '2-4' (default 0)")
     p.add_argument("--settings", nargs="+", default=["full:channel_specific:radar"],
-                   help="FUSION[:GATE][:radar|:no-radar], fusion lo|early|middle|full (default full:channel_specific:radar)")
+                   help="[HEAD:]FUSION[:GATE][:radar|:no-radar] (head center|trans, default center; fusion "
+                        "lo|early|middle|full|paint|query), or VARIANT[:radar|:no-radar] with a zoo variant's name "
+                        "(trans_full_cs, futr3d_lr, centerpoint_7, ...); default full:channel_specific:radar")
     p.add_argument("--out", default="renders", help="output folder (default ./renders)")
     p.add_argument("--width", type=positive_int, default=1280)
     p.add_argument("--height", type=positive_int, default=720)
@@ -30,12 +32,13 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.headless import RenderOptions, parse_settings, plan_jobs, render_frames
+    from app.headless import RenderOptions, parse_settings, plan_jobs, render_frames, require_trained
     from app.offscreen import OffscreenUnavailable, probe_backends
 
     settings = [parse_settings(s) for s in args.settings]  # bad settings fail before anything loads
     check_output_dir(args.out, "--out")
     source, zoo = open_app(args)
+    require_trained(zoo, settings)  # an untrained variant: one line with its training command, exit 2
     jobs = plan_jobs(source, args.scenes or [source.scenes[0].name], args.frames, settings)
     try:
         probe_backends().require()

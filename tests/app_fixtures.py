@@ -15,6 +15,16 @@ import pytest
 from app.context import AppContext
 from app.frame_source import open_dataset
 from app.models import ModelZoo
+from lirafusion.zoo import VARIANTS
+
+# What the tests' tiny zoo backs by a random init: the six CenterHead variants. The TransHead's and the
+# baselines' stay untrained there, so the same fixture shows both sides of every selector.
+RANDOM_INIT = tuple(v.name for v in VARIANTS)
+
+
+def tiny_zoo(root, **kw) -> ModelZoo:
+    """The tiny preset over an empty zoo folder, the six CenterHead variants at random init."""
+    return ModelZoo("tiny", zoo_dir=root / "no-zoo", random_init=RANDOM_INIT, **kw)
 
 
 class HeadlessTab:
@@ -78,7 +88,7 @@ def _camera_message() -> bytes:
 def ctx(dataset):
     """The tiny preset at random init over the module's dataset: no test depends on committed weights."""
     root, drive = dataset
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    zoo = tiny_zoo(root)
     c = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
     yield c
     c.close()

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from app_fixtures import ctx, server  # noqa: F401 (pytest fixtures)
+from app_fixtures import RANDOM_INIT, ctx, server, tiny_zoo  # noqa: F401 (pytest fixtures)
 from drive_factory import write_tiny_dataset
 
 from app import inference, scene_draw
@@ -21,6 +21,7 @@ from app.ablation import (
     Throttle,
     ablation_chart,
     ablation_markdown,
+    ablation_settings,
     paper_numbers,
     row_label,
 )
@@ -35,15 +36,14 @@ from app.inference import (
     check_preempted,
 )
 from app.metrics_panel import SceneMetricsCache
-from app.models import ModelZoo
 from app.prediction import ModelSettings, Prediction
 from app.viewer_session import ViewerSession
 from lirafusion.classes import CLASS_INDEX
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.model.timings import StageTimings
-from lirafusion.paper_tables import TABLE_VII, TABLE_VIII
-from lirafusion.zoo import VARIANTS
+from lirafusion.paper_tables import TABLE_II, TABLE_VII, TABLE_VIII
+from lirafusion.zoo import APP_VARIANTS, VARIANTS
 
 WAIT_S = 120
 
@@ -177,7 +177,7 @@ def test_model_layers_are_preemption_points(ctx):
 
 def test_warmup_builds_every_model_and_a_toggle_during_it_comes_first(dataset):
     root, drive = dataset
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    zoo = tiny_zoo(root)
     source = open_dataset(root, drive.version, zoo.input_config)
     release = threading.Event()
     warm_started = threading.Event()
@@ -191,7 +191,7 @@ def test_warmup_builds_every_model_and_a_toggle_during_it_comes_first(dataset):
         return zoo.predict(source.frame(key.sample_token, zoo.input_for(key.settings)), key.settings)
 
     worker = InferenceWorker(predict)
-    warm = Warmup(worker)
+    warm = Warmup(worker, variants=zoo.runnable_variants())  # as AppContext does: the untrained have no model
     heard = []
     warm.subscribe(lambda done, total: heard.append((done, total)))
     try:
@@ -212,6 +212,33 @@ def test_warmup_builds_every_model_and_a_toggle_during_it_comes_first(dataset):
     finally:
         release.set()
         worker.close()
+
+
+def test_warmup_and_the_live_ablation_skip_untrained_variants(session, ctx):
+    untrained = tuple(v.name for v in APP_VARIANTS if v.name not in RANDOM_INIT)
+    assert ctx.untrained == untrained and "trans_full_cs" in untrained and "futr3d_lr" in untrained
+    assert [s.variant.name for s in ctx.warmup.settings] == ["full_cs", "lo", "early", "middle_cs", "middle_cc", "full_cc"]
+    assert ctx.ablation_settings == ABLATION_SETTINGS  # the six's rows only
+    empty = Warmup(ctx.worker, variants=())  # nothing with weights: done at once, nobody waits
+    empty.start("any")
+    assert empty.finished and empty.total == 0 and empty.progress() == (0, 0)
+    # A tab on an untrained variant runs the ablation of the trained ones, and the table names the rest.
+    session.panels.model.head.value = "trans"
+    session.on_ablation_live(True)
+    try:
+        st = session.ablation.status()
+        assert [r.settings for r in st.rows] == list(ABLATION_SETTINGS)
+        assert all(r.settings.head is HeadKind.CENTER for r in st.rows)
+        session._on_ablation_change()
+        md = session.panels.ablation.table.content
+        assert f"Not trained, so not in the table: {', '.join(untrained)}" in md
+        assert list(session.panels.ablation.choice.options) == [row_label(s) for s in ABLATION_SETTINGS]
+    finally:
+        session.on_ablation_live(False)
+    # Every selectable variant has rows once trained: radar on and off, one row for the LiDAR-only ones.
+    every = ablation_settings(APP_VARIANTS)
+    lidar_only = [v for v in APP_VARIANTS if not v.fusion.uses_radar]
+    assert len(every) == 2 * len(APP_VARIANTS) - len(lidar_only) and len({row_label(s) for s in every}) == len(every)
 
 
 def test_warmup_status_line(session, ctx):
@@ -330,5 +357,10 @@ def test_paper_numbers_come_from_the_paper_tables():
     assert paper_numbers(ModelSettings(True, FusionMode.LO)).method == "FUTR3D-LO"
     assert paper_numbers(ModelSettings(False, FusionMode.FULL)) is None  # the paper has no radar-off runs
     assert paper_numbers(ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_CONSTANT)) is None
+    trans = paper_numbers(ModelSettings(True, FusionMode.FULL, head=HeadKind.TRANS))  # the paper's own head
+    assert trans.table == "VII" and trans.method == "LiRaFusion"
+    cp7 = paper_numbers(ModelSettings(True, FusionMode.LO, seven_classes=True))
+    assert cp7.table == "II" and cp7.nds == pytest.approx(TABLE_II.row("CenterPoint-7").values["NDS"] / 100)
+    assert paper_numbers(ModelSettings(True, FusionMode.QUERY, head=HeadKind.TRANS)) is None  # not quoted
     empty = AblationStatus("s", (), 0, 0, True)
     assert ablation_chart(empty).shape == (300, 560, 3) and "scene s" in ablation_markdown(empty)

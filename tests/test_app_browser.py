@@ -28,11 +28,12 @@ TIMEOUT_MS = 180_000  # tiny models on a shared 2-core machine, software WebGL
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     from app.frame_source import open_dataset
-    from app.models import ModelZoo
+    from app_fixtures import tiny_zoo
+
     from app.server import InspectionApp
 
     root, drive = write_tiny_dataset(tmp_path_factory.mktemp("browser"), n_scenes=1, n_keyframes=2)
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    zoo = tiny_zoo(root)
     a = InspectionApp(open_dataset(root, drive.version, zoo.input_config), zoo, port=0)
     a.start()
     yield a

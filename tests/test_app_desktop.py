@@ -25,7 +25,7 @@ def test_desktop_window_under_xvfb(tmp_path):
     root, drive = write_tiny_dataset(tmp_path, n_scenes=1, n_keyframes=2)
     shot = tmp_path / "desktop.png"
     cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {SCREEN}", sys.executable, "main.py", "desktop",
-           "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--frame", "1",
+           "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--random-init", "--frame", "1",
            "--screenshot", str(shot), "--quit-after", "150"]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)

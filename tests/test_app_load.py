@@ -1,6 +1,7 @@
 """Load: 8 browser-less tabs on one `InspectionApp`, each sending 200 random widget edits over viser's
 websocket protocol (what a browser sends), concurrently. Every tab must end showing the prediction of its
-last wanted key, with no error logged and memory bounded. Prints the figures the closing note quotes.
+last wanted key (or, for a variant the tests' zoo leaves untrained, saying so and waiting for nothing), with
+no error logged and memory bounded. Prints the figures the closing note quotes.
 
 `LIRAFUSION_LOAD_STEPS` sets the edits per tab (default 200).
 """
@@ -15,16 +16,15 @@ import time
 
 import numpy as np
 import pytest
-from app_fixtures import HeadlessTab
+from app_fixtures import HeadlessTab, tiny_zoo
 from drive_factory import write_tiny_dataset
 
 from app.client_state import ClientState
 from app.controller import Slot
 from app.frame_source import open_dataset
-from app.models import ModelZoo
 from app.prediction import ModelSettings
 from app.server import InspectionApp
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 
 CLIENTS = 8
 STEPS = int(os.environ.get("LIRAFUSION_LOAD_STEPS", "200"))
@@ -45,7 +45,7 @@ def _peak_rss_mb() -> float:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     root, drive = write_tiny_dataset(tmp_path_factory.mktemp("load"), n_scenes=2, n_keyframes=3, rain_scene=1)
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")  # random init: no committed weights needed
+    zoo = tiny_zoo(root)  # random init: no committed weights needed
     a = InspectionApp(open_dataset(root, drive.version, zoo.input_config), zoo, port=0)
     a.start()
     yield a
@@ -78,11 +78,11 @@ def _drive(tab: HeadlessTab, session, seed: int, out: dict) -> None:
     """STEPS random toggles and frame steps, a few ms apart; records the last values sent."""
     rng = np.random.default_rng(seed)
     st = ClientState()
-    radar, fusion, gate, frame = st.model.radar, st.model.fusion, st.model.gate, st.frame_index
+    radar, head, fusion, gate, frame = st.model.radar, st.model.head, st.model.fusion, st.model.gate, st.frame_index
     n_frames = len(session.ctx.source.scenes[session.state.scene_index].sample_tokens)
     p = session.panels
     for _ in range(STEPS):
-        what = rng.integers(4)
+        what = rng.integers(5)
         if what == 0:
             radar = bool(rng.integers(2))
             tab.set_value(p.model.radar, radar)
@@ -92,11 +92,14 @@ def _drive(tab: HeadlessTab, session, seed: int, out: dict) -> None:
         elif what == 2:
             gate = list(GateMode)[rng.integers(len(GateMode))]
             tab.set_value(p.model.gate, gate.value)
+        elif what == 3:
+            head = list(HeadKind)[rng.integers(len(HeadKind))]
+            tab.set_value(p.model.head, head.value)
         else:
             frame = int(np.clip(frame + rng.choice((-1, 1)), 0, n_frames - 1))
             tab.set_value(p.frames.frame, frame)
         time.sleep(rng.uniform(0.0, 0.004))  # a fast user, not a flood
-    out[seed] = (ModelSettings(radar, fusion, gate), frame)
+    out[seed] = (ModelSettings(radar, fusion, gate, head), frame)
 
 
 def test_eight_tabs_toggling_at_once(app, caplog, capfd):
@@ -119,15 +122,25 @@ def test_eight_tabs_toggling_at_once(app, caplog, capfd):
         sent_s = time.perf_counter() - t0
         assert len(final) == CLIENTS
 
+        def arrived(s, want, frame) -> bool:
+            # The head is the last one sent unless a `query` fusion overrode it later (the tab's head widget
+            # then shows the override): the state agrees with its widget and is its variant's own.
+            m = s.state.model
+            return ((m.radar, m.fusion, m.gate, s.state.frame_index) == (want.radar, want.fusion, want.gate, frame)
+                    and m.head.value == s.panels.model.head.value and m == m.normalized())
+
         for i, s in enumerate(sessions):
             want, frame = final[i]
-            assert _wait(lambda s=s, want=want, frame=frame: s.state.model == want and s.state.frame_index == frame), \
+            assert _wait(lambda s=s, want=want, frame=frame: arrived(s, want, frame)), \
                 f"tab {i}: the last edits never arrived: {s.state.model}, frame {s.state.frame_index}, not {want}, {frame}"
         for i, s in enumerate(sessions):
-            want, frame = final[i]
+            if not s.ctx.zoo.spec(s.state.model).runnable:  # untrained in the tests' zoo: nothing to wait for
+                assert s.controller.settings(Slot.A) is None and not s.controller.pending(), f"tab {i}"
+                assert "not trained" in s.status.content and s.controller.shown(Slot.A) is None
+                continue
             assert s.controller.wait_for_predictions(WAIT_S), f"tab {i}: its last toggle was never answered"
             shown = s.controller.shown(Slot.A)
-            assert shown.settings == want.canonical() and shown.sample_token == s.current_token()
+            assert shown.settings == s.state.model.canonical() and shown.sample_token == s.current_token()
             assert s.frame.sample_token == s.current_token()
         settled_s = time.perf_counter() - t0
     finally:

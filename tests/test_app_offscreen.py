@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from app_fixtures import tiny_zoo
 from drive_factory import write_tiny_dataset
 from PIL import Image
 
@@ -14,8 +15,8 @@ from app import colormap
 from app.bev import BevView, BoxLayer, render_bev
 from app.frame_source import open_dataset
 from app.gates import summary_image
-from app.headless import parse_frames, parse_settings
-from app.models import ModelZoo
+from app.headless import parse_frames, parse_settings, plan_jobs, render_frames
+from app.models import UntrainedVariant
 from app.offscreen import (
     BoxSet,
     Camera,
@@ -26,7 +27,7 @@ from app.offscreen import (
     probe_backends,
 )
 from app.prediction import ModelSettings
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 
 W, H = 480, 320
 COLOR_TOL = 60  # L1 distance in RGB that still counts as "the box colour" (antialiasing blends edges)
@@ -40,7 +41,7 @@ def dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def zoo(dataset):
     root, _ = dataset
-    return ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    return tiny_zoo(root)
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +135,7 @@ def test_render_command_writes_pngs_and_metrics(dataset, tmp_path, renderer):
     parser = build_parser()
     out = tmp_path / "renders"
     args = parser.parse_args([
-        "render", "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--frames", "1",
+        "render", "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--random-init", "--frames", "1",
         "--settings", "full:channel_constant", "early:no-radar", "--out", str(out), "--width", str(W),
         "--height", str(H), "--bev-size", "300", "--score-threshold", "0.0",
     ])
@@ -163,6 +164,17 @@ def test_bad_arguments_name_the_problem(source):
         parse_settings("full:diagonal")
     assert parse_settings("middle:channel_constant:no-radar") == ModelSettings(False, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)
     assert parse_settings("lo") == ModelSettings(True, FusionMode.LO)
+    # The head leads, or a zoo variant's name stands for head, fusion, gate and classes.
+    assert parse_settings("trans:full:channel_constant:no-radar") == ModelSettings(
+        False, FusionMode.FULL, GateMode.CHANNEL_CONSTANT, HeadKind.TRANS)
+    assert parse_settings("query") == ModelSettings(True, FusionMode.QUERY, head=HeadKind.TRANS)  # TransHead only
+    assert parse_settings("centerpoint_7") == ModelSettings(True, FusionMode.LO, seven_classes=True)
+    assert parse_settings("trans_middle_cc:no-radar").slug == "trans_middle_cc-no-radar"
+    assert parse_settings("ezfusion_lr").variant.name == "ezfusion_lr"
+    with pytest.raises(ValueError, match="a fusion must follow the head"):
+        parse_settings("trans")
+    with pytest.raises(ValueError, match="only radar / no-radar may follow"):
+        parse_settings("full_cs:channel_constant")
     assert parse_frames("0,2-3", 5) == [0, 2, 3]
     with pytest.raises(ValueError, match="out of range"):
         parse_frames("7", 2)
@@ -170,6 +182,20 @@ def test_bad_arguments_name_the_problem(source):
 
     with pytest.raises(DatasetError, match="no scene named"):
         source.scene_index("scene-9999")
+
+
+def test_render_refuses_an_untrained_variant_with_its_training_command(dataset, zoo, source, tmp_path, caplog):
+    from commands import main
+
+    jobs = plan_jobs(source, [source.scenes[0].name], "0", [parse_settings("trans:full"), parse_settings("lo")])
+    with pytest.raises(UntrainedVariant, match="trans_full_cs is not trained .* --preset tiny --head trans --fusion full"):
+        render_frames(source, zoo, jobs, tmp_path / "out")
+    assert not (tmp_path / "out").exists(), "nothing is written before the check"
+    root, drive = dataset
+    rc = main(["render", "--dataroot", str(root), "--version", drive.version, "--preset", "tiny", "--settings",
+               "futr3d_lr", "full", "--out", str(tmp_path / "cli")])
+    assert rc == 2 and "futr3d_lr is not trained" in caplog.text and "python main.py train --preset tiny" in caplog.text
+    assert not (tmp_path / "cli").exists()
 
 
 def test_missing_backend_message_names_packages():

@@ -16,7 +16,7 @@ from app.metrics_panel import ClassRow, FrameSummary, FrameTable, LatencyRow, su
 from app.prediction import GateArrays, ModelSettings, Prediction
 from app.scene_draw import SEGMENTS_PER_BOX, box_segments, filter_boxes
 from lirafusion.classes import CLASS_INDEX
-from lirafusion.config import FusionMode, GateMode
+from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.model.timings import StageTimings
 
@@ -89,6 +89,13 @@ def test_settings_are_named_by_their_zoo_variant():
     assert ModelSettings(True, FusionMode.LO).slug == "lo-no-radar"
     assert ModelSettings(False, FusionMode.MIDDLE).label == "middle_cs, radar OFF"
     assert ModelSettings(True, FusionMode.LO).label == "lo"
+    # Head and classes are part of the variant: other weights, another cache entry and file name.
+    trans = ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_CONSTANT, HeadKind.TRANS)
+    assert trans.slug == "trans_full_cc-radar" and InferenceKey.of("t", trans) != InferenceKey.of("t", ModelSettings(
+        True, FusionMode.FULL, GateMode.CHANNEL_CONSTANT))
+    assert ModelSettings(True, FusionMode.LO, seven_classes=True).label == "centerpoint_7"
+    assert ModelSettings(False, FusionMode.QUERY).canonical() == ModelSettings(False, FusionMode.QUERY, head=HeadKind.TRANS)
+    assert ModelSettings(False, FusionMode.PAINT, GateMode.CHANNEL_CONSTANT).label == "ezfusion_lr, radar OFF"
 
 
 def test_worker_survives_a_failing_prediction():

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from app_fixtures import ctx, server  # noqa: F401 (pytest fixtures)
+from app_fixtures import ctx, server, tiny_zoo  # noqa: F401 (pytest fixtures)
 from drive_factory import write_tiny_dataset
 
 from app import scene_draw
@@ -19,8 +19,8 @@ from app.frame_source import open_dataset
 from app.models import ModelZoo
 from app.prediction import ModelSettings
 from app.viewer_session import ViewerSession
-from lirafusion.config import FusionMode, GateMode
-from lirafusion.zoo import variant_for
+from lirafusion.config import FusionMode, GateMode, HeadKind
+from lirafusion.zoo import APP_VARIANTS, BASELINES, VARIANTS, heads_for, variant_for
 
 WAIT_S = 120  # tiny models take well under a second alone; the shared 2-core machine can be busy
 
@@ -108,19 +108,39 @@ def test_display_toggles_redraw_without_inference(session, server, ctx):
 
 def test_toggles_select_the_matching_model(ctx):
     zoo = ctx.zoo
-    for mode in FusionMode:
-        for gate in GateMode:
-            for radar in (True, False):
-                spec = zoo.spec(ModelSettings(radar, mode, gate))
-                assert spec.variant == variant_for(mode, gate)
-                assert spec.variant.fusion is mode
-                assert spec.checkpoint is None and "random init" in spec.name
-                assert spec.name.startswith(f"tiny/{spec.variant.name} ")
+    canonical = {}
+    for head in HeadKind:
+        for mode in FusionMode:
+            for gate in GateMode:
+                for seven in (False, True):
+                    for radar in (True, False):
+                        settings = ModelSettings(radar, mode, gate, head, seven)
+                        spec = zoo.spec(settings)
+                        v = spec.variant
+                        assert v == variant_for(mode, gate, head, seven) and v.fusion is mode
+                        assert spec.checkpoint is None and spec.name.startswith(f"tiny/{v.name} ")
+                        # The tests' zoo: the six CenterHead variants at random init, the others untrained.
+                        assert spec.runnable == (v in VARIANTS)
+                        assert ("random init" if v in VARIANTS else "(not trained)") in spec.name
+                        c = settings.canonical()
+                        assert c.variant == v and ModelSettings.of_variant(v, c.radar) == c
+                        assert settings.normalized().variant == v and settings.normalized().radar == radar
+                        canonical.setdefault(v.name, set()).add(c)
+    # One variant per choice, every variant some choice, and one cache entry per (variant, radar fed).
+    assert set(canonical) == {v.name for v in APP_VARIANTS}
+    assert all(len(cs) == (2 if ModelSettings.of_variant(variant_for(*_fields(cs))).fusion.uses_radar else 1)
+               for cs in canonical.values())
+    assert ctx.untrained == tuple(v.name for v in APP_VARIANTS if v not in VARIANTS)
     # Radar off is the same weights, fed differently; gates do not exist without middle fusion.
     assert zoo.spec(ModelSettings(False)) == zoo.spec(ModelSettings(True))
     assert ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_CONSTANT).canonical() == \
         ModelSettings(True, FusionMode.EARLY, GateMode.CHANNEL_SPECIFIC).canonical()
     assert ModelSettings(True, FusionMode.LO).canonical() == ModelSettings(False, FusionMode.LO).canonical()
+
+
+def _fields(settings):
+    s = next(iter(settings))
+    return s.fusion, s.gate, s.head, s.seven_classes
 
 
 def test_zoo_checkpoint_backs_its_variant(tmp_path):
@@ -138,11 +158,87 @@ def test_zoo_checkpoint_backs_its_variant(tmp_path):
         ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is None
     loaded = zoo.model(spec)
     assert loaded.config == cfg
+    # A TransHead checkpoint backs its TransHead toggle only; the CenterHead one beside it is another model.
+    trans = preset("tiny", fusion=FusionMode.MIDDLE, gate=GateMode.CHANNEL_CONSTANT, head="trans")
+    save_checkpoint(tmp_path / "trans_middle_cc" / "model", build_detector(trans), trans)
+    spec = zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT, HeadKind.TRANS))
+    assert spec.checkpoint == tmp_path / "trans_middle_cc" / "model" and spec.variant.name == "trans_middle_cc"
+    assert zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint.parent.name == "middle_cc"
+    assert not zoo.spec(ModelSettings(True, FusionMode.FULL, head=HeadKind.TRANS)).runnable  # no folder, no random init
+    user = ModelZoo("tiny", checkpoint=tmp_path / "trans_middle_cc", zoo_dir=tmp_path / "none")
+    assert user.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT, HeadKind.TRANS)).runnable
+    assert not user.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).runnable
+    assert user.runnable_variants() == (spec.variant,)
     user = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc" / "model.json", zoo_dir=tmp_path / "none")
     assert user.spec(ModelSettings(False, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is not None
     assert user.spec(ModelSettings(True, FusionMode.FULL)).checkpoint is None
     folder = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc", zoo_dir=tmp_path / "none")  # a zoo variant's folder
     assert folder.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint == tmp_path / "middle_cc" / "model"
+
+
+def test_an_untrained_variant_says_so_and_the_tab_keeps_serving(session, server, ctx):
+    runs, gt = ctx.worker.runs, len(session.frame.gt)
+    session.panels.model.head.value = "trans"  # trans_full_cs: not trained in the tests' zoo
+    m, info = session.panels.model, ctx.zoo.describe(session.state.model)
+    assert session.state.model == ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_SPECIFIC, HeadKind.TRANS)
+    assert info.variant.name == "trans_full_cs" and not info.spec.runnable
+    # The panel names the variant, its folder, and the commands that train and publish it.
+    text = m.info.content
+    assert "**variant `trans_full_cs` is not trained**" in text and str(ctx.zoo.zoo_dir / "trans_full_cs") in text
+    assert info.train_command in text and info.train_command.startswith(
+        "python main.py train --preset tiny --head trans --fusion full") and info.publish_command in text
+    assert "not trained" in session.status.content and "computing" not in session.status.content
+    # Nothing asked, nothing awaited, no boxes; points and ground truth stay.
+    assert session.controller.settings(Slot.A) is None and not session.controller.pending()
+    assert node(server, "/boxes/pred") is None and session.visible_boxes(Slot.A) is None
+    assert node(server, "/boxes/gt").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * gt
+    assert node(server, scene_draw.NODE_LIDAR) is not None
+    assert "not trained" in session.panels.metrics.frame.content and "not trained" in session.panels.gates.caption.content
+    assert "model: none" in session.panels.frames.info.content and "computing" not in session.panels.frames.info.content
+    session.on_scene_metrics()
+    assert "not trained" in session.panels.metrics.scene.content
+    session.panels.compare.compare.value = True  # B (radar off) has weights; A has none
+    assert "nothing to compare: A = `trans_full_cs` not trained" in session.panels.compare.text.content
+    session.panels.compare.compare.value = False
+    # Browsing goes on: each frame draws its points and ground truth, and playback never waits.
+    session.panels.frames.step.value = "next ▶"
+    assert session.state.frame_index == 1 and session.controller.wait_for_predictions(1) is False
+    assert node(server, "/boxes/gt").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * len(session.frame.gt)
+    assert ctx.worker.runs == runs and ctx.worker.failures == 0, "an untrained variant runs no model"
+    # Back to a variant with weights: its detections come.
+    session.panels.model.head.value = "center"
+    assert session.controller.settings(Slot.A) == session.state.model
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert session.controller.shown(Slot.A).model_name.startswith("tiny/full_cs ")
+    assert "variant `full_cs`: **random init**" in m.info.content and info.train_command not in m.info.content
+
+
+def test_the_baseline_selector_sets_head_fusion_and_classes(session):
+    m = session.panels.model
+    for v in BASELINES:
+        m.baseline.value = v.baseline
+        st = session.state.model
+        assert st.variant == v and (st.head, st.fusion, st.seven_classes) == (v.head, v.fusion, v.seven_classes)
+        assert (m.head.value, m.fusion.value) == (v.head.value, v.fusion.value)
+        assert f"`tiny/{v.name} (not trained)`" in m.info.content  # no baseline is random-init in the tests' zoo
+    # Head and fusion by hand: the selector names the baseline they make, `none` for LiRaFusion's variants.
+    m.fusion.value = "full"
+    assert m.baseline.value == "none" and not session.state.model.seven_classes  # no 7-class full model
+    m.fusion.value = "lo"
+    assert m.baseline.value == "none" and session.state.model.variant.name == "lo"  # 10 classes: not CenterPoint-7
+    m.head.value = "trans"
+    assert m.baseline.value == "FUTR3D-LO" and session.state.model.variant.name == "trans_lo"
+    m.head.value, m.fusion.value = "center", "paint"
+    assert m.baseline.value == "EZFusion-LR*"
+    m.fusion.value = "query"  # FUTR3D-LR's radar is read by the TransHead's queries: the head follows
+    assert m.head.value == "trans" and m.baseline.value == "FUTR3D-LR"
+    assert heads_for("query") == (HeadKind.TRANS,) and "with the trans head only" in m.info.content
+    m.head.value = "center"  # refused: the widget shows the head the variant has
+    assert m.head.value == "trans" and session.state.model.head is HeadKind.TRANS
+    m.baseline.value = "none"  # LiRaFusion on the current head
+    assert session.state.model.variant.name == "trans_full_cs" and m.fusion.value == "full"
+    m.head.value = "center"
+    assert session.state.model == ModelSettings() and session.controller.wait_for_predictions(WAIT_S)
 
 
 def test_gui_toggles_change_model_and_radar_input(session, server):
@@ -276,7 +372,7 @@ def test_each_tab_has_its_own_session(dataset):
     from app.server import InspectionApp
 
     root, drive = dataset
-    zoo = ModelZoo("tiny", zoo_dir=root / "no-zoo")
+    zoo = tiny_zoo(root)
     app = InspectionApp(open_dataset(root, drive.version, zoo.input_config), zoo, port=0)
     url = app.start()
     assert url.startswith("http://127.0.0.1:")

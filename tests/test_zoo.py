@@ -3,17 +3,51 @@
 from __future__ import annotations
 
 import json
+import shlex
 import shutil
 
 import pytest
 from drive_factory import write_tiny_dataset
 
-from commands import main
-from lirafusion.config import FusionMode, GateMode, preset
+from commands import build_parser, main
+from lirafusion.config import FusionMode, GateMode, HeadKind, preset
 from lirafusion.train import TrainConfig, train
-from lirafusion.zoo import VARIANTS, publish, variant_for
+from lirafusion.zoo import (
+    APP_VARIANTS,
+    BASELINES,
+    KNOWN_VARIANTS,
+    TRANS_SCHEDULE,
+    VARIANTS,
+    ZOO_SCHEDULE,
+    baseline_variant,
+    checkpoint_dir,
+    heads_for,
+    publish,
+    train_command,
+    variant_for,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+
+# name -> (head, fusion, gate, seven classes, the paper's baseline name): the zoo's table (README "Model zoo").
+TABLE = {
+    "lo": ("center", "lo", "channel_specific", False, None),
+    "early": ("center", "early", "channel_specific", False, None),
+    "middle_cs": ("center", "middle", "channel_specific", False, None),
+    "middle_cc": ("center", "middle", "channel_constant", False, None),
+    "full_cs": ("center", "full", "channel_specific", False, None),
+    "full_cc": ("center", "full", "channel_constant", False, None),
+    "trans_lo": ("trans", "lo", "channel_specific", False, "FUTR3D-LO"),
+    "trans_early": ("trans", "early", "channel_specific", False, None),
+    "trans_middle_cs": ("trans", "middle", "channel_specific", False, None),
+    "trans_middle_cc": ("trans", "middle", "channel_constant", False, None),
+    "trans_full_cs": ("trans", "full", "channel_specific", False, None),
+    "trans_full_cc": ("trans", "full", "channel_constant", False, None),
+    "futr3d_lr": ("trans", "query", "channel_specific", False, "FUTR3D-LR"),
+    "ezfusion_lr": ("center", "paint", "channel_specific", False, "EZFusion-LR*"),
+    "trans_ezfusion_lr": ("trans", "paint", "channel_specific", False, "EZFusion-LR* (TransHead)"),
+    "centerpoint_7": ("center", "lo", "channel_specific", True, "CenterPoint-7"),
+}
 
 
 def test_variants_cover_the_app_toggles():
@@ -27,6 +61,87 @@ def test_variants_cover_the_app_toggles():
     assert "--epochs 3 --bf16 --seed 0" in train_command(VARIANTS[0])
     with pytest.raises(ValueError):
         publish("/nonexistent", "bogus")
+
+
+def test_the_zoo_table():
+    got = {v.name: (v.head.value, v.fusion.value, v.gate.value, v.seven_classes, v.baseline) for v in APP_VARIANTS}
+    assert got == TABLE
+    assert len({v.name for v in KNOWN_VARIANTS}) == len(KNOWN_VARIANTS)
+    assert [v.name for v in VARIANTS] == ["lo", "early", "middle_cs", "middle_cc", "full_cs", "full_cc"]  # committed
+    assert [v.baseline for v in BASELINES] == ["FUTR3D-LO", "FUTR3D-LR", "EZFusion-LR*", "EZFusion-LR* (TransHead)",
+                                                "CenterPoint-7"]
+    assert all(baseline_variant(v.baseline) is v for v in BASELINES)
+    with pytest.raises(ValueError, match="no baseline"):
+        baseline_variant("PointPillars")
+
+
+def test_every_head_fusion_gate_and_classes_choice_is_one_variant():
+    reached = {}
+    for head in HeadKind:
+        for fusion in FusionMode:
+            for gate in GateMode:
+                for seven in (False, True):
+                    v = variant_for(fusion, gate, head, seven)
+                    assert v in APP_VARIANTS and v.fusion is fusion
+                    assert v.head is head or heads_for(fusion) == (v.head,)  # query: the TransHead only
+                    assert v.gate is gate or not fusion.middle_fusion
+                    assert v.seven_classes == (seven and (v.head, fusion) == (HeadKind.CENTER, FusionMode.LO))
+                    reached.setdefault(v.name, set()).add((head, fusion, gate, seven))
+    assert set(reached) == {v.name for v in APP_VARIANTS}, "every variant is some choice"
+    for v in APP_VARIANTS:  # and its own fields choose it back
+        assert variant_for(v.fusion, v.gate, v.head, v.seven_classes) is v
+    assert heads_for(FusionMode.QUERY) == (HeadKind.TRANS,) and heads_for("paint") == (HeadKind.CENTER, HeadKind.TRANS)
+    assert variant_for("query", "channel_constant").name == "futr3d_lr"  # the CenterHead cannot read query radar
+    assert variant_for("full", "channel_constant", "center", seven_classes=True).name == "full_cc"  # no 7-class full
+
+
+def test_untrained_variants_say_how_to_train_them(tmp_path):
+    assert all(checkpoint_dir(v, tmp_path) is None for v in KNOWN_VARIANTS)  # an empty zoo: nothing trained
+    assert train_command(by_name("full_cs")) == (
+        f"python main.py train --preset lite --fusion full --gate channel_specific {ZOO_SCHEDULE} --out runs/full_cs")
+    assert train_command(by_name("trans_full_cc")) == (
+        "python main.py train --preset lite --head trans --fusion full --gate channel_constant "
+        f"{ZOO_SCHEDULE} {TRANS_SCHEDULE} --out runs/trans_full_cc")
+    assert train_command(by_name("centerpoint_7")) == (
+        f"python main.py train --preset lite --fusion lo --gate channel_specific --seven-classes {ZOO_SCHEDULE} "
+        "--out runs/centerpoint_7")
+    parser = build_parser()
+    for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
+        args = parser.parse_args(shlex.split(train_command(v))[2:])
+        assert (args.head, args.fusion, args.gate, args.seven_classes, args.out) == (
+            v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{v.name}")
+        assert (args.schedule == "step") == (v.head is HeadKind.TRANS)
+
+
+def by_name(name):
+    return next(v for v in KNOWN_VARIANTS if v.name == name)
+
+
+def _finished_run(run, cfg):
+    """The files `publish` reads of a finished run, without training one."""
+    from lirafusion.eval.validation import ValidationResult, write_history
+    from lirafusion.model.checkpoint import save_checkpoint
+    from lirafusion.model.detector import build_detector
+    from lirafusion.run_files import HISTORY_FILE, RUN_LOG
+
+    save_checkpoint(run / "model", build_detector(cfg), cfg, extra={"val": {"epoch": 1}})
+    (run / RUN_LOG).write_text("validation epoch 1\n")
+    write_history(run / HISTORY_FILE, [ValidationResult(0.1, 0.2, {}, epoch=1, step=1)])
+    return run
+
+
+def test_publish_takes_the_new_names_and_only_their_own_runs(tmp_path):
+    run = _finished_run(tmp_path / "run", preset("tiny", "lo"))
+    with pytest.raises(ValueError, match="head center, fusion lo, 10 classes, zoo variant trans_lo is head trans"):
+        publish(run, "trans_lo", zoo=tmp_path / "zoo")
+    with pytest.raises(ValueError, match="7 classes"):
+        publish(run, "centerpoint_7", zoo=tmp_path / "zoo")
+    with pytest.raises(FileNotFoundError, match="not a finished run"):  # a known name: the run is what is missing
+        publish(tmp_path / "nothing", "futr3d_lr", zoo=tmp_path / "zoo")
+    seven = _finished_run(tmp_path / "run7", preset("tiny", "lo", seven_classes=True))
+    assert checkpoint_dir(by_name("centerpoint_7"), publish(seven, "centerpoint_7", zoo=tmp_path / "zoo").parent)
+    assert checkpoint_dir(by_name("lo"), publish(run, "lo", zoo=tmp_path / "zoo").parent)
+    assert checkpoint_dir(by_name("trans_lo"), tmp_path / "zoo") is None
 
 
 def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
