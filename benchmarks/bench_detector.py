@@ -1,7 +1,20 @@
-"""Detector latency per stage and end to end, per preset, fusion variant and arithmetic mode.
+"""Detector latency per stage and end to end, per preset, head, fusion variant (the paper's four and its
+baselines paint / query) and arithmetic mode.
 
-    .venv/bin/python benchmarks/bench_detector.py [--presets lite nuscenes] [--variants lo early middle full]
-        [--modes fp32 bf16 bf16_cl compile bf16_cl_compile] [--frames 20] [--threads 2] [--checkpoint CKPT]
+    .venv/bin/python benchmarks/bench_detector.py [--presets lite nuscenes] [--heads center trans]
+        [--variants lo early middle full paint query] [--modes fp32 bf16 bf16_cl compile bf16_cl_compile]
+        [--frames 20] [--threads 2] [--checkpoint CKPT]
+
+The baselines beside LiDAR-only and LiRaFusion, both heads, fp32 and the bf16 fast mode, kept short (a
+lite frame takes ~1-3 s here, a nuscenes one 10-20 s; each model runs 2 warm-up frames first):
+
+    .venv/bin/python benchmarks/bench_detector.py --presets lite --variants lo full paint query \
+        --modes fp32 bf16_cl --frames 4
+    .venv/bin/python benchmarks/bench_detector.py --presets nuscenes --variants paint query \
+        --modes fp32 bf16_cl --frames 2
+
+`query` (FUTR3D-LR) exists with the TransHead only and is skipped for the CenterHead; `nuscenes_center`
+has no TransHead setting.
 
 Frames come from the simulator's `demo` dataset (generated on first use) with each preset's own
 sweep counts; without the simulator, synthetic frames (ground plane + box surfaces, sweep-sized).
@@ -9,7 +22,8 @@ Each frame runs alone (batch 1) after warm-up; the script prints medians over `-
 "End to end" is Frame -> Detections: batching, voxelization, every stage, decoding.
 
 Accuracy of a mode is its dense-part output against fp32 on the same frames: the largest change
-of any heatmap score (sigmoid) and the relative L2 change of the regression maps. A mode counts
+of any heatmap score (sigmoid) and the relative L2 change of the regression maps (TransHead: of
+any last-layer class score, and of the box codes). A mode counts
 as accurate when the score change stays under ACCURATE_SCORE_DELTA. Random weights are a weak
 check (docs/design.md §5): pass `--checkpoint` to measure on trained weights.
 """
@@ -28,12 +42,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from lirafusion.config import DetectorConfig, FusionMode, GateMode, preset  # noqa: E402
+from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind, Preset, preset  # noqa: E402
 from lirafusion.data.frame import Frame, GroundTruth  # noqa: E402
 from lirafusion.data.schema import LIDAR, RADAR  # noqa: E402
 from lirafusion.model.center_head import HEAD_OUTPUTS  # noqa: E402
 from lirafusion.model.detector import LiRaFusionDetector, build_detector  # noqa: E402
 from lirafusion.model.inputs import frames_to_batch  # noqa: E402
+from lirafusion.model.trans_head import TransPreds  # noqa: E402
 from lirafusion.precision import Precision  # noqa: E402
 
 # A score moved by less than this is far below the 0.1 decode threshold and NMS decisions.
@@ -93,13 +108,14 @@ def demo_frames(cfg: DetectorConfig, n: int) -> list[Frame] | None:
     return [loader.frame(t) for t in tokens[start:start + n]]
 
 
-def _dense_outputs(model: LiRaFusionDetector, frame: Frame) -> list[dict[str, torch.Tensor]]:
-    """The head's raw maps for one frame (for the accuracy comparison)."""
+def _dense_outputs(model: LiRaFusionDetector, frame: Frame):
+    """The head's raw outputs for one frame (for the accuracy comparison): CenterHead maps per task as
+    (scores, regression) pairs, or the TransHead's last-layer (class scores, box codes)."""
     batch = frames_to_batch([frame], model.config.input)
     if not model.fusion_mode.uses_radar:
         batch = batch.without_radar()
     with torch.no_grad():
-        vox = model.voxelize_lidar(model.lidar_points(batch))
+        vox = model.voxelize_lidar(model.lidar_points(batch))  # paint: the painted points
         bev = model.sparse_encoder(model.lidar_features(vox), vox.coords, 1)
         canvas = model.radar_canvas(model.voxelize_radar(batch.radar), 1, bev) if model.radar_stream is not None else None
         if model._channels_last:
@@ -107,18 +123,19 @@ def _dense_outputs(model: LiRaFusionDetector, frame: Frame) -> list[dict[str, to
             canvas = None if canvas is None else canvas.contiguous(memory_format=torch.channels_last)
         with model._autocast():
             fn = model._dense_fn or model._dense
-            preds, _ = fn(bev, canvas)
-    return [{k: v.float() for k, v in p.items()} for p in preds]
+            preds, _ = fn(bev, canvas, model.head_radar(batch))
+    if isinstance(preds, TransPreds):
+        return [(preds.logits[-1].float().sigmoid(), preds.codes[-1].float())]
+    return [(p["heatmap"].float().sigmoid(), torch.cat([p[k].float() for k in HEAD_OUTPUTS], 1)) for p in preds]
 
 
-def accuracy(ref: list[list[dict]], got: list[list[dict]]) -> tuple[float, float]:
+def accuracy(ref: list[list[tuple]], got: list[list[tuple]]) -> tuple[float, float]:
+    """(largest score change, largest relative L2 change of the regression outputs) over frames and tasks."""
     score_delta, rel = 0.0, []
     for r_frame, g_frame in zip(ref, got):
-        for r, g in zip(r_frame, g_frame):
-            score_delta = max(score_delta, float((r["heatmap"].sigmoid() - g["heatmap"].sigmoid()).abs().max()))
-            rr = torch.cat([r[k] for k in HEAD_OUTPUTS], 1)
-            gg = torch.cat([g[k] for k in HEAD_OUTPUTS], 1)
-            rel.append(float((rr - gg).norm() / rr.norm().clamp(min=1e-12)))
+        for (r_score, r_reg), (g_score, g_reg) in zip(r_frame, g_frame):
+            score_delta = max(score_delta, float((r_score - g_score).abs().max()))
+            rel.append(float((r_reg - g_reg).norm() / r_reg.norm().clamp(min=1e-12)))
     return score_delta, max(rel)
 
 
@@ -143,7 +160,8 @@ def time_models(models: dict[str, LiRaFusionDetector], frames: list[Frame]) -> d
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["lite", "nuscenes"])
-    ap.add_argument("--variants", nargs="+", default=[m.value for m in FusionMode])
+    ap.add_argument("--heads", nargs="+", default=[k.value for k in HeadKind], choices=[k.value for k in HeadKind])
+    ap.add_argument("--variants", nargs="+", default=[m.value for m in FusionMode], choices=[m.value for m in FusionMode])
     ap.add_argument("--gate", default=GateMode.CHANNEL_SPECIFIC.value)
     ap.add_argument("--modes", nargs="+", default=["fp32", "bf16", "bf16_cl", "bf16_cl_compile"], choices=list(MODES))
     ap.add_argument("--frames", type=int, default=20, help="timed frames (after warm-up)")
@@ -164,16 +182,19 @@ def main() -> int:
         frames = frames or synthetic_frames(base, n)
         print(f"\n== preset {preset_name}: {len(frames)} {source} frames, LiDAR {int(np.median([len(f.lidar) for f in frames]))} "
               f"points, radar {int(np.median([len(f.radar) for f in frames]))} points (medians)")
-        for variant in args.variants:
+        runs = [(h, v) for h in args.heads for v in args.variants
+                if not (FusionMode(v).needs_trans_head and h != HeadKind.TRANS.value)
+                and not (h == HeadKind.TRANS.value and preset_name == Preset.NUSCENES_CENTER.value)]
+        for head, variant in runs:
             if args.checkpoint is not None:
                 from lirafusion.model.checkpoint import load_checkpoint
 
                 ref_model, cfg = load_checkpoint(args.checkpoint)
-                if cfg.preset != preset_name or cfg.fusion.mode.value != variant:
+                if cfg.preset != preset_name or cfg.fusion.mode.value != variant or cfg.head_kind.value != head:
                     continue
                 state = ref_model.state_dict()
             else:
-                cfg = preset(preset_name, fusion=variant, gate=args.gate)
+                cfg = preset(preset_name, fusion=variant, gate=args.gate, head=head)
                 torch.manual_seed(0)
                 state = build_detector(cfg).state_dict()
             reference = build_detector(cfg).eval()
@@ -198,7 +219,7 @@ def main() -> int:
                 delta, rel = accuracy(ref_outputs, [_dense_outputs(model, f) for f in frames[:3]])
                 rows.append((mode, timed[mode][1], timed[mode][0], delta, rel, compile_s[mode]))
             # Shared machines: the load average says how much of the 2 cores this run really had.
-            print(f"\n-- {preset_name} / {variant}" + (f" / {args.gate}" if FusionMode(variant).middle_fusion else "")
+            print(f"\n-- {preset_name} / {head} / {variant}" + (f" / {args.gate}" if FusionMode(variant).middle_fusion else "")
                   + f"   (load average {os.getloadavg()[0]:.1f})")
             names = list(dict.fromkeys(k for r in rows for k in r[2] if k != "total"))
             print(f"{'mode':<16}{'e2e ms':>8}  " + "".join(f"{k[:12]:>13}" for k in names) + f"{'score d':>9}{'rel L2':>9}{'compile s':>10}")
@@ -209,11 +230,11 @@ def main() -> int:
             best = min(accurate, key=lambda r: r[1])
             fp32 = next((r[1] for r in rows if r[0] == "fp32"), float("nan"))
             print(f"fastest accurate mode: {best[0]} ({best[1]:.1f} ms end to end; fp32 {fp32:.1f} ms)")
-            summary.append((preset_name, variant, fp32, best[0], best[1], os.getloadavg()[0]))
+            summary.append((preset_name, head, variant, fp32, best[0], best[1], os.getloadavg()[0]))
     print(f"\n== summary: median end-to-end ms per frame, {args.threads} threads")
-    print(f"{'preset':<10}{'variant':<9}{'fp32':>9}  {'fastest accurate':<18}{'ms':>8}{'load':>7}")
-    for p, v, f, m, b, load in summary:
-        print(f"{p:<10}{v:<9}{f:>9.1f}  {m:<18}{b:>8.1f}{load:>7.1f}")
+    print(f"{'preset':<10}{'head':<8}{'variant':<9}{'fp32':>9}  {'fastest accurate':<18}{'ms':>8}{'load':>7}")
+    for p, h, v, f, m, b, load in summary:
+        print(f"{p:<10}{h:<8}{v:<9}{f:>9.1f}  {m:<18}{b:>8.1f}{load:>7.1f}")
     return 0
 
 

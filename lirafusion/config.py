@@ -4,7 +4,8 @@
 LiRaFusion code's `lidar_radar_lirafusion_futr3d.py` config), `preset("nuscenes_center")` its
 CenterHead setting (`centerpoint_7.py`: ±54 m, 0.075 m voxels, DCN heads); `lite` trades resolution
 and channels for speed on 2 CPU cores; `tiny` exists for tests. Every variant of the paper's
-ablation is the same config with another `FusionMode` / `GateMode`.
+ablation is the same config with another `FusionMode` / `GateMode`; so are its baselines (EZFusion-LR*'s
+radar painting, FUTR3D-LR's radar-reading queries; docs/design.md §1 "Baselines").
 """
 
 from __future__ import annotations
@@ -22,12 +23,16 @@ from lirafusion.errors import ConfigError
 
 
 class FusionMode(str, Enum):
-    """Which of the paper's fusion stages a model uses (its ablation table)."""
+    """Which of the paper's fusion stages a model uses (its ablation table), or which of its baselines
+    (docs/design.md §1 "Baselines")."""
 
     LO = "lo"  # LiDAR only: mean voxel encoder, no radar
     EARLY = "early"  # joint voxel encoder over stacked LiDAR + radar points, no radar BEV stream
     MIDDLE = "middle"  # LiDAR-only voxels + radar pillar stream, gated fusion of the two BEV maps
     FULL = "full"  # early + middle: LiRaFusion
+    # Baselines: neither early nor middle fusion, and no gates.
+    PAINT = "paint"  # EZFusion-LR*: a radar pillar BEV gathered per LiDAR point (5 + C columns), LiDAR-only detector
+    QUERY = "query"  # FUTR3D-LR: the TransHead's queries read their nearest radar points (TransHead only)
 
     @property
     def early_fusion(self) -> bool:
@@ -40,6 +45,16 @@ class FusionMode(str, Enum):
     @property
     def uses_radar(self) -> bool:
         return self is not FusionMode.LO
+
+    @property
+    def baseline(self) -> bool:
+        """One of the paper's baselines rather than a row of its ablation (lo / early / middle / full)."""
+        return self in (FusionMode.PAINT, FusionMode.QUERY)
+
+    @property
+    def needs_trans_head(self) -> bool:
+        """The radar reaches the model only through the TransHead's queries."""
+        return self is FusionMode.QUERY
 
 
 class GateMode(str, Enum):
@@ -176,6 +191,31 @@ class RadarStreamConfig:
 class FusionConfig:
     mode: FusionMode
     gate: GateMode
+
+
+@dataclass(frozen=True)
+class PaintConfig:
+    """EZFusion-LR*'s radar painting (FusionMode.PAINT; docs/design.md §1 "Baselines"): radar pillars on their
+    own coarse grid -> pillar feature net -> BEV canvas, whose cell under each LiDAR point is appended to it."""
+
+    pillar: VoxelConfig  # z size = the whole z range: one cell per pillar
+    pfn_channels: tuple[int, int]  # the last is the painted feature width (5 + it point columns)
+
+    def __post_init__(self) -> None:
+        _check_int(self, "pfn_channels", 1, MAX_CHANNELS)
+
+
+@dataclass(frozen=True)
+class QueryRadarConfig:
+    """FUTR3D-LR's radar branch of the TransHead (FusionMode.QUERY; docs/design.md §1 "Baselines"): a point-wise
+    MLP over each radar return, and per decoder layer each query's `top_k` nearest returns."""
+
+    point_channels: int  # the MLP's width = the radar feature each query reads (FUTR3D's radar_dims)
+    top_k: int  # nearest radar points per query and layer (FUTR3D's radar_topk)
+
+    def __post_init__(self) -> None:
+        _check_int(self, "point_channels", 1, MAX_CHANNELS)
+        _check_int(self, "top_k", 1, 1024)
 
 
 @dataclass(frozen=True)
@@ -316,6 +356,10 @@ class DetectorConfig:
     # Added with the TransHead; configs saved before (the zoo's) load as CenterHead models (`_from_jsonable`).
     head_kind: HeadKind = HeadKind.CENTER
     trans_head: TransHeadConfig | None = None
+    # The baselines' radar settings, each set exactly when its fusion mode is (a config describes what is
+    # built); added with them, so older configs load with both null.
+    paint: PaintConfig | None = None
+    query_radar: QueryRadarConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.head_kind, HeadKind):
@@ -331,13 +375,43 @@ class DetectorConfig:
             if self.neck is not None or self.head is not None:
                 raise ConfigError("DetectorConfig: neck and head (SECONDFPN / CenterHead settings) must be null for "
                                   "head_kind 'trans'; its FPN and head sizes are in trans_head")
+        mode = self.fusion.mode
+        for name, value, wanted in (("paint", self.paint, FusionMode.PAINT), ("query_radar", self.query_radar, FusionMode.QUERY)):
+            if (value is not None) != (mode is wanted):
+                raise ConfigError(f"DetectorConfig: {name} must be set exactly when fusion.mode is {wanted.value!r} "
+                                  f"(fusion.mode {mode.value!r}, {name} {'set' if value is not None else 'null'})")
         # The dense voxel grid the sparse encoder and the BEV maps are sized by.
         r = self.input.point_range
-        for stream, cfg in (("lidar.voxel", self.lidar.voxel), ("radar.pillar", self.radar.pillar)):
+        grids = [("lidar.voxel", self.lidar.voxel), ("radar.pillar", self.radar.pillar)]
+        if self.paint is not None:
+            grids.append(("paint.pillar", self.paint.pillar))
+        for stream, cfg in grids:
             cells = [round((r[i + 3] - r[i]) / cfg.voxel_size[i]) for i in range(3)]
             if max(cells) > MAX_GRID_CELLS:
                 raise ConfigError(f"{stream}.voxel_size {cfg.voxel_size} over input.point_range {r} gives a "
                                   f"{' x '.join(map(str, cells))} grid; at most {MAX_GRID_CELLS} cells per axis")
+        if self.paint is not None:
+            size = self.paint.pillar.voxel_size
+            cells = [round((r[i + 3] - r[i]) / size[i]) for i in range(3)]
+            if cells[2] != 1:
+                raise ConfigError(f"paint.pillar.voxel_size z {size[2]} gives {cells[2]} cells over the z range "
+                                  f"{r[2]}..{r[5]}; painting pillars span it in one cell")
+            # The grid rounds the cell count (grid_shape): rounded down, the range's far strip has no pillar,
+            # and its LiDAR points would silently get no radar feature.
+            short = [("x", "y")[i] for i in range(2) if cells[i] * size[i] < (r[i + 3] - r[i]) - 1e-6]
+            if short:
+                raise ConfigError(f"paint.pillar.voxel_size {size} leaves part of input.point_range {r} outside the "
+                                  f"pillar grid along {', '.join(short)}; choose a size whose cell count rounds up")
+
+    def check_fusion_head(self) -> None:
+        """Raise ValueError unless the fusion mode works with the head (FUTR3D-LR's radar needs the TransHead).
+
+        Not a construction check: a config is data, and `preset(name, 'query')` stays a valid description
+        (its JSON round trips); `build_detector` and `train` call this before building anything."""
+        if self.fusion.mode.needs_trans_head and self.head_kind is not HeadKind.TRANS:
+            raise ValueError(f"fusion mode {self.fusion.mode.value!r} (FUTR3D-LR) feeds the radar points to the TransHead's "
+                             f"queries and has no use without them; it needs head_kind 'trans', got "
+                             f"{self.head_kind.value!r} (preset(..., head='trans'), main.py train --head trans)")
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -400,6 +474,30 @@ def _head(tasks: tuple[tuple[str, ...], ...], top_k: int) -> HeadConfig:
     )
 
 
+# --- The baselines' radar settings (docs/design.md §1 "Baselines"), used only by their fusion modes ---
+# EZFusion-LR*: 0.6 m radar pillars with 32 channels (the paper's EZFusion-LR* code projects every LiDAR point
+# onto a 0.6 m, 32-channel radar BEV; docs/design.md §1 "Baselines"). At most 32 returns per pillar: 4 sweeps of 5 radars put a
+# few per 0.6 m cell; the pillar caps are the radar stream's (a frame has a few thousand returns).
+PAINT_PILLAR_M = 0.6
+PAINT_CHANNELS = 32
+NUSCENES_PAINT = PaintConfig(VoxelConfig((PAINT_PILLAR_M, PAINT_PILLAR_M, 8.0), 32, 30000, 40000),
+                             (PAINT_CHANNELS, PAINT_CHANNELS))
+LITE_PAINT = PaintConfig(VoxelConfig((PAINT_PILLAR_M, PAINT_PILLAR_M, 8.0), 32, 10000, 10000),
+                         (PAINT_CHANNELS, PAINT_CHANNELS))
+TINY_PAINT = PaintConfig(VoxelConfig((0.8, 0.8, 8.0), 16, 2000, 2000), (8, 8))
+# FUTR3D-LR: FUTR3D's radar settings (its camera-radar config: radar_dims 64, radar_topk 30). Radar is cheap:
+# lite keeps them (300 queries x 30 neighbours x 64 channels per layer).
+NUSCENES_QUERY_RADAR = QueryRadarConfig(point_channels=64, top_k=30)
+LITE_QUERY_RADAR = NUSCENES_QUERY_RADAR
+TINY_QUERY_RADAR = QueryRadarConfig(point_channels=16, top_k=4)
+
+
+def _baseline_radar(fusion: FusionConfig, paint: PaintConfig, query: QueryRadarConfig) -> dict[str, Any]:
+    """The `paint` / `query_radar` fields of a preset: each set only for its own fusion mode."""
+    return {"paint": paint if fusion.mode is FusionMode.PAINT else None,
+            "query_radar": query if fusion.mode is FusionMode.QUERY else None}
+
+
 def _nuscenes(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorConfig:
     return DetectorConfig(
         preset=Preset.NUSCENES.value,
@@ -416,6 +514,7 @@ def _nuscenes(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> Detec
         fusion=fusion,
         neck=NeckConfig(out_channels=(256, 256), upsample_strides=(1, 2)),
         head=_head(tasks, top_k=500),
+        **_baseline_radar(fusion, NUSCENES_PAINT, NUSCENES_QUERY_RADAR),
     )
 
 
@@ -444,7 +543,8 @@ def _nuscenes_center(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -
         radar=dataclasses.replace(base.radar, pillar=NUSCENES_CENTER_PILLAR),
         # The same CenterHead numbers (out_size_factor 8, post_center_range ±61.2 m, circle NMS with
         # squared radii car 4, truck 12, bus 10, barrier 1, motorcycle 0.85, pedestrian 0.175 m^2, 83
-        # boxes per task, top 500, score > 0.1), plus DCNSeparateHead with 4 conv groups.
+        # boxes per task, top 500, score > 0.1), plus DCNSeparateHead with 4 conv groups. EZFusion-LR*'s
+        # 0.6 m painting pillars are `nuscenes`' (108 m / 0.6 = 180 cells, as that code's CenterPoint grid).
         head=dataclasses.replace(base.head, dcn_heads=True, dcn_groups=4),
     )
 
@@ -472,6 +572,7 @@ def _lite(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
         fusion=fusion,
         neck=NeckConfig(out_channels=(128, 128), upsample_strides=(1, 2)),
         head=dataclasses.replace(_head(tasks, top_k=300), share_channels=32, head_channels=16),
+        **_baseline_radar(fusion, LITE_PAINT, LITE_QUERY_RADAR),
     )
 
 
@@ -496,6 +597,7 @@ def _tiny(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
         fusion=fusion,
         neck=NeckConfig(out_channels=(32, 32), upsample_strides=(1, 2)),
         head=dataclasses.replace(_head(tasks, top_k=100), share_channels=16, head_channels=16),
+        **_baseline_radar(fusion, TINY_PAINT, TINY_QUERY_RADAR),
     )
 
 
@@ -554,8 +656,10 @@ def preset(
     head: HeadKind | str = HeadKind.CENTER,
 ) -> DetectorConfig:
     """A named preset with the given fusion variant; `seven_classes` gives the 7 classes of the paper's
-    CenterHead models (with `nuscenes_center`: the Table II setting); `head` picks CenterHead or TransHead
-    (`nuscenes` + TRANS is the paper's Table I setting)."""
+    CenterHead models (with `nuscenes_center`: the Table II setting; `lo` with them is CenterPoint-7); `head`
+    picks CenterHead or TransHead (`nuscenes` + TRANS is the paper's Table I setting). The baselines are
+    fusion variants too: `paint` (EZFusion-LR*, either head) and `query` (FUTR3D-LR, whose config is valid
+    data with either head but builds only with the TransHead: `DetectorConfig.check_fusion_head`)."""
     try:
         p = Preset(name)
     except ValueError:
@@ -673,8 +777,9 @@ def config_differences(a: DetectorConfig, b: DetectorConfig) -> list[str]:
 
 __all__ = [
     "FusionMode", "GateMode", "HeadKind", "Preset", "InputConfig", "VoxelConfig", "LidarStreamConfig",
-    "RadarStreamConfig", "FusionConfig", "NeckConfig", "HeadConfig", "TransHeadConfig", "DetectorConfig", "preset",
-    "PRESET_NAMES", "config_differences",
+    "RadarStreamConfig", "FusionConfig", "PaintConfig", "QueryRadarConfig", "NeckConfig", "HeadConfig",
+    "TransHeadConfig", "DetectorConfig", "preset", "PRESET_NAMES", "config_differences", "LrSchedule",
+    "StepSchedule", "StepRecipe", "step_recipe", "TrainConfig",
 
 ]
 
@@ -682,18 +787,97 @@ __all__ = [
 # --- training -------------------------------------------------------------------------------------
 
 
+class LrSchedule(str, Enum):
+    """How the learning rate moves over a run (both with AdamW, the paper's optimiser)."""
+
+    ONE_CYCLE = "one_cycle"  # one cycle over the run (mmdet3d's cyclic CenterPoint schedule): the CenterHead default
+    STEP = "step"  # linear warm-up, then x gamma at given epochs (FUTR3D's and the paper's TransHead recipe)
+
+
+# Without --schedule: the head's own recipe (lirafusion/train.py resolves it).
+DEFAULT_SCHEDULE = {HeadKind.CENTER: LrSchedule.ONE_CYCLE, HeadKind.TRANS: LrSchedule.STEP}
+ONE_CYCLE_LR = 1e-3  # the one-cycle peak the zoo was trained with
+
+
+@dataclass(frozen=True)
+class StepSchedule:
+    """mmcv's `step` lr policy with linear warm-up, as FUTR3D / LiRaFusion's TransHead configs use it.
+
+    Iteration i (0-based, counted over the run) of epoch e (0-based) trains at
+    lr x gamma^(#decay epochs <= e) x w(i), with w(i) = 1 - (1 - i / warmup_iters)(1 - warmup_ratio) for
+    i < warmup_iters (so the first step runs at warmup_ratio x lr) and 1 after.
+    """
+
+    warmup_iters: int
+    warmup_ratio: float
+    decay_epochs: tuple[int, ...]  # mmcv's `step`: from these epochs on (0-based) the lr is multiplied by gamma
+    gamma: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check_int(self, "warmup_iters", 0, MAX_COUNT)
+        _check_float(self, "warmup_ratio", 0.0, 1.0, lo_open=True)
+        if not isinstance(self.decay_epochs, tuple) or not all(
+                isinstance(e, int) and not isinstance(e, bool) and 0 < e <= 10_000 for e in self.decay_epochs):
+            _fail(self, "decay_epochs", self.decay_epochs, "a tuple of epochs in [1, 10000]")
+        _check_float(self, "gamma", 0.0, 1.0, lo_open=True)
+
+    def factor(self, step: int, steps_per_epoch: int) -> float:
+        """The lr multiplier of 0-based optimizer step `step`."""
+        epoch = step // max(steps_per_epoch, 1)
+        f = self.gamma ** sum(epoch >= e for e in self.decay_epochs)
+        if step < self.warmup_iters:
+            f *= 1.0 - (1.0 - step / self.warmup_iters) * (1.0 - self.warmup_ratio)
+        return f
+
+
+@dataclass(frozen=True)
+class StepRecipe:
+    """A preset's step-schedule defaults: the run length and lr they were chosen for, and the schedule."""
+
+    epochs: int
+    lr: float
+    schedule: StepSchedule
+    note: str
+
+
+STEP_RECIPES: dict[Preset, StepRecipe] = {
+    # The paper's TransHead recipe (its TransHead config, as FUTR3D's LiDAR ones; docs/design.md §1 "Baselines"):
+    # AdamW 2e-4, weight decay 0.01, clip 35, 40 epochs, 500 warm-up iterations from lr / 3, x 0.1 from
+    # epoch 37 on (the last 3 epochs), batch 8 per GPU.
+    Preset.NUSCENES: StepRecipe(40, 2e-4, StepSchedule(500, 1.0 / 3.0, (37,)), "the paper's 40-epoch recipe"),
+    # PLACEHOLDER, to be chosen by measurement: the paper's shape over the TrainConfig default of 20 epochs
+    # (decay for the last 2). The zoo's runs are 3 epochs of 280 steps, which 500 warm-up steps would swallow.
+    Preset.LITE: StepRecipe(20, 2e-4, StepSchedule(500, 1.0 / 3.0, (18,)), "placeholder: to be chosen by measurement"),
+    # Tests: a few steps of warm-up, one decay.
+    Preset.TINY: StepRecipe(3, 1e-3, StepSchedule(4, 1.0 / 3.0, (2,)), "tests"),
+}
+
+
+def step_recipe(preset_name: str | Preset) -> StepRecipe:
+    """The step-schedule defaults of a preset (`nuscenes_center`, the CenterHead setting, takes `nuscenes`')."""
+    p = Preset(preset_name)
+    return STEP_RECIPES.get(p, STEP_RECIPES[Preset.NUSCENES])
+
+
 @dataclass
 class TrainConfig:
-    """Optimisation settings. The paper: AdamW 2e-4, wd 0.01, clip 35, 40 epochs, batch 64 on 8 GPUs."""
+    """Optimisation settings. The paper: AdamW 2e-4, wd 0.01, clip 35, 40 epochs, batch 64 on 8 GPUs
+    (the TransHead's step recipe, `STEP_RECIPES`); the zoo's CenterHead models: one-cycle.
+
+    `schedule`, `lr` and `step` left None take the head's and preset's defaults (`lirafusion.train.resolve_schedule`,
+    which `train` applies first, so a run folder records the values it used).
+    """
 
     epochs: int = 20
     batch_size: int = 4  # per process
-    lr: float = 1e-3  # peak of the one-cycle schedule
+    lr: float | None = None  # one-cycle peak (ONE_CYCLE_LR) / step base lr (the preset's recipe)
     weight_decay: float = 0.01
     grad_clip: float = 35.0
-    pct_start: float = 0.4  # mmdet3d's cyclic schedule for CenterPoint peaks at 40 %
+    schedule: LrSchedule | None = None  # None: DEFAULT_SCHEDULE[head kind]
+    pct_start: float = 0.4  # one-cycle: mmdet3d's cyclic schedule for CenterPoint peaks at 40 %
     div_factor: float = 10.0
     final_div_factor: float = 1e4
+    step: StepSchedule | None = None  # step: None = the preset's recipe (STEP_RECIPES)
     bf16: bool = False  # autocast the forward in bf16 (CPU AMX / GPU); measured per machine
     workers: int = 2
     seed: int = 0

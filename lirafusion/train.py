@@ -1,11 +1,12 @@
-"""Training: AdamW + one-cycle, gradient clipping, optional bf16 autocast, augmentation and GT paste,
-seeded and resumable, single process or torch DDP under `torchrun` (gloo on CPU, NCCL on GPU).
+"""Training: AdamW + one-cycle (CenterHead default) or FUTR3D's warm-up + step schedule (TransHead default),
+gradient clipping, optional bf16 autocast, augmentation and GT paste, seeded and resumable, single process
+or torch DDP under `torchrun` (gloo on CPU, NCCL on GPU).
 
     python main.py train --preset lite --fusion full --gate channel_specific --dataroot DIR --out runs/full_cs
     torchrun --nproc_per_node 2 main.py train ...   # the same command, data-parallel
 
 A run folder holds `train.log` (loss components per step, validation metrics per epoch),
-`state.pt` (resume: model and optimizer tensors, loadable with `torch.load(weights_only=True)`),
+`state.pt` (resume: model, optimizer and lr-scheduler state, loadable with `torch.load(weights_only=True)`),
 `metrics.json`, and at the end `model.safetensors` + `model.json` (the checkpoint the app loads).
 """
 
@@ -34,7 +35,16 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from lirafusion.config import DetectorConfig, InputConfig, TrainConfig
+from lirafusion.config import (
+    DEFAULT_SCHEDULE,
+    ONE_CYCLE_LR,
+    DetectorConfig,
+    HeadKind,
+    InputConfig,
+    LrSchedule,
+    TrainConfig,
+    step_recipe,
+)
 from lirafusion.data.augment import (
     AugmentConfig,
     GlobalAugment,
@@ -194,9 +204,17 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
     return lambda epoch: pasting if epoch < paste_until else plain
 
 
-def save_state(path: Path, model, optimizer, epoch: int, step: int) -> None:
+def save_state(path: Path, model, optimizer, epoch: int, step: int, scheduler=None,
+               schedule: LrSchedule | None = None) -> None:
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step}
+    if schedule is not None:
+        state["schedule"] = LrSchedule(schedule).value
+    if scheduler is not None and schedule is LrSchedule.STEP:
+        # The step schedule is restored on resume (the one-cycle one is replayed). A LambdaLR's state is
+        # numbers only (its lambda is stored as None / an empty dict): weights_only loading accepts it.
+        state["scheduler"] = scheduler.state_dict()
     buf = io.BytesIO()
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step}, buf)
+    torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -268,9 +286,38 @@ def load_train_data(cfg: TrainConfig, detector_config: DetectorConfig, dataroot,
     return TrainData(frames, train_tokens, val_tokens, dataset, balanced)
 
 
-def optimisation(model, cfg: TrainConfig, total_steps: int):
-    """AdamW and the one-cycle schedule over `total_steps`."""
+def default_schedule(head_kind: HeadKind) -> LrSchedule:
+    """The schedule a head trains with unless told otherwise: one-cycle for the CenterHead (the zoo's),
+    FUTR3D's warm-up + step for the TransHead (the paper's TransHead recipe)."""
+    return DEFAULT_SCHEDULE[HeadKind(head_kind)]
+
+
+def resolve_schedule(cfg: TrainConfig, detector_config: DetectorConfig | None) -> TrainConfig:
+    """A copy of `cfg` with `schedule`, `lr` and (step) `step` filled from the head's and preset's defaults
+    (`DEFAULT_SCHEDULE`, `ONE_CYCLE_LR`, `STEP_RECIPES`); values already set are kept."""
+    kind = detector_config.head_kind if detector_config is not None else HeadKind.CENTER
+    schedule = LrSchedule(cfg.schedule) if cfg.schedule is not None else default_schedule(kind)
+    lr, step = cfg.lr, cfg.step
+    if schedule is LrSchedule.STEP:
+        recipe = step_recipe(detector_config.preset if detector_config is not None else "nuscenes")
+        lr = recipe.lr if lr is None else lr
+        step = recipe.schedule if step is None else step
+    elif lr is None:
+        lr = ONE_CYCLE_LR
+    return dataclasses.replace(cfg, schedule=schedule, lr=lr, step=step)
+
+
+def optimisation(model, cfg: TrainConfig, total_steps: int, steps_per_epoch: int | None = None):
+    """AdamW and the lr schedule: one-cycle over `total_steps`, or (step) FUTR3D's linear warm-up and
+    per-epoch decay, which needs `steps_per_epoch` (default: total_steps / epochs)."""
+    if cfg.schedule is None or cfg.lr is None or (cfg.schedule is LrSchedule.STEP and cfg.step is None):
+        cfg = resolve_schedule(cfg, getattr(model, "config", None))
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.schedule is LrSchedule.STEP:
+        assert cfg.step is not None
+        per_epoch = steps_per_epoch if steps_per_epoch is not None else max(1, total_steps // max(cfg.epochs, 1))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, partial(cfg.step.factor, steps_per_epoch=per_epoch))
+        return optimizer, scheduler
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=cfg.pct_start,
         div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor,
@@ -278,20 +325,34 @@ def optimisation(model, cfg: TrainConfig, total_steps: int):
     return optimizer, scheduler
 
 
-def resume(state_path: Path, model, optimizer, scheduler, total_steps: int) -> tuple[int, int]:
-    """(epoch, step) to start from: a run folder's saved state, else (0, 0)."""
+def resume(state_path: Path, model, optimizer, scheduler, total_steps: int,
+           schedule: LrSchedule = LrSchedule.ONE_CYCLE) -> tuple[int, int]:
+    """(epoch, step) to start from: a run folder's saved state, else (0, 0).
+
+    The step schedule is restored from the state (its lr is a function of the step alone, so the run
+    continues on the curve it was on); the one-cycle schedule is replayed to the step reached, because it
+    spans the whole run and a resumed run may have been given more epochs. A state written under the other
+    schedule is refused.
+    """
     if not state_path.exists():
         return 0, 0
     state = load_state(state_path)
+    saved = state.get("schedule")
+    if saved is not None and saved != LrSchedule(schedule).value:
+        raise RunFolderError(f"{state_path}: the run was trained with the {saved} lr schedule, this one asks for "
+                             f"{LrSchedule(schedule).value}; resume with --schedule {saved}, or start another --out")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     epoch, step = int(state["epoch"]), int(state["step"])
-    # The schedule follows this run's config (a resumed run may have been given more epochs):
-    # replay it up to the step reached instead of restoring the old one.
-    with warnings.catch_warnings():  # replaying without optimizer steps is the point here
-        warnings.simplefilter("ignore", UserWarning)
-        for _ in range(min(step, total_steps)):
-            scheduler.step()
+    if schedule is LrSchedule.STEP and "scheduler" in state:
+        scheduler.load_state_dict(state["scheduler"])
+    else:
+        # The schedule follows this run's config (a resumed run may have been given more epochs):
+        # replay it up to the step reached instead of restoring the old one.
+        with warnings.catch_warnings():  # replaying without optimizer steps is the point here
+            warnings.simplefilter("ignore", UserWarning)
+            for _ in range(min(step, total_steps)):
+                scheduler.step()
     log.info("resumed from %s at epoch %d, step %d", state_path, epoch, step)
     return epoch, step
 
@@ -385,6 +446,8 @@ def train(
     A folder holding a checkpoint but no resumable state is refused unless `overwrite`.
     """
     run_dir = Path(run_dir)
+    detector_config.check_fusion_head()  # before any data is read or a GT database built
+    cfg = resolve_schedule(cfg, detector_config)
     check_run_folder(run_dir, overwrite)
     info = init_distributed()
     device = device_for(info)
@@ -402,9 +465,15 @@ def train(
         total_steps = steps_per_epoch * cfg.epochs
         if cfg.max_steps is not None:
             total_steps = min(total_steps, cfg.max_steps)
-        optimizer, scheduler = optimisation(model, cfg, total_steps)
+        optimizer, scheduler = optimisation(model, cfg, total_steps, steps_per_epoch)
+        if cfg.schedule is LrSchedule.STEP and info.is_main:
+            assert cfg.step is not None
+            late = [e for e in cfg.step.decay_epochs if e >= cfg.epochs]
+            if late:
+                log.warning("step schedule: decay epochs %s are not reached in %d epochs (lr never drops there)",
+                            late, cfg.epochs)
         state_path = run_dir / STATE_FILE
-        start_epoch, step = resume(state_path, model, optimizer, scheduler, total_steps)
+        start_epoch, step = resume(state_path, model, optimizer, scheduler, total_steps, cfg.schedule)
         ddp = model
         if info.world_size > 1:
             ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[info.local_rank] if device.type == "cuda" else None)
@@ -413,9 +482,10 @@ def train(
                 {"train": asdict(cfg), "detector": detector_config.to_dict(), "dataroot": str(dataroot),
                  "version": version, "world_size": info.world_size, "device": str(device),
                  "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2)
-            log.info("training %s/%s on %d frames (%d val), %d steps of %d x %d, device %s",
-                     detector_config.preset, detector_config.fusion.mode.value, len(data.train_tokens),
-                     len(data.val_tokens), total_steps, cfg.batch_size, info.world_size, device)
+            log.info("training %s/%s/%s on %d frames (%d val), %d steps of %d x %d, %s schedule (lr %.3g), device %s",
+                     detector_config.preset, detector_config.fusion.mode.value, detector_config.head_kind.value,
+                     len(data.train_tokens), len(data.val_tokens), total_steps, cfg.batch_size, info.world_size,
+                     cfg.schedule.value, cfg.lr, device)
         history_path = run_dir / HISTORY_FILE
         history = read_history(history_path) if history_path.exists() else []
 
@@ -446,7 +516,7 @@ def train(
             if info.is_main:
                 log.info("epoch %d done in %.1f s", epoch + 1, time.perf_counter() - t0)
                 # Resumable per epoch: a killed run repeats at most the epoch it was in.
-                save_state(state_path, model, optimizer, epoch + 1, step)
+                save_state(state_path, model, optimizer, epoch + 1, step, scheduler, cfg.schedule)
                 if due(epoch + 1):
                     validate_epoch(epoch + 1)
             if info.world_size > 1:

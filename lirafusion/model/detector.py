@@ -3,14 +3,19 @@
 Stage order (LiRaFusion `centerpoint_voxel_fusion_middle.py`, `extract_lidar_radar_feat_middle_fusion`):
 voxelize -> voxel encoder -> sparse encoder -> BEV -> SECOND 2D (two scales)
 [radar: pillars -> pillar feature net -> scatter -> SECOND strides [4, 2]] -> gated fusion at both
-scales -> SECONDFPN -> CenterHead, or (head_kind TRANS) -> FPN -> TransHead (FUTR3D's query decoder; the
-radar reaches it only through the fused BEV maps, as in the official code). Per fusion mode (the paper's ablation):
+scales -> SECONDFPN -> CenterHead, or (head_kind TRANS) -> FPN -> TransHead (FUTR3D's query decoder; in the
+paper's variants the radar reaches it only through the fused BEV maps, as in the official code). Per fusion
+mode (the paper's ablation, then its baselines, docs/design.md §1 "Baselines"):
 - lo: LiDAR points, mean voxel encoder, no radar.
 - early: FUSED points (LiDAR + radar rows) through the joint voxel encoder; no radar BEV stream
   (`centerpoint_voxel_fusion.py`).
 - middle: LiDAR points, mean voxel encoder; radar through the pillar stream, gated fusion.
 - full: early + middle (the paper's config: the fused points feed the joint encoder and the radar
   also goes through the pillar stream).
+- paint (EZFusion-LR*): radar pillars -> pillar feature net -> BEV canvas; every LiDAR point gets the
+  canvas cell it falls in (5 + C columns), then lo's detector over those columns (`radar_painting.py`).
+- query (FUTR3D-LR, TransHead only): lo's detector; the radar points go to the TransHead, whose queries
+  read their nearest returns in every decoder layer (`radar_query_sampling.py`).
 Training mode returns a dict of losses; eval mode returns one `Detections` per frame.
 """
 
@@ -35,11 +40,13 @@ from lirafusion.model.fpn import FPN
 from lirafusion.model.gated_fusion import GatedFusion, GateMaps
 from lirafusion.model.inputs import Batch, fused_radar_rows, stack_fused_tensors
 from lirafusion.model.neck import SecondFPN
+from lirafusion.model.radar_painting import RadarPointPainter
+from lirafusion.model.radar_query_sampling import ModalityFusion, QueryRadarSampler, RadarPointEncoder
 from lirafusion.model.radar_stream import PillarFeatureNet, RadarStream
 from lirafusion.model.sparse_encoder import SparseEncoder, second_sparse_shape
 from lirafusion.model.timings import StageTimings
 from lirafusion.model.trans_head import TransHead
-from lirafusion.model.voxel_encoders import JointVoxelEncoder, MeanVoxelEncoder
+from lirafusion.model.voxel_encoders import JointVoxelEncoder, MeanVoxelEncoder, valid_point_mask
 from lirafusion.model.voxelize import Voxels, grid_shape, voxelize_batch
 from lirafusion.precision import AUTO, Precision, check_precision_choice
 
@@ -118,6 +125,7 @@ class LiRaFusionDetector(nn.Module):
         head: CenterHead | TransHead,
         radar_stream: RadarStream | None = None,
         fusion: GatedFusion | None = None,
+        painter: RadarPointPainter | None = None,
     ):
         super().__init__()
         mode = config.fusion.mode
@@ -125,12 +133,20 @@ class LiRaFusionDetector(nn.Module):
             raise ValueError(f"fusion mode {mode.value!r} needs a radar stream and a gated fusion module")
         if not mode.middle_fusion and (radar_stream is not None or fusion is not None):
             raise ValueError(f"fusion mode {mode.value!r} has no radar BEV stream; do not pass radar_stream / fusion")
+        if (painter is not None) != (mode is FusionMode.PAINT):
+            raise ValueError(f"fusion mode {mode.value!r}: a radar point painter is what 'paint' has and nothing else does "
+                             f"(got {'one' if painter is not None else 'none'})")
+        reads_radar = bool(getattr(head, "reads_radar", False))
+        if reads_radar != (mode is FusionMode.QUERY):
+            raise ValueError(f"fusion mode {mode.value!r}: a head that reads radar points is what 'query' has and nothing "
+                             f"else does (got a {type(head).__name__} that {'does' if reads_radar else 'does not'})")
         self.config = config
         self.voxel_encoder = voxel_encoder
         self.sparse_encoder = sparse_encoder
         self.lidar_backbone = lidar_backbone
         self.radar_stream = radar_stream
         self.fusion = fusion
+        self.painter = painter
         self.neck = neck
         self.head = head
         self.precision = Precision.FP32
@@ -180,28 +196,69 @@ class LiRaFusionDetector(nn.Module):
     # --- stages -------------------------------------------------------------------------------
 
     def lidar_points(self, batch: Batch) -> list[torch.Tensor]:
-        """What the LiDAR voxelization sees: FUSED points in early/full, LIDAR points otherwise."""
+        """What the LiDAR voxelization sees: FUSED points in early/full, painted LIDAR points (5 + C columns:
+        the radar canvas cell under each point) in paint, LIDAR points otherwise."""
         if self.fusion_mode.early_fusion:
             return [stack_fused_tensors(l, r) for l, r in zip(batch.lidar, batch.radar)]
+        if self.painter is not None:
+            return self.painter.paint(list(batch.lidar), self.paint_canvas(batch))
         return list(batch.lidar)
+
+    def voxelize_paint_radar(self, radar: list[torch.Tensor]) -> Voxels | None:
+        """EZFusion-LR*'s radar pillars (config.paint), or None when no frame of the batch has a radar point."""
+        assert self.config.paint is not None
+        return self._radar_pillars(radar, self.config.paint.pillar, "radar painting pillars")
+
+    def paint_canvas(self, batch: Batch) -> torch.Tensor:
+        """(B, C, H, W) EZFusion-LR* radar canvas: pillar features on the painting grid, zeros without radar."""
+        assert self.painter is not None
+        return self.painter.canvas(self.voxelize_paint_radar(batch.radar), batch.batch_size, batch.lidar[0])
 
     def voxelize_lidar(self, points: list[torch.Tensor]) -> Voxels:
         """The sparse encoder's voxels; in early/full the stacked radar rows keep their slots and their
         voxels against the caps (model/voxelize.py), which the official code lets LiDAR take."""
         v, r = self.config.lidar.voxel, self.config.input.point_range
+        if self.painter is not None:
+            return self._voxelize_painted(points)
         radar = [fused_radar_rows(p) for p in points] if self.fusion_mode.early_fusion else None
         return voxelize_batch(points, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training),
                               radar=radar, what="LiDAR voxels")
 
+    def _voxelize_painted(self, points: list[torch.Tensor]) -> Voxels:
+        """Voxels of painted points that keep the gradient to the painter.
+
+        Voxelization copies values without autograd (the native op; mmdet3d's detectors voxelize under no_grad,
+        so the official EZFusion-LR* code never trains its radar pillar net: docs/design.md §1 "Baselines"). The same voxels come from
+        voxelizing x, y, z and each row's index (voxel assignment and the caps read x, y, z and the row
+        order only); the painted rows are then gathered by index, differentiably (docs/design.md §1 "Baselines")."""
+        v, r = self.config.lidar.voxel, self.config.input.point_range
+        if max(len(p) for p in points) >= 2**24:
+            raise ValueError(f"painted frames of {max(len(p) for p in points)} points: row indices ride in a float32 "
+                             "column, exact below 2^24")
+        keyed = [torch.cat([p[:, :3].detach(), torch.arange(len(p), device=p.device, dtype=p.dtype)[:, None]], 1)
+                 for p in points]
+        vox = voxelize_batch(keyed, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training),
+                             what="LiDAR voxels")
+        offsets = torch.tensor([0] + [len(p) for p in points[:-1]], device=vox.coords.device).cumsum(0)
+        rows = vox.points[..., 3].long() + offsets[vox.coords[:, 0]][:, None]
+        valid = valid_point_mask(vox.num_points, vox.points.shape[1])
+        flat = torch.cat([*points, points[0].new_zeros((1, points[0].shape[1]))])  # the last row: voxelize's zero padding
+        gathered = flat[torch.where(valid, rows, len(flat) - 1)]
+        return Voxels(gathered, vox.num_points, vox.coords, vox.grid_shape, vox.dropped_lidar_points,
+                      vox.dropped_radar_points, vox.dropped_voxels)
+
     def voxelize_radar(self, radar: list[torch.Tensor]) -> Voxels | None:
         """Radar pillars, or None when no frame of the batch has a radar point."""
+        return self._radar_pillars(radar, self.config.radar.pillar, "radar pillars")
+
+    def _radar_pillars(self, radar: list[torch.Tensor], v, what: str) -> Voxels | None:
         if sum(len(p) for p in radar) == 0:
             return None
-        v, r = self.config.radar.pillar, self.config.input.point_range
+        r = self.config.input.point_range
         # Every row is radar, so what the caps drop is counted (and logged) as radar.
         rows = [torch.ones(len(p), dtype=torch.bool, device=p.device) for p in radar]
         return voxelize_batch(radar, v.voxel_size, r, v.max_points_per_voxel, v.max_voxels(self.training),
-                              radar=rows, what="radar pillars")
+                              radar=rows, what=what)
 
     def radar_canvas(self, pillars: Voxels | None, batch_size: int, like: torch.Tensor) -> torch.Tensor:
         assert self.radar_stream is not None
@@ -216,8 +273,16 @@ class LiRaFusionDetector(nn.Module):
             return canvas
         return self.radar_stream.canvas(pillars.points, pillars.num_points, pillars.coords, batch_size)
 
-    def _dense(self, bev: torch.Tensor, radar_canvas: torch.Tensor | None):
-        """The dense 2D part: backbones, fusion, neck, head. One function so torch.compile can take it whole."""
+    def head_radar(self, batch: Batch) -> list[torch.Tensor] | None:
+        """The radar points the head reads (query: the batch's, zero-length per frame when off), else None."""
+        return list(batch.radar) if self.fusion_mode is FusionMode.QUERY else None
+
+    def _head(self, x, radar: list[torch.Tensor] | None):
+        return self.head(x) if radar is None else self.head(x, radar)
+
+    def _dense(self, bev: torch.Tensor, radar_canvas: torch.Tensor | None, radar: list[torch.Tensor] | None = None):
+        """The dense 2D part: backbones, fusion, neck, head (with the radar points in query).
+        One function so torch.compile can take it whole."""
         lidar_maps = self.lidar_backbone(bev)
         gates = None
         if self.fusion is not None:
@@ -225,7 +290,7 @@ class LiRaFusionDetector(nn.Module):
             maps, gates = self.fusion(lidar_maps, self.radar_stream.backbone(radar_canvas))
         else:
             maps = lidar_maps
-        return self.head(self.neck(maps)), gates
+        return self._head(self.neck(maps), radar), gates
 
     def forward(self, batch: Batch, radar_enabled: bool = True):
         if self.training and batch.gt is None:
@@ -236,8 +301,14 @@ class LiRaFusionDetector(nn.Module):
             batch = batch.without_radar()
         bsz = batch.batch_size
         timer = _Timer(self.device, enabled=not self.training)
-        with timer("voxelize"):
-            vox = self.voxelize_lidar(self.lidar_points(batch))
+        if self.painter is not None:
+            with timer("radar_paint"):
+                points = self.lidar_points(batch)
+            with timer("voxelize"):
+                vox = self.voxelize_lidar(points)
+        else:
+            with timer("voxelize"):
+                vox = self.voxelize_lidar(self.lidar_points(batch))
         with timer("voxel_encoder"):
             feats = self.lidar_features(vox)
         with timer("sparse_encoder"):
@@ -249,14 +320,15 @@ class LiRaFusionDetector(nn.Module):
         if self._channels_last and not self.training:
             bev = bev.contiguous(memory_format=torch.channels_last)
             canvas = None if canvas is None else canvas.contiguous(memory_format=torch.channels_last)
+        radar = self.head_radar(batch)
         with self._autocast():
             if self._dense_fn is not None and not self.training:
                 with timer("dense"):
-                    preds, gates = self._dense_fn(bev, canvas)
+                    preds, gates = self._dense_fn(bev, canvas, radar)
             elif self.training:
-                preds, gates = self._dense(bev, canvas)
+                preds, gates = self._dense(bev, canvas, radar)
             else:
-                preds, gates = self._timed_dense(timer, bev, canvas)
+                preds, gates = self._timed_dense(timer, bev, canvas, radar)
         if self.training:
             return self.head.loss(preds, batch.gt)
         with timer("decode"):
@@ -266,7 +338,8 @@ class LiRaFusionDetector(nn.Module):
                            len(batch.lidar[i]), len(batch.radar[i]))
                 for i, d in enumerate(decoded)]
 
-    def _timed_dense(self, timer: _Timer, bev: torch.Tensor, canvas: torch.Tensor | None):
+    def _timed_dense(self, timer: _Timer, bev: torch.Tensor, canvas: torch.Tensor | None,
+                     radar: list[torch.Tensor] | None = None):
         """`_dense` with a timing per stage (eager inference)."""
         with timer("lidar_backbone"):
             maps = self.lidar_backbone(bev)
@@ -280,7 +353,7 @@ class LiRaFusionDetector(nn.Module):
         with timer("neck"):
             x = self.neck(maps)
         with timer("head"):
-            preds = self.head(x)
+            preds = self._head(x, radar)
         return preds, gates
 
     @torch.no_grad()
@@ -304,9 +377,20 @@ def lidar_sparse_shape(config: DetectorConfig) -> tuple[int, int, int]:
 
 
 def build_detector(config: DetectorConfig) -> LiRaFusionDetector:
-    """Compose the detector a config describes."""
+    """Compose the detector a config describes (ValueError for a fusion mode the head cannot serve)."""
+    config.check_fusion_head()
     lc, rc, mode = config.lidar, config.radar, config.fusion.mode
-    voxel_encoder: nn.Module = JointVoxelEncoder() if mode.early_fusion else MeanVoxelEncoder(len(LIDAR))
+    painter = None
+    voxel_encoder: nn.Module
+    if mode is FusionMode.PAINT:
+        # EZFusion-LR*: the mean voxel encoder over the painted columns (5 LiDAR + the radar canvas's C).
+        pc = config.paint
+        assert pc is not None  # DetectorConfig checks it
+        pfn_paint = PillarFeatureNet(pc.pillar.voxel_size, config.input.point_range, pc.pfn_channels)
+        painter = RadarPointPainter(pfn_paint, pc.pillar.voxel_size, config.input.point_range)
+        voxel_encoder = MeanVoxelEncoder(painter.out_channels)
+    else:
+        voxel_encoder = JointVoxelEncoder() if mode.early_fusion else MeanVoxelEncoder(len(LIDAR))
     sparse = SparseEncoder(
         voxel_encoder.out_channels, lidar_sparse_shape(config), lc.stem_channels, lc.stage_channels,
         lc.sparse_out_channels, lc.blocks_per_stage,
@@ -335,13 +419,25 @@ def build_detector(config: DetectorConfig) -> LiRaFusionDetector:
         tc = config.trans_head
         assert tc is not None  # DetectorConfig checks it
         neck = FPN(neck_in, tc.fpn_channels, tc.fpn_levels)
-        head = TransHead(tc, config.input.point_range)
+        radar_kw = {}
+        if mode is FusionMode.QUERY:
+            # FUTR3D-LR: one point encoder for the batch's radar, a sampler and a fusion MLP per decoder layer.
+            qc = config.query_radar
+            assert qc is not None  # DetectorConfig checks it
+            radar_kw = {
+                "radar_encoder": RadarPointEncoder(qc.point_channels),
+                "radar_samplers": [QueryRadarSampler(tc.fpn_channels, qc.point_channels, qc.top_k)
+                                   for _ in range(tc.decoder_layers)],
+                "modality_fusions": [ModalityFusion(tc.fpn_channels, qc.point_channels)
+                                     for _ in range(tc.decoder_layers)],
+            }
+        head = TransHead(tc, config.input.point_range, **radar_kw)
     else:
         assert config.neck is not None and config.head is not None  # DetectorConfig checks it
         neck = SecondFPN(neck_in, config.neck.out_channels, config.neck.upsample_strides)
         out_size_factor = _head_stride(config, sparse)
         head = CenterHead(neck.out_channels, config.head, head_grid(config.input.point_range, lc.voxel.voxel_size, out_size_factor))
-    return LiRaFusionDetector(config, voxel_encoder, sparse, lidar_backbone, neck, head, radar_stream, fusion)
+    return LiRaFusionDetector(config, voxel_encoder, sparse, lidar_backbone, neck, head, radar_stream, fusion, painter)
 
 
 def _scale_sizes(hw: tuple[int, int], strides: tuple[int, ...]) -> list[tuple[int, int]]:

@@ -15,6 +15,12 @@ queries of EVERY layer to the ground truth (Hungarian, `hungarian.py`) and appli
 loss (matched queries positive for their box's class, all else negative) and a code-weighted L1 to the
 matched codes, both normalized by the number of matched boxes. Decoding is NMS-free: the top K
 (query, class) scores of the last layer, filtered by `post_center_range`.
+
+FUTR3D-LR (FusionMode.QUERY; docs/design.md §1 "Baselines"): built with a radar point encoder and, per
+decoder layer, a radar sampler and a modality-fusion MLP, the head takes the batch's radar points too.
+They are encoded once per forward; in every layer each query reads its top-k nearest returns around its
+current reference point (in metres) and the fusion MLP merges that radar feature with the query's LiDAR
+cross-attention output, before the residual (FUTR3D's cross-attention with radar).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from lirafusion.model.center_head import DecodedBoxes, global_normalizer
 from lirafusion.model.deformable_attention import MultiScaleDeformableAttention
 from lirafusion.model.hungarian import HungarianAssigner
 from lirafusion.model.inputs import GtBoxes
+from lirafusion.model.radar_query_sampling import EncodedRadar, ModalityFusion, QueryRadarSampler, RadarPointEncoder
 
 # Box code columns.
 CODE_SIZE = 10
@@ -89,8 +96,11 @@ class DecoderLayer(nn.Module):
     operation order: self_attn, norm, cross_attn, norm, ffn, norm)."""
 
     def __init__(self, embed: int, heads: int, levels: int, points: int, ffn: int, dropout: float,
-                 attention_dropout: float):
+                 attention_dropout: float, radar_sampler: QueryRadarSampler | None = None,
+                 modality_fusion: ModalityFusion | None = None):
         super().__init__()
+        if (radar_sampler is None) != (modality_fusion is None):
+            raise ValueError("a decoder layer reads radar with both a radar sampler and a modality fusion, or neither")
         self.self_attn = nn.MultiheadAttention(embed, heads, dropout=attention_dropout, batch_first=True)
         self.cross_attn = MultiScaleDeformableAttention(embed, heads, levels, points)
         # FUTR3D's `pos_encoder`: where the query's reference point is, added to the cross-attention output.
@@ -99,13 +109,25 @@ class DecoderLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(embed, ffn), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ffn, embed))
         self.norms = nn.ModuleList(nn.LayerNorm(embed) for _ in range(3))
         self.dropout = nn.Dropout(dropout)
+        # FUTR3D-LR only (registered after the LiDAR-only parts: their init and state-dict order stay as they were).
+        self.radar_sampler = radar_sampler
+        self.modality_fusion = modality_fusion
 
     def forward(self, query: torch.Tensor, query_pos: torch.Tensor, reference: torch.Tensor,
-                maps: Sequence[torch.Tensor]) -> torch.Tensor:
+                maps: Sequence[torch.Tensor], radar: EncodedRadar | None = None,
+                reference_xy_m: torch.Tensor | None = None) -> torch.Tensor:
+        """`radar` / `reference_xy_m` ((B, Q, 2) the reference points in metres): a radar-reading layer's inputs."""
         q = query + query_pos
         attn = self.self_attn(q, q, query, need_weights=False)[0]
         query = self.norms[0](query + self.dropout(attn))
-        cross = self.cross_attn(query + query_pos, reference[..., :2], maps)
+        q = query + query_pos
+        cross = self.cross_attn(q, reference[..., :2], maps)
+        if self.radar_sampler is not None:
+            assert self.modality_fusion is not None
+            if radar is None or reference_xy_m is None:
+                raise ValueError("this decoder layer reads radar: pass the encoded radar and the reference points in metres")
+            # FUTR3D: the radar feature beside the LiDAR one, one MLP back to the embedding width.
+            cross = self.modality_fusion(cross, self.radar_sampler(q, reference_xy_m, radar.features, radar.xy, radar.valid))
         query = self.norms[1](query + self.dropout(cross) + self.ref_embed(inverse_sigmoid(reference)))
         return self.norms[2](query + self.dropout(self.ffn(query)))
 
@@ -123,10 +145,23 @@ def _reg_branch(embed: int) -> nn.Sequential:
 
 
 class TransHead(nn.Module):
-    """FUTR3D's detection head: forward(FPN maps) -> TransPreds, loss(preds, gt) -> dict, decode(preds) -> boxes."""
+    """FUTR3D's detection head: forward(FPN maps[, radar points]) -> TransPreds, loss(preds, gt) -> dict,
+    decode(preds) -> boxes. With `radar_encoder` (and one radar sampler and modality fusion per decoder layer)
+    it is FUTR3D-LR's head and `forward` reads the radar points."""
 
-    def __init__(self, config: TransHeadConfig, point_range: Sequence[float]):
+    def __init__(self, config: TransHeadConfig, point_range: Sequence[float],
+                 radar_encoder: RadarPointEncoder | None = None,
+                 radar_samplers: Sequence[QueryRadarSampler] | None = None,
+                 modality_fusions: Sequence[ModalityFusion] | None = None):
         super().__init__()
+        given = [x is not None for x in (radar_encoder, radar_samplers, modality_fusions)]
+        if any(given) and not all(given):
+            raise ValueError("a radar-reading TransHead needs radar_encoder, radar_samplers and modality_fusions together")
+        if all(given):
+            assert radar_samplers is not None and modality_fusions is not None
+            if not len(radar_samplers) == len(modality_fusions) == config.decoder_layers:
+                raise ValueError(f"{len(radar_samplers)} radar samplers and {len(modality_fusions)} modality fusions for "
+                                 f"{config.decoder_layers} decoder layers; give one of each per layer")
         unknown = [c for c in config.classes if c not in CLASSES]
         if unknown:
             raise ValueError(f"TransHead classes name unknown classes {unknown}; classes are {CLASSES}")
@@ -140,10 +175,12 @@ class TransHead(nn.Module):
         self.num_classes, self.embed_dims = n, c
         self.query_embedding = nn.Embedding(config.num_queries, 2 * c)  # position part, content part
         self.reference_points = nn.Linear(c, 3)
+        samplers = list(radar_samplers) if radar_samplers is not None else [None] * config.decoder_layers
+        fusions = list(modality_fusions) if modality_fusions is not None else [None] * config.decoder_layers
         self.layers = nn.ModuleList(
             DecoderLayer(c, config.num_heads, config.fpn_levels, config.num_points, config.ffn_channels, config.dropout,
-                         config.attention_dropout)
-            for _ in range(config.decoder_layers))
+                         config.attention_dropout, samplers[i], fusions[i])
+            for i in range(config.decoder_layers))
         self.cls_branches = nn.ModuleList(_cls_branch(c, n) for _ in range(config.decoder_layers))
         self.reg_branches = nn.ModuleList(_reg_branch(c) for _ in range(config.decoder_layers))
         self.assigner = HungarianAssigner(config.cls_cost_weight, config.bbox_cost_weight, config.focal_alpha,
@@ -156,7 +193,13 @@ class TransHead(nn.Module):
         self.register_buffer("code_weights", torch.tensor(config.code_weights, dtype=torch.float32), persistent=False)
         self.register_buffer("range_lo", torch.tensor(self.point_range[:3], dtype=torch.float32), persistent=False)
         self.register_buffer("range_hi", torch.tensor(self.point_range[3:], dtype=torch.float32), persistent=False)
+        self.radar_encoder = radar_encoder
         self.reset_parameters()
+
+    @property
+    def reads_radar(self) -> bool:
+        """Whether `forward` takes the radar points (FUTR3D-LR)."""
+        return self.radar_encoder is not None
 
     def reset_parameters(self) -> None:
         # Deformable DETR's transformer init: Xavier for every matrix of the decoder, then the deformable
@@ -166,6 +209,8 @@ class TransHead(nn.Module):
                 if p.dim() > 1:
                     nn.init.xavier_uniform_(p)
             layer.cross_attn.reset_parameters()
+            if layer.radar_sampler is not None:
+                layer.radar_sampler.reset_parameters()  # FUTR3D: zero radar attention weights, Xavier projections
         nn.init.xavier_uniform_(self.reference_points.weight)
         nn.init.zeros_(self.reference_points.bias)
         for branch in self.cls_branches:
@@ -173,10 +218,21 @@ class TransHead(nn.Module):
 
     # --- forward --------------------------------------------------------------------------------
 
-    def forward(self, maps: Sequence[torch.Tensor]) -> TransPreds:
+    def forward(self, maps: Sequence[torch.Tensor], radar: Sequence[torch.Tensor] | None = None) -> TransPreds:
+        """FPN maps -> every layer's predictions. `radar`: per frame (M_i, 7) RADAR points in the LiDAR frame,
+        read by a radar-reading head only (None or zero-length frames: a zero radar feature)."""
         if len(maps) != self.config.fpn_levels:
             raise ValueError(f"TransHead built for {self.config.fpn_levels} FPN levels, got {len(maps)} maps")
         bsz = maps[0].shape[0]
+        encoded = None
+        if self.radar_encoder is not None:
+            if radar is None:
+                radar = [maps[0].new_zeros((0, self.radar_encoder.in_channels), dtype=torch.float32)] * bsz
+            if len(radar) != bsz:
+                raise ValueError(f"TransHead: {len(radar)} radar clouds for a batch of {bsz}")
+            encoded = self.radar_encoder.encode(list(radar))  # once per forward, read by every layer
+        elif radar is not None:
+            raise ValueError("this TransHead reads no radar (built without a radar encoder: not fusion mode 'query')")
         pos, content = self.query_embedding.weight.split(self.embed_dims, dim=1)
         query_pos = pos[None].expand(bsz, -1, -1)
         query = content[None].expand(bsz, -1, -1)
@@ -185,7 +241,8 @@ class TransHead(nn.Module):
         lo, span = self.range_lo, self.range_hi - self.range_lo
         logits, codes = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches):
-            query = layer(query, query_pos, reference, maps)
+            ref_xy_m = None if encoded is None else lo[:2] + reference[..., :2] * span[:2]
+            query = layer(query, query_pos, reference, maps, encoded, ref_xy_m)
             delta = reg_branch(query).float()
             centre = (delta[..., :3] + inverse_sigmoid(reference)).sigmoid()
             codes.append(torch.cat([lo + centre * span, delta[..., 3:]], -1))

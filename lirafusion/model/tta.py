@@ -14,7 +14,8 @@ and log-size are unchanged. What is averaged is what the head outputs, the heatm
 
 Box-level mapping (`flip_boxes`) is the same geometry for decoded boxes; TTA itself does not use it.
 The head maps are read with a forward hook on `model.head`, so the detector needs no change; with a
-`compile_dense`'d model the hook does not fire, and `detect_tta` says so.
+`compile_dense`'d model the hook does not fire, and `detect_tta` says so. It is CenterHead-only: a TransHead
+gives per-query boxes, not maps to average (the paper's TransHead results use no TTA), and is refused.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from lirafusion.config import HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.geometry import wrap_angle
@@ -165,6 +167,10 @@ def detect_tta(model: LiRaFusionDetector, batch: Batch, radar_enabled: bool = Tr
     Detections carry the unflipped run's gates and point counts; timings are the stages summed over
     the runs (each run's own decode included) plus `tta_merge` and `tta_decode`.
     """
+    if model.config.head_kind is not HeadKind.CENTER:
+        raise ValueError(f"double-flip TTA averages CenterHead heat maps before decoding; this model has a "
+                         f"{model.config.head_kind.value!r} head (TransHead: per-query boxes, no maps), so it has no TTA: "
+                         "run it without --tta")
     if not flips:
         raise ValueError("TTA needs at least one flip")
     captured: list[list[dict[str, torch.Tensor]]] = []
