@@ -46,7 +46,8 @@ def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
     frames = open_dataset(root, drive.version, zoo.input_config)
     frame = frames.frame(frames.token(0, 0))
     seen = set()
-    for fusion in FusionMode:
+    # The committed variants' toggles (the baselines' paint / query modes are not trained yet).
+    for fusion in dict.fromkeys(v.fusion for v in VARIANTS):
         for gate in GateMode:
             for radar in (True, False):
                 settings = ModelSettings(radar, fusion, gate)
