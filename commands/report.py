@@ -1,4 +1,6 @@
-"""`main.py report`: the paper's tables for every zoo model (assets/RESULTS.md + .json; lirafusion/report.py).
+"""`main.py report`: the paper's tables for every zoo model of both heads (assets/RESULTS.md + .json;
+lirafusion/report.py): TransHead models in Table I, CenterHead models in Table II, each head's Tables IV-VIII,
+and a row with its training command for every zoo variant not trained yet.
 
     python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
                           [--threads 1] [--latency-threads 2]
@@ -14,9 +16,16 @@ import json
 import logging
 from pathlib import Path
 
-from commands.args import BadOutput, add_dataset_args, check_output_file, positive_int, resolve_dataset
+from commands.args import (
+    BadInput,
+    BadOutput,
+    add_dataset_args,
+    check_output_file,
+    positive_int,
+    resolve_dataset,
+)
 from lirafusion.files import atomic_write_json, atomic_write_text
-from lirafusion.zoo import ZOO_DIR
+from lirafusion.zoo import KNOWN_VARIANTS, ZOO_DIR
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
         raise BadOutput(f"--out {args.out}: the report's tables need another name than its JSON ({previous_path})")
     for path in (args.out, previous_path):  # before the (long) evaluation
         check_output_file(path, "--out")
+    for name in args.fresh or ():  # a misspelt name would otherwise be ignored, after a long report
+        if name not in {v.name for v in KNOWN_VARIANTS}:
+            raise BadInput(f"--fresh {name}: not a zoo variant; variants are {[v.name for v in KNOWN_VARIANTS]}")
     dataroot, version = resolve_dataset(args.dataroot, args.version, REPORT_DATASET)
     torch.set_num_threads(args.threads)
     previous = None

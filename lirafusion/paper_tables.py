@@ -4,7 +4,9 @@ Source: Song, Zhao, Skinner, "LiRaFusion: Deep Adaptive LiDAR-Radar Fusion for 3
 ICRA 2024, nuScenes val; table numbers in the paper's caption order. NDS, mAP and AP in %, TP errors
 in the devkit's units (m, 1 − IoU, rad, m/s, 1), runtime in frames per second on an RTX A6000.
 "TransHead" is the FUTR3D head, "CenterHead" CenterPoint's. Only the rows the report compares with
-are here: each table's LiDAR-only baseline and LiRaFusion (all rows for the ablations).
+are here: each table's LiDAR-only baseline, the baselines the zoo re-implements (FUTR3D-LR and
+EZFusion-LR* in Tables I, II and IV; docs/design.md §1 "Baselines") and LiRaFusion (all rows for the
+ablations). Table II's "EZFusion-LR (reported)" row, quoted from EZFusion's own paper with mAP only, is left out.
 """
 
 from __future__ import annotations
@@ -48,6 +50,12 @@ TABLE_I = PaperTable("I", "TransHead, nuScenes val, 10 classes (no TTA, no ensem
     PaperRow("FUTR3D-LO", "LO", {
         "NDS": 65.74, "mAP": 59.39, "car": 84.3, "pedestrian": 81.4, "bicycle": 49.0, "bus": 65.4, "barrier": 62.4,
         "traffic_cone": 64.2, "truck": 53.5, "trailer": 41.8, "motorcycle": 66.4, "construction_vehicle": 25.5}),
+    PaperRow("FUTR3D-LR", "LR", {
+        "NDS": 65.37, "mAP": 58.08, "car": 83.8, "pedestrian": 81.2, "bicycle": 49.8, "bus": 65.4, "barrier": 60.4,
+        "traffic_cone": 60.6, "truck": 51.0, "trailer": 41.0, "motorcycle": 65.1, "construction_vehicle": 22.6}),
+    PaperRow("EZFusion-LR*", "LR", {
+        "NDS": 65.77, "mAP": 59.24, "car": 84.6, "pedestrian": 81.7, "bicycle": 47.3, "bus": 69.1, "barrier": 62.0,
+        "traffic_cone": 65.7, "truck": 52.2, "trailer": 39.7, "motorcycle": 66.9, "construction_vehicle": 23.3}),
     PaperRow("LiRaFusion", "LR", {
         "NDS": 66.69, "mAP": 60.11, "car": 85.6, "pedestrian": 82.2, "bicycle": 46.9, "bus": 69.6, "barrier": 61.2,
         "traffic_cone": 66.0, "truck": 54.0, "trailer": 40.7, "motorcycle": 68.1, "construction_vehicle": 26.7}),
@@ -57,6 +65,9 @@ TABLE_II = PaperTable("II", "CenterHead, nuScenes val, 7 moving classes, with TT
     PaperRow("CenterPoint-7", "LO", {
         "NDS": 69.41, "mAP": 61.38, "car": 86.0, "pedestrian": 79.1, "bicycle": 40.3, "bus": 68.7, "truck": 57.7,
         "trailer": 37.1, "motorcycle": 60.7}),
+    PaperRow("EZFusion-LR*", "LR", {
+        "NDS": 69.85, "mAP": 61.85, "car": 86.0, "pedestrian": 79.1, "bicycle": 43.6, "bus": 70.3, "truck": 57.4,
+        "trailer": 35.6, "motorcycle": 60.8}),
     PaperRow("LiRaFusion", "LR", {
         "NDS": 72.16, "mAP": 65.18, "car": 86.8, "pedestrian": 79.4, "bicycle": 54.8, "bus": 70.4, "truck": 57.5,
         "trailer": 38.7, "motorcycle": 68.7}),
@@ -64,6 +75,8 @@ TABLE_II = PaperTable("II", "CenterHead, nuScenes val, 7 moving classes, with TT
 
 TABLE_IV = PaperTable("IV", "runtime (RTX A6000) and TP errors, TransHead, 10 classes", "TransHead", (
     PaperRow("FUTR3D-LO", "LO", {"FPS": 6.0, "mATE": 0.342, "mASE": 0.265, "mAOE": 0.321, "mAVE": 0.276, "mAAE": 0.193}),
+    PaperRow("FUTR3D-LR", "LR", {"FPS": 5.6, "mATE": 0.347, "mASE": 0.267, "mAOE": 0.308, "mAVE": 0.256, "mAAE": 0.189}),
+    PaperRow("EZFusion-LR*", "LR", {"FPS": 5.9, "mATE": 0.342, "mASE": 0.266, "mAOE": 0.315, "mAVE": 0.267, "mAAE": 0.196}),
     PaperRow("LiRaFusion", "LR", {"FPS": 5.5, "mATE": 0.346, "mASE": 0.267, "mAOE": 0.298, "mAVE": 0.240, "mAAE": 0.186}),
 ))
 

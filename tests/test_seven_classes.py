@@ -81,7 +81,7 @@ def test_seven_class_scoring_averages_over_the_seven_classes_only():
 def test_seven_class_model_validates_and_evaluates_over_its_seven_classes(dataset, tmp_path, capsys, caplog):
     root, version = dataset
     cfg = TrainConfig(epochs=4, batch_size=2, lr=3e-3, workers=0, gt_paste=False, augment=False, val_every=100, **MINI)
-    det = preset("tiny", "full", seven_classes=True)
+    det = preset("tiny", "lo", seven_classes=True)  # CenterPoint-7: the zoo's one 7-class variant
     # A few steps leave every heatmap score under the default 0.1: keep the low ones, so that there are
     # detections to score (and the devkit, which rejects a results file without boxes, has some).
     det = det.replace(head=dataclasses.replace(det.head, score_threshold=0.01))
@@ -108,7 +108,7 @@ def test_seven_class_model_validates_and_evaluates_over_its_seven_classes(datase
 
     # Published, its val_metrics.json names the 7; `eval --checkpoint` scores the same 7 and `--official` adds
     # the devkit's 10-class numbers and ours over 10.
-    folder = publish(tmp_path / "run", "full_cs", zoo=tmp_path / "zoo")
+    folder = publish(tmp_path / "run", "centerpoint_7", zoo=tmp_path / "zoo")
     assert ValidationResult.read(folder / VAL_METRICS_FILE).metrics["classes"] == list(SEVEN)
     out = tmp_path / "m.json"
     with caplog.at_level(logging.INFO, logger="commands.eval"):
@@ -132,12 +132,13 @@ def test_seven_class_model_validates_and_evaluates_over_its_seven_classes(datase
 
     # The report lays a 7-class zoo out as the paper's Table II, with the published CenterHead rows.
     text, results = build_report(tmp_path / "zoo", root, version)
-    entry = results["variants"]["full_cs"]
+    entry = results["variants"]["centerpoint_7"]
     assert entry["classes"] == list(det.classes) and entry["radar_on"]["overall"]["classes"] == list(SEVEN)
     assert entry["radar_on"]["overall"]["mean_ap"] == pytest.approx(final.mean_ap, abs=1e-6)
     assert "## Table II: NDS, mAP and AP per class (CenterHead, 7 classes)" in text
     assert "| Method | Sensor | NDS | mAP | Car | Ped | Bicycle | Bus | Truck | Trailer | Moto |" in text
     assert "| *paper* CenterPoint-7 | LO | 69.41 | 61.38 | 86.0 |" in text
+    assert "| CenterPoint-7 (centerpoint_7) | LO |" in text and entry["head"] == "CenterHead"
 
 
 def test_ten_class_model_is_scored_as_before(dataset):

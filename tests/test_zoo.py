@@ -183,9 +183,13 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
     text, results = build_report(tmp_path / "zoo", root, drive.version)
     assert "| middle_cc |" in text and "radar on vs off" in text
     # Named and laid out as the paper's tables, the published rows quoted beside ours.
-    assert "## Table I: NDS, mAP and AP per class (CenterHead, 10 classes)" in text
-    assert all(f"## Table {n}:" in text for n in ("IV", "V", "VI", "VIII"))
-    assert "## Table VII:" not in text  # none of its variants is in this zoo
+    assert "## Table II: NDS, mAP and AP per class (CenterHead, 10 classes)" in text
+    assert all(f"## Table {n}: " in text and f"({head})" in text for n in ("IV", "V", "VI", "VII", "VIII")
+               for head in ("TransHead", "CenterHead"))
+    # The zoo's other variants are rows saying how to train them, never numbers.
+    assert f"| early | LR | not trained (command: `{train_command(by_name('early'))}`) |" in text
+    assert "| FUTR3D-LO (trans_lo) | LO | not trained (command: see Table I) |" in text
+    assert results["variants"]["middle_cc"]["head"] == "CenterHead" and "middle_cc" not in results["not_trained"]
     assert "| *paper* CenterPoint-7 | LO | 69.41 | 61.38 |" in text and "not reachable" not in text
     on = results["variants"]["middle_cc"]["radar_on"]["overall"]
     assert on["nd_score"] == pytest.approx(committed["NDS"], abs=1e-6)
@@ -215,8 +219,10 @@ def test_report_compares_gains_over_lidar_only_with_the_published_ones_of_the_sa
         return {"radar_on": {"overall": {"nd_score": nds, "mean_ap": m}}}
 
     variants = {"lo": entry(0.40, 0.30), "full_cs": entry(0.425, 0.31)}
-    lines = "\n".join(_paper_comparison(variants))  # CenterHead: Table II, LiRaFusion over CenterPoint-7
+    lines = "\n".join(_paper_comparison(variants, "CenterHead"))  # Table II, LiRaFusion over CenterPoint-7
     assert "| full_cs | +2.50 | +1.00 |" in lines and "Table II" in lines and "+2.75 NDS, +3.80 mAP" in lines
-    transhead = "\n".join(_paper_comparison(variants, "TransHead"))  # Table I, over FUTR3D-LO
-    assert "Table I:" in transhead and "+0.95 NDS, +0.72 mAP" in transhead
-    assert _paper_comparison({"full_cs": entry(0.4, 0.3)}) == []
+    trans = {"trans_lo": entry(0.40, 0.30), "trans_full_cs": entry(0.425, 0.31)}
+    transhead = "\n".join(_paper_comparison(trans, "TransHead"))  # Table I, over FUTR3D-LO (trans_lo)
+    assert "Table I:" in transhead and "+0.95 NDS, +0.72 mAP" in transhead and "| trans_full_cs | +2.50 |" in transhead
+    assert _paper_comparison({"full_cs": entry(0.4, 0.3)}, "CenterHead") == []
+    assert _paper_comparison(variants, "TransHead") == []  # its LiDAR-only model is trans_lo
