@@ -229,11 +229,7 @@ class SceneSimulator:
         moved = dataclasses.replace(st, xy=st.xy + st.velocity * t_pass[:, None])
         if getattr(moved, "travelled", None) is not None:  # the gait phase at the same instant
             moved.travelled = moved.travelled + st.speed * t_pass
-        if hasattr(agents, "meshes"):
-            mesh = agents.meshes(moved)
-        else:
-            sol = agents.solids(moved)
-            mesh = boxes_mesh(sol.center, sol.half, sol.yaw, sol.material, sol.reflectance, sol.owner)
+        mesh = agents.meshes(moved)
         vel = np.concatenate([st.velocity, np.zeros((len(st.xy), 1))], axis=1)
         return mesh, vel, t_pass
 
