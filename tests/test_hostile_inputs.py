@@ -100,8 +100,9 @@ def test_argparse_refuses(argv, names, capsys):
 @pytest.mark.parametrize("frames, names", [("-1", "'-1'"), ("5-2", "'5-2'"), ("x", "'x'"), ("9", "out of range")])
 def test_render_bad_frames_write_nothing(world, tmp_path, caplog, capsys, frames, names):
     out = tmp_path / "renders"
-    fails_cleanly(["render", "--dataroot", world["root"], "--preset", "tiny", "--frames", frames, "--out", out],
-                  caplog, capsys, names)
+    # tiny has no trained zoo: --random-init backs its variants, so the bad frame spec is what fails.
+    fails_cleanly(["render", "--dataroot", world["root"], "--preset", "tiny", "--random-init", "--frames", frames,
+                   "--out", out], caplog, capsys, names)
     assert not out.exists()
 
 
@@ -126,7 +127,7 @@ def test_render_scene_name_from_data_stays_inside_out(world, tmp_path, caplog, c
     table.write_text(json.dumps(scenes))
     out = tmp_path / "deep" / "er" / "renders"  # the name's ../../../ would land in tmp_path/x, inside the snapshot
     before = snapshot(tmp_path)
-    rc = main(["render", "--dataroot", str(root), "--preset", "tiny", "--scenes", "../../../x/evil",
+    rc = main(["render", "--dataroot", str(root), "--preset", "tiny", "--random-init", "--scenes", "../../../x/evil",
                "--settings", "lo", "--out", str(out), "--width", str(RENDER_W), "--height", str(RENDER_H),
                "--bev-size", "64"])
     assert rc == 0
