@@ -12,7 +12,6 @@ from lirafusion.sim.lidar import SOURCE_STATIC, SWEEP_DURATION_S, Lidar
 from lirafusion.sim.materials import Material
 from lirafusion.sim.mesh import TriMesh, boxes_mesh
 from lirafusion.sim.mesh_cast import MeshCaster
-from lirafusion.sim.raycast import Solids
 from lirafusion.sim.weather import WeatherState
 from lirafusion.sim.world import GroundMap
 
