@@ -314,8 +314,9 @@ class Lidar:
                 if moved is not None:
                     moved = np.concatenate([moved[keep_mask], np.zeros((len(rain_ray), 3), np.float32)])
 
-        # Points come in ray order (column by column, as the sensor fires them): rays are indexed that
-        # way, so only the rain returns appended above need sorting in.
+        # Points come in ray order, column by column in azimuth (the sensor writes them column by column;
+        # its rotation starts behind the car, `column_times`): rays are indexed that way, so only the
+        # rain returns appended above need sorting in.
         if n_spur:
             order = np.argsort(ray, kind="stable")
             ray, rng_true, measured, source, intensity, material = (
