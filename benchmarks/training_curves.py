@@ -1,0 +1,109 @@
+"""Training curves of one or more runs: loss components per step (smoothed) and val NDS / mAP per epoch.
+
+    python benchmarks/training_curves.py runs/lo_sim2 runs/trans_lo_probe --png assets/curves.png
+
+Reads each run folder's `train.log` (lirafusion/run_files.py RUN_LOG: every loss component per step)
+and `metrics.json` (HISTORY_FILE: one validation per validated epoch); prints the final values and
+writes one PNG: per run the total loss and its components, and the validation points.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from lirafusion.run_files import HISTORY_FILE, RUN_LOG  # noqa: E402
+
+STEP_LINE = re.compile(r" step (\d+) epoch (\d+) lr (\S+) grad_norm \S+ (.*)$")
+SMOOTH_STEPS = 25
+
+
+def read_steps(log: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """(steps, epochs, {loss name: values}) from a train.log; components summed over tasks / layers."""
+    steps, epochs, rows = [], [], []
+    for line in log.read_text().splitlines():
+        m = STEP_LINE.search(line)
+        if not m:
+            continue
+        steps.append(int(m.group(1)))
+        epochs.append(int(m.group(2)))
+        comp: dict[str, float] = {}
+        for kv in m.group(4).split():
+            name, _, value = kv.partition("=")
+            key = name.split(".")[-1]  # task0.heatmap -> heatmap, layer2.cls -> cls
+            comp[key] = comp.get(key, 0.0) + float(value)
+        rows.append(comp)
+    names = sorted({k for r in rows for k in r})
+    return np.array(steps), np.array(epochs), {k: np.array([r.get(k, np.nan) for r in rows]) for k in names}
+
+
+def _smooth(v: np.ndarray, k: int = SMOOTH_STEPS) -> np.ndarray:
+    if len(v) < k:
+        return v
+    return np.convolve(v, np.ones(k) / k, mode="valid")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", type=Path, help="run folders (train.log + metrics.json)")
+    ap.add_argument("--png", type=Path, default=None)
+    args = ap.parse_args(argv)
+    curves = []
+    for run in args.runs:
+        log = run / RUN_LOG
+        if not log.is_file():
+            print(f"{run}: no {RUN_LOG}", file=sys.stderr)
+            return 2
+        steps, epochs, comps = read_steps(log)
+        hist = json.loads((run / HISTORY_FILE).read_text()) if (run / HISTORY_FILE).is_file() else []
+        curves.append((run, steps, epochs, comps, hist))
+        last = {k: float(np.nanmean(v[-SMOOTH_STEPS:])) for k, v in comps.items()}
+        print(f"{run}: {len(steps)} steps; last {SMOOTH_STEPS}-step means "
+              + " ".join(f"{k}={v:.3f}" for k, v in last.items()))
+        for h in hist:
+            print(f"  val epoch {h['epoch']}: NDS {h['NDS']:.4f} mAP {h['mAP']:.4f}")
+    if args.png:
+        _plot(curves, args.png)
+    return 0
+
+
+def _plot(curves, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(curves), figsize=(5.5 * len(curves), 7), squeeze=False)
+    for j, (run, steps, epochs, comps, hist) in enumerate(curves):
+        ax = axes[0, j]
+        for k, v in comps.items():
+            s = _smooth(v)
+            ax.plot(steps[len(steps) - len(s):], s, label=k, lw=1.0 if k != "total" else 2.0)
+        ax.set_yscale("log")
+        ax.set_title(f"{run.name}: losses ({SMOOTH_STEPS}-step mean)", fontsize=9)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=7)
+        ax = axes[1, j]
+        if hist:
+            e = [h["epoch"] for h in hist]
+            ax.plot(e, [h["NDS"] for h in hist], "o-", label="val NDS")
+            ax.plot(e, [h["mAP"] for h in hist], "s-", label="val mAP")
+            ax.set_xticks(e)
+            ax.legend(fontsize=7)
+        ax.set_xlabel("epoch")
+        ax.set_title(f"{run.name}: validation" + ("" if hist else " (none yet)"), fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
