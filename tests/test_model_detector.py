@@ -30,6 +30,18 @@ SCENE_LABELS = np.array([CLASSES.index("car"), CLASSES.index("pedestrian"), CLAS
 SCENE = Boxes(SCENE_BOXES[:, :3], SCENE_BOXES[:, 3:6], SCENE_BOXES[:, 6], SCENE_BOXES[:, 7:9], SCENE_LABELS)
 
 
+def best_matches(dets, max_err: float, boxes: np.ndarray = SCENE_BOXES, labels: np.ndarray = SCENE_LABELS
+                 ) -> list[tuple[float, float]]:
+    """Per GT box: (best score of a same-label detection within max_err m, its distance); the overfit
+    tests of both heads read their progress from it."""
+    out = []
+    for box, label in zip(boxes, labels):
+        d = np.linalg.norm(dets.center[:, :2] - box[:2], axis=1)
+        ok = (dets.labels == label) & (d <= max_err)
+        out.append((float(dets.scores[ok].max()) if ok.any() else 0.0, float(d[ok].min()) if ok.any() else np.inf))
+    return out
+
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

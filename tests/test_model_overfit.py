@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 import torch
-from test_model_detector import SCENE_BOXES, SCENE_LABELS, make_frame
+from test_model_detector import SCENE_BOXES, SCENE_LABELS, best_matches, make_frame
 
 from lirafusion.config import FusionMode, preset
 from lirafusion.model.detector import build_detector
@@ -30,16 +30,6 @@ STOP_CENTRE_ERROR_M = 0.25
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _matches(dets, boxes: np.ndarray, labels: np.ndarray) -> list[tuple[float, float]]:
-    """Per GT box: (best score of a same-label detection within MAX_CENTRE_ERROR_M, its distance)."""
-    out = []
-    for box, label in zip(boxes, labels):
-        d = np.linalg.norm(dets.center[:, :2] - box[:2], axis=1)
-        ok = (dets.labels == label) & (d <= MAX_CENTRE_ERROR_M)
-        out.append((float(dets.scores[ok].max()) if ok.any() else 0.0, float(d[ok].min()) if ok.any() else np.inf))
-    return out
-
-
 def test_tiny_full_model_overfits_one_frame():
     torch.manual_seed(0)
     cfg = preset("tiny", fusion=FusionMode.FULL)
@@ -60,7 +50,7 @@ def test_tiny_full_model_overfits_one_frame():
         last = float(loss.detach())
         first = last if first is None else first
         if step % CHECK_EVERY == 0:
-            matched = _matches(model.detect(batch)[0].boxes, SCENE_BOXES, SCENE_LABELS)
+            matched = best_matches(model.detect(batch)[0].boxes, MAX_CENTRE_ERROR_M)
             log.info("step %d loss %.3f matches %s", step, last, matched)
             if all(score > MIN_SCORE and err <= STOP_CENTRE_ERROR_M for score, err in matched):
                 break

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_model_detector import SCENE_BOXES, SCENE_LABELS, VARIANTS, make_frame
+from test_model_detector import SCENE_BOXES, SCENE_LABELS, VARIANTS, best_matches, make_frame
 
 from lirafusion.classes import CLASSES, CLASSES_7
 from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind, preset
@@ -208,16 +208,6 @@ def test_bf16_training_autocast_and_bf16_inference_run_on_cpu(tiny_batch):
         assert abs(float(r.boxes.scores.max()) - float(g.boxes.scores.max())) < 0.05
 
 
-def _matches(dets, max_err: float) -> list[tuple[float, float]]:
-    """Per GT box: (best score of a same-label detection within max_err m, its distance)."""
-    out = []
-    for box, label in zip(SCENE_BOXES, SCENE_LABELS):
-        d = np.linalg.norm(dets.center[:, :2] - box[:2], axis=1)
-        ok = (dets.labels == label) & (d <= max_err)
-        out.append((float(dets.scores[ok].max()) if ok.any() else 0.0, float(d[ok].min()) if ok.any() else np.inf))
-    return out
-
-
 def test_tiny_trans_model_overfits_one_frame():
     """Measured here (1 thread): ~180 steps, ~30 s, to scores > 0.5 within 0.25 m of every centre."""
     max_steps, check_every, min_score, max_err, stop_err = 500, 20, 0.5, 0.5, 0.25
@@ -241,7 +231,7 @@ def test_tiny_trans_model_overfits_one_frame():
         last = float(loss.detach())
         first = last if first is None else first
         if step % check_every == 0:
-            matched = _matches(model.detect(batch)[0].boxes, max_err)
+            matched = best_matches(model.detect(batch)[0].boxes, max_err)
             log.info("step %d loss %.3f matches %s", step, last, matched)
             if all(s > min_score and e <= stop_err for s, e in matched):
                 break
