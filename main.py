@@ -1,4 +1,4 @@
-"""lirafusion command line: `python main.py [serve|render|desktop|simulate|train|eval|detect|report] ...`."""
+"""lirafusion command line: `python main.py [serve|render|desktop|simulate|train|queue|eval|detect|report] ...`."""
 
 from commands import main
 

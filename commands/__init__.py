@@ -1,4 +1,4 @@
-"""The command line: `python main.py [serve|render|desktop|simulate|train|eval|detect|report] ...`.
+"""The command line: `python main.py [serve|render|desktop|simulate|train|queue|eval|detect|report] ...`.
 
 One module per subcommand, each with `register(subparsers, common)`. Building the parser imports no
 torch, viser or Open3D: every heavy import happens inside a command's run function, and only here
@@ -12,13 +12,13 @@ import json
 import logging
 import sys
 
-from commands import desktop, detect, eval as eval_command, render, report, serve, simulate, train
+from commands import desktop, detect, eval as eval_command, queue, render, report, serve, simulate, train
 from commands.args import EXIT_BAD_INPUT
 from lirafusion.errors import LiraFusionError
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = (serve, render, desktop, simulate, train, eval_command, report, detect)
+SUBCOMMANDS = (serve, render, desktop, simulate, train, queue, eval_command, report, detect)
 DEFAULT_COMMAND = "serve"
 
 

@@ -56,6 +56,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast in training")
     p.add_argument("--no-gt-paste", action="store_true")
+    p.add_argument("--paste-epochs", type=non_negative_int,
+                   help="paste GT objects in the first N epochs (default: all but the last ~18 %%, the paper's fade-out)")
     p.add_argument("--paste-lidar-only", action="store_true", help="GT paste without the objects' radar returns (the paper)")
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--class-balanced", action="store_true", help="CBGS class-balanced sampling")
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         epochs=epochs, batch_size=args.batch_size, lr=args.lr, schedule=schedule, step=step, workers=args.workers,
         seed=args.seed,
-        bf16=args.bf16, gt_paste=not args.no_gt_paste, paste_radar=not args.paste_lidar_only,
+        bf16=args.bf16, gt_paste=not args.no_gt_paste, paste_epochs=args.paste_epochs, paste_radar=not args.paste_lidar_only,
         augment=not args.no_augment, class_balanced=args.class_balanced, radar_dropout=args.radar_dropout,
         max_steps=args.max_steps, val_every=args.val_every, train_split=args.train_split, val_split=args.val_split,
     )

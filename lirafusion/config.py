@@ -882,6 +882,9 @@ class TrainConfig:
     workers: int = 2
     seed: int = 0
     gt_paste: bool = True
+    # Epochs (from the first) that paste GT objects; None: all but the paper's fade-out share at the end
+    # (`gt_paste_epochs`). The zoo fixes it, so a run extended epoch by epoch pastes as a fresh one would.
+    paste_epochs: int | None = None
     paste_radar: bool = True  # paste each object's radar returns with its LiDAR points (the paper: LiDAR only)
     augment: bool = True
     class_balanced: bool = False

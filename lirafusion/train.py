@@ -22,6 +22,7 @@ import json
 import logging
 import os
 import pickle
+import platform
 import time
 import warnings
 from collections.abc import Callable
@@ -102,6 +103,19 @@ def init_distributed() -> DistInfo:
 
 def device_for(info: DistInfo) -> torch.device:
     return torch.device("cuda", info.local_rank) if torch.cuda.is_available() else torch.device("cpu")
+
+
+def device_name(device: torch.device) -> str:
+    """What a run trained on, for its log: the GPU's name, or the CPU's (the zoo's logs say where each ran)."""
+    if device.type == "cuda":
+        return f"{device} ({torch.cuda.get_device_name(device)})"
+    model = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"cpu ({model}, {os.cpu_count()} cores)"
 
 
 # ----- data -----------------------------------------------------------------------------------
@@ -200,7 +214,7 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
     db = gt_database_for(frames, tokens, cfg.train_split, run_dir.parent / "gt_database")
     paste = GTPaste(db, GTPasteConfig.for_classes(classes, paste_radar=cfg.paste_radar))
     pasting = GlobalAugment(dataclasses.replace(base, gt_paste=True), paste)
-    paste_until = gt_paste_epochs(cfg.epochs)
+    paste_until = gt_paste_epochs(cfg.epochs) if cfg.paste_epochs is None else cfg.paste_epochs
     return lambda epoch: pasting if epoch < paste_until else plain
 
 
@@ -346,6 +360,11 @@ def resume(state_path: Path, model, optimizer, scheduler, total_steps: int,
     epoch, step = int(state["epoch"]), int(state["step"])
     if schedule is LrSchedule.STEP and "scheduler" in state:
         scheduler.load_state_dict(state["scheduler"])
+        # The next step's lr from this run's schedule: a run resumed with other decay epochs (the zoo's
+        # convergence study decides them late) trains its next step as a fresh run of that schedule would.
+        for group, base, factor in zip(optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):
+            group["lr"] = base * factor(scheduler.last_epoch)
+        scheduler._last_lr = [group["lr"] for group in optimizer.param_groups]
     else:
         # The schedule follows this run's config (a resumed run may have been given more epochs):
         # replay it up to the step reached instead of restoring the old one.
@@ -482,10 +501,11 @@ def train(
                 {"train": asdict(cfg), "detector": detector_config.to_dict(), "dataroot": str(dataroot),
                  "version": version, "world_size": info.world_size, "device": str(device),
                  "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2)
-            log.info("training %s/%s/%s on %d frames (%d val), %d steps of %d x %d, %s schedule (lr %.3g), device %s",
-                     detector_config.preset, detector_config.fusion.mode.value, detector_config.head_kind.value,
-                     len(data.train_tokens), len(data.val_tokens), total_steps, cfg.batch_size, info.world_size,
-                     cfg.schedule.value, cfg.lr, device)
+            log.info("training %s/%s/%s on %d frames (%d val), %d steps of %d x %d, %s schedule (lr %.3g), device %s, "
+                     "%d torch threads", detector_config.preset, detector_config.fusion.mode.value,
+                     detector_config.head_kind.value, len(data.train_tokens), len(data.val_tokens), total_steps,
+                     cfg.batch_size, info.world_size, cfg.schedule.value, cfg.lr, device_name(device),
+                     torch.get_num_threads())
         history_path = run_dir / HISTORY_FILE
         history = read_history(history_path) if history_path.exists() else []
 

@@ -21,6 +21,7 @@ the data and reports the largest difference to the committed ones.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,40 +161,119 @@ def variant_named(name: str) -> Variant:
     raise ValueError(f"unknown zoo variant {name!r}; variants are {[v.name for v in KNOWN_VARIANTS]}")
 
 
-def checkpoint_dir(variant: Variant, zoo: Path = ZOO_DIR) -> Path | None:
-    """The variant's folder when its checkpoint is committed, else None (not trained yet)."""
+def checkpoint_dir(variant: Variant, zoo: Path = ZOO_DIR, seed: int = 0) -> Path | None:
+    """The variant's folder for a training seed when its checkpoint is committed, else None (not trained yet).
+
+    Seed 0 is the variant's folder itself (the model the app toggles); seed k > 0 is its subfolder
+    `seed<k>/`, holding the same files, kept for the report's and the app's spread over seeds.
+    """
     d = Path(zoo) / variant.name
+    if seed != 0:
+        d = d / f"{SEED_PREFIX}{seed}"
     return d if folder_checkpoint(d) is not None else None
 
 
-# The zoo's one schedule for every variant (same seed, data order and augmentation draws). Three epochs
-# of the bench's 1120 training frames is what two variants trained side by side on the two CPU cores
-# here finish in about half an hour each (validation after the last epoch only, to save ~100 s an
-# epoch); bf16 autocast makes a training step ~1.7x faster there.
-ZOO_SCHEDULE = "--epochs 3 --bf16 --seed 0 --val-every 3"
-# What a TransHead variant adds: the paper's TransHead learning-rate schedule (warm-up, then a step decay;
-# docs/design.md §1 "Training recipe"). The one place that spells the flag: its name is confirmed when the
-# TransHead's training lands in `main.py train`.
-TRANS_SCHEDULE = "--schedule step"
+SEED_PREFIX = "seed"
 
 
-def train_command(variant: Variant, preset: str = "lite") -> str:
-    """The command that trains a variant (on the bench data, made on first use) into runs/<name>."""
+def seed_dirs(variant: Variant, zoo: Path = ZOO_DIR) -> dict[int, Path]:
+    """seed -> checkpoint folder, for every committed seed of a variant (seed 0 first); {} if none is."""
+    found = {}
+    base = checkpoint_dir(variant, zoo)
+    if base is not None:
+        found[0] = base
+    root = Path(zoo) / variant.name
+    if root.is_dir():
+        for d in sorted(root.iterdir()):
+            tail = d.name[len(SEED_PREFIX):]
+            if (d.is_dir() and d.name.startswith(SEED_PREFIX) and tail.isdigit() and int(tail) > 0
+                    and folder_checkpoint(d) is not None):
+                found[int(tail)] = d
+    return dict(sorted(found.items()))
+
+
+# The zoo's schedule (docs/design.md §1 "Zoo schedule"). Every run: AdamW on the step schedule, a short
+# warm-up, then a constant lr with GT paste for `body` epochs, then FINAL_EPOCHS at lr / 10 without paste
+# (the paper's 40-epoch shape: decay and paste fade-out at the end). The length `body` is the convergence
+# study's (`lirafusion/train_queue.py`): lo and full_cs are trained epoch by epoch at the constant lr,
+# validated every epoch, until one more epoch gains under STUDY_MIN_GAIN NDS; the queue writes the length
+# it found into STUDY_FILE, and from then on that is the zoo's schedule.
+STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
+STUDY_VARIANTS = ("lo", "full_cs")
+FINAL_EPOCHS = 1
+# The lr and warm-up of each head: the CenterHead trains at half the one-cycle peak the first zoo used
+# (1e-3 was its peak for 40 % of a run; held constant for many epochs at batch 4, half of it); the
+# TransHead at the paper's 2e-4. 200 warm-up steps (of 280 an epoch) from lr / 3.
+HEAD_LR = {CENTER: "--lr 0.0005 --warmup-iters 200", TRANS: "--lr 0.0002 --warmup-iters 200"}
+# "No decay / paste every epoch" while the study runs (epochs far past any run's length).
+OPEN_ENDED = 1000
+# The committed models trained before the study (simulator v1, 3 epochs, one seed): the schedule their
+# folders' train_config.json records, and the zoo's until the study has picked the new one.
+LEGACY_SCHEDULE = "--epochs 3 --bf16 --seed 0 --val-every 3"
+LEGACY_TRANS_SCHEDULE = "--schedule step"
+
+
+def study_body_epochs(study_file: Path = STUDY_FILE) -> int | None:
+    """The convergence study's constant-lr length, None while it has not picked one (or no study was run)."""
+    try:
+        data = json.loads(Path(study_file).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{study_file}: unreadable convergence study ({e})") from None
+    body = data.get("body_epochs") if isinstance(data, dict) else None
+    if body is not None and (not isinstance(body, int) or isinstance(body, bool) or body < 1):
+        raise ValueError(f"{study_file}: body_epochs must be a positive integer, got {body!r}")
+    return body
+
+
+def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: int = 0) -> str:
+    """The `main.py train` flags of a zoo run of `head` and `seed` whose constant-lr part is `body_epochs`
+    long; None: the study's open-ended form (no decay, GT paste throughout, length set by --epochs)."""
+    common = f"--schedule step {HEAD_LR[head]}"
+    if body_epochs is None:
+        return f"{common} --decay-epochs {OPEN_ENDED} --paste-epochs {OPEN_ENDED} --val-every 1 --seed {seed}"
+    return (f"{common} --epochs {body_epochs + FINAL_EPOCHS} --decay-epochs {body_epochs} --paste-epochs {body_epochs} "
+            f"--val-every 1 --seed {seed}")
+
+
+ZOO_BODY_EPOCHS = study_body_epochs()
+# The flags of the zoo's seed-0 runs: the study's schedule once it has picked one, else the legacy one.
+ZOO_SCHEDULE = zoo_schedule(CENTER, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else LEGACY_SCHEDULE
+TRANS_SCHEDULE = zoo_schedule(TRANS, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}"
+
+
+def run_name(variant: Variant, seed: int = 0) -> str:
+    """A zoo run's folder under runs/: the variant's name, with `-seed<k>` for another seed than 0."""
+    return variant.name if seed == 0 else f"{variant.name}-{SEED_PREFIX}{seed}"
+
+
+def train_command(variant: Variant, preset: str = "lite", seed: int = 0, body_epochs: int | None = None) -> str:
+    """The command that trains a variant at a seed (on the bench data, made on first use) into runs/.
+
+    The schedule is the zoo's (`ZOO_SCHEDULE`; with `body_epochs`, the study's schedule of that length)."""
     head = f" --head {variant.head.value}" if variant.head is not CENTER else ""
     classes = " --seven-classes" if variant.seven_classes else ""
-    schedule = ZOO_SCHEDULE + (f" {TRANS_SCHEDULE}" if variant.head is TRANS else "")
+    body = ZOO_BODY_EPOCHS if body_epochs is None else body_epochs
+    if body:
+        schedule = zoo_schedule(variant.head, body, seed)
+    else:
+        schedule = (LEGACY_SCHEDULE if variant.head is CENTER else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}")
+        schedule = schedule.replace("--seed 0", f"--seed {seed}")
     extra = f" {variant.train_args}" if variant.train_args else ""
     return (f"python main.py train --preset {preset}{head} --fusion {variant.fusion.value} --gate {variant.gate.value}"
-            f"{classes} {schedule}{extra} --out runs/{variant.name}")
+            f"{classes} {schedule}{extra} --out runs/{run_name(variant, seed)}")
 
 
-def publish_command(variant: Variant) -> str:
+def publish_command(variant: Variant, seed: int = 0) -> str:
     """The command that copies the finished run of `train_command` into the zoo."""
-    return f"python -c \"from lirafusion.zoo import publish; publish('runs/{variant.name}', '{variant.name}')\""
+    return (f"python -c \"from lirafusion.zoo import publish; publish('runs/{run_name(variant, seed)}', "
+            f"'{variant.name}', seed={seed})\"")
 
 
-def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR) -> Path:
-    """Copy a finished run's checkpoint, log, config and final validation metrics into the zoo."""
+def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR, seed: int = 0) -> Path:
+    """Copy a finished run's checkpoint, log, config and final validation metrics into the zoo: the variant's
+    folder for seed 0, its `seed<k>/` subfolder for another seed (`checkpoint_dir`)."""
     run_dir = Path(run_dir)
     variant = variant_named(name)  # a known name, else a clear error
     weights, meta = checkpoint_paths(run_dir)
@@ -213,7 +293,10 @@ def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR) -> Path:
     if _identity(config) != _identity(variant):
         raise ValueError(f"{meta}: the run is {_describe(*_identity(config))}, zoo variant {name} is "
                          f"{_describe(*_identity(variant))}")
-    out = Path(zoo) / name
+    trained_seed = read_checkpoint_meta(meta).extra.get("train", {}).get("seed")
+    if trained_seed is not None and trained_seed != seed:
+        raise ValueError(f"{meta}: the run was trained with seed {trained_seed}, not {seed}")
+    out = Path(zoo) / name if seed == 0 else Path(zoo) / name / f"{SEED_PREFIX}{seed}"
     out.mkdir(parents=True, exist_ok=True)
     for p in (weights, meta, run_dir / RUN_LOG, run_dir / RUN_CONFIG):
         if p.exists():  # atomic copies: an interrupted publish leaves the old variant readable

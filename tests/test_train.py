@@ -212,3 +212,24 @@ def test_training_frames_drop_invalid_boxes_and_shuffle_lidar_deterministically(
     assert not np.array_equal(f.lidar, frame.lidar)
     assert np.array_equal(f.lidar[np.lexsort(f.lidar.T)], frame.lidar[np.lexsort(frame.lidar.T)])
     assert np.array_equal(ds[0].lidar, f.lidar) and np.array_equal(f.radar, frame.radar)
+
+
+def test_a_step_run_resumed_with_a_new_decay_trains_its_next_step_at_the_new_lr(tmp_path):
+    # The zoo's convergence study decides where the lr drops only after the fact (lirafusion/train_queue.py).
+    from lirafusion.config import LrSchedule, StepSchedule
+    from lirafusion.train import optimisation, resume, save_state
+
+    model = torch.nn.Linear(2, 1)
+    open_ended = TrainConfig(epochs=4, lr=1e-3, schedule=LrSchedule.STEP, step=StepSchedule(0, 1.0 / 3.0, (1000,)))
+    optimizer, scheduler = optimisation(model, open_ended, total_steps=8, steps_per_epoch=2)
+    for _ in range(4):  # two epochs of two steps
+        optimizer.step()
+        scheduler.step()
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    save_state(tmp_path / "state.pt", model, optimizer, 2, 4, scheduler, LrSchedule.STEP)
+    decayed = TrainConfig(epochs=3, lr=1e-3, schedule=LrSchedule.STEP, step=StepSchedule(0, 1.0 / 3.0, (2,)))
+    model2 = torch.nn.Linear(2, 1)
+    optimizer2, scheduler2 = optimisation(model2, decayed, total_steps=6, steps_per_epoch=2)
+    assert resume(tmp_path / "state.pt", model2, optimizer2, scheduler2, 6, LrSchedule.STEP) == (2, 4)
+    assert optimizer2.param_groups[0]["lr"] == pytest.approx(1e-4)  # epoch 2's first step: decayed
+    assert scheduler2.get_last_lr() == [pytest.approx(1e-4)]

@@ -16,9 +16,8 @@ from lirafusion.zoo import (
     APP_VARIANTS,
     BASELINES,
     KNOWN_VARIANTS,
-    TRANS_SCHEDULE,
+    LEGACY_SCHEDULE,
     VARIANTS,
-    ZOO_SCHEDULE,
     baseline_variant,
     checkpoint_dir,
     heads_for,
@@ -58,7 +57,8 @@ def test_variants_cover_the_app_toggles():
     from lirafusion.zoo import EXTRA_VARIANTS, train_command
 
     assert train_command(EXTRA_VARIANTS[0]).endswith("--radar-dropout 0.25 --out runs/full_cs_radar_dropout")
-    assert "--epochs 3 --bf16 --seed 0" in train_command(VARIANTS[0])
+    assert ("--lr 0.0005 --warmup-iters 200 --epochs 10 --decay-epochs 9 --paste-epochs 9 --val-every 1 --seed 2 "
+            "--out runs/lo-seed2") in train_command(VARIANTS[0], seed=2, body_epochs=9)
     with pytest.raises(ValueError):
         publish("/nonexistent", "bogus")
 
@@ -95,22 +95,34 @@ def test_every_head_fusion_gate_and_classes_choice_is_one_variant():
     assert variant_for("full", "channel_constant", "center", seven_classes=True).name == "full_cc"  # no 7-class full
 
 
-def test_untrained_variants_say_how_to_train_them(tmp_path):
+def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
+    import lirafusion.zoo as zoo
+
     assert all(checkpoint_dir(v, tmp_path) is None for v in KNOWN_VARIANTS)  # an empty zoo: nothing trained
+    monkeypatch.setattr(zoo, "ZOO_BODY_EPOCHS", None)  # before the convergence study: the first zoo's schedule
     assert train_command(by_name("full_cs")) == (
-        f"python main.py train --preset lite --fusion full --gate channel_specific {ZOO_SCHEDULE} --out runs/full_cs")
+        f"python main.py train --preset lite --fusion full --gate channel_specific {LEGACY_SCHEDULE} --out runs/full_cs")
     assert train_command(by_name("trans_full_cc")) == (
         "python main.py train --preset lite --head trans --fusion full --gate channel_constant "
-        f"{ZOO_SCHEDULE} {TRANS_SCHEDULE} --out runs/trans_full_cc")
+        f"{LEGACY_SCHEDULE} --schedule step --out runs/trans_full_cc")
     assert train_command(by_name("centerpoint_7")) == (
-        f"python main.py train --preset lite --fusion lo --gate channel_specific --seven-classes {ZOO_SCHEDULE} "
+        f"python main.py train --preset lite --fusion lo --gate channel_specific --seven-classes {LEGACY_SCHEDULE} "
         "--out runs/centerpoint_7")
+    # After it: the study's length N, then a decayed epoch; each head its lr, each seed its folder.
+    assert train_command(by_name("trans_full_cc"), seed=1, body_epochs=7) == (
+        "python main.py train --preset lite --head trans --fusion full --gate channel_constant --schedule step "
+        "--lr 0.0002 --warmup-iters 200 --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1 --seed 1 "
+        "--out runs/trans_full_cc-seed1")
     parser = build_parser()
-    for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
-        args = parser.parse_args(shlex.split(train_command(v))[2:])
-        assert (args.head, args.fusion, args.gate, args.seven_classes, args.out) == (
-            v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{v.name}")
-        assert (args.schedule == "step") == (v.head is HeadKind.TRANS)
+    for body in (None, 7):
+        monkeypatch.setattr(zoo, "ZOO_BODY_EPOCHS", body)
+        for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
+            for seed in (0, 2):
+                args = parser.parse_args(shlex.split(train_command(v, seed=seed))[2:])
+                assert (args.head, args.fusion, args.gate, args.seven_classes, args.out, args.seed) == (
+                    v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{zoo.run_name(v, seed)}", seed)
+                assert (args.schedule == "step") == (v.head is HeadKind.TRANS or body is not None)
+                assert args.epochs == (3 if body is None else 8)
 
 
 def by_name(name):

@@ -1,0 +1,48 @@
+"""`main.py queue`: train the zoo's run list (assets/zoo_queue.txt), a few runs side by side, resumable.
+
+    python main.py queue [--file assets/zoo_queue.txt] [--parallel 2] [--threads 1] [--commit] [--status]
+
+The convergence study first (`study <variant>` lines: lo and full_cs, epoch by epoch until flat), then
+every `<variant> <seed>` line at the schedule the study picked (lirafusion/train_queue.py). Start it again
+after an interruption: every run resumes from its last finished epoch, published runs are skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from commands.args import positive_int
+
+
+def register(subparsers, common: argparse.ArgumentParser) -> None:
+    from lirafusion.train_queue import QUEUE_FILE
+
+    p = subparsers.add_parser("queue", parents=[common], help="train the zoo's run list (convergence study, seeds)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--file", type=Path, default=QUEUE_FILE, help="the run list (default: %(default)s)")
+    p.add_argument("--parallel", type=positive_int, default=2, help="runs side by side (default 2: one a core here)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads of each run (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="data-loading workers of each run (default 1)")
+    p.add_argument("--commit", action="store_true",
+                   help="git-commit each published run and each study epoch's curves, path by path")
+    p.add_argument("--runs", type=Path, help="run folders' parent (default: runs/ in the repository)")
+    p.add_argument("--train-args", default="", help="appended to every `main.py train`, e.g. \"--dataroot DIR\"")
+    p.add_argument("--status", action="store_true", help="print where each run stands and exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lirafusion.train_queue import load_queue
+    from lirafusion.zoo import STUDY_FILE
+
+    from lirafusion.train_queue import RUNS_DIR
+
+    queue = load_queue(args.file, parallel=args.parallel, threads=args.threads, workers=args.workers,
+                       commit=args.commit, curves_png=STUDY_FILE.parent / "curves.png",
+                       runs_dir=args.runs or RUNS_DIR, extra_args=args.train_args)
+    if args.status:
+        for line in queue.status():
+            print(line)
+        return 0
+    return queue.run()

@@ -1,0 +1,445 @@
+"""The zoo's training queue (`main.py queue`): a run list in a file, run a few at a time, resumable.
+
+The run list (assets/zoo_queue.txt) has one run a line, `#` comments:
+
+    study lo            the convergence study's run of a variant (seed 0), see below
+    lo 1                a zoo run: variant, seed
+
+Every run is a `main.py train` process of its own, one torch thread each (`--parallel` of them side by
+side: the two cores here), logging to runs/logs/<run>.out. Nothing is kept in memory between runs: what
+is done is read back from the folders, so stopping the queue (or losing the machine) and starting it
+again resumes every run from its last finished epoch, and skips what is already published.
+
+The convergence study (docs/design.md §1 "Zoo schedule"): each study run trains at the zoo's constant lr
+with GT paste (`zoo.zoo_schedule(head, None)`), one epoch per step of the queue, validated every epoch,
+its state kept per epoch. A run is flat at the first epoch e where its NDS gained less than
+`StudyRule.min_gain` a epoch over the last `window` epochs. Once every study run is flat (or reached
+`max_epochs`), the study's length N is the largest flat epoch: the queue writes it into the study file
+(zoo.STUDY_FILE), and that is the zoo's schedule from then on (zoo.ZOO_SCHEDULE). Each study run is then
+forked at its epoch-N state into the zoo's seed-0 run folder, which finishes the schedule (FINAL_EPOCHS at
+lr / 10 without paste): the study's runs are the zoo's seed-0 lo and full_cs. Zoo runs wait for the study.
+
+A finished zoo run is published (`zoo.publish`) and, with `--commit`, committed with git, path by path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+from lirafusion import zoo
+from lirafusion.errors import DataFileError
+from lirafusion.eval.validation import ValidationResult, read_history, write_history
+from lirafusion.files import atomic_write_json
+from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
+from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parent.parent
+QUEUE_FILE = REPO / "assets" / "zoo_queue.txt"
+RUNS_DIR = REPO / "runs"
+STUDY_PREFIX = "study-"
+EPOCH_STATE = "state-epoch{}.pt"  # a study run's state after each epoch (the fork point is picked late)
+POLL_S = 5.0
+
+
+@dataclass(frozen=True)
+class StudyRule:
+    """When a study run counts as converged: over the last `window` epochs its NDS rose by less than
+    `min_gain` a epoch (0.003 = the issue's 0.3 NDS points). One epoch alone is too noisy at a constant lr:
+    the window averages two."""
+
+    min_gain: float = 0.003
+    window: int = 2
+    min_epochs: int = 4  # never shorter than this (the first zoo's 3 epochs had every loss still falling)
+    max_epochs: int = 16  # a run not flat by then counts as flat here (the study file says which)
+
+    def flat_epoch(self, nds: list[float]) -> int | None:
+        """The first epoch (1-based) at which `nds` (one value an epoch, from epoch 1) is flat, else None."""
+        for e in range(max(self.window + 1, self.min_epochs), len(nds) + 1):
+            if (nds[e - 1] - nds[e - 1 - self.window]) / self.window < self.min_gain:
+                return e
+        return None
+
+
+@dataclass(frozen=True)
+class QueuedRun:
+    variant: zoo.Variant
+    seed: int
+    study: bool
+    line: int  # in the queue file, for messages
+
+    @property
+    def name(self) -> str:
+        return f"{STUDY_PREFIX}{self.variant.name}" if self.study else zoo.run_name(self.variant, self.seed)
+
+
+def read_queue(path: Path) -> list[QueuedRun]:
+    """The runs a queue file lists, in order; a bad line is an error naming the file and the line."""
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise DataFileError(Path(path), f"unreadable queue file ({e.strerror or e})") from None
+    runs: list[QueuedRun] = []
+    for n, raw in enumerate(text.splitlines(), 1):
+        words = raw.split("#", 1)[0].split()
+        if not words:
+            continue
+        try:
+            if len(words) != 2:
+                raise ValueError("expected `study <variant>` or `<variant> <seed>`")
+            if words[0] == "study":
+                run = QueuedRun(zoo.variant_named(words[1]), 0, True, n)
+            else:
+                if not words[1].isdigit():
+                    raise ValueError(f"seed {words[1]!r} is not a non-negative integer")
+                run = QueuedRun(zoo.variant_named(words[0]), int(words[1]), False, n)
+        except ValueError as e:
+            raise DataFileError(Path(path), f"line {n}: {raw.strip()!r}: {e}") from None
+        if any(r.name == run.name for r in runs):
+            raise DataFileError(Path(path), f"line {n}: {run.name} is listed twice")
+        if not run.study and run.seed == 0 and any(r.study and r.variant == run.variant for r in runs):
+            raise DataFileError(Path(path), f"line {n}: seed 0 of {run.variant.name} is its study run's")
+        runs.append(run)
+    return runs
+
+
+# ----- what the folders say ---------------------------------------------------------------------------
+
+
+def history_of(run_dir: Path) -> list[ValidationResult]:
+    path = run_dir / HISTORY_FILE
+    return read_history(path) if path.exists() else []
+
+
+def trained_epochs(run_dir: Path) -> int:
+    """Epochs a run folder has finished and validated (the study validates every epoch)."""
+    return len(history_of(run_dir))
+
+
+def finished_run(run_dir: Path, command: str) -> bool:
+    """Whether a run folder holds the finished checkpoint of `command`'s schedule (its epochs, validated)."""
+    weights, meta = checkpoint_paths(run_dir / "model")
+    if not (weights.exists() and meta.exists()):
+        return False
+    epochs = int(_flag(command, "--epochs"))
+    extra = read_checkpoint_meta(meta).extra
+    return extra.get("val", {}).get("epoch") == epochs and extra.get("train", {}).get("epochs") == epochs
+
+
+def published(run: QueuedRun, command: str, zoo_dir: Path) -> bool:
+    """Whether the zoo holds this run, trained with `command`'s schedule (not an older zoo model)."""
+    d = zoo.checkpoint_dir(run.variant, zoo_dir, run.seed)
+    if d is None:
+        return False
+    try:
+        train = read_checkpoint_meta(d / "model.json").extra.get("train", {})
+    except (OSError, ValueError):
+        return False
+    return (train.get("epochs") == int(_flag(command, "--epochs")) and train.get("seed") == run.seed
+            and train.get("schedule") == "step" and train.get("paste_epochs") == int(_flag(command, "--paste-epochs")))
+
+
+def _flag(command: str, flag: str) -> str:
+    words = shlex.split(command)
+    return words[words.index(flag) + 1]
+
+
+# ----- the study ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Study:
+    """The convergence study's state, read from its run folders and written to `study_file`."""
+
+    runs: list[QueuedRun]
+    runs_dir: Path
+    study_file: Path
+    rule: StudyRule
+
+    def curves(self) -> dict[str, list[ValidationResult]]:
+        return {r.variant.name: history_of(self.runs_dir / r.name) for r in self.runs}
+
+    def decided(self) -> int | None:
+        return zoo.study_body_epochs(self.study_file)
+
+    def decide(self) -> int | None:
+        """The study's length once every run is flat (or at the cap), else None."""
+        flats = []
+        for hist in self.curves().values():
+            nds = [h.nd_score or 0.0 for h in hist]
+            flat = self.rule.flat_epoch(nds)
+            if flat is None and len(nds) >= self.rule.max_epochs:
+                flat = self.rule.max_epochs
+            if flat is None:
+                return None
+            flats.append(flat)
+        return max(flats) if flats else None
+
+    def write(self, body_epochs: int | None) -> None:
+        """The study file: every run's curve, its flat epoch and (once decided) the length picked."""
+        runs = {}
+        for name, hist in self.curves().items():
+            nds = [h.nd_score or 0.0 for h in hist]
+            runs[name] = {"epochs": [h.epoch for h in hist], "NDS": nds, "mAP": [h.mean_ap or 0.0 for h in hist],
+                          "flat_epoch": self.rule.flat_epoch(nds), "threads": sorted({h.threads for h in hist if h.threads})}
+        out = {"rule": dataclasses.asdict(self.rule), "final_epochs": zoo.FINAL_EPOCHS,
+               "schedule": zoo.zoo_schedule(zoo.CENTER, None), "runs": runs, "body_epochs": body_epochs,
+               "written": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}"}
+        if body_epochs is not None:
+            out["zoo_schedule"] = zoo.zoo_schedule(zoo.CENTER, body_epochs)
+        atomic_write_json(self.study_file, out, indent=2)
+
+    def keep(self, run: QueuedRun) -> list[Path]:
+        """Copy a study run's curve and log beside the study file (committed; the run folder is not); the
+        paths written."""
+        src, dst = self.runs_dir / run.name, self.study_file.parent / run.variant.name
+        dst.mkdir(parents=True, exist_ok=True)
+        written = []
+        for f in (HISTORY_FILE, RUN_LOG, RUN_CONFIG):
+            if (src / f).exists():
+                shutil.copyfile(src / f, dst / f)
+                written.append(dst / f)
+        return written
+
+
+def fork(study_dir: Path, run_dir: Path, epoch: int) -> None:
+    """Start a zoo run folder from a study run's state after `epoch`: its state, its history and log up to
+    that epoch. The zoo run then resumes there with the zoo's schedule."""
+    state = study_dir / EPOCH_STATE.format(epoch)
+    if not state.exists():
+        raise FileNotFoundError(f"{state}: the study run's state after epoch {epoch} is missing; cannot fork")
+    tmp = run_dir.with_name(run_dir.name + ".fork")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    shutil.copyfile(state, tmp / STATE_FILE)
+    write_history(tmp / HISTORY_FILE, [h for h in history_of(study_dir) if h.epoch is not None and h.epoch <= epoch])
+    lines, marker = [], f"validation epoch {epoch}:"
+    for line in (study_dir / RUN_LOG).read_text().splitlines(keepends=True):
+        lines.append(line)
+        if marker in line:
+            break
+    (tmp / RUN_LOG).write_text("".join(lines) + f"{datetime.now(UTC):%Y-%m-%d %H:%M:%S} forked from "
+                               f"{study_dir} after epoch {epoch} (the convergence study's length)\n")
+    tmp.rename(run_dir)
+
+
+# ----- running ------------------------------------------------------------------------------------
+
+
+@dataclass
+class Job:
+    run: QueuedRun
+    command: str
+    process: subprocess.Popen
+    started: float
+    out: Path
+
+
+def _spawn(run: QueuedRun, command: str, runs_dir: Path, threads: int) -> Job:
+    logs = runs_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    out = logs / f"{run.name}.out"
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    argv = [sys.executable, *shlex.split(command)[1:]]
+    log.info("queue: starting %s: %s", run.name, command)
+    with open(out, "ab") as f:
+        f.write(f"\n==== {datetime.now(UTC):%Y-%m-%d %H:%M:%S} {command}\n".encode())
+        process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+    return Job(run, command, process, time.monotonic(), out)
+
+
+def git_commit(paths: list[Path], message: str) -> None:
+    """Commit just these paths (whatever else is staged or edited stays as it is)."""
+    rel = [str(Path(p).resolve().relative_to(REPO)) for p in paths if Path(p).exists()]
+    if not rel:
+        return
+    subprocess.run(["git", "add", "--", *rel], cwd=REPO, check=True)
+    done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *rel], cwd=REPO, check=False)
+    if done.returncode != 0:
+        log.warning("queue: git commit of %s failed (exit %d); the files stay in place", rel, done.returncode)
+
+
+@dataclass
+class Queue:
+    runs: list[QueuedRun]
+    runs_dir: Path = RUNS_DIR
+    zoo_dir: Path = zoo.ZOO_DIR
+    study_file: Path = zoo.STUDY_FILE
+    rule: StudyRule = StudyRule()
+    preset: str = "lite"
+    parallel: int = 2
+    threads: int = 1
+    workers: int = 1
+    commit: bool = False
+    curves_png: Path | None = None
+    extra_args: str = ""  # appended to every `main.py train` (another --dataroot, splits, batch size)
+
+    def __post_init__(self) -> None:
+        self.study = Study([r for r in self.runs if r.study], self.runs_dir, self.study_file, self.rule)
+        self.failed: set[str] = set()
+
+    # What each run does next: a command, or None (done, or waiting).
+    def next_command(self, run: QueuedRun) -> str | None:
+        body = self.study.decided()
+        if run.study:
+            done = trained_epochs(self.runs_dir / run.name)
+            forked = (self.runs_dir / zoo.run_name(run.variant, 0)).exists()
+            if body is None and done < self.rule.max_epochs or body is not None and done < body and not forked:
+                return self.study_command(run, done + 1)  # one more epoch of the study
+            if body is None:
+                return None  # at the cap: waits for the other study runs
+        elif body is None:
+            return None  # zoo runs wait for the study's length
+        target = zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body)
+        head, _, out = target.rpartition(" --out ")
+        target = f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
+        return None if published(run, target, self.zoo_dir) else target
+
+    def study_command(self, run: QueuedRun, epochs: int) -> str:
+        """A study run trained to `epochs`: the zoo's open-ended schedule (constant lr, paste throughout)."""
+        v = run.variant
+        head = f" --head {v.head.value}" if v.head is not zoo.CENTER else ""
+        return (f"python main.py train --preset {self.preset}{head} --fusion {v.fusion.value} --gate {v.gate.value} "
+                f"{zoo.zoo_schedule(v.head, None, 0)} --epochs {epochs} --workers {self.workers}{self._extra} "
+                f"--out {self._runs_arg}/{run.name}")
+
+    @property
+    def _extra(self) -> str:
+        return f" {self.extra_args}" if self.extra_args else ""
+
+    @property
+    def _runs_arg(self) -> str:
+        """runs_dir as the commands spell it: relative to the repository when inside it."""
+        try:
+            return str(Path(self.runs_dir).resolve().relative_to(REPO))
+        except ValueError:
+            return str(Path(self.runs_dir).resolve())
+
+    def _out_dir(self, command: str) -> Path:
+        return self.runs_dir / Path(_flag(command, "--out")).name
+
+    def finish(self, job: Job) -> None:
+        """After a run's process ended: keep a study epoch, decide the study, or publish a zoo run."""
+        run, code = job.run, job.process.returncode
+        if code != 0:
+            log.error("queue: %s failed (exit %d); see %s. It is skipped until the queue is started again",
+                      run.name, code, job.out)
+            self.failed.add(run.name)
+            return
+        out_dir = self._out_dir(job.command)
+        if run.study and out_dir.name == run.name:
+            epochs = trained_epochs(out_dir)
+            shutil.copyfile(out_dir / STATE_FILE, out_dir / EPOCH_STATE.format(epochs))
+            kept = self.study.keep(run)
+            body = self.study.decided() or self.study.decide()  # once picked, the length stays
+            self.study.write(body)
+            written = [*kept, self.study_file]
+            if self.curves_png is not None:
+                written += self._plot()
+            log.info("queue: study %s at epoch %d (NDS %s)%s", run.variant.name, epochs,
+                     f"{history_of(out_dir)[-1].nd_score:.4f}",
+                     f"; the study picked {body} epochs" if body else "")
+            if self.commit:
+                git_commit(written, f"convergence study: {run.variant.name} epoch {epochs}"
+                           + (f"; the zoo schedule is {body} + {zoo.FINAL_EPOCHS} epochs" if body else ""))
+            return
+        if finished_run(out_dir, job.command):
+            dst = zoo.publish(out_dir, run.variant.name, self.zoo_dir, run.seed)
+            log.info("queue: %s published to %s", run.name, dst)
+            if self.commit:
+                val = history_of(out_dir)[-1]
+                git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({zoo.ZOO_BODY_EPOCHS or self.study.decided()}"
+                           f" + {zoo.FINAL_EPOCHS} epochs): val NDS {val.nd_score:.4f} mAP {val.mean_ap:.4f}")
+
+    def _plot(self) -> list[Path]:
+        dirs = [str(self.runs_dir / r.name) for r in self.study.runs if (self.runs_dir / r.name / RUN_LOG).exists()]
+        script = REPO / "benchmarks" / "training_curves.py"
+        done = subprocess.run([sys.executable, str(script), *dirs, "--png", str(self.curves_png)], cwd=REPO,
+                              capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            log.warning("queue: the curves were not drawn: %s", done.stderr.strip()[-500:])
+            return []
+        return [self.curves_png]
+
+    def prepare(self, run: QueuedRun) -> None:
+        """Before a study run's zoo part: fork its folder from the study at the picked length."""
+        body = self.study.decided()
+        if run.study and body is not None:
+            run_dir = self.runs_dir / zoo.run_name(run.variant, 0)
+            if not run_dir.exists() and trained_epochs(self.runs_dir / run.name) >= body:
+                fork(self.runs_dir / run.name, run_dir, body)
+
+    def run(self) -> int:
+        """Run until every run is done or waits on a failed one; 0 when everything finished, 1 otherwise."""
+        jobs: list[Job] = []
+        try:
+            while True:
+                busy = {j.run.name for j in jobs}
+                for run in self.runs:
+                    if len(jobs) >= self.parallel:
+                        break
+                    if run.name in busy or run.name in self.failed:
+                        continue
+                    self.prepare(run)
+                    cmd = self.next_command(run)
+                    if cmd is not None:
+                        jobs.append(_spawn(run, cmd, self.runs_dir, self.threads))
+                        busy.add(run.name)
+                if not jobs:
+                    break
+                time.sleep(POLL_S)
+                for job in [j for j in jobs if j.process.poll() is not None]:
+                    jobs.remove(job)
+                    log.info("queue: %s ended (exit %d) after %.0f s", job.run.name, job.process.returncode,
+                             time.monotonic() - job.started)
+                    self.finish(job)
+        except KeyboardInterrupt:
+            log.warning("queue: interrupted; stopping %d run(s) (each resumes from its last epoch)", len(jobs))
+            for job in jobs:
+                job.process.terminate()
+            for job in jobs:
+                job.process.wait()
+            raise
+        waiting = [r.name for r in self.runs if r.name not in self.failed and self.next_command(r) is not None]
+        if self.failed or waiting:
+            log.warning("queue: stopped with %d failed (%s) and %d waiting", len(self.failed),
+                        ", ".join(sorted(self.failed)), len(waiting))
+            return 1
+        log.info("queue: every run is done")
+        return 0
+
+    def status(self) -> list[str]:
+        """One line a run: where it stands (for `main.py queue --status`)."""
+        lines = []
+        body = self.study.decided()
+        for run in self.runs:
+            d = self.runs_dir / run.name
+            cmd = self.next_command(run)
+            if run.study and body is None:
+                hist = history_of(d)
+                where = f"study: {len(hist)} epochs" + (f", NDS {hist[-1].nd_score:.4f}" if hist else "")
+            elif cmd is None and body is None:
+                where = "waits for the convergence study"
+            elif cmd is None:
+                where = "published"
+            else:
+                dd = self._out_dir(cmd)
+                where = f"{trained_epochs(dd)} of {_flag(cmd, '--epochs')} epochs" if dd.exists() else "not started"
+            lines.append(f"{run.name:<28} {where}")
+        return lines
+
+
+def load_queue(path: Path = QUEUE_FILE, **kwargs) -> Queue:
+    return Queue(read_queue(path), **kwargs)
+

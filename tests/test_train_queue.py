@@ -1,0 +1,81 @@
+"""The zoo's training queue: the run list, the convergence rule, and a tiny study + zoo run end to end
+(real `main.py train` processes on a tiny dataset: study epoch by epoch, fork, final epoch, publish)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from drive_factory import write_tiny_dataset
+
+from lirafusion import zoo
+from lirafusion.errors import DataFileError
+from lirafusion.eval.validation import read_history
+from lirafusion.model.checkpoint_files import read_checkpoint_meta
+from lirafusion.train_queue import EPOCH_STATE, StudyRule, load_queue, read_queue
+
+
+def test_run_list_is_read_in_order_and_bad_lines_name_the_line(tmp_path):
+    f = tmp_path / "queue.txt"
+    f.write_text("# the study\nstudy lo\n\nearly 0  # seed 0\nlo 1\ntrans_full_cs 2\n")
+    runs = read_queue(f)
+    assert [(r.name, r.variant.name, r.seed, r.study) for r in runs] == [
+        ("study-lo", "lo", 0, True), ("early", "early", 0, False), ("lo-seed1", "lo", 1, False),
+        ("trans_full_cs-seed2", "trans_full_cs", 2, False)]
+    for text, why in (("lo\n", "line 1"), ("nonsense 1\n", "unknown zoo variant"), ("lo x\n", "not a non-negative"),
+                      ("lo 1\nlo 1\n", "listed twice"), ("study lo\nlo 0\n", "its study run's")):
+        f.write_text(text)
+        with pytest.raises(DataFileError, match=why) as e:
+            read_queue(f)
+        assert str(f) in str(e.value)
+    with pytest.raises(DataFileError, match="unreadable"):
+        read_queue(tmp_path / "missing.txt")
+
+
+def test_a_run_is_flat_where_its_mean_gain_over_the_window_drops_under_the_threshold():
+    rule = StudyRule(min_gain=0.003, window=2, min_epochs=4, max_epochs=16)
+    rising = [0.10, 0.15, 0.19, 0.22, 0.24, 0.25, 0.254, 0.256, 0.257]
+    # epoch 8: (0.256 - 0.25) / 2 = 0.003 is not under 0.003; epoch 9: (0.257 - 0.254) / 2 < 0.003
+    assert rule.flat_epoch(rising) == 9
+    assert rule.flat_epoch(rising[:8]) is None
+    # one noisy dip alone does not stop the study: the window averages it out
+    assert rule.flat_epoch([0.1, 0.15, 0.2, 0.25, 0.249, 0.27, 0.29]) is None
+    # never before min_epochs, even if flat from the start
+    assert rule.flat_epoch([0.2, 0.2, 0.2, 0.2]) == 4
+    assert rule.flat_epoch([0.2, 0.2, 0.2]) is None
+
+
+def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_path):
+    root, drive = write_tiny_dataset(tmp_path / "data", n_scenes=2, n_keyframes=4,
+                                     scene_names=["scene-0061", "scene-0103"])
+    queue_file = tmp_path / "queue.txt"
+    queue_file.write_text("study lo\nmiddle_cc 1\n")
+    zoo_dir, study_file = tmp_path / "zoo", tmp_path / "convergence" / "study.json"
+    # Flat by rule at the first epoch allowed (min_gain 1 NDS a epoch): the study is 2 epochs + the final one.
+    rule = StudyRule(min_gain=1.0, window=1, min_epochs=2, max_epochs=3)
+    extra = (f"--dataroot {root} --version {drive.version} --batch-size 2 --no-gt-paste --no-augment "
+             "--train-split mini_train --val-split mini_val")
+    queue = load_queue(queue_file, runs_dir=tmp_path / "runs", zoo_dir=zoo_dir, study_file=study_file, rule=rule,
+                       preset="tiny", parallel=2, workers=0, extra_args=extra)
+    assert queue.status()[1].split()[1:] == ["waits", "for", "the", "convergence", "study"]
+    assert queue.run() == 0
+
+    study = json.loads(study_file.read_text())
+    assert study["body_epochs"] == 2 and study["runs"]["lo"]["epochs"] == [1, 2]
+    assert study["zoo_schedule"] == zoo.zoo_schedule(zoo.CENTER, 2)
+    runs = tmp_path / "runs"
+    assert (runs / "study-lo" / EPOCH_STATE.format(2)).exists()
+    # Seed 0 of lo is the study run forked after epoch 2, finished with the decayed epoch 3.
+    history = read_history(runs / "lo" / "metrics.json")
+    assert [h.epoch for h in history] == [1, 2, 3]
+    assert history[:2] == read_history(runs / "study-lo" / "metrics.json")[:2]
+    assert "forked from" in (runs / "lo" / "train.log").read_text()
+    for name, seed in (("lo", 0), ("middle_cc", 1)):
+        d = zoo.checkpoint_dir(zoo.variant_named(name), zoo_dir, seed)
+        assert d is not None
+        train = read_checkpoint_meta(d / "model.json").extra["train"]
+        assert (train["epochs"], train["seed"], train["paste_epochs"]) == (3, seed, 2)
+        assert train["step"]["decay_epochs"] == [2] and train["lr"] == 5e-4
+    assert zoo.seed_dirs(zoo.variant_named("middle_cc"), zoo_dir).keys() == {1}
+    # Started again, it finds everything done and trains nothing.
+    assert queue.run() == 0 and all(line.endswith("published") for line in queue.status())
