@@ -25,6 +25,7 @@ A finished zoo run is published (`zoo.publish`) and, with `--commit`, committed 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import logging
 import os
 import shlex
@@ -213,6 +214,24 @@ class Study:
         return written
 
 
+def snapshot(study_dir: Path) -> int:
+    """Keep a study run's state after its last validated epoch (EPOCH_STATE), once; that epoch."""
+    epochs = trained_epochs(study_dir)
+    kept = study_dir / EPOCH_STATE.format(epochs)
+    if epochs and not kept.exists():
+        state = study_dir / STATE_FILE
+        from lirafusion.train import load_state  # torch: only where a state is read
+
+        saved = int(load_state(state)["epoch"])
+        if saved != epochs:  # killed while validating: its resume validates first, the next call keeps it
+            log.info("queue: %s is of epoch %d, validated %d; not kept yet", state, saved, epochs)
+            return epochs
+        tmp = kept.with_suffix(".tmp")
+        shutil.copyfile(state, tmp)
+        tmp.rename(kept)
+    return epochs
+
+
 def fork(study_dir: Path, run_dir: Path, epoch: int) -> None:
     """Start a zoo run folder from a study run's state after `epoch`: its state, its history and log up to
     that epoch. The zoo run then resumes there with the zoo's schedule."""
@@ -244,9 +263,24 @@ class Job:
     process: subprocess.Popen
     started: float
     out: Path
+    lock: int  # the run's lock file, held while its process runs
 
 
-def _spawn(run: QueuedRun, command: str, runs_dir: Path, threads: int) -> Job:
+def run_lock(runs_dir: Path, name: str) -> int | None:
+    """Take a run's lock (runs/locks/<run>.lock, flock), or None when another queue (or anything holding it,
+    e.g. `flock runs/locks/<run>.lock ...` around a run started by hand) is training that run."""
+    locks = runs_dir / "locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    fd = os.open(locks / f"{name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _spawn(run: QueuedRun, command: str, runs_dir: Path, threads: int, lock: int) -> Job:
     logs = runs_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     out = logs / f"{run.name}.out"
@@ -255,8 +289,9 @@ def _spawn(run: QueuedRun, command: str, runs_dir: Path, threads: int) -> Job:
     log.info("queue: starting %s: %s", run.name, command)
     with open(out, "ab") as f:
         f.write(f"\n==== {datetime.now(UTC):%Y-%m-%d %H:%M:%S} {command}\n".encode())
-        process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
-    return Job(run, command, process, time.monotonic(), out)
+        # The child inherits the lock: a queue stopped without its runs leaves them locked while they train.
+        process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT, pass_fds=(lock,))
+    return Job(run, command, process, time.monotonic(), out, lock)
 
 
 def git_commit(paths: list[Path], message: str) -> None:
@@ -339,8 +374,7 @@ class Queue:
             return
         out_dir = self._out_dir(job.command)
         if run.study and out_dir.name == run.name:
-            epochs = trained_epochs(out_dir)
-            shutil.copyfile(out_dir / STATE_FILE, out_dir / EPOCH_STATE.format(epochs))
+            epochs = snapshot(out_dir)
             kept = self.study.keep(run)
             body = self.study.decided() or self.study.decide()  # once picked, the length stays
             self.study.write(body)
@@ -373,7 +407,10 @@ class Queue:
         return [self.curves_png]
 
     def prepare(self, run: QueuedRun) -> None:
-        """Before a study run's zoo part: fork its folder from the study at the picked length."""
+        """Before a study run's next step: keep its last epoch's state (a run trained by another queue, or
+        by hand, has none yet), and once the study picked its length, fork the zoo run from it."""
+        if run.study and (self.runs_dir / run.name / STATE_FILE).exists():
+            snapshot(self.runs_dir / run.name)
         body = self.study.decided()
         if run.study and body is not None:
             run_dir = self.runs_dir / zoo.run_name(run.variant, 0)
@@ -391,19 +428,31 @@ class Queue:
                         break
                     if run.name in busy or run.name in self.failed:
                         continue
-                    self.prepare(run)
-                    cmd = self.next_command(run)
-                    if cmd is not None:
-                        jobs.append(_spawn(run, cmd, self.runs_dir, self.threads))
-                        busy.add(run.name)
-                if not jobs:
+                    lock = run_lock(self.runs_dir, run.name)
+                    if lock is None:
+                        continue  # trained elsewhere right now
+                    try:
+                        self.prepare(run)
+                        cmd = self.next_command(run)
+                    except BaseException:
+                        os.close(lock)
+                        raise
+                    if cmd is None:
+                        os.close(lock)
+                        continue
+                    jobs.append(_spawn(run, cmd, self.runs_dir, self.threads, lock))
+                    busy.add(run.name)
+                if not jobs and not self._held_elsewhere():
                     break
                 time.sleep(POLL_S)
                 for job in [j for j in jobs if j.process.poll() is not None]:
                     jobs.remove(job)
                     log.info("queue: %s ended (exit %d) after %.0f s", job.run.name, job.process.returncode,
                              time.monotonic() - job.started)
-                    self.finish(job)
+                    try:
+                        self.finish(job)
+                    finally:
+                        os.close(job.lock)
         except KeyboardInterrupt:
             log.warning("queue: interrupted; stopping %d run(s) (each resumes from its last epoch)", len(jobs))
             for job in jobs:
@@ -418,6 +467,17 @@ class Queue:
             return 1
         log.info("queue: every run is done")
         return 0
+
+    def _held_elsewhere(self) -> bool:
+        """Whether a run this queue could still do is locked by another process (then wait for it)."""
+        for run in self.runs:
+            if run.name in self.failed:
+                continue
+            lock = run_lock(self.runs_dir, run.name)
+            if lock is None:
+                return True
+            os.close(lock)
+        return False
 
     def status(self) -> list[str]:
         """One line a run: where it stands (for `main.py queue --status`)."""

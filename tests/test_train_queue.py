@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 from drive_factory import write_tiny_dataset
@@ -12,7 +13,13 @@ from lirafusion import zoo
 from lirafusion.errors import DataFileError
 from lirafusion.eval.validation import read_history
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
-from lirafusion.train_queue import EPOCH_STATE, StudyRule, load_queue, read_queue
+from lirafusion.train_queue import (
+    EPOCH_STATE,
+    StudyRule,
+    load_queue,
+    read_queue,
+    run_lock,
+)
 
 
 def test_run_list_is_read_in_order_and_bad_lines_name_the_line(tmp_path):
@@ -79,3 +86,15 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
     assert zoo.seed_dirs(zoo.variant_named("middle_cc"), zoo_dir).keys() == {1}
     # Started again, it finds everything done and trains nothing.
     assert queue.run() == 0 and all(line.endswith("published") for line in queue.status())
+
+
+def test_a_run_locked_elsewhere_is_not_started_twice(tmp_path):
+    first = run_lock(tmp_path, "study-lo")
+    assert first is not None and run_lock(tmp_path, "study-lo") is None  # a second queue skips it
+    other = run_lock(tmp_path, "lo-seed1")
+    assert other is not None
+    os.close(first)
+    os.close(other)
+    again = run_lock(tmp_path, "study-lo")
+    assert again is not None
+    os.close(again)
