@@ -1,10 +1,14 @@
 """Training curves of one or more runs: loss components per step (smoothed) and val NDS / mAP per epoch.
 
     python benchmarks/training_curves.py runs/lo_sim2 runs/trans_lo_probe --png assets/curves.png
+    python benchmarks/training_curves.py runs/study-lo runs/study-full_cs --study assets/convergence/study.json \
+        --png assets/convergence/curves.png      (what `main.py queue` draws after every study epoch)
 
 Reads each run folder's `train.log` (lirafusion/run_files.py RUN_LOG: every loss component per step)
 and `metrics.json` (HISTORY_FILE: one validation per validated epoch); prints the final values and
-writes one PNG: per run the total loss and its components, and the validation points.
+writes one PNG: per run the total loss and its components, and the validation points; below, every
+run's val NDS and mAP on one axis. With `--study` (the convergence study's file, lirafusion/train_queue.py)
+each run's flat epoch is marked and the length the study picked is drawn.
 """
 
 from __future__ import annotations
@@ -54,7 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", type=Path, help="run folders (train.log + metrics.json)")
     ap.add_argument("--png", type=Path, default=None)
+    ap.add_argument("--study", type=Path, default=None, help="the convergence study's JSON: marks flat epochs")
     args = ap.parse_args(argv)
+    study = json.loads(args.study.read_text()) if args.study and args.study.is_file() else None
     curves = []
     for run in args.runs:
         log = run / RUN_LOG
@@ -70,19 +76,21 @@ def main(argv: list[str] | None = None) -> int:
         for h in hist:
             print(f"  val epoch {h['epoch']}: NDS {h['NDS']:.4f} mAP {h['mAP']:.4f}")
     if args.png:
-        _plot(curves, args.png)
+        _plot(curves, args.png, study)
     return 0
 
 
-def _plot(curves, path: Path) -> None:
+def _plot(curves, path: Path, study: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(curves), figsize=(5.5 * len(curves), 7), squeeze=False)
+    n = len(curves)
+    fig = plt.figure(figsize=(5.5 * max(n, 2), 10.5))
+    grid = fig.add_gridspec(3, n)
     for j, (run, steps, epochs, comps, hist) in enumerate(curves):
-        ax = axes[0, j]
+        ax = fig.add_subplot(grid[0, j])
         for k, v in comps.items():
             s = _smooth(v)
             ax.plot(steps[len(steps) - len(s):], s, label=k, lw=1.0 if k != "total" else 2.0)
@@ -90,7 +98,7 @@ def _plot(curves, path: Path) -> None:
         ax.set_title(f"{run.name}: losses ({SMOOTH_STEPS}-step mean)", fontsize=9)
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
-        ax = axes[1, j]
+        ax = fig.add_subplot(grid[1, j])
         if hist:
             e = [h["epoch"] for h in hist]
             ax.plot(e, [h["NDS"] for h in hist], "o-", label="val NDS")
@@ -99,6 +107,32 @@ def _plot(curves, path: Path) -> None:
             ax.legend(fontsize=7)
         ax.set_xlabel("epoch")
         ax.set_title(f"{run.name}: validation" + ("" if hist else " (none yet)"), fontsize=9)
+    ax = fig.add_subplot(grid[2, :])
+    for j, (run, _, _, _, hist) in enumerate(curves):
+        if not hist:
+            continue
+        color = f"C{j}"
+        e = [h["epoch"] for h in hist]
+        ax.plot(e, [100 * h["NDS"] for h in hist], "o-", color=color, label=f"{run.name} NDS")
+        ax.plot(e, [100 * h["mAP"] for h in hist], "s--", color=color, alpha=0.6, label=f"{run.name} mAP")
+        flat = ((study or {}).get("runs", {}).get(run.name.removeprefix("study-"), {}) or {}).get("flat_epoch")
+        if flat is not None and flat in e:
+            ax.plot([flat], [100 * hist[e.index(flat)]["NDS"]], "*", color=color, ms=16,
+                    label=f"{run.name}: flat at epoch {flat}")
+    body = (study or {}).get("body_epochs")
+    if body:
+        ax.axvline(body, color="k", ls=":", label=f"the zoo's constant-lr length: {body} epochs")
+    if study:
+        rule = study.get("rule", {})
+        ax.set_title(f"validation per epoch (constant lr; flat = mean gain over {rule.get('window')} epochs "
+                     f"< {100 * rule.get('min_gain', 0):.1f} NDS points)", fontsize=9)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("val, %")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)

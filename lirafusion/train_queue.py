@@ -399,7 +399,8 @@ class Queue:
     def _plot(self) -> list[Path]:
         dirs = [str(self.runs_dir / r.name) for r in self.study.runs if (self.runs_dir / r.name / RUN_LOG).exists()]
         script = REPO / "benchmarks" / "training_curves.py"
-        done = subprocess.run([sys.executable, str(script), *dirs, "--png", str(self.curves_png)], cwd=REPO,
+        done = subprocess.run([sys.executable, str(script), *dirs, "--study", str(self.study_file),
+                               "--png", str(self.curves_png)], cwd=REPO,
                               capture_output=True, text=True, check=False)
         if done.returncode != 0:
             log.warning("queue: the curves were not drawn: %s", done.stderr.strip()[-500:])
