@@ -121,7 +121,8 @@ class AppContext:
     def create(cls, source: FrameSource, zoo: ModelZoo, live_ablation: bool = False) -> AppContext:
         def predict(key: InferenceKey) -> Prediction:
             # Each model reads the sample assembled with its own sweep counts, not the displayed ones.
-            return zoo.predict(source.frame(key.sample_token, zoo.input_for(key.settings)), key.settings)
+            frame = source.frame(key.sample_token, zoo.input_for(key.settings, key.checkpoint))
+            return zoo.predict(frame, key.settings, key.checkpoint)
 
         worker = InferenceWorker(predict)
         # Decided once at start (docs/design.md §4 "The app"): a checkpoint published while the app runs

@@ -8,10 +8,12 @@ go into an LRU cache keyed by (sample token, canonical settings) and complete th
 
 Work comes in three tiers, most urgent first: requests (what a tab shows now), prefetch (the next frames
 during playback), background (`Priority`: the zoo's warm-up, the current frame's other toggle settings,
-the live ablation). A prefetch or background run gives way to a request mid-forward: while it runs the
-worker thread's `check_preempted` (which the zoo's models call before every layer) raises `Preempted`
-as soon as a request waits, and the interrupted job is queued again where it was. A request therefore
-waits for at most one layer of low-priority work, never for a whole forward.
+the current variant's training seeds, the live ablation). A prefetch or background run gives way to a
+request mid-forward: while it runs the worker thread's `check_preempted` (which the zoo's models call
+before every layer) raises `Preempted` as soon as a request waits, and the interrupted job is queued
+again where it was. A request therefore waits for at most one layer of low-priority work, never for a
+whole forward. A key may name another checkpoint of its settings' variant (`InferenceKey.checkpoint`: a
+training seed's, for the metrics panel's seed spread); None is the model the toggles load.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from collections.abc import Callable, Hashable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from enum import IntEnum
+from pathlib import Path
 
 from app.prediction import ModelSettings, Prediction
 
@@ -41,10 +44,13 @@ CACHE_BYTES = 1_500_000_000
 class InferenceKey:
     sample_token: str
     settings: ModelSettings  # canonical
+    # The weights, when not those backing `settings`: another checkpoint (stem) of the settings' variant, e.g.
+    # one of its other training seeds (`app.seed_spread`). None: the model the toggles load.
+    checkpoint: Path | None = None
 
     @classmethod
-    def of(cls, sample_token: str, settings: ModelSettings) -> "InferenceKey":
-        return cls(sample_token, settings.canonical())
+    def of(cls, sample_token: str, settings: ModelSettings, checkpoint: Path | None = None) -> InferenceKey:
+        return cls(sample_token, settings.canonical(), checkpoint)
 
 
 Predictor = Callable[[InferenceKey], Prediction]
@@ -55,7 +61,8 @@ class Priority(IntEnum):
 
     WARMUP = 0  # one forward per zoo model at start: builds it
     SPECULATE = 1  # the current frame under the other toggle settings: the next toggle is a cache hit
-    ABLATION = 2  # the live ablation's scene evaluations
+    SEEDS = 2  # the scene evaluations of the current variant's training seeds (the metrics panel's spread)
+    ABLATION = 3  # the live ablation's scene evaluations
 
 
 class Preempted(Exception):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
 
@@ -160,19 +160,32 @@ class SceneMetrics:
 
 
 class SceneMetricsCache:
-    """mAP / NDS per (scene, settings), computed once in a background thread and shared by every tab.
+    """mAP / NDS per (scene, settings, model), computed once in a background thread and shared by every tab.
 
-    A failed evaluation is not kept: the next request tries again.
+    `model` None is the model the toggles load for the settings; another value names other weights of the
+    settings' variant (a training seed's checkpoint, `app.seed_spread`). A failed evaluation is not kept: the
+    next request tries again. Each running evaluation's progress is kept, and every requester of it hears it.
     """
 
     def __init__(self):
-        self._futures: dict[tuple[str, ModelSettings], Future] = {}
+        self._futures: dict[tuple, Future] = {}
+        self._progress: dict[tuple, tuple[int, int]] = {}
+        self._listeners: dict[tuple, list[Callable[[int, int], None]]] = {}
         self._lock = threading.Lock()
 
-    def get(self, scene: str, settings: ModelSettings) -> Future | None:
+    @staticmethod
+    def _key(scene: str, settings: ModelSettings, model: Hashable) -> tuple:
+        return scene, settings.canonical(), model
+
+    def get(self, scene: str, settings: ModelSettings, model: Hashable = None) -> Future | None:
         """The evaluation's Future (running or done), or None when nobody asked for it yet."""
         with self._lock:
-            return self._futures.get((scene, settings.canonical()))
+            return self._futures.get(self._key(scene, settings, model))
+
+    def progress(self, scene: str, settings: ModelSettings, model: Hashable = None) -> tuple[int, int] | None:
+        """(frames done, frames) of a running evaluation; None when none runs."""
+        with self._lock:
+            return self._progress.get(self._key(scene, settings, model))
 
     def evaluate(
         self,
@@ -182,19 +195,34 @@ class SceneMetricsCache:
         load_frame: Callable[[str], Frame],
         predict: Callable[[str], Prediction],
         on_progress: Callable[[int, int], None],
+        model: Hashable = None,
     ) -> Future:
-        """The Future of the scene's metrics: the known one, else a new evaluation in the background."""
-        key = (scene, settings.canonical())
+        """The Future of the scene's metrics: the known one, else a new evaluation in the background.
+        `on_progress` hears the evaluation's progress from now on, whoever started it."""
+        key = self._key(scene, settings, model)
         with self._lock:
             fut = self._futures.get(key)
             if fut is not None:
+                if not fut.done():
+                    self._listeners.setdefault(key, []).append(on_progress)
                 return fut
             fut = self._futures[key] = Future()
+            self._listeners[key] = [on_progress]
         fut.set_running_or_notify_cancel()
+
+        def progress(i: int, n: int) -> None:
+            with self._lock:
+                self._progress[key] = (i, n)
+                listeners = list(self._listeners.get(key, ()))
+            for fn in listeners:  # outside the lock: they take their tabs' locks
+                try:
+                    fn(i, n)
+                except Exception:  # one listener's failure must not stop the evaluation
+                    log.exception("scene metrics progress listener failed")
 
         def run():
             try:
-                result = _evaluate(tokens, load_frame, predict, on_progress)
+                result = _evaluate(tokens, load_frame, predict, progress)
             except Exception as e:
                 if isinstance(e, CancelledError):  # its requester moved on (the live ablation left the scene)
                     log.debug("scene metrics for %s (%s) cancelled", scene, settings.label)
@@ -202,8 +230,13 @@ class SceneMetricsCache:
                     log.exception("scene metrics failed for %s", scene)
                 with self._lock:
                     self._futures.pop(key, None)
+                    self._progress.pop(key, None)
+                    self._listeners.pop(key, None)
                 fut.set_exception(e)
             else:
+                with self._lock:
+                    self._progress.pop(key, None)
+                    self._listeners.pop(key, None)
                 fut.set_result(result)
 
         threading.Thread(target=run, name=f"scene-metrics-{scene}", daemon=True).start()

@@ -9,6 +9,10 @@ variant's; the committed zoo checkpoint (`lirafusion.zoo`); a seeded random init
 (`random_init`: tests and demos of the machinery, clearly labelled); else nothing: the variant is untrained,
 the app shows no detections for it and says how to train it (docs/design.md §4 "The app"). Outputs are
 always the model's own: nothing here invents boxes.
+
+A variant may also have other committed training seeds (`lirafusion.zoo.seed_dirs`): `seed_checkpoints` lists
+them for the metrics panel's seed spread (`app.seed_spread`), and `predict(..., checkpoint=...)` runs one. Those
+models are loaded on first use and only the last `SEED_MODELS` are kept; the toggles' own models stay.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Collection
 from dataclasses import dataclass
 from enum import Enum
@@ -35,6 +40,7 @@ from lirafusion.errors import LiraFusionError
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.checkpoint_files import (
     checkpoint_label,
+    checkpoint_paths,
     checkpoint_stem,
     folder_checkpoint,
     read_checkpoint_config,
@@ -49,6 +55,10 @@ log = logging.getLogger(__name__)
 
 # Seed of the random-init models: fixed so that two tabs (or two runs) of one variant agree.
 RANDOM_INIT_SEED = 0
+
+# Models of other training seeds held at once (least recently used out): the seed spread evaluates one seed
+# after the other, and two leave room for a second tab's evaluation interleaving with the first's.
+SEED_MODELS = 2
 
 
 class Weights(str, Enum):
@@ -88,6 +98,17 @@ class ModelSpec:
     def name(self) -> str:
         where = {Weights.RANDOM_INIT: f"random init, seed {self.seed}", Weights.UNTRAINED: "not trained"}.get(self.weights)
         return f"{self.preset}/{self.variant.name} ({where or checkpoint_label(self.checkpoint)})"
+
+
+@dataclass(frozen=True)
+class SeedCheckpoint:
+    """One committed training seed of a variant (`lirafusion.zoo.seed_dirs`), as this zoo can use it."""
+
+    seed: int
+    folder: Path
+    checkpoint: Path | None  # its stem; None: it cannot back the variant here (`problem` says why)
+    loaded: bool = False  # it is the checkpoint the toggles load: its predictions are the tabs' own
+    problem: str | None = None
 
 
 @dataclass(frozen=True)
@@ -161,10 +182,13 @@ class ModelZoo:
             read_checkpoint_config(self._user_checkpoint) if self._user_checkpoint is not None else None
         )
         self._models: dict[ModelSpec, object] = {}
+        self._seed_models: OrderedDict[ModelSpec, object] = OrderedDict()  # LRU, at most SEED_MODELS
         self._configs: dict[ModelSpec, DetectorConfig] = {}
         self._zoo_presets: dict[Path, str] = {}
+        self._seed_meta: dict[Path, tuple[int, str, Variant]] = {}  # stem -> (JSON mtime, preset, variant)
         self._lock = threading.Lock()
         self.builds = 0  # how many models were built (the tests check caching)
+        self.seed_loads = 0  # how many other-seed models were loaded
 
     # ----- which weights -----
 
@@ -175,9 +199,10 @@ class ModelZoo:
             return self._user_config.input
         return preset(self.preset_name).input
 
-    def input_for(self, settings: ModelSettings) -> InputConfig:
-        """What the frame loader must deliver to the model behind `settings`: its own sweep counts."""
-        return self.config(self.spec(settings.canonical())).input
+    def input_for(self, settings: ModelSettings, checkpoint: Path | None = None) -> InputConfig:
+        """What the frame loader must deliver to the model behind `settings` (or to the variant's `checkpoint`):
+        its own sweep counts."""
+        return self.config(self._spec_for(settings.canonical(), checkpoint)[0]).input
 
     def spec(self, settings: ModelSettings) -> ModelSpec:
         return self.variant_spec(settings.variant)
@@ -223,6 +248,88 @@ class ModelZoo:
             return None
         return stem
 
+    # ----- other training seeds -----
+
+    def seed_checkpoints(self, variant: Variant) -> tuple[SeedCheckpoint, ...]:
+        """Every committed training seed of the variant (seed 0 first), each with what keeps it from backing the
+        variant here, if anything: an unreadable JSON half, another preset, another variant. Never raises."""
+        try:
+            loaded = self.variant_spec(variant).checkpoint
+        except (LiraFusionError, OSError, ValueError):  # an unreadable seed-0 JSON: its row below says so
+            loaded = None
+        out = []
+        for seed, folder in model_zoo.seed_dirs(variant, self.zoo_dir).items():
+            stem = folder_checkpoint(folder)
+            if stem is None:  # removed since
+                continue
+            problem = None
+            try:
+                preset_name, of = self._seed_identity(stem)
+            except (LiraFusionError, OSError, ValueError) as e:
+                problem = f"{type(e).__name__}: {e}"
+            else:
+                json_path = display_path(checkpoint_paths(stem)[1])
+                if preset_name != self.preset_name:
+                    problem = f"{json_path} is a {preset_name} checkpoint, not {self.preset_name}"
+                elif of != variant:
+                    problem = f"{json_path} is zoo variant {of.name}, not {variant.name}"
+            ok = problem is None
+            out.append(SeedCheckpoint(seed, folder, stem if ok else None, ok and stem == loaded, problem))
+        return tuple(out)
+
+    def _seed_identity(self, stem: Path) -> tuple[str, Variant]:
+        """(preset, variant) a checkpoint's JSON half names, read again when the file changed."""
+        mtime = checkpoint_paths(stem)[1].stat().st_mtime_ns
+        with self._lock:
+            known = self._seed_meta.get(stem)
+        if known is not None and known[0] == mtime:
+            return known[1], known[2]
+        meta = read_checkpoint_meta(stem)
+        ident = (meta.preset, variant_of_config(meta.config))
+        with self._lock:
+            self._seed_meta[stem] = (mtime, *ident)
+        return ident
+
+    def checkpoint_spec(self, variant: Variant, checkpoint: Path) -> ModelSpec:
+        """The spec of another checkpoint (a training seed) of a variant."""
+        return ModelSpec(self.preset_name, variant, checkpoint_stem(checkpoint))
+
+    def _spec_for(self, settings: ModelSettings, checkpoint: Path | None) -> tuple[ModelSpec, bool]:
+        """(Canonical settings.) (the toggles' spec, True), or (that of the variant's `checkpoint`, False) when it
+        is another checkpoint."""
+        spec = self.spec(settings)
+        if checkpoint is None or checkpoint_stem(checkpoint) == spec.checkpoint:
+            return spec, True
+        return self.checkpoint_spec(settings.variant, checkpoint), False
+
+    def seed_model(self, spec: ModelSpec):
+        """The model of another checkpoint of a variant: loaded on first use (outside the zoo's lock, so the
+        toggles' callbacks never wait for it), the last `SEED_MODELS` kept."""
+        with self._lock:
+            m = self._seed_models.get(spec)
+            if m is not None:
+                self._seed_models.move_to_end(spec)
+                return m
+        t0 = time.perf_counter()
+        m, cfg = load_checkpoint(spec.checkpoint, map_location=self.device)
+        m = m.to(self.device).eval()
+        apply_precision(m, self.precision, self.device)
+        _add_yield_points(m)
+        with self._lock:
+            self._configs[spec] = cfg
+            self._seed_models[spec] = m
+            self._seed_models.move_to_end(spec)
+            while len(self._seed_models) > SEED_MODELS:
+                self._seed_models.popitem(last=False)
+            self.seed_loads += 1
+        log.info("loaded model %s in %.1f s", spec.name, time.perf_counter() - t0)
+        return m
+
+    @property
+    def seed_models_held(self) -> int:
+        with self._lock:
+            return len(self._seed_models)
+
     def config(self, spec: ModelSpec) -> DetectorConfig:
         with self._lock:
             if spec not in self._configs:
@@ -259,12 +366,13 @@ class ModelZoo:
             log.info("built model %s in %.1f s", spec.name, time.perf_counter() - t0)
             return m
 
-    def predict(self, frame: Frame, settings: ModelSettings) -> Prediction:
-        """Run the variant behind `settings` on one frame; the detector decides what radar it reads."""
+    def predict(self, frame: Frame, settings: ModelSettings, checkpoint: Path | None = None) -> Prediction:
+        """Run the variant behind `settings` (or its other `checkpoint`, a training seed) on one frame; the
+        detector decides what radar it reads."""
 
         s = settings.canonical()
-        spec = self.spec(s)
-        model = self.model(spec)
+        spec, toggled = self._spec_for(s, checkpoint)
+        model = self.model(spec) if toggled else self.seed_model(spec)
         cfg = self.config(spec)
         check_preempted()  # a background run that just built its model gives way before the forward
         batch = frames_to_batch([frame], cfg.input)

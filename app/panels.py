@@ -12,15 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lirafusion.classes import CLASSES
-from lirafusion.config import FusionMode, GateMode, HeadKind
-from lirafusion.zoo import BASELINES, heads_for
-
-from app import gates as gate_images, scene_draw
+from app import gates as gate_images
+from app import scene_draw
 from app.client_state import MAX_FPS, ClientState, ColorMode, GateModality, GateView
 from app.frame_source import FrameSource
 from app.models import VariantInfo, Weights, display_path
 from app.prediction import GateArrays, ModelSettings
+from lirafusion.classes import CLASSES
+from lirafusion.config import FusionMode, GateMode, HeadKind
+from lirafusion.zoo import BASELINES, heads_for
 
 NO_GATES_IMAGE_PX = 64
 BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
@@ -154,13 +154,15 @@ class DisplayPanel:
 
 
 class MetricsPanel:
-    """The frame's metrics and latency, and the scene's mAP/NDS on request."""
+    """The frame's metrics and latency, the scene's mAP/NDS on request, and the spread of the scene's mAP/NDS
+    over the variant's training seeds (`app.seed_spread`)."""
 
     def __init__(self, gui, on_scene_metrics: Callable[[], None]):
         with gui.add_folder("Metrics"):
             self.frame = gui.add_markdown("metrics: waiting for detections")
             self.scene_button = gui.add_button("scene mAP/NDS")
             self.scene = gui.add_markdown("")
+            self.seeds = gui.add_markdown("")
         self.scene_button.on_click(lambda _: on_scene_metrics())
 
 

@@ -8,6 +8,8 @@ Inference never runs on a callback thread; the controller drops stale boxes and 
 and redraws that touch several scene nodes go out in one `atomic()` batch. A setting whose zoo variant is
 not trained asks nothing of the worker: its slot is off, the scene keeps points and ground truth, and the
 model panel names the variant, its folder and the command that trains it (docs/design.md §4 "The app").
+The metrics panel's *Seeds* block follows the tab's scene and setting (`app.seed_spread`: its evaluations
+are background work; the block is refreshed at most every `SEEDS_REFRESH_S`).
 
 Tests drive a session without a browser by building it on a `ViserServer` (whose `gui` / `scene`
 stand in for a tab's) and assigning GUI values (viser runs update callbacks synchronously on assignment).
@@ -57,6 +59,7 @@ from app.panels import (
     variant_markdown,
 )
 from app.prediction import ModelSettings
+from app.seed_spread import SeedSpreadRunner, seed_spread_markdown
 from lirafusion.config import FusionMode
 from lirafusion.data.frame import Frame
 from lirafusion.zoo import baseline_variant
@@ -68,6 +71,7 @@ PLAY_WAIT_S = 120.0  # playback waits this long at most for a frame's detections
 SCREENSHOT_PX = (720, 1280)  # (height, width) asked of the browser's renderer
 SCREENSHOT_TIMEOUT_S = 15.0
 ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress changes every model run
+SEEDS_REFRESH_S = 0.5  # the Seeds block's: its progress changes every model run too
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
 BOX_COLORS = {Slot.A: colormap.PRED_COLOR, Slot.B: colormap.PRED_B_COLOR}
 
@@ -110,6 +114,8 @@ class ViewerSession:
         self._ablation_refresh = Throttle(self._on_ablation_change, ABLATION_REFRESH_S)
         self.ablation = AblationRunner(ctx.worker, ctx.scene_metrics, ctx.source.frame, self._ablation_refresh,
                                        settings=ctx.ablation_settings)
+        self._seeds_refresh = Throttle(self._on_seeds_change, SEEDS_REFRESH_S)
+        self.seeds = SeedSpreadRunner(ctx.worker, ctx.scene_metrics, ctx.zoo, ctx.source.frame, self._seeds_refresh)
         self.scene.set_up_direction("+z")
         # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
         # after load (the first toggle's click waited for it); the default lights, without shadow maps,
@@ -263,6 +269,7 @@ class ViewerSession:
         self._update_model_info()
         self._update_frame_info()
         self._update_scene_metrics()
+        self._update_seeds()
         self._report_pending()
         self.ablation.set_frame(self.current_token(), self.state.model)
 
@@ -396,6 +403,7 @@ class ViewerSession:
             self._draw_detections()
             self._report_pending()
             self._update_scene_metrics()
+            self._update_seeds()
             if self.panels.ablation.live.value:
                 self.ablation.start(sc.name, sc.sample_tokens, self.state.model, frame.sample_token)
 
@@ -475,6 +483,34 @@ class ViewerSession:
             return
         self.panels.metrics.scene.content = scene_metrics_markdown(
             self.ctx.scene_metrics.get(sc.name, self.state.model), sc.name, self.state.model)
+
+    def _update_seeds(self) -> None:
+        """(Under the lock.) The Seeds block follows the tab's scene and setting; its evaluations run elsewhere."""
+        sc = self.ctx.source.scenes[self.state.scene_index]
+        self.seeds.show(sc.name, sc.sample_tokens, self.state.model)
+        self._show_seeds()
+
+    def _show_seeds(self) -> None:
+        md = seed_spread_markdown(self.seeds.status())
+        if self.panels.metrics.seeds.content != md:
+            self.panels.metrics.seeds.content = md
+
+    def _on_seeds_change(self) -> None:
+        """The seed runner's callback, throttled: the block, and the scene line once the loaded seed's scene
+        metrics (the panel's own) are in. Runs on an evaluation or timer thread: a failure is logged."""
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self._show_seeds()
+                sc = self.ctx.source.scenes[self.state.scene_index]
+                fut = self.ctx.scene_metrics.get(sc.name, self.state.model)
+                if fut is not None and fut.done() and self._untrained(self.state.model) is None:
+                    md = scene_metrics_markdown(fut, sc.name, self.state.model)
+                    if self.panels.metrics.scene.content != md:
+                        self.panels.metrics.scene.content = md
+            except Exception:
+                log.exception("tab %s: the Seeds block's refresh failed", self.client_id)
 
     @_guarded
     def on_scene_metrics(self) -> None:
@@ -657,6 +693,8 @@ class ViewerSession:
             self.ctx.warmup.unsubscribe(self._on_warmup)
         self._ablation_refresh.close()
         self.ablation.stop()
+        self._seeds_refresh.close()
+        self.seeds.stop()
         self.controller.close()
 
 

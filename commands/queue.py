@@ -13,11 +13,10 @@ import argparse
 from pathlib import Path
 
 from commands.args import positive_int
+from lirafusion.zoo import QUEUE_FILE
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
-    from lirafusion.train_queue import QUEUE_FILE
-
     p = subparsers.add_parser("queue", parents=[common], help="train the zoo's run list (convergence study, seeds)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--file", type=Path, default=QUEUE_FILE, help="the run list (default: %(default)s)")
@@ -33,10 +32,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lirafusion.train_queue import load_queue
+    from lirafusion.train_queue import RUNS_DIR, load_queue
     from lirafusion.zoo import STUDY_FILE
-
-    from lirafusion.train_queue import RUNS_DIR
 
     queue = load_queue(args.file, parallel=args.parallel, threads=args.threads, workers=args.workers,
                        commit=args.commit, curves_png=STUDY_FILE.parent / "curves.png",

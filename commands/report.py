@@ -3,10 +3,13 @@ lirafusion/report.py): TransHead models in Table I, CenterHead models in Table I
 and a row with its training command for every zoo variant not trained yet.
 
     python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
-                          [--threads 1] [--latency-threads 2]
+                          [--threads 1] [--latency-threads 2] [--chart assets/nds_seeds.png]
 
-A variant whose checkpoint and dataset are unchanged since the previous report keeps its accuracy
-numbers; `--fresh` recomputes every variant, `--fresh NAME ...` those named. Latency is measured anew.
+Every committed training seed of a variant is evaluated (assets/zoo/<variant>/ is seed 0, seed<k>/ the
+others); the tables give mean ± std over seeds, "What the seeds say" checks the paper's orderings against
+that spread, and --chart (default: nds_seeds.png beside --out) draws NDS per variant and seed beside the
+published NDS. A seed whose checkpoint and dataset are unchanged since the previous report keeps its accuracy
+numbers; `--fresh` recomputes every variant, `--fresh NAME ...` those named. Latency is measured anew (seed 0).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 from pathlib import Path
 
 from commands.args import (
@@ -31,6 +35,9 @@ log = logging.getLogger(__name__)
 
 REPORT_DATASET = "bench"
 REPORT_FILE = ZOO_DIR.parent / "RESULTS.md"
+CHART_NAME = "nds_seeds.png"
+# The convergence study of lo and full_cs (made elsewhere); the report links it when it is there.
+CONVERGENCE_FIGURE = ZOO_DIR.parent / "convergence" / "curves.png"
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
@@ -45,19 +52,23 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                    help="torch threads for the accuracy runs (default 1: the zoo's validation ran with 1, and the "
                         "last digits of the metrics depend on it)")
     p.add_argument("--latency-threads", type=positive_int, default=2, help="torch threads for the latency table")
+    p.add_argument("--chart", type=Path, default=None,
+                   help=f"the NDS-over-seeds chart (PNG; default: {CHART_NAME} beside --out), linked from the report")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from lirafusion.report import build_report
+    from lirafusion.report import build_report, write_nds_chart
 
     previous_path = args.out.with_suffix(".json")
     if previous_path == args.out:
         raise BadOutput(f"--out {args.out}: the report's tables need another name than its JSON ({previous_path})")
+    chart = args.chart if args.chart is not None else args.out.with_name(CHART_NAME)
     for path in (args.out, previous_path):  # before the (long) evaluation
         check_output_file(path, "--out")
+    check_output_file(chart, "--chart", (args.out, previous_path))
     for name in args.fresh or ():  # a misspelt name would otherwise be ignored, after a long report
         if name not in {v.name for v in KNOWN_VARIANTS}:
             raise BadInput(f"--fresh {name}: not a zoo variant; variants are {[v.name for v in KNOWN_VARIANTS]}")
@@ -69,10 +80,17 @@ def run(args: argparse.Namespace) -> int:
             previous = json.loads(previous_path.read_text())
         except (json.JSONDecodeError, RecursionError):
             log.warning("%s: unreadable previous report; evaluating every variant", previous_path)
-    text, results = build_report(args.zoo, dataroot, version, previous, tuple(args.fresh or ()), args.latency_threads)
+    def link(path: Path) -> str:  # relative to the report, as Markdown resolves it
+        return Path(os.path.relpath(path.resolve(), args.out.parent.resolve())).as_posix()
+
+    convergence = link(CONVERGENCE_FIGURE) if CONVERGENCE_FIGURE.is_file() else None
+    text, results = build_report(args.zoo, dataroot, version, previous, tuple(args.fresh or ()), args.latency_threads,
+                                 chart=link(chart), convergence=convergence)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    # The JSON first: a crash between the two leaves the new numbers, from which the next run rewrites the tables.
+    # The JSON first: a crash between the writes leaves the new numbers, from which the next run rewrites the rest.
     atomic_write_json(previous_path, results, indent=2, default=lambda x: None)
+    chart.parent.mkdir(parents=True, exist_ok=True)
+    write_nds_chart(results, chart)
     atomic_write_text(args.out, text)
-    log.info("wrote %s and %s", args.out, previous_path)
+    log.info("wrote %s, %s and %s", args.out, previous_path, chart)
     return 0

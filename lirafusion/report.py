@@ -15,30 +15,54 @@ Evaluating a variant runs it twice over the validation split (radar on and off);
 checkpoint and dataset are unchanged since the previous report (same fingerprint in the JSON beside
 it) keeps its accuracy numbers, so adding one model re-evaluates one model. Latency is measured anew
 every time (it depends on the machine's load); `--fresh` recomputes every variant, `--fresh NAME ...` those named.
+
+Seeds: a variant may be committed with several training seeds (`zoo.seed_dirs`: its folder is seed 0, the
+model the app toggles; `seed<k>/` the others). Every seed is evaluated (and cached by its own fingerprint);
+latency is measured for seed 0 only. In the JSON a variant's entry is seed 0's, as before, plus `seeds`:
+seed ("0", "1", ...) -> that seed's accuracy entry (radar_on, radar_off, num_frames, evaluated, threads,
+fingerprint, folder, difference_to_committed, committed_other_data). Every value cell of ours is the mean
+± sample std over the seeds (`lirafusion/eval/seed_stats.py`), a gain's ± is the combined spread std + std of
+its base; "What the seeds say" checks the paper's orderings with `seed_stats.separable`, and
+`write_nds_chart` draws NDS per variant with its seeds beside the published NDS.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import math
 import platform
 import statistics
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
+
+# Figure, not pyplot: no global figure state, no GUI backend.
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind
 from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, Weather, band_name, breakdowns
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.official import eval_split_for
+from lirafusion.eval.seed_stats import (
+    Claim,
+    Spread,
+    Verdict,
+    claim,
+    format_gain,
+    format_spread,
+)
 from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
+from lirafusion.files import atomic_write_bytes
 from lirafusion.model.checkpoint import load_checkpoint
-from lirafusion.model.checkpoint_files import folder_checkpoint
+from lirafusion.model.checkpoint_files import folder_checkpoint, read_checkpoint_config
 from lirafusion.model.detector import apply_precision
 from lirafusion.model.inputs import frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
@@ -60,7 +84,7 @@ from lirafusion.sim.datasets import read_stamp
 from lirafusion.zoo import (
     KNOWN_VARIANTS,
     Variant,
-    checkpoint_dir,
+    seed_dirs,
     train_command,
     variant_for,
 )
@@ -167,66 +191,163 @@ def difference_to_committed(stem: Path, radar_on: dict) -> tuple[float | None, s
     return (None, other) if other else (max_difference(radar_on["overall"], metrics), None)
 
 
+# What a seed's accuracy entry holds (the fields kept from an earlier report when its fingerprint matches).
+_CACHED_FIELDS = ("radar_on", "radar_off", "num_frames", "evaluated", "threads")
+
+
+def _same_model(a: DetectorConfig, b: DetectorConfig) -> bool:
+    """Whether two seeds' checkpoints are the same variant (head, fusion, gate, classes): only those pool."""
+    return (a.head_kind, a.fusion.mode, a.fusion.gate, tuple(a.classes)) == (b.head_kind, b.fusion.mode, b.fusion.gate,
+                                                                             tuple(b.classes))
+
+
+def _previous_seed(old: dict | None, seed: int) -> dict | None:
+    """A seed's entry in an earlier report's variant entry; one written before seeds is seed 0's."""
+    if old is None:
+        return None
+    if "seeds" not in old:
+        return old if seed == 0 else None
+    return (old.get("seeds") or {}).get(str(seed))
+
+
 def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None = None,
-                 refresh: tuple[str, ...] = (), latency_threads: int = 2) -> tuple[str, dict]:
-    """The report's Markdown and numbers; `previous` (an earlier report's JSON) supplies unchanged variants
-    except those named in `refresh`. Accuracy runs with the current torch threads, latency with `latency_threads`."""
-    known = [(v, checkpoint_dir(v, zoo)) for v in KNOWN_VARIANTS]
-    present = [(v, d) for v, d in known if d is not None]
+                 refresh: tuple[str, ...] = (), latency_threads: int = 2, chart: str | None = None,
+                 convergence: str | None = None) -> tuple[str, dict]:
+    """The report's Markdown and numbers; `previous` (an earlier report's JSON) supplies unchanged seeds of
+    variants except those named in `refresh`. Accuracy runs with the current torch threads, latency (seed 0
+    only) with `latency_threads`. `chart` / `convergence`: the figures' links for `render`."""
+    known = [(v, seed_dirs(v, zoo)) for v in KNOWN_VARIANTS]
+    for v, dirs in known:
+        if dirs and 0 not in dirs:  # seed 0 is the app's model and the entry's top level: without it, no row
+            log.warning("report: %s has seeds %s but no seed-0 checkpoint in %s; not reported", v.name,
+                        sorted(dirs), Path(zoo) / v.name)
+    present = [(v, dirs) for v, dirs in known if 0 in dirs]
     if not present:
         raise FileNotFoundError(f"{zoo}: no zoo checkpoints (train them: see README, 'Model zoo')")
     split = eval_split_for(version)
     results: dict = {"dataroot": str(dataroot), "version": version, "split": split, "latency_threads": latency_threads,
-                     "head": None, "variants": {}, "not_trained": {v.name: untrained_entry(v) for v, d in known if d is None}}
-    for v, d in present:
-        stem = folder_checkpoint(d)
-        model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
-        if cfg.head_kind is not v.head:  # a folder copied in by hand: the checkpoint's own head decides its tables
-            log.warning("report: %s holds a %s model, the zoo's %s is a %s one; reporting it as %s", d,
-                        model_head(cfg), v.name, HEAD_NAMES[v.head], model_head(cfg))
-        frames = NuScenesFrames.for_inputs(dataroot, version, cfg.input)
-        tokens = frames.sample_tokens(frames.split_scene_names(split))
-        key = fingerprint(stem, Path(dataroot), split)
-        old = ((previous or {}).get("variants") or {}).get(v.name)
-        if old is not None and old.get("fingerprint") == key and v.name not in refresh:
-            log.info("report: %s unchanged since the previous report; keeping its accuracy numbers", v.name)
-            entry = {k: old[k] for k in ("radar_on", "radar_off", "num_frames", "evaluated", "threads") if k in old}
-        else:
-            log.info("report: %s over %d %s frames", v.name, len(tokens), split)
-            entry = {"radar_on": evaluate_variant(model, cfg, frames, tokens, True), "num_frames": len(tokens),
-                     "evaluated": f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M UTC}", "threads": torch.get_num_threads()}
-            if v.fusion.uses_radar:
-                entry["radar_off"] = evaluate_variant(model, cfg, frames, tokens, False)
-        entry["fingerprint"] = key
-        entry["head"] = model_head(cfg)
-        entry["sensor"] = "LR" if v.fusion.uses_radar else "LO"
-        entry["classes"] = list(cfg.classes)
-        diff, other_data = difference_to_committed(stem, entry["radar_on"])
-        entry["difference_to_committed"], entry["committed_other_data"] = diff, other_data
-        eval_threads = torch.get_num_threads()
-        torch.set_num_threads(latency_threads)
-        try:
-            entry["latency_ms"] = latency_ms(model, cfg, frames, tokens)
-            apply_precision(model, "bf16")
-            entry["latency_ms_bf16"] = latency_ms(model, cfg, frames, tokens)
-        finally:
-            torch.set_num_threads(eval_threads)
+                     "head": None, "variants": {},
+                     "not_trained": {v.name: untrained_entry(v) for v, dirs in known if 0 not in dirs}}
+    frames_for: dict = {}  # one loader per input config: every seed of a variant reads the same frames
+
+    def frames_of(cfg: DetectorConfig) -> NuScenesFrames:
+        if cfg.input not in frames_for:
+            frames_for[cfg.input] = NuScenesFrames.for_inputs(dataroot, version, cfg.input)
+        return frames_for[cfg.input]
+
+    for v, dirs in present:
+        old_variant = ((previous or {}).get("variants") or {}).get(v.name)
+        seeds: dict[str, dict] = {}
+        entry: dict = {}
+        base_cfg: DetectorConfig | None = None
+        for seed, d in dirs.items():
+            stem = folder_checkpoint(d)
+            model = None
+            if seed == 0:
+                model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
+                base_cfg = cfg
+                if cfg.head_kind is not v.head:  # a folder copied in by hand: the checkpoint's own head decides its tables
+                    log.warning("report: %s holds a %s model, the zoo's %s is a %s one; reporting it as %s", d,
+                                model_head(cfg), v.name, HEAD_NAMES[v.head], model_head(cfg))
+            else:
+                cfg = read_checkpoint_config(stem)  # the weights only when the seed is evaluated anew
+                assert base_cfg is not None
+                if not _same_model(cfg, base_cfg):  # a mean over different models would describe neither
+                    log.warning("report: %s is not the same model as %s's seed 0 (head, fusion, gate or classes "
+                                "differ); left out of its seeds", d, v.name)
+                    continue
+            frames = frames_of(cfg)
+            tokens = frames.sample_tokens(frames.split_scene_names(split))
+            key = fingerprint(stem, Path(dataroot), split)
+            old = _previous_seed(old_variant, seed)
+            if old is not None and old.get("fingerprint") == key and v.name not in refresh:
+                log.info("report: %s seed %d unchanged since the previous report; keeping its accuracy numbers",
+                         v.name, seed)
+                got = {k: old[k] for k in _CACHED_FIELDS if k in old}
+            else:
+                if model is None:
+                    model, _ = load_checkpoint(stem)
+                log.info("report: %s seed %d over %d %s frames", v.name, seed, len(tokens), split)
+                got = {"radar_on": evaluate_variant(model, cfg, frames, tokens, True), "num_frames": len(tokens),
+                       "evaluated": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}", "threads": torch.get_num_threads()}
+                if v.fusion.uses_radar:
+                    got["radar_off"] = evaluate_variant(model, cfg, frames, tokens, False)
+            got["fingerprint"] = key
+            got["folder"] = d.relative_to(zoo).as_posix() if d.is_relative_to(zoo) else str(d)
+            got["difference_to_committed"], got["committed_other_data"] = difference_to_committed(stem, got["radar_on"])
+            seeds[str(seed)] = got
+            if seed == 0:
+                entry = {**got, "head": model_head(cfg), "sensor": "LR" if v.fusion.uses_radar else "LO",
+                         "classes": list(cfg.classes)}
+                eval_threads = torch.get_num_threads()
+                torch.set_num_threads(latency_threads)
+                try:  # seed 0 only: the seeds share an architecture, so one latency per variant
+                    assert model is not None
+                    entry["latency_ms"] = latency_ms(model, cfg, frames, tokens)
+                    apply_precision(model, "bf16")
+                    entry["latency_ms_bf16"] = latency_ms(model, cfg, frames, tokens)
+                finally:
+                    torch.set_num_threads(eval_threads)
+        entry["seeds"] = seeds
         results["variants"][v.name] = entry
     # The heads of the evaluated models ("CenterHead", "TransHead/CenterHead"); each entry's `head` is its own.
     results["head"] = "/".join(h for h in HEADS if any(e["head"] == h for e in results["variants"].values()))
-    return render(results), results
+    return render(results, chart=chart, convergence=convergence), results
 
 
-def _pct(x, digits: int = 2) -> str:
-    """A fraction in the paper's percent."""
-    return "-" if _missing(x) else f"{100 * x:.{digits}f}"
+# ----- over seeds: a variant entry's seeds, and one metric's spread over them -----
+
+# Paths into a seed's entry.
+ON = ("radar_on", "overall")
+NDS, MAP = (*ON, "nd_score"), (*ON, "mean_ap")
+SEEDS_COLUMN = "Seeds"
 
 
-def _pct_gain(x, base) -> str:
-    """Ours in % with the gain over `base` in points, as the paper writes 74.14 (+0.28); no base: the value."""
-    if _missing(x) or base is None or _missing(base):
-        return _pct(x)
-    return f"{_pct(x)} ({100 * (x - base):+.2f})"
+def seed_entries(e: dict) -> list[dict]:
+    """A variant entry's per-seed accuracy entries in seed order; an entry without `seeds` (a report written
+    before seeds, a hand-made one) is its one seed."""
+    seeds = e.get("seeds")
+    if not seeds:
+        return [e]
+    return [seeds[k] for k in sorted(seeds, key=int)]
+
+
+def _dig(d, path: tuple[str, ...]):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def over_seeds(e: dict, path: tuple[str, ...]) -> Spread | None:
+    """One metric of a variant over its seeds (None where no seed has it: a class with no GT in a band)."""
+    return Spread.of(_dig(s, path) for s in seed_entries(e))
+
+
+def _paired(e: dict, minuend: tuple[str, ...], subtrahend: tuple[str, ...]) -> Spread | None:
+    """Per seed, one metric minus another of the same checkpoint (rain − clear, far − near): paired within a
+    seed, so the subset difference is not blurred by the spread between seeds."""
+    diffs = []
+    for s in seed_entries(e):
+        a, b = _dig(s, minuend), _dig(s, subtrahend)
+        if not (_missing(a) or _missing(b)):
+            diffs.append(a - b)
+    return Spread.of(diffs)
+
+
+def _cell(e: dict, path: tuple[str, ...], digits: int = 2, scale: float = 100.0) -> str:
+    """Mean ± std over the seeds (the row's Seeds column counts them), in the paper's percent by default."""
+    return format_spread(over_seeds(e, path), scale, digits, count=False)
+
+
+def _n_seeds(e: dict) -> str:
+    return str(len(seed_entries(e)))
+
+
+def _seeds_phrase(e: dict) -> str:
+    n = len(seed_entries(e))
+    return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
 def _published(row: PaperRow, column: str, digits: int = 2, base: PaperRow | None = None) -> str:
@@ -238,7 +359,8 @@ def _published(row: PaperRow, column: str, digits: int = 2, base: PaperRow | Non
 
 
 def _paper_rows(table: PaperTable, columns: list[str], digits: list[int]) -> list[list[str]]:
-    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, d) for c, d in zip(columns, digits))] for r in table.rows]
+    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, d) for c, d in zip(columns, digits)), ""]
+            for r in table.rows]
 
 
 def _published_note(table: PaperTable) -> str:
@@ -279,10 +401,10 @@ class _Group:
 
     def untrained_row(self, name: str, n_values: int, command: bool = False) -> list[str]:
         """A row of a variant without a checkpoint: the command that trains it (in the main table; the other
-        tables point there), its value cells empty."""
+        tables point there), its value cells and Seeds column empty."""
         e = self.untrained[name]
         note = f"not trained (command: `{e['command']}`)" if command else f"not trained (command: see Table {self.main.number})"
-        return [_label(name), e["sensor"], note, *([""] * (n_values - 1))]
+        return [_label(name), e["sensor"], note, *([""] * (n_values - 1)), ""]
 
 
 def _groups(results: dict) -> list[_Group]:
@@ -293,29 +415,46 @@ def _groups(results: dict) -> list[_Group]:
     return [g for g in groups if g.trained or g.untrained]
 
 
-def render(results: dict) -> str:
+SEEDS_NOTE = ("Each value of ours is the mean ± sample standard deviation (ddof = 1) over the variant's training "
+              "seeds, the Seeds column their count (`assets/zoo/<variant>/` is seed 0, the model the app toggles; "
+              "`seed<k>/` the others); a value without ± is one seed's. A gain's ± is the combined spread, the "
+              "variant's std + its base's (both need two or more seeds).")
+COMBINED_SPREAD_RULE = ("An ordering a > b holds only when both have at least two seeds and the difference of their "
+                        "means exceeds the combined spread, std_a + std_b (each the sample standard deviation over "
+                        "that variant's seeds, ddof = 1): `lirafusion/eval/seed_stats.py`, `separable`. ± after a "
+                        "difference is that combined spread. A claim with a margin (by ≥ m points) holds when "
+                        "the difference minus the margin exceeds it. A variant with one seed is \"not separable here "
+                        "(1 seed)\", one without a checkpoint \"not trained\": never a claim.")
+
+
+def render(results: dict, chart: str | None = None, convergence: str | None = None) -> str:
+    """The report's Markdown; `chart` links the NDS-over-seeds figure (`write_nds_chart`), `convergence` the
+    convergence study's, each relative to the report (None: not linked)."""
     variants = results["variants"]
     any_v = next(iter(variants.values()))
     groups = _groups(results)
     lines = [
         "# Results on the simulator's validation split",
         "",
-        f"Generated by `python main.py report` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M UTC} "
-        f"({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads); data "
-        f"`{results['version']}` split `{results['split']}`, {any_v['num_frames']} keyframes. Every number of "
-        "ours below is computed by that command from the committed checkpoints in `assets/zoo/`; nothing is "
-        "typed in.",
+        (f"Generated by `python main.py report` on {datetime.now(UTC):%Y-%m-%d %H:%M UTC} "
+         f"({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads); data "
+         f"`{results['version']}` split `{results['split']}`, {any_v['num_frames']} keyframes. Every number of "
+         "ours below is computed by that command from the committed checkpoints in `assets/zoo/`; nothing is "
+         "typed in."),
         "",
-        "The data is simulated: every number of ours is measured on the simulator's nuScenes-format scenes "
-        "(`python main.py simulate`), not on nuScenes.",
+        ("The data is simulated: every number of ours is measured on the simulator's nuScenes-format scenes "
+         "(`python main.py simulate`), not on nuScenes."),
         "",
-        f"Tables are numbered and laid out as in {PAPER}; the rows marked *paper* quote its published nuScenes "
-        f"val numbers (`lirafusion/paper_tables.py`). NDS, mAP and AP are in %, TP errors in the devkit's units. "
-        "The models are grouped by head: the TransHead ones (the paper's main head) in Tables I and IV-VIII beside "
-        "its TransHead rows, the CenterHead ones in Table II beside its Table II and in Tables IV-VIII beside its "
-        "TransHead rows. A zoo variant not trained yet is a row saying so, with the command that trains it. Levels "
-        "are not comparable (simulated data, small models, short training); gains over LiDAR-only are the "
-        "comparison (last sections).",
+        (f"Tables are numbered and laid out as in {PAPER}; the rows marked *paper* quote its published nuScenes "
+         f"val numbers (`lirafusion/paper_tables.py`). NDS, mAP and AP are in %, TP errors in the devkit's units. "
+         "The models are grouped by head: the TransHead ones (the paper's main head) in Tables I and IV-VIII beside "
+         "its TransHead rows, the CenterHead ones in Table II beside its Table II and in Tables IV-VIII beside its "
+         "TransHead rows. A zoo variant not trained yet is a row saying so, with the command that trains it. Levels "
+         "are not comparable (simulated data, small models, short training); gains over LiDAR-only are the "
+         "comparison (last sections), and \"What the seeds say\" checks the paper's orderings against the spread "
+         "over training seeds."),
+        "",
+        SEEDS_NOTE,
         "",
     ]
     for g in groups:
@@ -327,39 +466,52 @@ def render(results: dict) -> str:
         lines += _table_vii(g)
         lines += _table_viii(g)
     lines += ["## Sensor failure: radar on vs off (the same checkpoint fed no radar)", ""]
-    rows = []
-    for name, e in variants.items():
-        if "radar_off" not in e:
-            continue
-        on, off = e["radar_on"]["overall"], e["radar_off"]["overall"]
-        rows.append([name, _pct(on["nd_score"]), _pct(off["nd_score"]), _pct(on["mean_ap"]), _pct(off["mean_ap"]),
-                     _f(on["tp_errors"]["vel_err"]), _f(off["tp_errors"]["vel_err"])])
-    lines += [_table(["variant", "NDS on", "NDS off", "mAP on", "mAP off", "mAVE on", "mAVE off"], rows), "",
-              f"## Latency per frame (ms, median of 20 validation frames, batch 1, {results.get('latency_threads', '-')} threads)", "",
-              "Stages in fp32; `bf16` is the end-to-end time with bf16 sparse features, bf16 autocast and "
-              "channels-last (the detector's fast mode, `Precision.BF16`). Measured when the report runs: "
-              "the machine's load at that time counts.", ""]
+    off = ("radar_off", "overall")
+    rows = [[name, _cell(e, NDS), _cell(e, (*off, "nd_score")), _cell(e, MAP), _cell(e, (*off, "mean_ap")),
+             _cell(e, (*ON, "tp_errors", "vel_err"), 3, 1.0), _cell(e, (*off, "tp_errors", "vel_err"), 3, 1.0),
+             _n_seeds(e)]
+            for name, e in variants.items() if "radar_off" in e]
+    lines += [_table(["variant", "NDS on", "NDS off", "mAP on", "mAP off", "mAVE on", "mAVE off", SEEDS_COLUMN], rows),
+              "",
+              f"## Latency per frame (ms, median of 20 validation frames, batch 1, {results.get('latency_threads', '-')} threads)",
+              "",
+              ("Stages in fp32; `bf16` is the end-to-end time with bf16 sparse features, bf16 autocast and "
+               "channels-last (the detector's fast mode, `Precision.BF16`). Measured when the report runs, for "
+               "each variant's seed-0 checkpoint (its seeds share the architecture): the machine's load at that "
+               "time counts."),
+              ""]
     stages = sorted({k for e in variants.values() for k in e["latency_ms"] if k != "total"})
     rows = [[name, _f(e["latency_ms"].get("total"), 1), _f(e.get("latency_ms_bf16", {}).get("total"), 1),
              *(_f(e["latency_ms"].get(s), 1) for s in stages)] for name, e in variants.items()]
     lines += [_table(["variant", "fp32", "bf16", *stages], rows), "",
               "## Reproduction: recomputed vs committed validation metrics", "",
-              "The largest absolute difference over mAP, NDS, every per-class AP and TP error between this "
-              "report's radar-on numbers and the checkpoint's `val_metrics.json` (written at the end of training; "
-              "fractions, as there); `python main.py eval --checkpoint assets/zoo/<variant>` prints the same "
-              "comparison.", ""]
-    rows = [[name, e.get("evaluated", "-"), str(e.get("threads", "-")), _f(e["radar_on"]["overall"]["mean_ap"], 6),
-             _f(e["radar_on"]["overall"]["nd_score"], 6),
-             "not compared (other data)" if e.get("committed_other_data") else
-             "-" if e.get("difference_to_committed") is None else f"{e['difference_to_committed']:.3g}"]
-            for name, e in variants.items()]
-    lines += [_table(["variant", "evaluated", "threads", "mAP", "NDS", "largest difference"], rows), ""]
-    other = {name: e["committed_other_data"] for name, e in variants.items() if e.get("committed_other_data")}
+              ("The largest absolute difference over mAP, NDS, every per-class AP and TP error between this "
+               "report's radar-on numbers and the checkpoint's `val_metrics.json` (written at the end of training; "
+               "fractions, as there), for every seed's checkpoint; `python main.py eval --checkpoint "
+               "assets/zoo/<variant>[/seed<k>]` prints the same comparison."),
+              ""]
+    rows, other = [], {}
+    for name, e in variants.items():
+        seeds = e.get("seeds") or {"0": e}
+        for k in sorted(seeds, key=int):
+            s = seeds[k]
+            rows.append([name, k, s.get("evaluated", "-"), str(s.get("threads", "-")), _f(_dig(s, MAP), 6),
+                         _f(_dig(s, NDS), 6),
+                         "not compared (other data)" if s.get("committed_other_data") else
+                         "-" if s.get("difference_to_committed") is None else f"{s['difference_to_committed']:.3g}"])
+            if s.get("committed_other_data"):
+                other[name if k == "0" else f"{name} seed {k}"] = s["committed_other_data"]
+    lines += [_table(["variant", "seed", "evaluated", "threads", "mAP", "NDS", "largest difference"], rows), ""]
     if other:
         lines += ["Not compared: the committed metrics were computed on other data than this report's "
                   "(" + "; ".join(f"{n}: {why}" for n, why in other.items()) + ").", ""]
     for g in groups:
         lines += _paper_comparison(g.trained, g.head)
+    lines += _seeds_section(groups, chart)
+    if convergence is not None:
+        lines += ["## Convergence study", "",
+                  f"![Convergence study of lo and full_cs]({convergence})", "",
+                  "The convergence study of `lo` and `full_cs`: their validation curves over a longer training.", ""]
     return "\n".join(lines)
 
 
@@ -386,10 +538,8 @@ def _main_table(g: _Group) -> list[str]:
             rows.append(g.untrained_row(name, 2 + len(columns), command=True))
             continue
         e = g.trained[name]
-        o = e["radar_on"]["overall"]
-        aps = o["mean_dist_aps"]
-        rows.append([_label(name), e["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"]),
-                     *(_pct(aps.get(c), 1) for c, _ in columns)])
+        rows.append([_label(name), e["sensor"], _cell(e, NDS), _cell(e, MAP),
+                     *(_cell(e, (*ON, "mean_dist_aps", c), 1) for c, _ in columns), _n_seeds(e)])
     rows += _paper_rows(published, ["NDS", "mAP", *(c for c, _ in columns)], [2, 2, *(1 for _ in columns)])
     counts = sorted({len(e["classes"]) for e in g.trained.values()}) or [len(columns)]
     if len(counts) == 1:
@@ -405,7 +555,7 @@ def _main_table(g: _Group) -> list[str]:
     if _HEAD_KINDS[g.head] is HeadKind.CENTER:  # Table II's rows are with test-time augmentation (evaluate_variant)
         text += " Ours are without TTA."
     return [f"## Table {published.number}: NDS, mAP and AP per class ({g.head}, {len(columns)} classes)", "", text, "",
-            _table(["Method", "Sensor", "NDS", "mAP", *(abbr for _, abbr in columns)], rows), ""]
+            _table(["Method", "Sensor", "NDS", "mAP", *(abbr for _, abbr in columns), SEEDS_COLUMN], rows), ""]
 
 
 def _table_iv(g: _Group, latency_threads) -> list[str]:
@@ -419,15 +569,20 @@ def _table_iv(g: _Group, latency_threads) -> list[str]:
             rows.append(g.untrained_row(name, 1 + len(tp)))
             continue
         e = g.trained[name]
-        o = e["radar_on"]["overall"]
         runtime = f"{fps(e['latency_ms'].get('total'))} / {fps(e.get('latency_ms_bf16', {}).get('total'))}"
-        rows.append([_label(name), e["sensor"], runtime, *(_f(o["tp_errors"][k]) for k, _ in TP_COLUMNS)])
-    rows += [[f"*paper* {r.method}", r.sensor, f"{r.values['FPS']:.1f} (RTX A6000)", *(_published(r, c, 3) for c in tp)]
+        rows.append([_label(name), e["sensor"], runtime, *(_cell(e, (*ON, "tp_errors", k), 3, 1.0) for k, _ in TP_COLUMNS),
+                     _n_seeds(e)])
+    rows += [[f"*paper* {r.method}", r.sensor, f"{r.values['FPS']:.1f} (RTX A6000)", *(_published(r, c, 3) for c in tp), ""]
              for r in TABLE_IV.rows]
     return [f"## Table IV: runtime and TP errors ({g.head})", "",
-            f"Runtime here: frames per second, fp32 / bf16, batch 1 on this machine's CPU ({latency_threads} threads; "
-            f"the latency section below). {_published_note(TABLE_IV)}", "",
-            _table(["Method", "Sensor", "Runtime (FPS)", *tp], rows), ""]
+            (f"Runtime here: frames per second, fp32 / bf16, batch 1 on this machine's CPU ({latency_threads} threads; "
+             f"seed 0; the latency section below). {_published_note(TABLE_IV)}"), "",
+            _table(["Method", "Sensor", "Runtime (FPS)", *tp, SEEDS_COLUMN], rows), ""]
+
+
+def _comparable(base: dict | None, e: dict) -> bool:
+    # A gain only over the same classes: a 7-class mean against a 10-class one says nothing of the radar.
+    return base is not None and base.get("classes") == e.get("classes")
 
 
 def _gain_rows(g: _Group, breakdown: str, cells: list[tuple[str, str]]) -> list[list]:
@@ -440,21 +595,32 @@ def _gain_rows(g: _Group, breakdown: str, cells: list[tuple[str, str]]) -> list[
             rows.append(g.untrained_row(name, len(cells)))
             continue
         e = g.trained[name]
-        got = e["radar_on"][breakdown]
-        # A gain only over the same classes: a 7-class mean against a 10-class one says nothing of the radar.
-        comparable = base is not None and name != g.lo and base.get("classes") == e.get("classes")
-        ref = base["radar_on"][breakdown] if comparable else None
-        rows.append([_label(name), e["sensor"], *(_pct_gain(got.get(group, {}).get(metric),
-                                                            None if ref is None else ref.get(group, {}).get(metric))
-                                                  for group, metric in cells)])
+        with_gain = name != g.lo and _comparable(base, e)
+        row = [_label(name), e["sensor"]]
+        for group, metric in cells:
+            path = ("radar_on", breakdown, group, metric)
+            s = over_seeds(e, path)
+            text = format_spread(s, count=False)
+            if with_gain and s is not None:
+                b = over_seeds(base, path)
+                text += "" if b is None else f" ({format_gain(s, b)})"
+            row.append(text)
+        rows.append([*row, _n_seeds(e)])
     return rows
 
 
 def _paper_gain_rows(table: PaperTable, columns: list[str]) -> list[list]:
     """The paper's rows of a breakdown table, each with its gain over the table's first (LiDAR-only) row."""
     lo_row = table.rows[0]
-    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns)]
+    return [[f"*paper* {r.method}", r.sensor, *(_published(r, c, 2, None if r is lo_row else lo_row) for c in columns), ""]
             for r in table.rows]
+
+
+def _gain_note(g: _Group) -> str:
+    base = g.trained.get(g.lo)
+    n = "" if base is None else f", {_seeds_phrase(base)}"
+    return (f"In parentheses: the gain over LiDAR-only (`{g.lo}`{n}; the paper's FUTR3D-LO) in points, ± the "
+            "combined spread.")
 
 
 def _table_v(g: _Group) -> list[str]:
@@ -463,9 +629,9 @@ def _table_v(g: _Group) -> list[str]:
     columns = [f"[{a:g},{b:g}] m" for a, b in DISTANCE_BANDS]  # the paper's band names
     rows += _paper_gain_rows(TABLE_V, columns)
     return [f"## Table V: mAP by object distance from the ego ({g.head})", "",
-            f"In parentheses: the gain over LiDAR-only (`{g.lo}`; the paper's FUTR3D-LO) in points. A class with no "
-            f"GT in a band is left out of that band's mean. {_published_note(TABLE_V)}", "",
-            _table(["Method", "Sensor", *columns], rows), ""]
+            (f"{_gain_note(g)} A class with no GT in a band is left out of that band's mean. "
+             f"{_published_note(TABLE_V)}"), "",
+            _table(["Method", "Sensor", *columns, SEEDS_COLUMN], rows), ""]
 
 
 def _table_vi(g: _Group) -> list[str]:
@@ -475,9 +641,9 @@ def _table_vi(g: _Group) -> list[str]:
     columns = [f"{metric} {paper}" for metric, _, paper, _ in keys]
     rows += _paper_gain_rows(TABLE_VI, columns)
     return [f"## Table VI: by weather ({g.head})", "",
-            "Sunny: frames whose scene description does not mention rain; rainy: those that do. In parentheses: "
-            f"the gain over LiDAR-only (`{g.lo}`) in points. {_published_note(TABLE_VI)}", "",
-            _table(["Method", "Sensor", *columns], rows), ""]
+            ("Sunny: frames whose scene description does not mention rain; rainy: those that do. "
+             f"{_gain_note(g)} {_published_note(TABLE_VI)}"), "",
+            _table(["Method", "Sensor", *columns, SEEDS_COLUMN], rows), ""]
 
 
 def _ablation_names(g: _Group, rows: tuple[tuple[FusionMode, GateMode], ...]) -> list[str]:
@@ -496,15 +662,14 @@ def _table_vii(g: _Group) -> list[str]:
             rows.append(g.untrained_row(name, 4))
             continue
         e = g.trained[name]
-        o = e["radar_on"]["overall"]
-        rows.append([_label(name), e["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"]), _f(o["tp_errors"]["vel_err"]),
-                     _pct(o["mean_dist_aps"].get("car"), 1)])
+        rows.append([_label(name), e["sensor"], _cell(e, NDS), _cell(e, MAP), _cell(e, (*ON, "tp_errors", "vel_err"), 3, 1.0),
+                     _cell(e, (*ON, "mean_dist_aps", "car"), 1), _n_seeds(e)])
     rows += _paper_rows(TABLE_VII, ["NDS", "mAP", "mAVE", "car"], [2, 2, 3, 1])
     lo, early, middle, full = (g.zoo_name(f, gate) for f, gate in ABLATION_ROWS)
     return [f"## Table VII: ablation of the fusion modules ({g.head})", "",
-            f"`{lo}`: LiDAR only; `{early}`: joint voxel encoder; `{middle}`: gated BEV fusion; `{full}`: both "
-            f"(LiRaFusion). AP car in the last column. {_published_note(TABLE_VII)}", "",
-            _table(["Method", "Sensor", "NDS", "mAP", "mAVE", "AP car"], rows), ""]
+            (f"`{lo}`: LiDAR only; `{early}`: joint voxel encoder; `{middle}`: gated BEV fusion; `{full}`: both "
+             f"(LiRaFusion). AP car in the last column. {_published_note(TABLE_VII)}"), "",
+            _table(["Method", "Sensor", "NDS", "mAP", "mAVE", "AP car", SEEDS_COLUMN], rows), ""]
 
 
 def _table_viii(g: _Group) -> list[str]:
@@ -516,20 +681,20 @@ def _table_viii(g: _Group) -> list[str]:
         if name in g.untrained:
             rows.append(g.untrained_row(name, 2))
             continue
-        o = g.trained[name]["radar_on"]["overall"]
-        rows.append([_label(name), g.trained[name]["sensor"], _pct(o["nd_score"]), _pct(o["mean_ap"])])
+        e = g.trained[name]
+        rows.append([_label(name), e["sensor"], _cell(e, NDS), _cell(e, MAP), _n_seeds(e)])
     rows += _paper_rows(TABLE_VIII, ["NDS", "mAP"], [2, 2])
     full_cc, full_cs = (g.zoo_name(f, gate) for f, gate in GATE_ROWS[2:])
     return [f"## Table VIII: gated network design ({g.head})", "",
-            "`_cc`: channel-constant gates (one per BEV cell), `_cs`: channel-specific (one per channel and cell). "
-            f"The paper compares them with middle fusion only; `{full_cc}` / `{full_cs}` are the same pair with early "
-            f"fusion on (ours only). {_published_note(TABLE_VIII)}", "",
-            _table(["Method", "Sensor", "NDS", "mAP"], rows), ""]
+            ("`_cc`: channel-constant gates (one per BEV cell), `_cs`: channel-specific (one per channel and cell). "
+             f"The paper compares them with middle fusion only; `{full_cc}` / `{full_cs}` are the same pair with early "
+             f"fusion on (ours only). {_published_note(TABLE_VIII)}"), "",
+            _table(["Method", "Sensor", "NDS", "mAP", SEEDS_COLUMN], rows), ""]
 
 
 def _paper_comparison(variants: dict, head: str) -> list[str]:
     """Gains over the head's LiDAR-only model here next to the published gain of the same head (points of
-    NDS / mAP); `variants` are that head's."""
+    NDS / mAP, ± the combined spread over seeds); `variants` are that head's."""
     lo_name = variant_for(FusionMode.LO, CS, _HEAD_KINDS[head]).name
     if lo_name not in variants:
         return []
@@ -538,20 +703,238 @@ def _paper_comparison(variants: dict, head: str) -> list[str]:
     base = variants[lo_name]
     gain = (full.values["NDS"] - lo.values["NDS"], full.values["mAP"] - lo.values["mAP"])
     lines = [f"## Gain over LiDAR-only, here and in the published numbers of the same head ({head})", "",
-             f"Published ({PAPER}, Table {table.number}: {table.caption}): {full.method} {full.values['NDS']:.2f} NDS / "
-             f"{full.values['mAP']:.2f} mAP vs {lo.method} {lo.values['NDS']:.2f} / {lo.values['mAP']:.2f}: "
-             f"{gain[0]:+.2f} NDS, {gain[1]:+.2f} mAP points. Here, in points, over `{lo_name}`:", ""]
+             (f"Published ({PAPER}, Table {table.number}: {table.caption}): {full.method} {full.values['NDS']:.2f} NDS / "
+              f"{full.values['mAP']:.2f} mAP vs {lo.method} {lo.values['NDS']:.2f} / {lo.values['mAP']:.2f}: "
+              f"{gain[0]:+.2f} NDS, {gain[1]:+.2f} mAP points. Here, in points, over `{lo_name}` "
+              f"({_seeds_phrase(base)}; ± the combined spread):"), ""]
     rows, skipped = [], []
     for name, e in variants.items():
         if name == lo_name:
             continue
-        if e.get("classes") != base.get("classes"):  # another class set: its mean is not the radar's gain
+        if not _comparable(base, e):  # another class set: its mean is not the radar's gain
             skipped.append(name)
             continue
-        o, b = e["radar_on"]["overall"], base["radar_on"]["overall"]
-        rows.append([_label(name), f"{100 * (o['nd_score'] - b['nd_score']):+.2f}",
-                     f"{100 * (o['mean_ap'] - b['mean_ap']):+.2f}"])
-    lines += [_table(["variant", "NDS gain", "mAP gain"], rows), ""]
+        rows.append([_label(name), format_gain(over_seeds(e, NDS), over_seeds(base, NDS)),
+                     format_gain(over_seeds(e, MAP), over_seeds(base, MAP)), _n_seeds(e)])
+    lines += [_table(["variant", "NDS gain", "mAP gain", SEEDS_COLUMN], rows), ""]
     if skipped:
         lines += [f"Not compared: {', '.join(f'`{n}`' for n in skipped)} (scored over other classes than `{lo_name}`).", ""]
     return lines
+
+
+# ----- what the seeds say: the paper's orderings checked against the spread over seeds -----
+
+LO, EARLY, MIDDLE, FULL = FusionMode.LO, FusionMode.EARLY, FusionMode.MIDDLE, FusionMode.FULL
+LIRAFUSION = "LiRaFusion"
+# The claim that LiRaFusion beats LiDAR-only by a margin, in NDS fractions (2 points).
+LIRAFUSION_MARGIN = 0.02
+
+
+@dataclass(frozen=True)
+class Ordering:
+    """One of the paper's orderings: variant a (fusion, gate) > variant b, with the published rows it reads it
+    from (`table` None: the head's main table, Table I or II, against its LiDAR-only row)."""
+
+    title: str
+    a: tuple[FusionMode, GateMode]
+    b: tuple[FusionMode, GateMode]
+    table: PaperTable | None
+    paper_a: str
+    paper_b: str | None  # None: the main table's LiDAR-only baseline (BASELINE_OF)
+    nds_margin: float = 0.0
+
+
+_CS_ROW, _CC_ROW = "LiRaFusion-middle (channel-specific)", "LiRaFusion-middle (channel-constant)"  # Table VIII
+ORDERINGS: tuple[Ordering, ...] = (
+    Ordering("full > middle", (FULL, CS), (MIDDLE, CS), TABLE_VII, LIRAFUSION, "LiRaFusion-middle"),
+    Ordering("full > early", (FULL, CS), (EARLY, CS), TABLE_VII, LIRAFUSION, "LiRaFusion-early"),
+    Ordering("middle > lo", (MIDDLE, CS), (LO, CS), TABLE_VII, "LiRaFusion-middle", "FUTR3D-LO"),
+    Ordering("early > lo", (EARLY, CS), (LO, CS), TABLE_VII, "LiRaFusion-early", "FUTR3D-LO"),
+    Ordering("channel-specific > channel-constant (middle fusion)", (MIDDLE, CS), (MIDDLE, CC), TABLE_VIII,
+             _CS_ROW, _CC_ROW),
+    Ordering("channel-specific > channel-constant (full fusion; the paper's pair is middle fusion's, this one ours only)",
+             (FULL, CS), (FULL, CC), TABLE_VIII, _CS_ROW, _CC_ROW),
+    Ordering("LiRaFusion > LiDAR-only by ≥ 2 NDS points", (FULL, CS), (LO, CS), None, LIRAFUSION, None,
+             nds_margin=LIRAFUSION_MARGIN),
+)
+
+
+def _published_diff(table: PaperTable, a: str, b: str, column: str) -> float | None:
+    va, vb = table.row(a).values.get(column), table.row(b).values.get(column)
+    return None if va is None or vb is None else va - vb
+
+
+def _check(g: _Group, a: str, b: str, sa: Spread | None, sb: Spread | None, unit: str, margin: float = 0.0,
+           a_label: str | None = None, b_label: str | None = None) -> Claim:
+    """`claim` for two of this head's variants, saying why a side has no values (not trained, no such subset,
+    other classes)."""
+    ea, eb = g.trained.get(a), g.trained.get(b)
+    la, lb = a_label or a, b_label or b
+    if ea is None or eb is None:
+        return claim(la, lb, None if ea is None else sa, None if eb is None else sb, unit, margin=margin)
+    if not _comparable(ea, eb):
+        return Claim(Verdict.MISSING, f"{la} > {lb}: not compared (scored over other classes)")
+    return claim(la, lb, sa, sb, unit, margin=margin, missing="no value on this data")
+
+
+def _ordering_lines(g: _Group, o: Ordering) -> list[str]:
+    a, b = g.zoo_name(*o.a), g.zoo_name(*o.b)
+    table = o.table or g.main
+    paper_b = o.paper_b or BASELINE_OF[table.number]
+    lines = []
+    for metric, path in (("NDS", NDS), ("mAP", MAP)):
+        pub = _published_diff(table, o.paper_a, paper_b, metric)
+        margin = o.nds_margin if metric == "NDS" else 0.0
+        if metric == "mAP" and (pub is None or pub <= 0):
+            continue  # the paper's own mAP does not order this pair: no mAP claim to check
+        ea, eb = g.trained.get(a), g.trained.get(b)
+        c = _check(g, a, b, None if ea is None else over_seeds(ea, path), None if eb is None else over_seeds(eb, path),
+                   f"{metric} points", margin)
+        paper = "" if pub is None else f"; paper, Table {table.number}: {pub:+.2f}"
+        unmargined = " (no margin on mAP)" if o.nds_margin and metric == "mAP" else ""
+        lines.append(f"- {o.title}, {metric}: {c.sentence}{unmargined}{paper}")
+    return lines
+
+
+def _interaction_lines(g: _Group) -> list[str]:
+    """The claims "radar helps more in rain" and "the gain grows with range": LiRaFusion's gain over LiDAR-only in one
+    subset vs another. Per seed each model's subset difference (rain − clear, far − near) is paired within
+    its checkpoint; the claim compares those of full_cs and lo, which is the gain's difference."""
+    full, lo = g.zoo_name(FULL, CS), g.zoo_name(LO, CS)
+    rain, clear = Weather.RAIN.value, Weather.CLEAR.value
+    near, far = band_name(*DISTANCE_BANDS[0]), band_name(*DISTANCE_BANDS[-1])
+    lines = []
+
+    def one(title: str, metric: str, key: str, breakdown: str, hi: str, lo_group: str, pub: float, what: str) -> None:
+        ef, el = g.trained.get(full), g.trained.get(lo)
+        hi_path, lo_path = ("radar_on", breakdown, hi, key), ("radar_on", breakdown, lo_group, key)
+        sf = None if ef is None else _paired(ef, hi_path, lo_path)
+        sl = None if el is None else _paired(el, hi_path, lo_path)
+        c = _check(g, full, lo, sf, sl, f"{metric} points", a_label=f"{full} ({what})", b_label=f"{lo} ({what})")
+        gains = ""
+        if ef is not None and el is not None and _comparable(ef, el):
+            gh = format_gain(over_seeds(ef, hi_path), over_seeds(el, hi_path))
+            gl = format_gain(over_seeds(ef, lo_path), over_seeds(el, lo_path))
+            gains = f" (gain over `{lo}`: {gh} in {hi}, {gl} in {lo_group})"
+        lines.append(f"- {title}, {metric}: {c.sentence}{gains}; paper: {pub:+.2f}")
+
+    for metric, key in (("NDS", "nd_score"), ("mAP", "mean_ap")):
+        pub = (_published_diff(TABLE_VI, LIRAFUSION, "FUTR3D-LO", f"{metric} rainy")
+               - _published_diff(TABLE_VI, LIRAFUSION, "FUTR3D-LO", f"{metric} sunny"))
+        one("radar helps more in rain", metric, key, "by_weather", rain, clear, pub, "rain − clear")
+    columns = [f"[{a:g},{b:g}] m" for a, b in DISTANCE_BANDS]  # Table V's band names
+    pub = (_published_diff(TABLE_V, LIRAFUSION, "FUTR3D-LO", columns[-1])
+           - _published_diff(TABLE_V, LIRAFUSION, "FUTR3D-LO", columns[0]))
+    one("the gain grows with range", "mAP", "mean_ap", "by_distance", far, near, pub, "far − near")
+    return lines
+
+
+def _seeds_section(groups: list[_Group], chart: str | None) -> list[str]:
+    lines = ["## What the seeds say", "", COMBINED_SPREAD_RULE, "",
+             ("The orderings are the paper's ablations (Tables VII, VIII: TransHead rows) and its main table's gain "
+              "(Table I or II, the head's own), each checked per head on NDS and, where the paper's own mAP orders "
+              "the pair the same way, on mAP; \"paper\" is its published difference in points. \"Radar helps more "
+              "in rain\" and \"the gain grows with range\" compare LiRaFusion's (full fusion, channel-specific) gain "
+              "over LiDAR-only between subsets, radar on (the fusion-minus-LiDAR-only gain of Tables V and VI, not "
+              "radar on vs off: a model trained with radar always is off its training data without it): per seed, "
+              f"each model's rain − clear (far − near: {band_name(*DISTANCE_BANDS[-1])} − "
+              f"{band_name(*DISTANCE_BANDS[0])}) metric of the same checkpoint, then the two models' compared, "
+              "which is the gain's difference."), ""]
+    if chart is not None:
+        lines += [f"![NDS per variant over seeds]({chart})", "",
+                  ("NDS per variant: one dot per seed, the mean with ± one sample std; the paper's published NDS of "
+                   "the same row (real nuScenes) on its own axis, at the same points per unit height, so gaps "
+                   "compare and levels do not."), ""]
+    for g in groups:
+        lines += [f"### {g.head}", ""]
+        if not g.trained:  # every line would say "not trained"
+            lines += [f"No {g.head} model is trained yet: nothing to check.", ""]
+            continue
+        for o in ORDERINGS:
+            lines += _ordering_lines(g, o)
+        lines += _interaction_lines(g)
+        lines.append("")
+    return lines
+
+
+# ----- the chart: NDS per variant over seeds, beside the paper's -----
+
+def _paper_nds(g: _Group, name: str) -> tuple[float, str] | None:
+    """The published NDS of the row a variant reproduces and its table, in the head's own tables (the TransHead's
+    ablations too); None for a variant the paper has no row of."""
+    v = _ZOO.get(name)
+    if v is None or v.train_args:
+        return None
+    method = paper_method(v)
+    if method is None:
+        method = {(FULL, CS): LIRAFUSION, (MIDDLE, CS): "LiRaFusion-middle", (EARLY, CS): "LiRaFusion-early",
+                  (MIDDLE, CC): _CC_ROW}.get((v.fusion, v.gate if v.fusion.middle_fusion else CS))
+    tables = [g.main, *((TABLE_VII, TABLE_VIII) if _HEAD_KINDS[g.head] is HeadKind.TRANS else ())]
+    for t in tables:
+        try:
+            return t.row(method).values["NDS"], t.number
+        except KeyError:
+            continue
+    return None
+
+
+def _span(values: list[float]) -> tuple[float, float]:
+    return (min(values), max(values)) if values else (0.0, 0.0)
+
+
+def write_nds_chart(results: dict, path: Path) -> Path:
+    """NDS per trained variant, one panel per head: a dot per seed, the mean with ± one sample std, and the
+    paper's published NDS of the same row (real nuScenes) on a right-hand axis scaled to the same points per
+    unit height (the levels differ by tens of points; the gaps are what compare)."""
+    groups = [g for g in _groups(results) if g.trained]
+    if not groups:
+        raise ValueError("no evaluated variant to draw")
+    widest = max(len(g.trained) for g in groups)
+    fig = Figure(figsize=(max(6.5, 0.9 * widest + 2.0) * len(groups), 5.0), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(groups), squeeze=False)[0]
+    any_paper = False
+    for ax, g in zip(axes, groups):
+        names = [n for n in g.names if n in g.trained]
+        ours, paper = [], []
+        for i, name in enumerate(names):
+            s = over_seeds(g.trained[name], NDS)
+            if s is None:
+                continue
+            vals = [100 * v for v in s.values]
+            jitter = [(k - (s.n - 1) / 2) * 0.05 for k in range(s.n)]
+            ax.scatter([i - 0.12 + j for j in jitter], vals, s=16, color="tab:blue", alpha=0.6, zorder=3)
+            std = 0.0 if s.std is None else 100 * s.std
+            ax.errorbar([i - 0.12], [100 * s.mean], yerr=[std], fmt="_", markersize=14, color="black", capsize=5, zorder=4)
+            ours += [100 * s.mean - std, 100 * s.mean + std, *vals]
+            pub = _paper_nds(g, name)
+            if pub is not None:
+                paper.append((i + 0.18, pub[0]))
+        n_seeds = [len(seed_entries(g.trained[n])) for n in names]
+        ax.set_xticks(range(len(names)), [f"{n}\n({k} seed{'' if k == 1 else 's'})" for n, k in zip(names, n_seeds)],
+                      rotation=35, ha="right", fontsize=8)
+        ax.set_xlim(-0.6, len(names) - 0.4)
+        ax.set_ylabel("NDS here (%, simulator val)", color="tab:blue")
+        ax.set_title(g.head)
+        ax.grid(axis="y", alpha=0.3)
+        lo, hi = _span(ours)
+        plo, phi = _span([v for _, v in paper])
+        height = max(hi - lo, phi - plo, 1.0) * 1.25  # one span for both axes: a point is as tall on either
+        ax.set_ylim((lo + hi) / 2 - height / 2, (lo + hi) / 2 + height / 2)
+        if paper:
+            pax = ax.twinx()
+            pax.scatter([x for x, _ in paper], [v for _, v in paper], marker="D", s=36, facecolors="white",
+                        edgecolors="tab:red", zorder=3)
+            pax.set_ylim((plo + phi) / 2 - height / 2, (plo + phi) / 2 + height / 2)
+            pax.set_ylabel("NDS, paper (real nuScenes val, %)", color="tab:red")
+            any_paper = True
+    handles = [Line2D([], [], color="tab:blue", marker="o", linestyle="", alpha=0.6, label="one seed"),
+               Line2D([], [], color="black", marker="_", markersize=12, label="mean ± std over seeds")]
+    if any_paper:
+        handles.append(Line2D([], [], color="tab:red", marker="D", markerfacecolor="white", linestyle="",
+                              label="paper (real nuScenes), right axis"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8)  # below: clear of the data
+    fig.suptitle("NDS per variant over training seeds (both axes: the same points per unit height)", fontsize=9)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return atomic_write_bytes(path, buf.getvalue())

@@ -43,11 +43,12 @@ from lirafusion.eval.validation import ValidationResult, read_history, write_his
 from lirafusion.files import atomic_write_json
 from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
+from lirafusion.train import load_state
 
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parent.parent
-QUEUE_FILE = REPO / "assets" / "zoo_queue.txt"
+QUEUE_FILE = zoo.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
 STUDY_PREFIX = "study-"
 EPOCH_STATE = "state-epoch{}.pt"  # a study run's state after each epoch (the fork point is picked late)
@@ -220,8 +221,6 @@ def snapshot(study_dir: Path) -> int:
     kept = study_dir / EPOCH_STATE.format(epochs)
     if epochs and not kept.exists():
         state = study_dir / STATE_FILE
-        from lirafusion.train import load_state  # torch: only where a state is read
-
         saved = int(load_state(state)["epoch"])
         if saved != epochs:  # killed while validating: its resume validates first, the next call keeps it
             log.info("queue: %s is of epoch %d, validated %d; not kept yet", state, saved, epochs)

@@ -199,6 +199,7 @@ def seed_dirs(variant: Variant, zoo: Path = ZOO_DIR) -> dict[int, Path]:
 # validated every epoch, until one more epoch gains under STUDY_MIN_GAIN NDS; the queue writes the length
 # it found into STUDY_FILE, and from then on that is the zoo's schedule.
 STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
+QUEUE_FILE = ZOO_DIR.parent / "zoo_queue.txt"  # the run list `main.py queue` trains (lirafusion/train_queue.py)
 STUDY_VARIANTS = ("lo", "full_cs")
 FINAL_EPOCHS = 1
 # The lr and warm-up of each head: the CenterHead trains at half the one-cycle peak the first zoo used
