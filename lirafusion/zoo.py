@@ -234,8 +234,11 @@ def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: 
     common = f"--schedule step {HEAD_LR[head]}"
     if body_epochs is None:
         return f"{common} --decay-epochs {OPEN_ENDED} --paste-epochs {OPEN_ENDED} --val-every 1 --seed {seed}"
-    return (f"{common} --epochs {body_epochs + FINAL_EPOCHS} --decay-epochs {body_epochs} --paste-epochs {body_epochs} "
-            f"--val-every 1 --seed {seed}")
+    # Validated after the last epoch only: a validation costs 15-25 % of an epoch here, and only the
+    # study needs the curve.
+    total = body_epochs + FINAL_EPOCHS
+    return (f"{common} --epochs {total} --decay-epochs {body_epochs} --paste-epochs {body_epochs} "
+            f"--val-every {total} --seed {seed}")
 
 
 ZOO_BODY_EPOCHS = study_body_epochs()

@@ -74,7 +74,8 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
     assert (runs / "study-lo" / EPOCH_STATE.format(2)).exists()
     # Seed 0 of lo is the study run forked after epoch 2, finished with the decayed epoch 3.
     history = read_history(runs / "lo" / "metrics.json")
-    assert [h.epoch for h in history] == [1, 2, 3]
+    assert [h.epoch for h in history] == [1, 2, 3]  # the study's two, then the zoo run's last
+    assert [h.epoch for h in read_history(runs / "middle_cc-seed1" / "metrics.json")] == [3]  # validated once
     assert history[:2] == read_history(runs / "study-lo" / "metrics.json")[:2]
     assert "forked from" in (runs / "lo" / "train.log").read_text()
     for name, seed in (("lo", 0), ("middle_cc", 1)):

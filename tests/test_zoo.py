@@ -57,7 +57,7 @@ def test_variants_cover_the_app_toggles():
     from lirafusion.zoo import EXTRA_VARIANTS, train_command
 
     assert train_command(EXTRA_VARIANTS[0]).endswith("--radar-dropout 0.25 --out runs/full_cs_radar_dropout")
-    assert ("--lr 0.0005 --warmup-iters 200 --epochs 10 --decay-epochs 9 --paste-epochs 9 --val-every 1 --seed 2 "
+    assert ("--lr 0.0005 --warmup-iters 200 --epochs 10 --decay-epochs 9 --paste-epochs 9 --val-every 10 --seed 2 "
             "--out runs/lo-seed2") in train_command(VARIANTS[0], seed=2, body_epochs=9)
     with pytest.raises(ValueError):
         publish("/nonexistent", "bogus")
@@ -111,7 +111,7 @@ def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
     # After it: the study's length N, then a decayed epoch; each head its lr, each seed its folder.
     assert train_command(by_name("trans_full_cc"), seed=1, body_epochs=7) == (
         "python main.py train --preset lite --head trans --fusion full --gate channel_constant --schedule step "
-        "--lr 0.0002 --warmup-iters 200 --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1 --seed 1 "
+        "--lr 0.0002 --warmup-iters 200 --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 8 --seed 1 "
         "--out runs/trans_full_cc-seed1")
     parser = build_parser()
     for body in (None, 7):
