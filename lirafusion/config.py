@@ -552,9 +552,8 @@ def _nuscenes_center(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -
 def _lite(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorConfig:
     # Chosen by measurement on these 2-core machines (benchmarks/bench_detector.py). The sparse encoder
     # and voxelization dominate: its residual SubM blocks cost 2-3x the rest of the encoder, so lite
-    # has none (stem SubM + the strided convs); z cells of 0.25 m (33 layers -> 1 in BEV) and 2 LiDAR
-    # sweeps instead of 3 (~19k instead of ~24k voxels, -13 % end to end) cut voxels further. 0.2 m
-    # voxels give a 64 x 64 BEV (1.6 m cells); half channels and 3 convs per block make the dense part
+    # has none (stem SubM + the strided convs); z cells of 0.25 m (33 layers -> 1 in BEV) cut voxels
+    # further; LITE_LIDAR_SWEEPS says why 5 sweeps. 0.2 m voxels give a 64 x 64 BEV (1.6 m cells); half channels and 3 convs per block make the dense part
     # 10 GFLOP instead of 214; 16 hidden channels in each of the 36 head branches (-35 % head time);
     # 0.4 m radar pillars keep the radar maps aligned (256 / 4 = 64).
     return DetectorConfig(
@@ -576,7 +575,11 @@ def _lite(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
     )
 
 
-LITE_LIDAR_SWEEPS = 2  # keyframe + 1 sweep (see _lite)
+# Keyframe + 4 sweeps (200 ms). With 2 (50 ms: a car at 7 m/s moves 0.35 m, under two 0.2 m voxels) the
+# first zoo learned no velocity: its full_cs predicted 0.10 m/s on average for moving val cars (GT 7.0 m/s;
+# 278 matched moving cars in 60 bench val frames), car velocity error 4.2 m/s. 5 sweeps cost +8 % a
+# training step (batch 4, 1 thread: 45k -> 84k points a frame, measured on bench train frames).
+LITE_LIDAR_SWEEPS = 5
 LITE_RADAR_SWEEPS = NUSCENES_RADAR_SWEEPS  # radar is cheap: keep the paper's 4
 TINY_RANGE = (-12.8, -12.8, -5.0, 12.8, 12.8, 3.0)
 
