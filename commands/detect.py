@@ -5,8 +5,8 @@
                           [--checkpoint CKPT] [--out FILE.json]
     python main.py detect --sample TOKEN [--dataroot DIR [--version V]] [--checkpoint CKPT] [--out FILE.json]
 
-Sweeps. Give a model the sweeps it was trained with (`config.input`: the lite zoo uses 2 LiDAR
-sweeps and 4 per radar sensor, keyframe included; fewer give one warning and lower accuracy):
+Sweeps. Give a model the sweeps it was trained with (`config.input`: `lite` uses 5 LiDAR sweeps, the
+first zoo's checkpoints 2, and 4 per radar sensor, keyframe included; fewer give one warning and lower accuracy):
 repeat --lidar, or name a folder of .pcd.bin files, and repeat --radar CHANNEL=FILE per sweep (or
 CHANNEL=FOLDER). The newest LiDAR sweep is the keyframe: its sensor frame is the frame the model
 works in and the boxes come back in; each sensor keeps its newest sweeps up to the model's count.
