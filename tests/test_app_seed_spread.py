@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from app_fixtures import server  # noqa: F401 (a pytest fixture)
 from drive_factory import write_tiny_dataset
 
 from app.context import AppContext
@@ -64,22 +65,13 @@ def setup(tmp_path_factory):
     ctx.close()
 
 
-@pytest.fixture(scope="module")
-def viser_server():
-    import viser
-
-    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield s
-    s.stop()
-
-
 @pytest.fixture
-def session(setup, viser_server):
-    s = ViewerSession(viser_server, setup[2])
+def session(setup, server):
+    s = ViewerSession(server, setup[2])
     yield s
     s.close()
-    viser_server.gui.reset()
-    viser_server.scene.reset()
+    server.gui.reset()
+    server.scene.reset()
 
 
 def direct(root, drive, stem: Path, tokens, radar: bool = True) -> tuple[float, float]:
