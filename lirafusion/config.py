@@ -848,9 +848,10 @@ STEP_RECIPES: dict[Preset, StepRecipe] = {
     # AdamW 2e-4, weight decay 0.01, clip 35, 40 epochs, 500 warm-up iterations from lr / 3, x 0.1 from
     # epoch 37 on (the last 3 epochs), batch 8 per GPU.
     Preset.NUSCENES: StepRecipe(40, 2e-4, StepSchedule(500, 1.0 / 3.0, (37,)), "the paper's 40-epoch recipe"),
-    # PLACEHOLDER, to be chosen by measurement: the paper's shape over the TrainConfig default of 20 epochs
-    # (decay for the last 2). The zoo's runs are 3 epochs of 280 steps, which 500 warm-up steps would swallow.
-    Preset.LITE: StepRecipe(20, 2e-4, StepSchedule(500, 1.0 / 3.0, (18,)), "placeholder: to be chosen by measurement"),
+    # A plain `--schedule step` run's defaults: the paper's shape over the TrainConfig default of 20 epochs
+    # (decay for the last 2). The zoo does not use them: its runs pass their flags (`zoo.zoo_schedule`,
+    # whose length the convergence study picks; 200 warm-up steps of 280 an epoch).
+    Preset.LITE: StepRecipe(20, 2e-4, StepSchedule(500, 1.0 / 3.0, (18,)), "the paper's shape over 20 epochs"),
     # Tests: a few steps of warm-up, one decay.
     Preset.TINY: StepRecipe(3, 1e-3, StepSchedule(4, 1.0 / 3.0, (2,)), "tests"),
 }

@@ -374,6 +374,11 @@ class Queue:
         out_dir = self._out_dir(job.command)
         if run.study and out_dir.name == run.name:
             epochs = snapshot(out_dir)
+            if epochs < int(_flag(job.command, "--epochs")):  # ended well without its epoch: never loop on it
+                log.error("queue: %s exited 0 at %d validated epochs, short of %s; see %s. Skipped until the "
+                          "queue is started again", run.name, epochs, _flag(job.command, "--epochs"), job.out)
+                self.failed.add(run.name)
+                return
             kept = self.study.keep(run)
             body = self.study.decided() or self.study.decide()  # once picked, the length stays
             self.study.write(body)
@@ -392,8 +397,12 @@ class Queue:
             log.info("queue: %s published to %s", run.name, dst)
             if self.commit:
                 val = history_of(out_dir)[-1]
-                git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({zoo.ZOO_BODY_EPOCHS or self.study.decided()}"
+                git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({self.study.decided()}"
                            f" + {zoo.FINAL_EPOCHS} epochs): val NDS {val.nd_score:.4f} mAP {val.mean_ap:.4f}")
+        else:
+            log.error("queue: %s exited 0 without a finished checkpoint of its schedule in %s; see %s. Skipped "
+                      "until the queue is started again", run.name, out_dir, job.out)
+            self.failed.add(run.name)
 
     def _plot(self) -> list[Path]:
         dirs = [str(self.runs_dir / r.name) for r in self.study.runs if (self.runs_dir / r.name / RUN_LOG).exists()]
