@@ -16,8 +16,16 @@ from drive_factory import write_tiny_dataset
 from app.frame_source import open_dataset
 from app.models import ModelZoo
 from app.prediction import ModelSettings
+from lirafusion import zoo
 from lirafusion.config import FusionMode, GateMode
-from lirafusion.zoo import ALL_VARIANTS, VARIANTS, ZOO_DIR, checkpoint_dir, variant_for
+from lirafusion.zoo import (
+    ALL_VARIANTS,
+    VARIANTS,
+    ZOO_DIR,
+    checkpoint_dir,
+    seed_dirs,
+    variant_for,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -35,9 +43,21 @@ def test_every_variant_is_committed_with_its_training_record(variant):
     assert meta["extra"]["val"]["NDS"] == val["NDS"]  # the checkpoint and its metrics are one run
     assert "validation epoch" in (d / "train.log").read_text()
     train = json.loads((d / "train_config.json").read_text())["train"]
-    assert (train["epochs"], train["bf16"], train["seed"]) == (3, True, 0)  # the one schedule
+    assert _trained_on_a_zoo_schedule(train, seed=0)
+    for seed, folder in seed_dirs(variant).items():  # further seeds: the same schedule, their own seed
+        other = json.loads((folder / "train_config.json").read_text())["train"]
+        assert _trained_on_a_zoo_schedule(other, seed) and json.loads((folder / "model.json").read_text())["fusion"] == meta["fusion"]
     # The six were trained before the option existed (no key: no dropout).
     assert train.get("radar_dropout", 0.0) == (0.25 if "--radar-dropout 0.25" in variant.train_args else 0.0)
+
+
+def _trained_on_a_zoo_schedule(train: dict, seed: int) -> bool:
+    """The first zoo's one schedule (3 epochs, bf16, seed 0), or the convergence study's (lirafusion/zoo.py)."""
+    if (train["epochs"], train["bf16"], train["seed"], seed) == (3, True, 0, 0):
+        return True
+    body = zoo.ZOO_BODY_EPOCHS
+    return (body is not None and train["seed"] == seed and train["schedule"] == "step"
+            and (train["epochs"], train["paste_epochs"], train["step"]["decay_epochs"]) == (body + zoo.FINAL_EPOCHS, body, [body]))
 
 
 def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
