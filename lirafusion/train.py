@@ -220,7 +220,9 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
 
 def save_state(path: Path, model, optimizer, epoch: int, step: int, scheduler=None,
                schedule: LrSchedule | None = None) -> None:
-    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step}
+    # The torch random stream too (dropout in the TransHead): a resumed run draws what an uninterrupted one would.
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step,
+             "rng": torch.get_rng_state()}
     if schedule is not None:
         state["schedule"] = LrSchedule(schedule).value
     if scheduler is not None and schedule is LrSchedule.STEP:
@@ -358,8 +360,12 @@ def resume(state_path: Path, model, optimizer, scheduler, total_steps: int,
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     epoch, step = int(state["epoch"]), int(state["step"])
+    if "rng" in state:  # states written before it was kept have none
+        torch.set_rng_state(state["rng"])
     if schedule is LrSchedule.STEP and "scheduler" in state:
+        base_lrs = list(scheduler.base_lrs)  # this run's --lr, not the one the state was trained with
         scheduler.load_state_dict(state["scheduler"])
+        scheduler.base_lrs = base_lrs
         # The next step's lr from this run's schedule: a run resumed with other decay epochs (the zoo's
         # convergence study decides them late) trains its next step as a fresh run of that schedule would.
         for group, base, factor in zip(optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):

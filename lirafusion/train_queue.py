@@ -38,7 +38,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from lirafusion import zoo
-from lirafusion.errors import DataFileError
+from lirafusion.errors import DataFileError, LiraFusionError, RunFolderError
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
 from lirafusion.files import atomic_write_json
 from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
@@ -52,6 +52,7 @@ QUEUE_FILE = zoo.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
 STUDY_PREFIX = "study-"
 EPOCH_STATE = "state-epoch{}.pt"  # a study run's state after each epoch (the fork point is picked late)
+FORK_MARKER = "forked_from.json"  # in a zoo run folder started from a study run's state
 POLL_S = 5.0
 
 
@@ -102,6 +103,8 @@ def read_queue(path: Path) -> list[QueuedRun]:
                 raise ValueError("expected `study <variant>` or `<variant> <seed>`")
             if words[0] == "study":
                 run = QueuedRun(zoo.variant_named(words[1]), 0, True, n)
+                if run.variant.train_args or run.variant.seven_classes:
+                    raise ValueError("a study run is one of the plain 10-class variants (no extra training flags)")
             else:
                 if not words[1].isdigit():
                     raise ValueError(f"seed {words[1]!r} is not a non-negative integer")
@@ -202,10 +205,18 @@ class Study:
             out["zoo_schedule"] = zoo.zoo_schedule(zoo.CENTER, body_epochs)
         atomic_write_json(self.study_file, out, indent=2)
 
+    def kept_dir(self, run: QueuedRun) -> Path:
+        return self.study_file.parent / run.variant.name
+
+    def committed_epochs(self, run: QueuedRun) -> int:
+        """Epochs of a study run's curve kept beside the study file (committed), 0 without one."""
+        path = self.kept_dir(run) / HISTORY_FILE
+        return len(read_history(path)) if path.exists() else 0
+
     def keep(self, run: QueuedRun) -> list[Path]:
         """Copy a study run's curve and log beside the study file (committed; the run folder is not); the
         paths written."""
-        src, dst = self.runs_dir / run.name, self.study_file.parent / run.variant.name
+        src, dst = self.runs_dir / run.name, self.kept_dir(run)
         dst.mkdir(parents=True, exist_ok=True)
         written = []
         for f in (HISTORY_FILE, RUN_LOG, RUN_CONFIG):
@@ -247,6 +258,7 @@ def fork(study_dir: Path, run_dir: Path, epoch: int) -> None:
         lines.append(line)
         if marker in line:
             break
+    atomic_write_json(tmp / FORK_MARKER, {"study_run": str(study_dir), "epoch": epoch})
     (tmp / RUN_LOG).write_text("".join(lines) + f"{datetime.now(UTC):%Y-%m-%d %H:%M:%S} forked from "
                                f"{study_dir} after epoch {epoch} (the convergence study's length)\n")
     tmp.rename(run_dir)
@@ -298,8 +310,9 @@ def git_commit(paths: list[Path], message: str) -> None:
     rel = [str(Path(p).resolve().relative_to(REPO)) for p in paths if Path(p).exists()]
     if not rel:
         return
-    subprocess.run(["git", "add", "--", *rel], cwd=REPO, check=True)
-    done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *rel], cwd=REPO, check=False)
+    done = subprocess.run(["git", "add", "--", *rel], cwd=REPO, check=False)
+    if done.returncode == 0:
+        done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *rel], cwd=REPO, check=False)
     if done.returncode != 0:
         log.warning("queue: git commit of %s failed (exit %d); the files stay in place", rel, done.returncode)
 
@@ -326,19 +339,37 @@ class Queue:
     # What each run does next: a command, or None (done, or waiting).
     def next_command(self, run: QueuedRun) -> str | None:
         body = self.study.decided()
+        target = None
+        if body is not None:
+            target = zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body)
+            head, _, out = target.rpartition(" --out ")
+            target = f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
+            if published(run, target, self.zoo_dir):
+                return None  # also a study run whose folders are gone (another machine): nothing to redo
         if run.study:
-            done = trained_epochs(self.runs_dir / run.name)
-            forked = (self.runs_dir / zoo.run_name(run.variant, 0)).exists()
+            study_dir = self.runs_dir / run.name
+            done = trained_epochs(study_dir)
+            committed = self.study.committed_epochs(run)
+            if done < committed:
+                raise RunFolderError(f"{study_dir}: {done} epochs, but the committed study "
+                                     f"({self.study.kept_dir(run)}) has {committed}; restore the run folder, or "
+                                     f"remove {self.study.kept_dir(run)} and {self.study_file} to study afresh")
+            forked = self._forked(run)
             if body is None and done < self.rule.max_epochs or body is not None and done < body and not forked:
                 return self.study_command(run, done + 1)  # one more epoch of the study
             if body is None:
                 return None  # at the cap: waits for the other study runs
-        elif body is None:
-            return None  # zoo runs wait for the study's length
-        target = zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body)
-        head, _, out = target.rpartition(" --out ")
-        target = f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
-        return None if published(run, target, self.zoo_dir) else target
+        return target  # None: zoo runs wait for the study's length
+
+    def _forked(self, run: QueuedRun) -> bool:
+        """Whether a study run's zoo folder exists as its fork; another folder in that place is an error."""
+        d = self.runs_dir / zoo.run_name(run.variant, 0)
+        if not d.exists():
+            return False
+        if not (d / FORK_MARKER).exists():
+            raise RunFolderError(f"{d}: a run folder that is not the convergence study's fork sits where the study "
+                                 f"forks {run.variant.name}'s seed 0; move it away")
+        return True
 
     def study_command(self, run: QueuedRun, epochs: int) -> str:
         """A study run trained to `epochs`: the zoo's open-ended schedule (constant lr, paste throughout)."""
@@ -386,7 +417,7 @@ class Queue:
             if self.curves_png is not None:
                 written += self._plot()
             log.info("queue: study %s at epoch %d (NDS %s)%s", run.variant.name, epochs,
-                     f"{history_of(out_dir)[-1].nd_score:.4f}",
+                     history_of(out_dir)[-1].nd_score,
                      f"; the study picked {body} epochs" if body else "")
             if self.commit:
                 git_commit(written, f"convergence study: {run.variant.name} epoch {epochs}"
@@ -398,7 +429,7 @@ class Queue:
             if self.commit:
                 val = history_of(out_dir)[-1]
                 git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({self.study.decided()}"
-                           f" + {zoo.FINAL_EPOCHS} epochs): val NDS {val.nd_score:.4f} mAP {val.mean_ap:.4f}")
+                           f" + {zoo.FINAL_EPOCHS} epochs): val NDS {val.nd_score} mAP {val.mean_ap}")
         else:
             log.error("queue: %s exited 0 without a finished checkpoint of its schedule in %s; see %s. Skipped "
                       "until the queue is started again", run.name, out_dir, job.out)
@@ -427,10 +458,14 @@ class Queue:
                 fork(self.runs_dir / run.name, run_dir, body)
 
     def run(self) -> int:
-        """Run until every run is done or waits on a failed one; 0 when everything finished, 1 otherwise."""
+        """Run until every run is done or waits on a failed one; 0 when everything finished, 1 otherwise.
+
+        One run's trouble (a bad folder, a failed publish) fails that run, logged, and the queue goes on."""
         jobs: list[Job] = []
         try:
             while True:
+                if not any(j.run.study for j in jobs):
+                    self._decide()  # also after study epochs no queue saw end (a queue stopped before its runs)
                 busy = {j.run.name for j in jobs}
                 for run in self.runs:
                     if len(jobs) >= self.parallel:
@@ -440,12 +475,12 @@ class Queue:
                     lock = run_lock(self.runs_dir, run.name)
                     if lock is None:
                         continue  # trained elsewhere right now
+                    cmd = None
                     try:
                         self.prepare(run)
                         cmd = self.next_command(run)
-                    except BaseException:
-                        os.close(lock)
-                        raise
+                    except Exception as e:  # noqa: BLE001 - one run's trouble must not stop the others
+                        self._fail(run, e)
                     if cmd is None:
                         os.close(lock)
                         continue
@@ -460,6 +495,8 @@ class Queue:
                              time.monotonic() - job.started)
                     try:
                         self.finish(job)
+                    except Exception as e:  # noqa: BLE001 - e.g. a publish refused: that run fails, logged
+                        self._fail(job.run, e)
                     finally:
                         os.close(job.lock)
         except KeyboardInterrupt:
@@ -469,13 +506,36 @@ class Queue:
             for job in jobs:
                 job.process.wait()
             raise
-        waiting = [r.name for r in self.runs if r.name not in self.failed and self.next_command(r) is not None]
+        waiting = [r.name for r in self.runs if r.name not in self.failed and not self._done(r)]
         if self.failed or waiting:
-            log.warning("queue: stopped with %d failed (%s) and %d waiting", len(self.failed),
-                        ", ".join(sorted(self.failed)), len(waiting))
+            log.warning("queue: stopped with %d failed (%s) and %d waiting (%s)", len(self.failed),
+                        ", ".join(sorted(self.failed)), len(waiting), ", ".join(waiting[:6]))
             return 1
         log.info("queue: every run is done")
         return 0
+
+    def _fail(self, run: QueuedRun, error: Exception) -> None:
+        log.error("queue: %s: %s: %s. It is skipped until the queue is started again", run.name,
+                  type(error).__name__, error)
+        self.failed.add(run.name)
+
+    def _decide(self) -> None:
+        """Write the study's length once its runs' curves are flat (no-op while undecided or decided)."""
+        if self.study.runs and self.study.decided() is None:
+            body = self.study.decide()
+            if body is not None:
+                self.study.write(body)
+                log.info("queue: the convergence study picked %d epochs", body)
+                if self.commit:
+                    git_commit([self.study_file], f"convergence study: the zoo schedule is {body} + "
+                               f"{zoo.FINAL_EPOCHS} epochs")
+
+    def _done(self, run: QueuedRun) -> bool:
+        """Published at the study's schedule (a run waiting for an undecided study is not done)."""
+        try:
+            return self.study.decided() is not None and self.next_command(run) is None
+        except (LiraFusionError, OSError, ValueError):
+            return False
 
     def _held_elsewhere(self) -> bool:
         """Whether a run this queue could still do is locked by another process (then wait for it)."""

@@ -195,9 +195,10 @@ def seed_dirs(variant: Variant, zoo: Path = ZOO_DIR) -> dict[int, Path]:
 # The zoo's schedule (docs/design.md §1 "Zoo schedule"). Every run: AdamW on the step schedule, a short
 # warm-up, then a constant lr with GT paste for `body` epochs, then FINAL_EPOCHS at lr / 10 without paste
 # (the paper's 40-epoch shape: decay and paste fade-out at the end). The length `body` is the convergence
-# study's (`lirafusion/train_queue.py`): lo and full_cs are trained epoch by epoch at the constant lr,
-# validated every epoch, until one more epoch gains under STUDY_MIN_GAIN NDS; the queue writes the length
-# it found into STUDY_FILE, and from then on that is the zoo's schedule.
+# study's (`lirafusion/train_queue.py`, `StudyRule`): lo and full_cs are trained epoch by epoch at the
+# constant lr, validated every epoch, until their NDS gains under 0.3 points an epoch (mean of the last
+# two, from the 4th epoch on); the queue writes the length it found into STUDY_FILE, and from then on
+# that is the zoo's schedule.
 STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
 QUEUE_FILE = ZOO_DIR.parent / "zoo_queue.txt"  # the run list `main.py queue` trains (lirafusion/train_queue.py)
 STUDY_VARIANTS = ("lo", "full_cs")

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import pytest
 from drive_factory import write_tiny_dataset
 
 from lirafusion import zoo
-from lirafusion.errors import DataFileError
+from lirafusion.errors import DataFileError, RunFolderError
 from lirafusion.eval.validation import read_history
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
 from lirafusion.train_queue import (
@@ -87,6 +88,9 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
     assert zoo.seed_dirs(zoo.variant_named("middle_cc"), zoo_dir).keys() == {1}
     # Started again, it finds everything done and trains nothing.
     assert queue.run() == 0 and all(line.endswith("published") for line in queue.status())
+    # On another machine (no runs/ folders), what is published is not trained again, the study included.
+    shutil.rmtree(runs)
+    assert all(queue.next_command(r) is None for r in queue.runs)
 
 
 def test_a_run_locked_elsewhere_is_not_started_twice(tmp_path):
@@ -99,3 +103,33 @@ def test_a_run_locked_elsewhere_is_not_started_twice(tmp_path):
     again = run_lock(tmp_path, "study-lo")
     assert again is not None
     os.close(again)
+
+
+def _history(path, nds: list[float]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps([{"epoch": e, "mAP": 0.1, "NDS": v, "metrics": {}} for e, v in enumerate(nds, 1)]))
+
+
+def test_a_queue_refuses_folders_that_would_mix_runs(tmp_path):
+    queue_file = tmp_path / "queue.txt"
+    queue_file.write_text("study lo\nearly 1\n")
+    runs, study_file = tmp_path / "runs", tmp_path / "convergence" / "study.json"
+    queue = load_queue(queue_file, runs_dir=runs, zoo_dir=tmp_path / "zoo", study_file=study_file, preset="tiny",
+                       extra_args=f"--dataroot {tmp_path / 'no-data'}")
+    study, early = queue.runs
+    # The committed curve is longer than the local study run (a fresh clone without runs/): never restart it.
+    _history(study_file.parent / "lo" / "metrics.json", [0.1, 0.2, 0.25])
+    _history(runs / "study-lo" / "metrics.json", [0.1])
+    with pytest.raises(RunFolderError, match="the committed study .* has 3"):
+        queue.next_command(study)
+    assert queue.next_command(early) is None  # waits for the study
+    # Decided: a folder in the fork's place that is not the fork is refused, not resumed.
+    _history(runs / "study-lo" / "metrics.json", [0.1, 0.2, 0.25])
+    study_file.write_text(json.dumps({"body_epochs": 3}))
+    (runs / "lo").mkdir()
+    with pytest.raises(RunFolderError, match="not the convergence study's fork"):
+        queue.next_command(study)
+    assert "--epochs 4 --decay-epochs 3 --paste-epochs 3" in queue.next_command(early)
+    # The queue fails that run, says why, and goes on with the others (here the zoo run, whose `main.py
+    # train` exits 2 on the missing dataset: failed too, and the queue ends).
+    assert queue.run() == 1 and queue.failed == {"study-lo", "early-seed1"}

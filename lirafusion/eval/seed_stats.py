@@ -31,9 +31,9 @@ class Spread:
 
     @classmethod
     def of(cls, values: Iterable[float | None]) -> Spread | None:
-        """The spread of the values that are there (None and NaN skipped: a seed without that metric);
+        """The spread of the values that are there (None, NaN and inf skipped: a seed without that metric);
         None when no value is."""
-        kept = tuple(float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v)))
+        kept = tuple(float(v) for v in values if v is not None and math.isfinite(float(v)))
         return cls(kept) if kept else None
 
     @property
