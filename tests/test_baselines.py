@@ -296,7 +296,7 @@ def test_step_schedule_follows_futr3d_warmup_and_decay():
     assert got[0] == pytest.approx(1 / 3)
     recipe = step_recipe("nuscenes")
     assert (recipe.epochs, recipe.lr, recipe.schedule) == (40, 2e-4, StepSchedule(500, 1 / 3, (37,), 0.1))
-    assert step_recipe("nuscenes_center") == recipe and "measurement" in step_recipe("lite").note
+    assert step_recipe("nuscenes_center") == recipe and "20 epochs" in step_recipe("lite").note
     # Defaults per head: CenterHead one-cycle at 1e-3, TransHead step at its preset's recipe.
     center = resolve_schedule(TrainConfig(), preset("lite"))
     trans = resolve_schedule(TrainConfig(), preset("nuscenes", head="trans"))
