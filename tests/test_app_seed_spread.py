@@ -167,15 +167,15 @@ def test_one_seed_says_its_spread_is_unknown_and_computes_nothing(setup, session
 def test_an_untrained_variant_says_so_and_computes_nothing(setup, session):
     ctx = setup[2]
     settle(session)
-    assert session.controller.wait_for_predictions(WAIT_S)  # the tab's own frame, before counting
-    runs = ctx.worker.runs
     session.panels.model.head.value = "trans"  # trans_full_cs: no folder in this zoo
     assert session.state.model.head is HeadKind.TRANS
     st = session.seeds.status()
     assert st.rows == () and not st.computing
     md = session.panels.metrics.seeds.content
     assert "variant `trans_full_cs` is not trained" in md and "trans_full_cs" in md and "no seeds" in md
-    assert ctx.worker.runs == runs and ctx.worker.queued_background() == 0
+    # Nothing queued for it, and no scene evaluation of it (the previous setting's prefetch may still run).
+    scene = ctx.source.scenes[session.state.scene_index].name
+    assert ctx.worker.queued_background() == 0 and ctx.scene_metrics.get(scene, session.state.model) is None
 
 
 def test_a_corrupt_seed_file_is_named_and_the_other_seeds_still_show(setup, session):
