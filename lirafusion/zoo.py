@@ -201,7 +201,6 @@ def seed_dirs(variant: Variant, zoo: Path = ZOO_DIR) -> dict[int, Path]:
 # that is the zoo's schedule.
 STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
 QUEUE_FILE = ZOO_DIR.parent / "zoo_queue.txt"  # the run list `main.py queue` trains (lirafusion/train_queue.py)
-STUDY_VARIANTS = ("lo", "full_cs")
 FINAL_EPOCHS = 1
 # The lr and warm-up of each head: the CenterHead trains at half the one-cycle peak the first zoo used
 # (1e-3 was its peak for 40 % of a run; held constant for many epochs at batch 4, half of it); the
@@ -242,7 +241,15 @@ def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: 
             f"--val-every {total} --seed {seed}")
 
 
-ZOO_BODY_EPOCHS = study_body_epochs()
+def _committed_body_epochs() -> int | None:
+    try:
+        return study_body_epochs()
+    except ValueError as e:  # the app and every command import the zoo: say it, and use the first schedule
+        log.warning("%s; the zoo's schedule stays the first zoo's until it is fixed", e)
+        return None
+
+
+ZOO_BODY_EPOCHS = _committed_body_epochs()
 # The flags of the zoo's seed-0 runs: the study's schedule once it has picked one, else the legacy one.
 ZOO_SCHEDULE = zoo_schedule(CENTER, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else LEGACY_SCHEDULE
 TRANS_SCHEDULE = zoo_schedule(TRANS, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}"
