@@ -32,6 +32,7 @@ MIN_SCORE = 0.3
 def probe_checkpoint(args) -> None:
     from commands.args import resolve_dataset
     from lirafusion.data.nuscenes_frames import NuScenesFrames
+    from lirafusion.eval.heading_errors import greedy_matches
     from lirafusion.eval.official import eval_split_for
     from lirafusion.model.checkpoint import load_checkpoint
     from lirafusion.model.checkpoint_files import checkpoint_stem
@@ -45,19 +46,9 @@ def probe_checkpoint(args) -> None:
     gt_v, pred_v = [], []
     for f in val_frames:
         gt, p = f.gt.boxes, preds[f.sample_token]
-        gs = np.flatnonzero(np.array(gt.label_names(), dtype=object) == args.cls)
-        ps = np.flatnonzero((np.array(p.label_names(), dtype=object) == args.cls) & (p.scores > MIN_SCORE))
-        if not len(gs) or not len(ps):
-            continue
-        ps = ps[np.argsort(-p.scores[ps], kind="stable")]
-        d = np.linalg.norm(p.center[ps, None, :2] - gt.center[None, gs, :2], axis=2)
-        taken = np.zeros(len(gs), bool)
-        for i, pi in enumerate(ps):
-            c = np.where(taken, np.inf, d[i])
-            j = int(np.argmin(c))
-            if c[j] < MATCH_M and np.isfinite(gt.velocity[gs[j], :2]).all():
-                taken[j] = True
-                gt_v.append(gt.velocity[gs[j], :2])
+        for g, pi in greedy_matches(gt, p, args.cls, MATCH_M, MIN_SCORE):
+            if np.isfinite(gt.velocity[g, :2]).all():
+                gt_v.append(gt.velocity[g, :2])
                 pred_v.append(p.velocity[pi, :2])
     g, q = np.array(gt_v).reshape(-1, 2), np.array(pred_v).reshape(-1, 2)
     moving = np.linalg.norm(g, axis=1) > MOVING_MPS

@@ -53,30 +53,37 @@ def wrapped_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(d)
 
 
+def greedy_matches(gt: Boxes, preds: Boxes | None, class_name: str, distance_m: float = MATCH_DISTANCE_M,
+                   min_score: float = 0.0) -> list[tuple[int, int]]:
+    """(GT index, prediction index) pairs of one frame and class: greedy by descending score, each
+    prediction (scoring at least `min_score`) taking the nearest unmatched GT centre within `distance_m`
+    (xy), the nuScenes matching rule."""
+    if preds is None or not len(preds) or not len(gt):
+        return []
+    g_sel = np.flatnonzero(np.array(gt.label_names(), dtype=object) == class_name)
+    p_sel = np.flatnonzero((np.array(preds.label_names(), dtype=object) == class_name) & (preds.scores >= min_score))
+    if not len(g_sel) or not len(p_sel):
+        return []
+    p_sel = p_sel[np.argsort(-preds.scores[p_sel], kind="stable")]
+    d = np.linalg.norm(preds.center[p_sel, None, :2] - gt.center[None, g_sel, :2], axis=2)
+    taken = np.zeros(len(g_sel), bool)
+    pairs = []
+    for i, pi in enumerate(p_sel):
+        cand = np.where(taken, np.inf, d[i])
+        j = int(np.argmin(cand))
+        if cand[j] < distance_m:
+            taken[j] = True
+            pairs.append((int(g_sel[j]), int(pi)))
+    return pairs
+
+
 def match_pairs(frames: list[Frame], preds: dict[str, Boxes], class_name: str,
                 distance_m: float = MATCH_DISTANCE_M) -> HeadingPairs:
-    """Greedy by descending score, nearest unmatched GT centre within `distance_m` (xy), per frame and
-    class: the nuScenes matching rule."""
+    """Every frame's `greedy_matches` of one class, with their heading errors."""
     err, speed, rng, score = [], [], [], []
     for f in frames:
-        gt = f.gt.boxes
-        g_sel = np.flatnonzero(np.array(gt.label_names(), dtype=object) == class_name) if len(gt) else np.zeros(0, int)
-        p = preds.get(f.sample_token)
-        if p is None or not len(p) or not len(g_sel):
-            continue
-        p_sel = np.flatnonzero(np.array(p.label_names(), dtype=object) == class_name)
-        if not len(p_sel):
-            continue
-        p_sel = p_sel[np.argsort(-p.scores[p_sel], kind="stable")]
-        d = np.linalg.norm(p.center[p_sel, None, :2] - gt.center[None, g_sel, :2], axis=2)
-        taken = np.zeros(len(g_sel), bool)
-        for i, pi in enumerate(p_sel):
-            cand = np.where(taken, np.inf, d[i])
-            j = int(np.argmin(cand))
-            if cand[j] >= distance_m:
-                continue
-            taken[j] = True
-            g = g_sel[j]
+        gt, p = f.gt.boxes, preds.get(f.sample_token)
+        for g, pi in greedy_matches(gt, p, class_name, distance_m):
             err.append(wrapped_abs_diff(p.yaw[pi], gt.yaw[g]))
             speed.append(float(np.hypot(*gt.velocity[g])))
             rng.append(float(np.hypot(*gt.center[g, :2])))
