@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from app.evaluation_chain import EvaluationChain
 from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetrics, SceneMetricsCache
 from app.prediction import ModelSettings
@@ -281,20 +282,20 @@ class Throttle:
 # ----- the runner -----
 
 
-class AblationRunner:
+class AblationRunner(EvaluationChain):
     """One tab's live ablation: `start(scene)` evaluates every setting on it, one after the other;
     `set_frame` computes the current frame's other settings first. `on_change()` is called (from worker
     or evaluation threads) whenever a row or the progress changes; `status()` says what there is."""
+
+    THREAD_NAME = "ablation-next"
 
     def __init__(self, worker: InferenceWorker, scene_metrics: SceneMetricsCache, load_frame: Callable[[str], Frame],
                  on_change: Callable[[], None] = lambda: None, settings: Sequence[ModelSettings] = ABLATION_SETTINGS):
         self._worker = worker
         self._cache = scene_metrics
         self._load_frame = load_frame
-        self._on_change = on_change
+        super().__init__(on_change)  # its generation is bumped by start / stop
         self.settings = tuple(s.canonical() for s in settings)
-        self._lock = threading.RLock()
-        self._generation = 0  # bumped by start/stop: callbacks of an older run are ignored
         self._scene: str | None = None
         self._tokens: tuple[str, ...] = ()
         self._order: list[ModelSettings] = []
@@ -436,20 +437,6 @@ class AblationRunner:
             return True
         return False
 
-    def _one_done(self, generation: int) -> None:
-        # Called where the evaluation finished (its thread), or at once for a finished one.
-        threading.Thread(target=self._continue, args=(generation,), daemon=True, name="ablation-next").start()
-
-    def _continue(self, generation: int) -> None:
-        with self._lock:
-            self._start_next(generation)
-        self._notify()
-
-    def _notify(self) -> None:
-        try:
-            self._on_change()
-        except Exception:
-            log.exception("ablation listener failed")
 
 
 def _toggle_order(settings: Sequence[ModelSettings], current: ModelSettings | None) -> list[ModelSettings]:

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from app.evaluation_chain import EvaluationChain
 from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetrics, SceneMetricsCache
 from app.models import ModelZoo, SeedCheckpoint, VariantInfo, Weights, display_path
@@ -171,11 +171,13 @@ class _Job:
         return None if sc.loaded else sc.checkpoint
 
 
-class SeedSpreadRunner:
+class SeedSpreadRunner(EvaluationChain):
     """One tab's *Seeds* block: `show(scene, settings)` evaluates every committed seed of the setting's variant on
     the scene, one after the other (cached ones are there at once). `on_change()` is called (from evaluation
     threads, without this runner's lock) whenever a seed's progress or result changes; `status()` says what
     there is. Never raises from a worker thread; a failure is its seed's row."""
+
+    THREAD_NAME = "seed-spread-next"
 
     def __init__(self, worker: InferenceWorker, scene_metrics: SceneMetricsCache, zoo: ModelZoo,
                  load_frame: Callable[[str], Frame], on_change: Callable[[], None] = lambda: None):
@@ -183,9 +185,7 @@ class SeedSpreadRunner:
         self._cache = scene_metrics
         self._zoo = zoo
         self._load_frame = load_frame
-        self._on_change = on_change
-        self._lock = threading.RLock()
-        self._generation = 0  # bumped by show / stop: callbacks of an older job are ignored
+        super().__init__(on_change)  # its generation is bumped by show / stop
         self._job: _Job | None = None
         self._owner = object()  # this job's background model runs (cancelled when the tab moves on)
 
@@ -310,20 +310,3 @@ class SeedSpreadRunner:
 
         return progress
 
-    def _one_done(self, generation: int) -> None:
-        # Where the evaluation finished (its thread): start the next seed on a thread of its own, so a Future
-        # that completes as its callback is added never recurses into the chain.
-        threading.Thread(target=self._continue, args=(generation,), daemon=True, name="seed-spread-next").start()
-
-    def _continue(self, generation: int) -> None:
-        with self._lock:
-            if generation != self._generation:
-                return
-            self._start_next(generation)
-        self._notify()
-
-    def _notify(self) -> None:
-        try:
-            self._on_change()
-        except Exception:
-            log.exception("seed spread listener failed")
