@@ -175,6 +175,11 @@ class Study:
     def curves(self) -> dict[str, list[ValidationResult]]:
         return {r.variant.name: history_of(self.runs_dir / r.name) for r in self.runs}
 
+    @staticmethod
+    def nds(history: list[ValidationResult]) -> list[float]:
+        """A run's val NDS per epoch (an undefined one counts as 0)."""
+        return [h.nd_score or 0.0 for h in history]
+
     def decided(self) -> int | None:
         return zoo.study_body_epochs(self.study_file)
 
@@ -182,7 +187,7 @@ class Study:
         """The study's length once every run is flat (or at the cap), else None."""
         flats = []
         for hist in self.curves().values():
-            nds = [h.nd_score or 0.0 for h in hist]
+            nds = self.nds(hist)
             flat = self.rule.flat_epoch(nds)
             if flat is None and len(nds) >= self.rule.max_epochs:
                 flat = self.rule.max_epochs
@@ -195,7 +200,7 @@ class Study:
         """The study file: every run's curve, its flat epoch and (once decided) the length picked."""
         runs = {}
         for name, hist in self.curves().items():
-            nds = [h.nd_score or 0.0 for h in hist]
+            nds = self.nds(hist)
             runs[name] = {"epochs": [h.epoch for h in hist], "NDS": nds, "mAP": [h.mean_ap or 0.0 for h in hist],
                           "flat_epoch": self.rule.flat_epoch(nds), "threads": sorted({h.threads for h in hist if h.threads})}
         out = {"rule": dataclasses.asdict(self.rule), "final_epochs": zoo.FINAL_EPOCHS,
@@ -341,9 +346,7 @@ class Queue:
         body = self.study.decided()
         target = None
         if body is not None:
-            target = zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body)
-            head, _, out = target.rpartition(" --out ")
-            target = f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
+            target = self._here(zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body))
             if published(run, target, self.zoo_dir):
                 return None  # also a study run whose folders are gone (another machine): nothing to redo
         if run.study:
@@ -373,11 +376,13 @@ class Queue:
 
     def study_command(self, run: QueuedRun, epochs: int) -> str:
         """A study run trained to `epochs`: the zoo's open-ended schedule (constant lr, paste throughout)."""
-        v = run.variant
-        head = f" --head {v.head.value}" if v.head is not zoo.CENTER else ""
-        return (f"python main.py train --preset {self.preset}{head} --fusion {v.fusion.value} --gate {v.gate.value} "
-                f"{zoo.zoo_schedule(v.head, None, 0)} --epochs {epochs} --workers {self.workers}{self._extra} "
-                f"--out {self._runs_arg}/{run.name}")
+        schedule = f"{zoo.zoo_schedule(run.variant.head, None, 0)} --epochs {epochs}"
+        return self._here(zoo.variant_command(run.variant, self.preset, schedule, run.name))
+
+    def _here(self, command: str) -> str:
+        """A zoo command as this queue runs it: its workers and extra flags, into its runs folder."""
+        head, _, out = command.rpartition(" --out ")
+        return f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
 
     @property
     def _extra(self) -> str:

@@ -264,17 +264,23 @@ def train_command(variant: Variant, preset: str = "lite", seed: int = 0, body_ep
     """The command that trains a variant at a seed (on the bench data, made on first use) into runs/.
 
     The schedule is the zoo's (`ZOO_SCHEDULE`; with `body_epochs`, the study's schedule of that length)."""
-    head = f" --head {variant.head.value}" if variant.head is not CENTER else ""
-    classes = " --seven-classes" if variant.seven_classes else ""
     body = ZOO_BODY_EPOCHS if body_epochs is None else body_epochs
     if body:
         schedule = zoo_schedule(variant.head, body, seed)
     else:
         schedule = (LEGACY_SCHEDULE if variant.head is CENTER else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}")
         schedule = schedule.replace("--seed 0", f"--seed {seed}")
+    return variant_command(variant, preset, schedule, run_name(variant, seed))
+
+
+def variant_command(variant: Variant, preset: str, schedule: str, out_name: str) -> str:
+    """`main.py train` of a variant (head, fusion, gate, classes, its own flags) with `schedule`'s flags,
+    into runs/<out_name>."""
+    head = f" --head {variant.head.value}" if variant.head is not CENTER else ""
+    classes = " --seven-classes" if variant.seven_classes else ""
     extra = f" {variant.train_args}" if variant.train_args else ""
     return (f"python main.py train --preset {preset}{head} --fusion {variant.fusion.value} --gate {variant.gate.value}"
-            f"{classes} {schedule}{extra} --out runs/{run_name(variant, seed)}")
+            f"{classes} {schedule}{extra} --out runs/{out_name}")
 
 
 def publish_command(variant: Variant, seed: int = 0) -> str:
