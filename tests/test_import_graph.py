@@ -1,7 +1,9 @@
 """The import graph the architecture promises (docs/design.md §4), read statically from the source:
 the library never imports the app or the commands, the app never imports the commands, no two
-project modules import each other (directly or around a loop), and only the commands import lazily
-(inside functions, to keep `main.py --help` fast): a library or app module says what it needs at its top."""
+project modules import each other (directly or around a loop; an import under `if TYPE_CHECKING:`
+counts too: a circle of annotations is still two modules that each need the other), and only the
+commands import lazily (inside functions, to keep `main.py --help` fast): a library or app module
+says what it needs at its top."""
 
 from __future__ import annotations
 
@@ -139,7 +141,7 @@ def test_the_library_never_imports_the_app_or_the_commands():
 def test_no_import_circles():
     edges: dict[str, set[str]] = {}
     for imp in all_imports():
-        if imp.in_project and not imp.type_checking:
+        if imp.in_project:  # TYPE_CHECKING imports included
             edges.setdefault(imp.source, set()).add(imp.target)
     cycles = find_cycles(edges)
     assert not cycles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
@@ -155,8 +157,12 @@ def test_the_checker_sees_a_circle_and_a_lazy_import(tmp_path):
     # The rules above pass vacuously if the walker sees nothing: check it on a known graph.
     assert find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     src = tmp_path / "m.py"
-    src.write_text("import lirafusion.config\n\ndef f():\n    from lirafusion.model import detector\n    import torch\n")
+    src.write_text("import lirafusion.config\nfrom typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n"
+                   "    from lirafusion.sim.world import World\n\ndef f():\n    from lirafusion.model import detector\n"
+                   "    import torch\n")
     found = imports_of("x", src, project_modules())
-    assert [(i.target, i.in_function, i.in_project) for i in found] == [
-        ("lirafusion.config", False, True), ("lirafusion.model.detector", True, True), ("torch", True, False)]
+    assert [(i.target, i.in_function, i.type_checking, i.in_project) for i in found] == [
+        ("lirafusion.config", False, False, True), ("typing", False, False, False),
+        ("lirafusion.sim.world", False, True, True), ("lirafusion.model.detector", True, False, True),
+        ("torch", True, False, False)]
     assert len(all_imports()) > 200

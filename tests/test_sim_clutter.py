@@ -15,6 +15,7 @@ from lirafusion.sim.clutter import ScattererKind
 from lirafusion.sim.materials import Material
 from lirafusion.sim.roads import KERB_HEIGHT_M
 from lirafusion.sim.scenario import build_scenario, draw_spec
+from lirafusion.sim.world import rack_annotations
 
 # Seeds whose scenes cover a curve with a guard rail (1), a straight road with roadside barriers (2)
 # and an intersection with parking and bicycle racks (4).
@@ -220,7 +221,7 @@ def test_racks_hold_parked_bicycles_and_their_annotations_filter_them(scenes) ->
         assert set(parked_in_racks) == set(np.flatnonzero(in_rack).tolist())
         n_bikes += len(parked_in_racks)
         # The annotations a keyframe gets, and the devkit's rack filter on them.
-        anns = cl.rack_annotations(w, 10_000)
+        anns = rack_annotations(w, 10_000)
         assert [a.track_id for a in anns] == list(range(10_000, 10_000 + len(w.bike_racks)))
         for a, rack in zip(anns, w.bike_racks):
             assert a.category == "static_object.bicycle_rack" and a.attribute is None
@@ -230,7 +231,7 @@ def test_racks_hold_parked_bicycles_and_their_annotations_filter_them(scenes) ->
                               np.array([a.size for a in anns]), np.array([a.rotation for a in anns]))
             hit = centres_in_racks(np.zeros(len(st.xy), np.int64), st.center, table)
             assert np.array_equal(hit, in_rack)
-            far = cl.rack_annotations(w, 0, ego_xy=np.array([-1e4, -1e4]), max_range=70.0)
+            far = rack_annotations(w, 0, ego_xy=np.array([-1e4, -1e4]), max_range=70.0)
             assert far == []
     assert n_racks >= 2 and n_bikes >= 3
 
@@ -241,7 +242,7 @@ def test_rack_annotations_count_points_in_the_rack_box() -> None:
 
     inside = rack.center + np.array([[0.0, 0.0, 0.0], [0.1, -0.1, 0.3]])
     outside = rack.center + np.array([[0.0, 0.0, 5.0]])
-    (ann,) = cl.rack_annotations(SimpleNamespace(bike_racks=[rack]), 7, lidar_world=np.concatenate([inside, outside]),
+    (ann,) = rack_annotations(SimpleNamespace(bike_racks=[rack]), 7, lidar_world=np.concatenate([inside, outside]),
                                  radar_world=inside[:1])
     assert (ann.num_lidar_pts, ann.num_radar_pts, ann.track_id) == (2, 1, 7)
 

@@ -27,20 +27,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from itertools import pairwise
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from lirafusion.data.drive import Annotation
-from lirafusion.geometry import count_points_in_boxes, yaw_to_quaternion
 from lirafusion.sim.materials import REFLECTANCE, Material
 from lirafusion.sim.mesh import TriMesh, boxes_mesh
 from lirafusion.sim.raycast import STATIC_OWNER
 from lirafusion.sim.roads import KERB_HEIGHT_M
-
-if TYPE_CHECKING:  # annotations only: world.py imports this module
-    from lirafusion.sim.world import World
 
 class ScattererKind(IntEnum):
     """What a static radar scatterer belongs to (world.StaticScatterers.kind)."""
@@ -1309,32 +1303,3 @@ def bike_rack(rng: np.random.Generator, xy: np.ndarray, yaw: float, n_slots: int
     rack = BikeRack(np.array([centre_xy[0], centre_xy[1], base_z + RACK_BOX_HEIGHT_M / 2]),
                     np.array([box_w, x1 - x0, RACK_BOX_HEIGHT_M]), float(yaw), world_slots, max_wl, float(base_z))
     return item, rack
-
-
-# --- rack annotations ---------------------------------------------------------------------------------------
-RACK_CATEGORY = "static_object.bicycle_rack"  # as lirafusion.eval.bike_racks.RACK_CATEGORY
-
-
-def rack_annotations(world: World, track_id_base: int, *, ego_xy: np.ndarray | None = None,
-                     max_range: float | None = None, lidar_world: np.ndarray | None = None,
-                     radar_world: np.ndarray | None = None, visibility: int = 4) -> list[Annotation]:
-    """One keyframe's `static_object.bicycle_rack` annotations (no attribute, as in nuScenes): rack k
-    gets track id `track_id_base + k` at every keyframe, so it is one instance over the scene. Racks
-    farther than `max_range` from `ego_xy` are left out; num_lidar_pts / num_radar_pts are counted
-    from the keyframe's returns (world frame) when given."""
-    out = []
-    for k, rack in enumerate(world.bike_racks):
-        if ego_xy is not None and max_range is not None and np.hypot(*(rack.center[:2] - ego_xy[:2])) > max_range:
-            continue
-        counts = []
-        for pts in (lidar_world, radar_world):
-            if pts is None or not len(pts):
-                counts.append(0)
-                continue
-            lwh = np.array([[rack.size[1], rack.size[0], rack.size[2]]])
-            counts.append(int(count_points_in_boxes(np.asarray(pts, np.float64)[:, :3], rack.center[None], lwh,
-                                                    np.array([rack.yaw]))[0]))
-        out.append(Annotation(track_id=track_id_base + k, category=RACK_CATEGORY, translation=rack.center.copy(),
-                              size=rack.size.copy(), rotation=yaw_to_quaternion(rack.yaw), attribute=None,
-                              visibility=int(visibility), num_lidar_pts=counts[0], num_radar_pts=counts[1]))
-    return out

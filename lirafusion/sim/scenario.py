@@ -12,6 +12,7 @@ import numpy as np
 
 from lirafusion.sim.agents import CLASS_SPECS, Agent, AgentSet, Role, SpeedProfile, draw_size
 from lirafusion.sim.roads import Layout, LayoutKind, Polyline, Road, straight, straight_arc_straight
+from lirafusion.sim.scenario_spec import SCENE_SECONDS, ScenarioSpec
 from lirafusion.sim.traffic import TrafficPlanner
 from lirafusion.sim.weather import RAIN_RATE_RANGE_MM_H, WeatherState
 from lirafusion.sim.world import World, build_world, clutter_in_boxes, remove_clutter, stop_line_offset, world_bounds
@@ -31,30 +32,10 @@ EGO_ACCEL_MPS2 = (0.8, 1.5)
 EGO_FRONT_M = 3.427  # the Renault ZOE's front bumper ahead of its rear axle (the ego frame origin)
 # Extent of the main road beyond the ego's drive, so traffic and structure exist around it all along.
 ROAD_MARGIN_M = 110.0
-SCENE_SECONDS = 20.0
 # Bicycle racks (world.bike_racks): the share of a rack's slots taken, drawn per rack. nuScenes
 # annotates bicycles in racks as bicycles without rider and the rack as static_object.bicycle_rack;
 # the detection benchmark then drops the bicycles inside it (lirafusion/eval/bike_racks.py).
 RACK_OCCUPANCY = (0.3, 1.0)
-
-
-@dataclass(frozen=True)
-class ScenarioSpec:
-    """The knobs of one scene, drawn by `draw_spec`."""
-
-    layout: LayoutKind
-    weather: WeatherState
-    location: str
-    ego_waits: bool = False  # at an intersection: ego stopped at a red light (else it crosses on green)
-    lanes_per_direction: int = 1
-    bike_lane: bool = False
-    parking: bool = True
-    work_zone: bool = False
-    roadside_barriers: bool = False  # a row of barriers (and cones) along the verge behind a sidewalk
-    guard_rail: bool = False
-    traffic_density: float = 1.0
-    pedestrian_density: float = 1.0
-    duration_s: float = SCENE_SECONDS
 
 
 @dataclass

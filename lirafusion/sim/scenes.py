@@ -20,7 +20,6 @@ from lirafusion.data.drive import Annotation, Pose, Scene, SensorSpec, Sweep
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.geometry import transform_matrix, yaw_to_quaternion
 from lirafusion.sim.agents import AgentStates
-from lirafusion.sim.clutter import rack_annotations
 from lirafusion.sim.lidar import NUSCENES_LIDAR_HZ, SWEEP_DURATION_S, Lidar
 from lirafusion.sim.materials import Material
 from lirafusion.sim.radar import (
@@ -38,7 +37,9 @@ from lirafusion.sim.mesh import TriMesh, boxes_mesh
 from lirafusion.sim.mesh_cast import MeshCaster
 from lirafusion.sim.raycast import EGO_OWNER, Solids, segments_blocked
 from lirafusion.sim.roads import KERB_HEIGHT_M
-from lirafusion.sim.scenario import LOCATIONS, Scenario, ScenarioSpec, build_scenario, draw_spec
+from lirafusion.sim.scenario import LOCATIONS, Scenario, build_scenario, draw_spec
+from lirafusion.sim.scenario_spec import ScenarioSpec
+from lirafusion.sim.world import rack_annotations
 
 log = logging.getLogger(__name__)
 

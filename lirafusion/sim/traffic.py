@@ -13,8 +13,6 @@ every generated dataset.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from lirafusion.sim.agents import (
@@ -30,10 +28,8 @@ from lirafusion.sim.agents import (
 )
 from lirafusion.sim.materials import REFLECTANCE, Material
 from lirafusion.sim.roads import KERB_HEIGHT_M, PARKING_LANE_WIDTH_M, Polyline, Road
+from lirafusion.sim.scenario_spec import ScenarioSpec
 from lirafusion.sim.world import World, stop_line_offset
-
-if TYPE_CHECKING:  # for the annotation only: scenario.py imports this module at runtime
-    from lirafusion.sim.scenario import ScenarioSpec
 
 # Other traffic: 0-15 m/s (the range), mean gap between vehicles of a lane (m, front to back).
 LANE_SPEED_MPS = (2.0, 15.0)

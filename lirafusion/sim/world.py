@@ -12,6 +12,8 @@ from itertools import pairwise
 import cv2
 import numpy as np
 
+from lirafusion.data.drive import Annotation
+from lirafusion.geometry import count_points_in_boxes, yaw_to_quaternion
 from lirafusion.sim import clutter as cl
 from lirafusion.sim.clutter import BikeRack, Clutter, GroundHeight, Placement, ScattererKind, ground_height_map
 from lirafusion.sim.materials import REFLECTANCE, Material
@@ -20,7 +22,7 @@ from lirafusion.sim.raycast import STATIC_OWNER, Solids
 from lirafusion.sim.roads import KERB_HEIGHT_M, LANE_WIDTH_M, Layout, Polyline, Road
 
 __all__ = ["BikeRack", "GroundHeight", "GroundMap", "Reflectors", "ScattererKind", "SidewalkLine", "StaticScatterers",
-           "World", "build_world", "clutter_in_boxes", "remove_clutter"]
+           "World", "build_world", "clutter_in_boxes", "rack_annotations", "remove_clutter"]
 
 # nuScenes map masks are 0.1 m per pixel (the devkit's MapMask default resolution).
 MAP_RESOLUTION_M = 0.1
@@ -1016,3 +1018,32 @@ def _guard_rail(line: Polyline, offset: float, side: float, ground: GroundMap, s
     for s in np.arange(0.0, rail.length, GUARD_RAIL_POST_SPACING_M):
         q, _ = rail.at(np.array([s]))
         scat.append((q[0, 0], q[0, 1], 0.6, float(rng.normal(*RCS_RAIL_POST_DBSM)), ScattererKind.RAIL_POST))
+
+
+# --- rack annotations ---------------------------------------------------------------------------------------
+RACK_CATEGORY = "static_object.bicycle_rack"  # as lirafusion.eval.bike_racks.RACK_CATEGORY
+
+
+def rack_annotations(world: World, track_id_base: int, *, ego_xy: np.ndarray | None = None,
+                     max_range: float | None = None, lidar_world: np.ndarray | None = None,
+                     radar_world: np.ndarray | None = None, visibility: int = 4) -> list[Annotation]:
+    """One keyframe's `static_object.bicycle_rack` annotations (no attribute, as in nuScenes): rack k
+    gets track id `track_id_base + k` at every keyframe, so it is one instance over the scene. Racks
+    farther than `max_range` from `ego_xy` are left out; num_lidar_pts / num_radar_pts are counted
+    from the keyframe's returns (world frame) when given."""
+    out = []
+    for k, rack in enumerate(world.bike_racks):
+        if ego_xy is not None and max_range is not None and np.hypot(*(rack.center[:2] - ego_xy[:2])) > max_range:
+            continue
+        counts = []
+        for pts in (lidar_world, radar_world):
+            if pts is None or not len(pts):
+                counts.append(0)
+                continue
+            lwh = np.array([[rack.size[1], rack.size[0], rack.size[2]]])
+            counts.append(int(count_points_in_boxes(np.asarray(pts, np.float64)[:, :3], rack.center[None], lwh,
+                                                    np.array([rack.yaw]))[0]))
+        out.append(Annotation(track_id=track_id_base + k, category=RACK_CATEGORY, translation=rack.center.copy(),
+                              size=rack.size.copy(), rotation=yaw_to_quaternion(rack.yaw), attribute=None,
+                              visibility=int(visibility), num_lidar_pts=counts[0], num_radar_pts=counts[1]))
+    return out
