@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -26,13 +27,29 @@ import numpy as np
 
 from app.evaluation_chain import EvaluationChain
 from app.inference import InferenceKey, InferenceWorker, Priority
-from app.metrics_panel import SceneMetrics, SceneMetricsCache
+from app.metrics_panel import SceneMetrics, SceneMetricsCache, normalisation_note
 from app.prediction import ModelSettings
 from lirafusion.data.frame import Frame
 from lirafusion.paper_tables import TABLE_II, TABLE_VII, TABLE_VIII, PaperTable
-from lirafusion.zoo import VARIANTS, Variant
+from lirafusion.zoo.variants import VARIANTS, Variant
 
 log = logging.getLogger(__name__)
+
+# On this many usable cores or fewer the live ablation starts off: its model runs share the cores with the
+# tab's own (a toggle preempts it only at the next layer), and every new tab or scene would start them.
+LIVE_MIN_CPUS = 3
+
+
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def live_by_default(cpus: int | None = None) -> bool:
+    """Whether a new tab's live ablation starts running: only with LIVE_MIN_CPUS cores or more."""
+    return (usable_cpus() if cpus is None else cpus) >= LIVE_MIN_CPUS
 
 
 def ablation_settings(variants: Sequence[Variant] = VARIANTS) -> tuple[ModelSettings, ...]:
@@ -131,6 +148,7 @@ class AblationStatus:
     frames_done: int  # model runs finished, over every row
     frames_total: int
     running: bool
+    paused: bool = False  # live updating off, the finished rows kept
 
     @property
     def fraction(self) -> float:
@@ -141,36 +159,80 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = ()) -> str:
-    """The panel's table: ours per setting (with the distance split) and the paper's, `–` where none (yet);
-    then the variants left out because they have no weights."""
+_HEAD_NAMES = {"center": "CenterHead", "trans": "TransHead"}
+RADAR_OFF_MARK = "†"  # marks a radar-off row of a model trained with radar in every frame
+
+
+def short_label(settings: ModelSettings) -> str:
+    """A row's name in the narrow tables and the chart: `full_cs +r`, `full_cs −r`, `lo`."""
+    s = settings.canonical()
+    if not s.fusion.uses_radar:
+        return s.variant.name
+    return f"{s.variant.name} {'+r' if s.radar else '−r'}"
+
+
+def _trained_with_radar_dropout(settings: ModelSettings) -> bool:
+    return "--radar-dropout" in settings.variant.train_args
+
+
+def _row_name(r: AblationRow) -> str:
+    s = r.settings
+    mark = RADAR_OFF_MARK if s.fusion.uses_radar and not s.radar and not _trained_with_radar_dropout(s) else ""
+    return f"{short_label(s)}{mark}"
+
+
+def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = (), preset: str = "") -> str:
+    """The panel's tables, narrow enough for the control panel at 1280 px: ours beside the paper's per setting,
+    then ours by distance band; then footnotes (normalisation, what the paper's rows are, radar-off rows) and
+    the variants left out because they have no weights."""
     skipped = (f"\n\nNot trained, so not in the table: {', '.join(untrained)} (the model panel gives the command "
                "that trains each).") if untrained else ""
     if status.scene is None:
-        return "live ablation: off" + skipped
-    bands = next((tuple(b for b, _ in r.metrics.distance_map) for r in status.rows if r.metrics and r.metrics.distance_map), ())
-    head = ["variant", "radar", "mAP", "NDS", *(f"mAP {b}" for b in bands), "paper mAP", "paper NDS"]
-    lines = [f"**scene {status.scene}**: {status.frames_done}/{status.frames_total} detections", "",
-             "| " + " | ".join(head) + " |", "|" + "|".join(["---", "---"] + ["---:"] * (len(head) - 2)) + "|"]
+        return ("live ablation: off. Tick *run ablation toggles live* to evaluate every trained variant on this "
+                "scene in the background (results are kept when you untick it)." + skipped)
+    done = sum(r.metrics is not None for r in status.rows)
+    live = not status.paused
+    state = ("" if live else f" · live updating off, {done} of {len(status.rows)} rows kept (cached); tick to go on")
+    lines = [f"**scene {status.scene}**: {status.frames_done}/{status.frames_total} detections{state}", "",
+             "| setting | mAP | NDS | paper mAP | paper NDS |", "|---|---:|---:|---:|---:|"]
     for r in status.rows:
-        s = r.settings
-        radar = ("on" if s.radar else "off") if s.fusion.uses_radar else "–"
         m = r.metrics
         if m is not None:
             ours = [_fmt(m.mean_ap), _fmt(m.nds)]
-            dist = dict(m.distance_map)
-            ours += [_fmt(dist.get(b)) for b in bands]
         else:
-            note = {RowState.RUNNING: f"{r.frames_done} frames…", RowState.FAILED: "failed"}.get(r.state, "…")
-            ours = [note, ""] + [""] * len(bands)
+            note = {RowState.RUNNING: f"{r.frames_done} fr…", RowState.FAILED: "failed"}.get(
+                r.state, "…" if live else "paused")
+            ours = [note, ""]
         paper = [_fmt(r.paper.mean_ap), _fmt(r.paper.nds)] if r.paper is not None else ["–", "–"]
-        lines.append("| " + " | ".join([s.variant.name, radar, *ours, *paper]) + " |")
+        lines.append("| " + " | ".join([_row_name(r), *ours, *paper]) + " |")
     if not status.rows:
-        lines.append("| no variant with weights | | | |" + " |" * (len(head) - 4))
+        lines.append("| no variant with weights | | | | |")
+    bands = next((tuple(b for b, _ in r.metrics.distance_map) for r in status.rows if r.metrics and r.metrics.distance_map), ())
+    if bands:
+        lines += ["", "| setting | mAP present | " + " | ".join(bands) + " |", "|---|" + "---:|" * (len(bands) + 1)]
+        for r in status.rows:
+            if r.metrics is None:
+                continue
+            dist = dict(r.metrics.distance_map)
+            lines.append("| " + " | ".join([_row_name(r), _fmt(r.metrics.mean_ap_present),
+                                            *(_fmt(dist.get(b)) for b in bands)]) + " |")
+    first = next((r.metrics for r in status.rows if r.metrics is not None), None)
+    lines += ["", f"*{normalisation_note(first)}*"]
     tables = sorted({r.paper.table for r in status.rows if r.paper is not None}, key=_ROMAN.index)
-    quoted = ", ".join(f"{t} ({_TABLE_HEADS[t]})" for t in tables)
-    paper = f"Paper: Table{'s' if len(tables) > 1 else ''} {quoted}, nuScenes val, radar on; " if tables else ""
-    lines += ["", f"{paper}ours: this scene's keyframes, nuScenes protocol."]
+    heads = sorted({_HEAD_NAMES.get(r.settings.head.value, r.settings.head.value) for r in status.rows})
+    if tables:
+        quoted = ", ".join(f"{t} ({_TABLE_HEADS[t]})" for t in tables)
+        lines += ["", f"*Paper rows: Table{'s' if len(tables) > 1 else ''} {quoted}: the paper's TransHead (FUTR3D) "
+                      "models, full size, trained and evaluated on real nuScenes (val), radar on. Our rows: the app's "
+                      f"{' / '.join(heads)} models{f' ({preset} preset)' if preset else ''} on this scene's "
+                      f"{status.frames_total // max(len(status.rows), 1)} keyframes (the simulator's data unless "
+                      "`--dataroot` names real nuScenes). Other data, head and size: compare the order of the rows, "
+                      "not the values.*"]
+    if any(RADAR_OFF_MARK in _row_name(r) for r in status.rows):
+        lines += ["", f"*{RADAR_OFF_MARK} radar off on a model trained with radar in every frame (no radar "
+                      "dropout): its fusion has never seen a frame without radar, so empty radar features pull it "
+                      "off what it learned, and it can score below `lo`, which was trained on LiDAR alone. "
+                      "`full_cs_radar_dropout` is the variant trained for a lost radar.*"]
     return "\n".join(lines) + skipped
 
 
@@ -180,60 +242,76 @@ _TABLE_HEADS = {table.number: table.head for table, _ in PAPER_ROWS.values()}
 
 # ----- bar chart -----
 
-CHART_SIZE = (300, 560)  # (height, width) px
-CHART_COLORS = {"mAP": (40, 110, 200), "NDS": (230, 140, 30)}  # RGB
-PAPER_COLOR = (30, 30, 30)
+CHART_WIDTH_PX = 560
+CHART_ROW_PX = 22  # one row per setting: an mAP bar over an NDS bar
+CHART_COLORS = {"mAP": (0, 114, 178), "NDS": (230, 159, 0)}  # RGB, Okabe-Ito blue and orange
 _TEXT = (20, 20, 20)
+_GRID = (225, 225, 225)
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def ablation_chart(status: AblationStatus, size: tuple[int, int] = CHART_SIZE) -> np.ndarray:
-    """(H, W, 3) uint8 RGB: per row an mAP and an NDS bar (ours), the paper's values as black ticks over
-    them; rows without a result yet are left empty."""
-    h, w = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 34, 8, 36, 80
-    ph, pw = h - top - bottom, w - left - right
+def nice_max(v: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 x 10^k at or above v (an axis end); 1 for nothing to show."""
+    if not v or v <= 0 or math.isnan(v):
+        return 1.0
+    k = math.floor(math.log10(v))
+    for m in (1.0, 2.0, 2.5, 5.0, 10.0):
+        if m * 10 ** k >= v - 1e-12:
+            return m * 10 ** k
+    return 10.0 ** (k + 1)
+
+
+def _axis(img: np.ndarray, x0: int, x1: int, y_top: int, y_bottom: int, vmax: float, title: str) -> None:
+    """Vertical grid lines at 0, 1/4 .. vmax between x0 and x1, their values below, a title above."""
+    for f in (0.0, 0.25, 0.5, 0.75, 1.0):
+        x = round(x0 + f * (x1 - x0))
+        cv2.line(img, (x, y_top), (x, y_bottom), _GRID, 1)
+        text = f"{f * vmax:.2f}".rstrip("0").rstrip(".") if f else "0"
+        tw = cv2.getTextSize(text, _FONT, 0.33, 1)[0][0]
+        cv2.putText(img, text, (min(max(x - tw // 2, x0 - 4), x1 - tw + 4), y_bottom + 12), _FONT, 0.33, _TEXT, 1,
+                    cv2.LINE_AA)
+    cv2.putText(img, title, (x0, y_top - 6), _FONT, 0.38, _TEXT, 1, cv2.LINE_AA)
+
+
+def ablation_chart(status: AblationStatus, width: int = CHART_WIDTH_PX) -> np.ndarray:
+    """(H, W, 3) uint8 RGB, one row per setting: our mAP and NDS as horizontal bars on an axis scaled to our
+    values, and the paper's on an axis of their own (its values are 5-20 times ours), so neither is a sliver."""
     rows = status.rows
-    vmax = 1.0
-    for v in (0.0, 0.25, 0.5, 0.75, 1.0):
-        y = round(top + ph * (1 - v / vmax))
-        cv2.line(img, (left, y), (w - right, y), (225, 225, 225), 1)
-        cv2.putText(img, f"{v:.2f}", (2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.33, _TEXT, 1, cv2.LINE_AA)
-    cv2.putText(img, f"mAP / NDS per setting{'' if status.scene is None else ', ' + status.scene} (+r radar on, -r off)",
-                (left, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, _TEXT, 1, cv2.LINE_AA)
-    if not rows:
-        return img
-    group = pw / len(rows)
-    bar = max(2, int(group * 0.35))
-    for i, r in enumerate(rows):
-        x0 = int(left + i * group + group * 0.12)
-        ours = (r.metrics.mean_ap, r.metrics.nds) if r.metrics is not None else (None, None)
-        paper = (r.paper.mean_ap, r.paper.nds) if r.paper is not None else (None, None)
-        for j, (name, v, pv) in enumerate(zip(("mAP", "NDS"), ours, paper)):
-            xa = x0 + j * bar
-            if v is not None and not math.isnan(v):
-                y = round(top + ph * (1 - min(max(v, 0.0), vmax) / vmax))
-                cv2.rectangle(img, (xa, y), (xa + bar - 1, top + ph), CHART_COLORS[name], -1)
-            if pv is not None:
-                y = round(top + ph * (1 - pv / vmax))
-                cv2.line(img, (xa, y), (xa + bar - 1, y), PAPER_COLOR, 2)
-        # Rotated row label under the group.
-        s = r.settings
-        label = s.variant.name + ((" +r" if s.radar else " -r") if s.fusion.uses_radar else "")
-        tw = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.33, 1)[0][0]
-        tile = np.full((14, tw + 4, 3), 255, np.uint8)
-        cv2.putText(tile, label, (2, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33, _TEXT, 1, cv2.LINE_AA)
-        tile = np.rot90(tile)  # text bottom-up
-        th, tww = min(tile.shape[0], bottom - 4), tile.shape[1]
-        xc = int(left + i * group + group / 2 - tww / 2)
-        if 0 <= xc and xc + tww <= w:
-            img[top + ph + 3: top + ph + 3 + th, xc: xc + tww] = tile[-th:]
-    lx = w - right - 190
+    label_w, gap, top, bottom = 96, 18, 44, 22
+    h = top + max(len(rows), 1) * CHART_ROW_PX + bottom
+    img = np.full((h, width, 3), 255, np.uint8)
+    ours = [v for r in rows if r.metrics is not None for v in (r.metrics.mean_ap, r.metrics.nds) if not math.isnan(v)]
+    paper = [v for r in rows if r.paper is not None for v in (r.paper.mean_ap, r.paper.nds)]
+    ours_max, paper_max = nice_max(max(ours, default=0.0)), nice_max(max(paper, default=0.0))
+    has_paper = bool(paper)
+    plot_w = width - label_w - 8
+    ours_w = int(plot_w * (0.62 if has_paper else 1.0)) - (gap if has_paper else 0)
+    ax = (label_w, label_w + ours_w)
+    px = (label_w + ours_w + gap, width - 8)
+    y_bottom = top + len(rows) * CHART_ROW_PX
+    scene = "" if status.scene is None else f", {status.scene}"
+    cv2.putText(img, f"ablation{scene}", (4, 13), _FONT, 0.4, _TEXT, 1, cv2.LINE_AA)
     for k, (name, color) in enumerate(CHART_COLORS.items()):
-        cv2.rectangle(img, (lx + k * 60, 19), (lx + k * 60 + 10, 29), color, -1)
-        cv2.putText(img, name, (lx + k * 60 + 13, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, _TEXT, 1, cv2.LINE_AA)
-    cv2.line(img, (lx + 120, 24), (lx + 132, 24), PAPER_COLOR, 2)
-    cv2.putText(img, "paper", (lx + 135, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, _TEXT, 1, cv2.LINE_AA)
+        lx = width - 120 + k * 60
+        cv2.rectangle(img, (lx, 4), (lx + 10, 14), color, -1)
+        cv2.putText(img, name, (lx + 13, 13), _FONT, 0.35, _TEXT, 1, cv2.LINE_AA)
+    _axis(img, *ax, top, y_bottom, ours_max, "ours (this scene)")
+    if has_paper:
+        _axis(img, *px, top, y_bottom, paper_max, "paper (nuScenes val)")
+    bar_h = (CHART_ROW_PX - 6) // 2
+    for i, r in enumerate(rows):
+        y = top + i * CHART_ROW_PX + 3
+        cv2.putText(img, _row_name(r), (4, y + bar_h + 4), _FONT, 0.36, _TEXT, 1, cv2.LINE_AA)
+        for (x0, x1), vmax, vals in ((ax, ours_max, (r.metrics.mean_ap, r.metrics.nds) if r.metrics else None),
+                                     (px, paper_max, (r.paper.mean_ap, r.paper.nds) if r.paper and has_paper else None)):
+            if vals is None:
+                continue
+            for j, (name, v) in enumerate(zip(CHART_COLORS, vals)):
+                if math.isnan(v):
+                    continue
+                xe = round(x0 + min(max(v, 0.0), vmax) / vmax * (x1 - x0))
+                yb = y + j * bar_h
+                cv2.rectangle(img, (x0, yb), (max(xe, x0 + 1), yb + bar_h - 1), CHART_COLORS[name], -1)
     return img
 
 
@@ -303,6 +381,7 @@ class AblationRunner(EvaluationChain):
         self._progress: dict[ModelSettings, int] = {}
         self._retries: dict[ModelSettings, int] = {}
         self._current: str | None = None
+        self._paused = False  # stopped with its finished rows kept (`stop(keep=True)`)
         self._owner = object()  # this runner's background jobs (cancelled on a new scene / stop)
         self._spec_owner = object()  # its speculative jobs of the current frame
 
@@ -315,39 +394,56 @@ class AblationRunner(EvaluationChain):
 
     def start(self, scene: str, tokens: Sequence[str], current: ModelSettings | None = None,
               current_token: str | None = None) -> None:
-        """Evaluate every setting on `scene` (`current` first); a run on another scene is cancelled."""
+        """Evaluate every setting on `scene` (`current` first); a run on another scene is cancelled. After
+        `stop(keep=True)` on the same scene it goes on from the rows it kept."""
         with self._lock:
-            if self._scene == scene and self._generation and self._tokens == tuple(tokens):
+            same = self._scene == scene and self._tokens == tuple(tokens)
+            if same and self._generation and not self._paused:
                 if current_token is not None:
                     self.set_frame(current_token, current)
                 return
             self._cancel()
             self._generation += 1
+            resume, self._paused = same and self._paused, False
             self._scene, self._tokens = scene, tuple(tokens)
             order = list(self.settings)
             if current is not None and current.canonical() in order:
                 order.remove(current.canonical())
                 order.insert(0, current.canonical())
             self._order = order
-            self._futures, self._progress, self._retries = {}, {}, {}
+            if not resume:
+                self._futures, self._progress, self._retries = {}, {}, {}
             if current_token is not None:
                 self.set_frame(current_token, current)
             self._start_next(self._generation)
         self._notify()
 
-    def stop(self) -> None:
+    def stop(self, keep: bool = True) -> None:
+        """Cancel the background work. `keep`: the finished rows stay (paused: `status` still shows them, and
+        `start` on the same scene goes on from them); else everything is forgotten."""
         with self._lock:
             self._cancel()
             self._generation += 1
-            self._scene, self._tokens, self._order = None, (), []
-            self._futures, self._progress = {}, {}
             self._current = None
+            if keep and self._scene is not None:
+                self._paused = True
+                self._futures = {s: f for s, f in self._futures.items() if f.done() and f.exception() is None}
+                self._progress = {s: n for s, n in self._progress.items() if s in self._futures}
+            else:
+                self._paused = False
+                self._scene, self._tokens, self._order = None, (), []
+                self._futures, self._progress = {}, {}
         self._notify()
+
+    @property
+    def paused(self) -> bool:
+        with self._lock:
+            return self._paused
 
     def set_frame(self, token: str, current: ModelSettings | None = None) -> None:
         """The tab shows `token` now: compute its other settings before the rest of the scene (cached)."""
         with self._lock:
-            if self._scene is None:
+            if self._scene is None or self._paused:
                 return
             self._current = token
             self._worker.cancel_background(self._spec_owner)
@@ -379,8 +475,10 @@ class AblationRunner(EvaluationChain):
                         state, error = RowState.FAILED, f"{type(fut.exception()).__name__}: {fut.exception()}"
                 done += frames
                 rows.append(AblationRow(s, state, metrics, error, paper_numbers(s), frames))
-            running = self._scene is not None and any(r.state in (RowState.QUEUED, RowState.RUNNING) for r in rows)
-            return AblationStatus(self._scene, tuple(rows), done, n * len(self.settings) if self._scene else 0, running)
+            running = (self._scene is not None and not self._paused
+                       and any(r.state in (RowState.QUEUED, RowState.RUNNING) for r in rows))
+            return AblationStatus(self._scene, tuple(rows), done, n * len(self.settings) if self._scene else 0, running,
+                                  self._paused)
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until every row is done or failed (tests, benchmarks)."""
@@ -410,7 +508,7 @@ class AblationRunner(EvaluationChain):
 
     def _start_next(self, generation: int) -> None:
         """(Under the lock.) Start the first setting without an evaluation; chain the next on its end."""
-        if generation != self._generation or self._scene is None:
+        if generation != self._generation or self._scene is None or self._paused:
             return
         for s in self._order:
             fut = self._futures.get(s)

@@ -11,11 +11,16 @@ import numpy as np
 LUT_SIZE = 256
 
 # Fixed colours of the drawing (RGB uint8), shared by the web viewer, the PNGs and the desktop window.
-GT_COLOR = (40, 200, 70)  # ground truth: green
-PRED_COLOR = (255, 140, 0)  # predictions: orange
-PRED_B_COLOR = (60, 160, 255)  # the compare (B) setting's predictions: blue
-ONLY_A_COLOR = (255, 0, 200)  # found only under setting A: magenta
-ONLY_B_COLOR = (0, 230, 230)  # found only under setting B: cyan
+# Boxes take the Okabe-Ito palette (Okabe & Ito 2008, "Color Universal Design"), whose eight colours stay
+# apart under protan, deutan and tritan colour blindness: A is the warm pair (orange, and vermillion for
+# what only A found), B the cool pair (blue, and sky blue for what only B found), GT bluish green.
+GT_COLOR = (0, 158, 115)  # ground truth: Okabe-Ito bluish green
+PRED_COLOR = (230, 159, 0)  # predictions (A): Okabe-Ito orange
+PRED_B_COLOR = (0, 114, 178)  # the compare (B) setting's predictions: Okabe-Ito blue
+ONLY_A_COLOR = (213, 94, 0)  # found only under setting A: Okabe-Ito vermillion (drawn thicker)
+ONLY_B_COLOR = (86, 180, 233)  # found only under setting B: Okabe-Ito sky blue (drawn thicker)
+COLOR_NAMES = {GT_COLOR: "bluish green", PRED_COLOR: "orange", PRED_B_COLOR: "blue", ONLY_A_COLOR: "vermillion",
+               ONLY_B_COLOR: "sky blue"}  # what the panels' text calls them
 RADAR_COLOR = (230, 30, 30)  # radar points and velocity arrows: red
 LIDAR_SENSOR_COLOR = (170, 170, 170)  # LiDAR points in "sensor" colouring
 EGO_COLOR = (90, 90, 110)

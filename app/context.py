@@ -15,9 +15,9 @@ from app.ablation import ablation_settings
 from app.frame_source import FrameSource
 from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetricsCache
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.prediction import ModelSettings, Prediction
-from lirafusion.zoo import APP_VARIANTS, VARIANTS, Variant
+from lirafusion.zoo.variants import APP_VARIANTS, VARIANTS, Variant
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ class Warmup:
 @dataclass
 class AppContext:
     source: FrameSource
-    zoo: ModelZoo
+    zoo: ModelRunner
     worker: InferenceWorker
     scene_metrics: SceneMetricsCache = field(default_factory=SceneMetricsCache)
     warmup: Warmup | None = None
@@ -118,7 +118,7 @@ class AppContext:
     untrained: tuple[str, ...] = ()  # the selectable variants without weights, which warm-up and ablation skip
 
     @classmethod
-    def create(cls, source: FrameSource, zoo: ModelZoo, live_ablation: bool = False) -> AppContext:
+    def create(cls, source: FrameSource, zoo: ModelRunner, live_ablation: bool = False) -> AppContext:
         def predict(key: InferenceKey) -> Prediction:
             # Each model reads the sample assembled with its own sweep counts, not the displayed ones.
             frame = source.frame(key.sample_token, zoo.input_for(key.settings, key.checkpoint))

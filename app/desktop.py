@@ -29,7 +29,7 @@ from app.controller import DetectionController, Slot, SlotChange
 from app.export import save_png
 from app.frame_source import FrameSource
 from app.metrics_panel import frame_summary, summary_text
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.offscreen import LINE_WIDTH_PX, POINT_SIZE_PX, RADAR_POINT_SIZE_PX, BoxSet, box_lineset_arrays
 from app.prediction import ModelSettings
 from lirafusion.config import FusionMode, GateMode, HeadKind
@@ -287,7 +287,7 @@ def _grab_window(path: Path, viewer: DesktopViewer) -> None:
 
 
 def run_desktop(
-    source: FrameSource, zoo: ModelZoo, scene: str | None = None, frame: int = 0,
+    source: FrameSource, zoo: ModelRunner, scene: str | None = None, frame: int = 0,
     screenshot: str | None = None, quit_after_s: float | None = None,
 ) -> int:
     ctx = AppContext.create(source, zoo)

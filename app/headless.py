@@ -1,8 +1,10 @@
 """`main.py render`: PNGs of chosen frames under chosen settings, for CI and reports.
 
 Per (frame, settings) it writes `<scene>_<frame>_<settings>_3d.png` (Open3D, chase camera),
-`_bev.png` (the exact BEV raster), `_gates.png` (the gate grid, models with middle fusion) and
-`_metrics.json` (per-frame metrics, latency, what the model was fed, which files were written).
+`_bev.png` (the exact BEV raster: heading ticks, predicted velocity arrows, the ego's forward arrow,
+metres), `_gates.png` (the gate grid, models with middle fusion, marked the same way) and `_metrics.json`
+(per-frame metrics with AOE and every matched box's errors, latency, what the model was fed, which files
+were written).
 Detections come through a `DetectionController` and the shared worker, the same path as the viewers'.
 Every setting must name a variant with weights: an untrained one is refused before anything is rendered,
 with the command that trains it.
@@ -26,13 +28,13 @@ from app.controller import DetectionController
 from app.export import save_png
 from app.frame_source import FrameSource
 from app.metrics_panel import frame_metrics_dict
-from app.models import ModelZoo, UntrainedVariant
+from app.models import ModelRunner, UntrainedVariant
 from app.offscreen import BoxSet, OffscreenRenderer, chase_camera, get_renderer
 from app.prediction import ModelSettings
-from app.scene_draw import filter_boxes
+from app.scene_draw import ego_forward, filter_boxes
 from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.files import atomic_write_json, check_inside, safe_name
-from lirafusion.zoo import APP_VARIANTS
+from lirafusion.zoo.variants import APP_VARIANTS
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +82,7 @@ def parse_settings(text: str) -> ModelSettings:
     return ModelSettings(radar, fusion, gate, head).normalized()
 
 
-def require_trained(zoo: ModelZoo, settings: Sequence[ModelSettings]) -> None:
+def require_trained(zoo: ModelRunner, settings: Sequence[ModelSettings]) -> None:
     """Raise `UntrainedVariant` naming every setting whose variant has no weights, with its training command."""
     missing = {}
     for s in settings:
@@ -137,7 +139,7 @@ def plan_jobs(source: FrameSource, scenes: Sequence[str], frames: str,
 
 def render_frames(
     source: FrameSource,
-    zoo: ModelZoo,
+    zoo: ModelRunner,
     jobs: Sequence[RenderJob],
     out_dir: str | Path,
     options: RenderOptions = RenderOptions(),
@@ -179,11 +181,12 @@ def render_one(
     img3d = renderer.render(frame, [BoxSet(gt, colormap.GT_COLOR), BoxSet(shown, colormap.PRED_COLOR)],
                             chase_camera(frame, options.width, options.height))
     files.append(save_png(out("3d.png"), img3d))
-    bev = render_bev(frame, [BoxLayer(gt, colormap.GT_COLOR), BoxLayer(shown, colormap.PRED_COLOR)],
+    bev = render_bev(frame, [BoxLayer(gt, colormap.GT_COLOR), BoxLayer(shown, colormap.PRED_COLOR, velocity=True)],
                      BevView(size_px=options.bev_px), title=f"{frame.scene_name} #{frame_index} - {pred.settings.label}")
     files.append(save_png(out("bev.png"), bev))
     if pred.gates is not None:
-        files.append(save_png(out("gates.png"), gate_images.summary_image(pred.gates)))
+        geometry = gate_images.MapGeometry.of(pred.point_range, ego_forward(frame))
+        files.append(save_png(out("gates.png"), gate_images.summary_image(pred.gates, geometry=geometry)))
     report = frame_metrics_dict(frame, pred, options.score_threshold)
     report["files"] = [p.name for p in files]
     report["renderer"] = renderer.backend.value

@@ -3,16 +3,18 @@
 The toggles are radar on/off, the head (`HeadKind`: CenterHead / TransHead), fusion (`FusionMode`: lo / early /
 middle / full and the baselines' paint / query), gating (channel-specific / channel-constant) and, through
 the baseline selector, the classes (CenterPoint-7's seven). Each combination is one separately trained model,
-a zoo `Variant` (`lirafusion.zoo.variant_for`); the radar toggle changes only what the detector is fed
+a zoo `Variant` (`lirafusion.zoo.variants.variant_for`); the radar toggle changes only what the detector is fed
 (`radar_enabled`). A variant is backed, in order, by: the user's `--checkpoint` when its config is that
-variant's; the committed zoo checkpoint (`lirafusion.zoo`); a seeded random init where asked for
+variant's (`variant_of`); the committed zoo checkpoint of this preset (`lirafusion.zoo.store.backing`); a seeded
+random init where asked for
 (`random_init`: tests and demos of the machinery, clearly labelled); else nothing: the variant is untrained,
 the app shows no detections for it and says how to train it (docs/design.md §4 "The app"). Outputs are
 always the model's own: nothing here invents boxes.
 
-A variant may also have other committed training seeds (`lirafusion.zoo.seed_dirs`): `seed_checkpoints` lists
-them for the metrics panel's seed spread (`app.seed_spread`), and `predict(..., checkpoint=...)` runs one. Those
-models are loaded on first use and only the last `SEED_MODELS` are kept; the toggles' own models stay.
+A variant may also have other committed training seeds (`lirafusion.zoo.store.seed_checkpoints`): `seed_checkpoints`
+lists them for the metrics panel's seed spread (`app.seed_spread`), and `predict(..., checkpoint=...)` runs one.
+Those models are loaded on first use and only the last `SEED_MODELS` are kept; the toggles' own models stay.
+Which checkpoint is which variant is the zoo's knowledge (`lirafusion.zoo`); this module builds, caches and runs.
 """
 
 from __future__ import annotations
@@ -32,24 +34,17 @@ import torch
 from app.defaults import DEFAULT_PRESET
 from app.inference import check_preempted
 from app.prediction import GateArrays, ModelSettings, Prediction
-from lirafusion import zoo as model_zoo
-from lirafusion.classes import CLASSES_7
 from lirafusion.config import DetectorConfig, InputConfig, preset
 from lirafusion.data.frame import Frame
 from lirafusion.errors import LiraFusionError
 from lirafusion.model.checkpoint import load_checkpoint
-from lirafusion.model.checkpoint_files import (
-    checkpoint_label,
-    checkpoint_paths,
-    checkpoint_stem,
-    folder_checkpoint,
-    read_checkpoint_config,
-    read_checkpoint_meta,
-)
+from lirafusion.model.checkpoint_files import checkpoint_label, checkpoint_stem, read_checkpoint_config
 from lirafusion.model.detector import apply_precision, build_detector
 from lirafusion.model.inputs import frames_to_batch
 from lirafusion.precision import check_precision_choice
-from lirafusion.zoo import Variant
+from lirafusion.zoo.schedule import publish_command, train_command
+from lirafusion.zoo.store import ZOO_DIR, SeedCheckpoint, backing, display_path, seed_checkpoints
+from lirafusion.zoo.variants import APP_VARIANTS, KNOWN_VARIANTS, Variant, variant_of
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +60,7 @@ class Weights(str, Enum):
     """What backs a variant."""
 
     CHECKPOINT = "checkpoint"  # trained weights: the user's --checkpoint or the committed zoo's
-    RANDOM_INIT = "random init"  # seeded random weights, asked for (`ModelZoo(random_init=...)`, --random-init)
+    RANDOM_INIT = "random init"  # seeded random weights, asked for (`ModelRunner(random_init=...)`, --random-init)
     UNTRAINED = "untrained"  # nothing: no detections; the app says how to train it
 
 
@@ -101,23 +96,12 @@ class ModelSpec:
 
 
 @dataclass(frozen=True)
-class SeedCheckpoint:
-    """One committed training seed of a variant (`lirafusion.zoo.seed_dirs`), as this zoo can use it."""
-
-    seed: int
-    folder: Path
-    checkpoint: Path | None  # its stem; None: it cannot back the variant here (`problem` says why)
-    loaded: bool = False  # it is the checkpoint the toggles load: its predictions are the tabs' own
-    problem: str | None = None
-
-
-@dataclass(frozen=True)
 class VariantInfo:
     """What the app says about the variant behind a setting: its name, its folder, what backs it, how to train it."""
 
     spec: ModelSpec
     folder: Path  # the zoo folder its checkpoint is (or would be) committed in
-    train_command: str  # `lirafusion.zoo.train_command`, for this zoo's preset
+    train_command: str  # `lirafusion.zoo.schedule.train_command`, for this preset
     publish_command: str
     note: str = ""  # why the zoo's folder does not back it although it exists (a checkpoint of another preset)
 
@@ -136,28 +120,14 @@ class VariantInfo:
         return f"zoo variant {self.variant.name} is not trained ({where}); train it with: {self.train_command}"
 
 
-def display_path(path: Path) -> str:
-    """A path as the user typed it from the repository root: relative to the working folder when inside it."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
-def variant_of_config(cfg: DetectorConfig) -> Variant:
-    """The zoo variant a checkpoint's config is (head, fusion, gate, 7 or 10 classes)."""
-    seven = set(cfg.classes) == set(CLASSES_7)
-    return model_zoo.variant_for(cfg.fusion.mode, cfg.fusion.gate, cfg.head_kind, seven_classes=seven)
-
-
-class ModelZoo:
-    """Builds (once) and runs the model behind each toggle combination. Thread-safe."""
+class ModelRunner:
+    """Builds (once), caches and runs the model behind each toggle combination. Thread-safe."""
 
     def __init__(
         self,
         preset_name: str = DEFAULT_PRESET,
         checkpoint: str | Path | None = None,
-        zoo_dir: str | Path = model_zoo.ZOO_DIR,
+        zoo_dir: str | Path = ZOO_DIR,
         device: str = "cpu",
         precision: str = "fp32",
         random_init: bool | Collection[str] = False,
@@ -166,7 +136,7 @@ class ModelZoo:
         no checkpoint; the others are untrained there (no detections)."""
         preset(preset_name)  # validates the name with a clear error
         check_precision_choice(precision)
-        known = {v.name for v in model_zoo.KNOWN_VARIANTS}
+        known = {v.name for v in KNOWN_VARIANTS}
         if isinstance(random_init, bool):
             self.random_init = frozenset(known if random_init else ())
         else:
@@ -184,8 +154,6 @@ class ModelZoo:
         self._models: dict[ModelSpec, object] = {}
         self._seed_models: OrderedDict[ModelSpec, object] = OrderedDict()  # LRU, at most SEED_MODELS
         self._configs: dict[ModelSpec, DetectorConfig] = {}
-        self._zoo_presets: dict[Path, str] = {}
-        self._seed_meta: dict[Path, tuple[int, str, Variant]] = {}  # stem -> (JSON mtime, preset, variant)
         self._lock = threading.Lock()
         self.builds = 0  # how many models were built (the tests check caching)
         self.seed_loads = 0  # how many other-seed models were loaded
@@ -209,12 +177,12 @@ class ModelZoo:
 
     def variant_spec(self, variant: Variant) -> ModelSpec:
         uc = self._user_config
-        if uc is not None and variant_of_config(uc) == variant:
+        if uc is not None and variant_of(uc).variant == variant:
             return ModelSpec(uc.preset, variant, self._user_checkpoint)
-        stem = self._zoo_checkpoint(variant)
+        stem = backing(variant, self.preset_name, self.zoo_dir).checkpoint
         return ModelSpec(self.preset_name, variant, stem, random_init=stem is None and variant.name in self.random_init)
 
-    def runnable_variants(self, variants: tuple[Variant, ...] = model_zoo.APP_VARIANTS) -> tuple[Variant, ...]:
+    def runnable_variants(self, variants: tuple[Variant, ...] = APP_VARIANTS) -> tuple[Variant, ...]:
         """Those of `variants` with weights (checkpoint or random init): what warm-up and the live ablation run."""
         return tuple(v for v in variants if self.variant_spec(v).runnable)
 
@@ -223,72 +191,17 @@ class ModelZoo:
 
     def describe_variant(self, variant: Variant) -> VariantInfo:
         spec = self.variant_spec(variant)
-        v = spec.variant
-        folder = self.zoo_dir / v.name
-        note = ""
-        stem = folder_checkpoint(folder)
-        if spec.checkpoint is None and stem is not None:
-            note = f"{display_path(folder)} holds a {self._zoo_preset(stem)} checkpoint, not {self.preset_name}"
-        return VariantInfo(spec, folder, model_zoo.train_command(v, self.preset_name), model_zoo.publish_command(v), note)
-
-    def _zoo_preset(self, stem: Path) -> str:
-        with self._lock:
-            if stem not in self._zoo_presets:
-                self._zoo_presets[stem] = read_checkpoint_meta(stem).preset
-            return self._zoo_presets[stem]
-
-    def _zoo_checkpoint(self, variant: Variant) -> Path | None:
-        """The committed zoo checkpoint of this variant when it exists and is of this zoo's preset."""
-        folder = model_zoo.checkpoint_dir(variant, self.zoo_dir)
-        stem = folder_checkpoint(folder) if folder is not None else None
-        if stem is None:
-            return None
-        if self._zoo_preset(stem) != self.preset_name:
-            log.debug("zoo checkpoint %s is preset %s, not %s: not used", stem, self._zoo_preset(stem), self.preset_name)
-            return None
-        return stem
+        zoo = backing(spec.variant, self.preset_name, self.zoo_dir)
+        note = zoo.note if spec.checkpoint is None else ""
+        return VariantInfo(spec, zoo.folder, train_command(spec.variant, self.preset_name),
+                           publish_command(spec.variant), note)
 
     # ----- other training seeds -----
 
     def seed_checkpoints(self, variant: Variant) -> tuple[SeedCheckpoint, ...]:
         """Every committed training seed of the variant (seed 0 first), each with what keeps it from backing the
-        variant here, if anything: an unreadable JSON half, another preset, another variant. Never raises."""
-        try:
-            loaded = self.variant_spec(variant).checkpoint
-        except (LiraFusionError, OSError, ValueError):  # an unreadable seed-0 JSON: its row below says so
-            loaded = None
-        out = []
-        for seed, folder in model_zoo.seed_dirs(variant, self.zoo_dir).items():
-            stem = folder_checkpoint(folder)
-            if stem is None:  # removed since
-                continue
-            problem = None
-            try:
-                preset_name, of = self._seed_identity(stem)
-            except (LiraFusionError, OSError, ValueError) as e:
-                problem = f"{type(e).__name__}: {e}"
-            else:
-                json_path = display_path(checkpoint_paths(stem)[1])
-                if preset_name != self.preset_name:
-                    problem = f"{json_path} is a {preset_name} checkpoint, not {self.preset_name}"
-                elif of != variant:
-                    problem = f"{json_path} is zoo variant {of.name}, not {variant.name}"
-            ok = problem is None
-            out.append(SeedCheckpoint(seed, folder, stem if ok else None, ok and stem == loaded, problem))
-        return tuple(out)
-
-    def _seed_identity(self, stem: Path) -> tuple[str, Variant]:
-        """(preset, variant) a checkpoint's JSON half names, read again when the file changed."""
-        mtime = checkpoint_paths(stem)[1].stat().st_mtime_ns
-        with self._lock:
-            known = self._seed_meta.get(stem)
-        if known is not None and known[0] == mtime:
-            return known[1], known[2]
-        meta = read_checkpoint_meta(stem)
-        ident = (meta.preset, variant_of_config(meta.config))
-        with self._lock:
-            self._seed_meta[stem] = (mtime, *ident)
-        return ident
+        variant here, if anything (`lirafusion.zoo.store.seed_checkpoints`). Never raises."""
+        return seed_checkpoints(variant, self.preset_name, self.zoo_dir, self.variant_spec(variant).checkpoint)
 
     def checkpoint_spec(self, variant: Variant, checkpoint: Path) -> ModelSpec:
         """The spec of another checkpoint (a training seed) of a variant."""
@@ -303,7 +216,7 @@ class ModelZoo:
         return self.checkpoint_spec(settings.variant, checkpoint), False
 
     def seed_model(self, spec: ModelSpec):
-        """The model of another checkpoint of a variant: loaded on first use (outside the zoo's lock, so the
+        """The model of another checkpoint of a variant: loaded on first use (outside the runner's lock, so the
         toggles' callbacks never wait for it), the last `SEED_MODELS` kept."""
         with self._lock:
             m = self._seed_models.get(spec)
@@ -400,8 +313,7 @@ class ModelZoo:
 
 def _preset_of(spec: ModelSpec) -> DetectorConfig:
     """The preset's config of the spec's variant (what a random init builds; an untrained one's inputs)."""
-    v = spec.variant
-    return preset(spec.preset, fusion=v.fusion, gate=v.gate, seven_classes=v.seven_classes, head=v.head)
+    return spec.variant.config(spec.preset)
 
 
 def _yield_point(module, args) -> None:

@@ -2,6 +2,10 @@
 Export, Legend), in the manner of nerfstudio's viewer: each class builds its widgets on a tab's `gui`,
 translates their values into typed changes for the callbacks it is given, and offers the `show_*`
 methods the session calls to fill it. No panel draws into the 3D scene or holds the tab's state.
+
+Controls that would change nothing in the current setting (gating without middle fusion, radar for a
+LiDAR-only model, the head of a fusion that has one) are disabled, with the reason in their hint and in a
+line under them (`inert_controls`); their value is kept for when they apply again, and the line says so.
 """
 
 from __future__ import annotations
@@ -14,13 +18,14 @@ import numpy as np
 
 from app import gates as gate_images
 from app import scene_draw
+from app.ablation import live_by_default
 from app.client_state import MAX_FPS, ClientState, ColorMode, GateModality, GateView
 from app.frame_source import FrameSource
 from app.models import VariantInfo, Weights, display_path
 from app.prediction import GateArrays, ModelSettings
 from lirafusion.classes import CLASSES
 from lirafusion.config import FusionMode, GateMode, HeadKind
-from lirafusion.zoo import BASELINES, heads_for
+from lirafusion.zoo.variants import BASELINES, heads_for
 
 NO_GATES_IMAGE_PX = 64
 BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
@@ -79,13 +84,72 @@ def baseline_label(settings: ModelSettings) -> str:
     return settings.variant.baseline or NO_BASELINE
 
 
+HINTS = {
+    "radar": "feed the model the radar points (off: a radar failure)",
+    "head": "center: CenterHead (CenterPoint); trans: TransHead (FUTR3D)",
+    "fusion": "lo: LiDAR only; early: joint voxels; middle: gated BEV fusion; full: both (LiRaFusion); "
+              "paint / query: baselines",
+    "gate": "how the middle fusion gates each modality's BEV features: one weight per channel, or one per cell",
+}
+
+
+def inert_controls(settings: ModelSettings) -> dict[str, str]:
+    """The model widgets (`radar`, `head`, `gate`) that have no effect with these settings, each with why."""
+    fusion = settings.fusion
+    out = {}
+    if not fusion.uses_radar:
+        out["radar"] = f"`{fusion.value}` reads no radar (LiDAR only)"
+    if not fusion.middle_fusion:
+        why = {FusionMode.LO: "lo has no gates", FusionMode.EARLY: "early fusion stacks the points before the "
+               "voxels: no gated BEV fusion"}.get(fusion, f"the {fusion.value} baseline has no gates")
+        out["gate"] = f"{why} (only middle and full gate)"
+    heads = heads_for(fusion)
+    if len(heads) == 1:
+        out["head"] = f"`{fusion.value}` exists with the {heads[0].value} head only"
+    return out
+
+
+def inert_markdown(inert: dict[str, str]) -> str:
+    """The line under the model widgets naming the disabled ones and why."""
+    if not inert:
+        return ""
+    names = {"radar": "radar", "head": "head", "gate": "gating"}
+    parts = "; ".join(f"**{names[k]}**: {why}" for k, why in inert.items())
+    return f"*no effect now* — {parts}. Their values are kept for when they apply again."
+
+
+def settings_of_widgets(radar, head, fusion, gate) -> ModelSettings:
+    """What a panel's four model widgets say (the head its fusion forces, as the session normalises it)."""
+    s = ModelSettings(bool(radar.value), FusionMode(fusion.value), GateMode(gate.value), HeadKind(head.value))
+    heads = heads_for(s.fusion)
+    return s if s.head in heads or not heads else ModelSettings(s.radar, s.fusion, s.gate, heads[0])
+
+
 def _model_widgets(gui, prefix: str, settings: ModelSettings) -> tuple:
-    radar = gui.add_checkbox(f"{prefix}radar", settings.radar)
+    radar = gui.add_checkbox(f"{prefix}radar", settings.radar, hint=HINTS["radar"])
     head = gui.add_dropdown(f"{prefix}head", [h.value for h in HeadKind], initial_value=settings.head.value,
-                            hint="center: CenterHead (CenterPoint); trans: TransHead (FUTR3D)")
-    fusion = gui.add_dropdown(f"{prefix}fusion", [m.value for m in FusionMode], initial_value=settings.fusion.value)
-    gate = gui.add_dropdown(f"{prefix}gating", [m.value for m in GateMode], initial_value=settings.gate.value)
+                            hint=HINTS["head"])
+    fusion = gui.add_dropdown(f"{prefix}fusion", [m.value for m in FusionMode], initial_value=settings.fusion.value,
+                              hint=HINTS["fusion"])
+    gate = gui.add_dropdown(f"{prefix}gating", [m.value for m in GateMode], initial_value=settings.gate.value,
+                            hint=HINTS["gate"])
     return radar, head, fusion, gate
+
+
+def show_applicable(widgets: dict, note, settings: ModelSettings) -> dict[str, str]:
+    """Disable the widgets with no effect, hint why, and write the reasons into `note` (a markdown handle)."""
+    inert = inert_controls(settings)
+    for name, w in widgets.items():
+        off = name in inert
+        if w.disabled != off:
+            w.disabled = off
+        hint = f"no effect now: {inert[name]}" if off else HINTS[name]
+        if w.hint != hint:
+            w.hint = hint
+    md = inert_markdown(inert)
+    if note.content != md:
+        note.content = md
+    return inert
 
 
 def variant_markdown(info: VariantInfo, settings: ModelSettings) -> str:
@@ -115,6 +179,7 @@ class ModelPanel:
                  on_boxes: Changes, lock: AbstractContextManager):
         with gui.add_folder("Model"):
             self.radar, self.head, self.fusion, self.gate = _model_widgets(gui, "", state.model)
+            self.inert = gui.add_markdown("")
             self.baseline = gui.add_dropdown(
                 "baseline", [NO_BASELINE] + [v.baseline for v in BASELINES], initial_value=baseline_label(state.model),
                 hint="one of the paper's baselines: sets head, fusion (and classes); none: LiRaFusion")
@@ -125,10 +190,16 @@ class ModelPanel:
             self.show_labels = gui.add_checkbox("labels", state.show_labels)
             with gui.add_folder("classes", expand_by_default=False):
                 self.classes = {c: gui.add_checkbox(c, c in state.classes) for c in CLASSES}
-        on_value(self.radar, lock, lambda: on_model(radar=bool(self.radar.value)))
-        on_value(self.head, lock, lambda: on_model(head=HeadKind(self.head.value)))
-        on_value(self.fusion, lock, lambda: on_model(fusion=FusionMode(self.fusion.value)))
-        on_value(self.gate, lock, lambda: on_model(gate=GateMode(self.gate.value)))
+        self.show_applicable()
+
+        def model(**change):  # the change, then the widgets say what applies to the setting now
+            on_model(**change)
+            self.show_applicable()
+
+        on_value(self.radar, lock, lambda: model(radar=bool(self.radar.value)))
+        on_value(self.head, lock, lambda: model(head=HeadKind(self.head.value)))
+        on_value(self.fusion, lock, lambda: model(fusion=FusionMode(self.fusion.value)))
+        on_value(self.gate, lock, lambda: model(gate=GateMode(self.gate.value)))
         on_value(self.baseline, lock, lambda: on_baseline(str(self.baseline.value)))
         on_value(self.threshold, lock, lambda: on_boxes(score_threshold=float(self.threshold.value)))
         on_value(self.show_gt, lock, lambda: on_boxes(show_gt=bool(self.show_gt.value)))
@@ -136,6 +207,11 @@ class ModelPanel:
         on_value(self.show_labels, lock, lambda: on_boxes(show_labels=bool(self.show_labels.value)))
         for box in self.classes.values():
             on_value(box, lock, lambda: on_boxes(classes=frozenset(c for c, b in self.classes.items() if b.value)))
+
+    def show_applicable(self) -> dict[str, str]:
+        """Disable (and explain) the widgets that have no effect on the setting the widgets show."""
+        widgets = {"radar": self.radar, "head": self.head, "gate": self.gate}
+        return show_applicable(widgets, self.inert, settings_of_widgets(self.radar, self.head, self.fusion, self.gate))
 
 
 class DisplayPanel:
@@ -184,18 +260,35 @@ class GatesPanel:
         on_value(self.channel, lock, lambda: on_gates(gate_channel=int(self.channel.value)))
         on_value(self.drape, lock, lambda: on_gates(drape_gates=bool(self.drape.value)))
 
+    def _enable(self, on: bool, why: str = "") -> None:
+        """The gate widgets work only when there are gates; off, each says why in its hint."""
+        for w in (self.modality, self.scale, self.view, self.channel, self.drape):
+            if w.disabled == on:
+                w.disabled = not on
+            hint = None if on else f"no effect now: {why}"
+            if w.hint != hint:
+                w.hint = hint
+
     def show_none(self, fusion: FusionMode) -> None:
-        self.caption.content = f"no gates: fusion '{fusion.value}' has no gated middle fusion"
+        why = inert_controls(ModelSettings(fusion=fusion)).get("gate", f"fusion '{fusion.value}' has no gates")
+        self.caption.content = f"no gates: {why}"
         self.image.image = BLANK_GATES
+        self._enable(False, why)
 
     def show_untrained(self, name: str) -> None:
         self.caption.content = f"no gates: variant `{name}` is not trained"
         self.image.image = BLANK_GATES
+        self._enable(False, f"variant {name} is not trained")
 
-    def show(self, gates: GateArrays, state: ClientState, scale: int) -> None:
+    def show(self, gates: GateArrays, state: ClientState, scale: int, point_range: tuple[float, ...] = (),
+             forward=None) -> None:
+        """The gates of `scale`; with the model's point range (and the ego's forward direction), marked with
+        the ego, a forward arrow and metres."""
+        self._enable(True)
         channels = gate_images.gate_tensor(gates, state.gate_modality, scale).shape[0]
         self.channel.max = max(channels - 1, 1)
-        img, caption = gate_images.panel_image(gates, state.gate_modality, scale, state.gate_view, state.gate_channel)
+        img, caption = gate_images.panel_image(gates, state.gate_modality, scale, state.gate_view, state.gate_channel,
+                                               gate_images.MapGeometry.of(point_range, forward))
         self.image.image = img
         self.caption.content = caption
 
@@ -208,13 +301,24 @@ class ComparePanel:
         with gui.add_folder("A/B compare", expand_by_default=False):
             self.compare = gui.add_checkbox("compare", state.compare)
             self.radar, self.head, self.fusion, self.gate = _model_widgets(gui, "B: ", state.compare_model)
+            self.inert = gui.add_markdown("")
             self.text = gui.add_markdown("")
             self.image = gui.add_image(np.full((8, 16, 3), 255, np.uint8), format="jpeg", visible=False)
         on_value(self.compare, lock, lambda: on_compare(bool(self.compare.value)))
-        on_value(self.radar, lock, lambda: on_compare_model(radar=bool(self.radar.value)))
-        on_value(self.head, lock, lambda: on_compare_model(head=HeadKind(self.head.value)))
-        on_value(self.fusion, lock, lambda: on_compare_model(fusion=FusionMode(self.fusion.value)))
-        on_value(self.gate, lock, lambda: on_compare_model(gate=GateMode(self.gate.value)))
+        self.show_applicable()
+
+        def model(**change):
+            on_compare_model(**change)
+            self.show_applicable()
+
+        on_value(self.radar, lock, lambda: model(radar=bool(self.radar.value)))
+        on_value(self.head, lock, lambda: model(head=HeadKind(self.head.value)))
+        on_value(self.fusion, lock, lambda: model(fusion=FusionMode(self.fusion.value)))
+        on_value(self.gate, lock, lambda: model(gate=GateMode(self.gate.value)))
+
+    def show_applicable(self) -> dict[str, str]:
+        widgets = {"radar": self.radar, "head": self.head, "gate": self.gate}
+        return show_applicable(widgets, self.inert, settings_of_widgets(self.radar, self.head, self.fusion, self.gate))
 
     def show_text(self, text: str) -> None:
         self.text.content = text
@@ -233,10 +337,16 @@ class AblationPanel:
     """The live ablation: a switch, its progress, the table, the bar chart, and "show this variant"."""
 
     def __init__(self, gui, live: bool, labels: list[str], on_live: Callable[[bool], None],
-                 on_show: Callable[[str], None], lock: AbstractContextManager):
+                 on_show: Callable[[str], None], lock: AbstractContextManager, cpus: int | None = None):
+        """`live`: whether the app wants it running at once; it starts so only where `live_by_default` (enough
+        cores that its background model runs never slow a toggle). Unticked, the finished rows stay."""
+        live = live and live_by_default(cpus)
         with gui.add_folder("Ablation (live)", expand_by_default=False):
-            self.live = gui.add_checkbox("run ablation toggles live", live,
-                                         hint="evaluate every trained variant on this scene in the background")
+            self.live = gui.add_checkbox(
+                "run ablation toggles live", live,
+                hint="evaluate every trained variant on this scene in the background; starts off on a machine "
+                     "with 2 cores or fewer (its model runs would compete with your toggles); unticking keeps "
+                     "the finished rows")
             self.progress = gui.add_progress_bar(0.0, animated=False)  # animated: a CSS loop, costly in software GL
             self.table = gui.add_markdown("")
             self.chart = gui.add_image(BLANK_GATES, format="png", visible=False)

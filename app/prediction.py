@@ -12,7 +12,7 @@ import numpy as np
 from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.model.timings import StageTimings
-from lirafusion.zoo import Variant, variant_for
+from lirafusion.zoo.variants import Variant, variant_for
 
 
 @dataclass(frozen=True)

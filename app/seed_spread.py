@@ -3,13 +3,13 @@ training seeds, with their mean ± sample standard deviation, so a user can tell
 settings from the scatter of training one setting again.
 
 A variant's seeds are `lirafusion.zoo.seed_dirs`: seed 0 is the folder the toggles load, seed k its `seed<k>/`
-(`ModelZoo.seed_checkpoints`). A seed's scene metrics come from running its checkpoint over every keyframe of
+(`ModelRunner.seed_checkpoints`). A seed's scene metrics come from running its checkpoint over every keyframe of
 the scene and evaluating them as the panel's scene mAP/NDS does: they are `SceneMetricsCache` entries keyed by
 (scene, canonical settings -- radar on/off included --, checkpoint), and the seed the toggles load shares the
 panel's own entry (the *scene mAP/NDS* button's), so nothing is computed twice and a toggle back is instant.
 Every model run is background work on the one `InferenceWorker` (`Priority.SEEDS`: a user's toggle preempts it
 mid-forward); seeds are evaluated one after the other, so one other seed's model is in use at a time
-(`ModelZoo.seed_model` keeps the last `SEED_MODELS`). A seed that cannot be evaluated (an unreadable file,
+(`ModelRunner.seed_model` keeps the last `SEED_MODELS`). A seed that cannot be evaluated (an unreadable file,
 another preset) is a row saying why and naming the file; the other seeds go on.
 """
 
@@ -26,7 +26,7 @@ from pathlib import Path
 from app.evaluation_chain import EvaluationChain
 from app.inference import InferenceKey, InferenceWorker, Priority
 from app.metrics_panel import SceneMetrics, SceneMetricsCache
-from app.models import ModelZoo, SeedCheckpoint, VariantInfo, Weights, display_path
+from app.models import ModelRunner, SeedCheckpoint, VariantInfo, Weights, display_path
 from app.prediction import ModelSettings
 from lirafusion.data.frame import Frame
 from lirafusion.eval.seed_stats import Spread
@@ -179,7 +179,7 @@ class SeedSpreadRunner(EvaluationChain):
 
     THREAD_NAME = "seed-spread-next"
 
-    def __init__(self, worker: InferenceWorker, scene_metrics: SceneMetricsCache, zoo: ModelZoo,
+    def __init__(self, worker: InferenceWorker, scene_metrics: SceneMetricsCache, zoo: ModelRunner,
                  load_frame: Callable[[str], Frame], on_change: Callable[[], None] = lambda: None):
         self._worker = worker
         self._cache = scene_metrics

@@ -17,7 +17,7 @@ import viser
 from app.context import AppContext
 from app.defaults import DEFAULT_HOST, DEFAULT_PORT, MAX_PORT
 from app.frame_source import FrameSource
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.viewer_session import ViewerSession
 from lirafusion.errors import LiraFusionError
 
@@ -73,7 +73,7 @@ def is_loopback(host: str) -> bool:
 
 
 class InspectionApp:
-    def __init__(self, source: FrameSource, zoo: ModelZoo, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+    def __init__(self, source: FrameSource, zoo: ModelRunner, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  warmup: bool = True, live_ablation: bool = True):
         """`warmup`: build and run every zoo model once at start (background); `live_ablation`: whether a
         new tab's ablation panel starts evaluating the scene's variants at once."""

@@ -62,7 +62,7 @@ from app.prediction import ModelSettings
 from app.seed_spread import SeedSpreadRunner, seed_spread_markdown
 from lirafusion.config import FusionMode
 from lirafusion.data.frame import Frame
-from lirafusion.zoo import baseline_variant
+from lirafusion.zoo.variants import baseline_variant
 
 log = logging.getLogger(__name__)
 
@@ -560,7 +560,7 @@ class ViewerSession:
             self.scene.remove_by_name(scene_draw.NODE_GATE_GROUND)
             return
         scale = min(st.gate_scale, p.gates.num_scales - 1)
-        panel.show(p.gates, st, scale)
+        panel.show(p.gates, st, scale, p.point_range, scene_draw.ego_forward(self.frame) if self.frame else None)
         if st.drape_gates and self.frame is not None and p.point_range:
             x0, y0, _, x1, y1, _ = p.point_range
             self.scene.add_image(
@@ -600,8 +600,8 @@ class ViewerSession:
         self.counts["only_b"] = scene_draw.draw_boxes(self.scene, "only_b", only_b, colormap.ONLY_B_COLOR, False)
         pa, pb = self.controller.shown(Slot.A), self.controller.shown(Slot.B)
         panel.show_text(
-            f"A = {pa.settings.label}: {len(a)} boxes, **{len(only_a)} only in A** (magenta)  \n"
-            f"B = {pb.settings.label}: {len(b)} boxes, **{len(only_b)} only in B** (cyan)")
+            f"A = {pa.settings.label}: {len(a)} boxes, **{len(only_a)} only in A** ({colormap.COLOR_NAMES[colormap.ONLY_A_COLOR]})  \n"
+            f"B = {pb.settings.label}: {len(b)} boxes, **{len(only_b)} only in B** ({colormap.COLOR_NAMES[colormap.ONLY_B_COLOR]})")
         if self.frame is not None:
             gt = BoxLayer(self.frame.gt.boxes, colormap.GT_COLOR, 1)
             img_a = render_bev(self.frame, [gt, BoxLayer(a, colormap.PRED_COLOR), BoxLayer(only_a, colormap.ONLY_A_COLOR, 3)],
@@ -656,7 +656,7 @@ class ViewerSession:
             if done != self._chart_rows:
                 self._chart_rows = done
                 chart = ablation_chart(st)
-            self.panels.ablation.show(ablation_markdown(st, self.ctx.untrained), st.fraction, chart)
+            self.panels.ablation.show(ablation_markdown(st, self.ctx.untrained, self.ctx.zoo.preset_name), st.fraction, chart)
 
     # ----- exports -----
 

@@ -126,13 +126,13 @@ def main() -> int:
 
     from app.controller import Slot
     from app.frame_source import open_dataset
-    from app.models import ModelZoo
+    from app.models import ModelRunner
     from app.server import InspectionApp
     from commands.app_args import APP_DATASET
     from commands.args import resolve_dataset
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
-    zoo = ModelZoo(args.preset)
+    zoo = ModelRunner(args.preset)
     source = open_dataset(*resolve_dataset(args.dataroot, args.version, APP_DATASET), zoo.input_config)
     app = InspectionApp(source, zoo, port=0, live_ablation=False)
     t_start = time.monotonic()

@@ -19,7 +19,7 @@ backward is split by stage by timing every autograd node (hooks) and charging it
 that created it (its sequence number), a parameter's gradient accumulation to the part owning it.
 The breakdown comes from `--profile-steps` extra steps with the hooks on (they add a few ms); frames/s
 from the `--steps` steps without them. Then the projected wall time of the zoo's schedule for
-`full_cs` (`lirafusion/zoo.py` ZOO_SCHEDULE: epochs x frames per epoch / frames/s, plus its
+`full_cs` (`lirafusion/zoo/schedule.py` ZOO_SCHEDULE: epochs x frames per epoch / frames/s, plus its
 validation). A benchmark: it prints numbers and asserts nothing.
 """
 
@@ -55,7 +55,8 @@ from lirafusion.train import (  # noqa: E402
     retain_freed_memory,
     train_step,
 )
-from lirafusion.zoo import VARIANTS, ZOO_SCHEDULE  # noqa: E402
+from lirafusion.zoo.schedule import ZOO_SCHEDULE  # noqa: E402
+from lirafusion.zoo.variants import VARIANTS  # noqa: E402
 
 WARMUP_STEPS = 1
 VAL_TIMED_FRAMES = 8  # validation frames timed for the projection (EVAL_BATCH_SIZE per forward)

@@ -29,8 +29,8 @@ def add_app_args(p: argparse.ArgumentParser) -> None:
 def open_app(args: argparse.Namespace):
     """(frame source, model zoo) of the app's arguments."""
     from app.frame_source import open_dataset
-    from app.models import ModelZoo
+    from app.models import ModelRunner
 
-    zoo = ModelZoo(args.preset, checkpoint=args.checkpoint, precision=args.precision, random_init=args.random_init)
+    zoo = ModelRunner(args.preset, checkpoint=args.checkpoint, precision=args.precision, random_init=args.random_init)
     dataroot, version = resolve_dataset(args.dataroot, args.version, APP_DATASET)
     return open_dataset(dataroot, version, zoo.input_config), zoo

@@ -41,7 +41,7 @@ from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import LiraFusionError
 from lirafusion.files import atomic_write_text
 from lirafusion.precision import PRECISION_CHOICES
-from lirafusion.zoo import ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR
 
 log = logging.getLogger(__name__)
 

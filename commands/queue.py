@@ -3,7 +3,7 @@
     python main.py queue [--file assets/zoo_queue.txt] [--parallel 2] [--threads 1] [--commit] [--status]
 
 The convergence study first (`study <variant>` lines: lo and full_cs, epoch by epoch until flat), then
-every `<variant> <seed>` line at the schedule the study picked (lirafusion/train_queue.py). Start it again
+every `<variant> <seed>` line at the schedule the study picked (lirafusion/zoo/queue.py). Start it again
 after an interruption: every run resumes from its last finished epoch, published runs are skipped.
 """
 
@@ -13,7 +13,7 @@ import argparse
 from pathlib import Path
 
 from commands.args import positive_int
-from lirafusion.zoo import QUEUE_FILE
+from lirafusion.zoo.schedule import QUEUE_FILE
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
@@ -32,8 +32,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lirafusion.train_queue import RUNS_DIR, load_queue
-    from lirafusion.zoo import STUDY_FILE
+    from lirafusion.zoo.queue import RUNS_DIR, load_queue
+    from lirafusion.zoo.schedule import STUDY_FILE
 
     queue = load_queue(args.file, parallel=args.parallel, threads=args.threads, workers=args.workers,
                        commit=args.commit, curves_png=STUDY_FILE.parent / "curves.png",

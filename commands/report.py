@@ -1,5 +1,5 @@
 """`main.py report`: the paper's tables for every zoo model of both heads (assets/RESULTS.md + .json;
-lirafusion/report.py): TransHead models in Table I, CenterHead models in Table II, each head's Tables IV-VIII,
+lirafusion/zoo/report.py): TransHead models in Table I, CenterHead models in Table II, each head's Tables IV-VIII,
 and a row with its training command for every zoo variant not trained yet.
 
     python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
@@ -29,7 +29,8 @@ from commands.args import (
     resolve_dataset,
 )
 from lirafusion.files import atomic_write_json, atomic_write_text
-from lirafusion.zoo import KNOWN_VARIANTS, ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR
+from lirafusion.zoo.variants import KNOWN_VARIANTS
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from lirafusion.report import build_report, write_nds_chart
+    from lirafusion.zoo.report import build_report, write_nds_chart
 
     previous_path = args.out.with_suffix(".json")
     if previous_path == args.out:

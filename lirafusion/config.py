@@ -285,6 +285,17 @@ class HeadConfig:
         return tuple(c for task in self.tasks for c in task)
 
 
+class CrossAttention(str, Enum):
+    """How the TransHead's queries read the FPN maps (docs/design.md §1 "Neck and heads")."""
+
+    # LiRaFusion's (FUTR3D's LiDAR attention with num_points=1): every level once at the reference point,
+    # one sigmoid weight per level, no value projection.
+    REFERENCE_POINT = "reference_point"
+    # Deformable DETR's (FUTR3D master's): num_points learned offsets per head and level, softmax weights
+    # over levels x points, a value projection.
+    DEFORMABLE = "deformable"
+
+
 @dataclass(frozen=True)
 class TransHeadConfig:
     """FPN + TransHead (FUTR3D's `DeformableFUTR3DHead` with box refinement; docs/design.md §1).
@@ -299,8 +310,8 @@ class TransHeadConfig:
     fpn_levels: int  # the 2 fused scales plus stride-2 extra levels
     num_queries: int
     decoder_layers: int
-    num_heads: int  # self-attention and deformable cross-attention heads
-    num_points: int  # cross-attention samples per head per level
+    num_heads: int  # self-attention heads, and the deformable cross-attention's
+    num_points: int  # cross-attention samples per head per level (reference_point: 1, the point itself)
     ffn_channels: int
     dropout: float  # on every residual branch and inside the FFN
     attention_dropout: float  # on the self-attention weights (mmcv's MultiheadAttention drops both)
@@ -314,6 +325,9 @@ class TransHeadConfig:
     top_k: int  # decode: best (query, class) pairs per frame, no NMS
     score_threshold: float
     post_center_range: tuple[float, float, float, float, float, float]
+    # Added after the first TransHead runs, which were built with the deformable attention: a config
+    # saved without it loads as what it was trained with (`_from_jsonable`). The presets set it.
+    cross_attention: CrossAttention = CrossAttention.DEFORMABLE
 
     def __post_init__(self) -> None:
         if not self.classes or not all(c in CLASSES for c in self.classes):
@@ -326,6 +340,10 @@ class TransHeadConfig:
         _check_int(self, "decoder_layers", 1, 32)
         _check_int(self, "num_heads", 1, 64)
         _check_int(self, "num_points", 1, 64)
+        if not isinstance(self.cross_attention, CrossAttention):
+            _fail(self, "cross_attention", self.cross_attention, f"one of {[k.value for k in CrossAttention]}")
+        if self.cross_attention is CrossAttention.REFERENCE_POINT and self.num_points != 1:
+            _fail(self, "num_points", self.num_points, "1 with the reference_point cross-attention (it reads the point itself)")
         _check_int(self, "ffn_channels", 1, 4 * MAX_CHANNELS)
         if self.fpn_channels % self.num_heads:
             _fail(self, "num_heads", self.num_heads, f"a divisor of fpn_channels ({self.fpn_channels})")
@@ -611,21 +629,21 @@ def _tiny(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
 
 
 def _trans_head(classes: tuple[str, ...], channels: int, queries: int, layers: int, heads: int, points: int,
-                ffn: int, dropout: float, attention_dropout: float) -> TransHeadConfig:
+                ffn: int, dropout: float, attention_dropout: float, attention: CrossAttention) -> TransHeadConfig:
     return TransHeadConfig(
         classes=classes, fpn_channels=channels, fpn_levels=4, num_queries=queries, decoder_layers=layers,
         num_heads=heads, num_points=points, ffn_channels=ffn, dropout=dropout, attention_dropout=attention_dropout,
         focal_alpha=0.25, focal_gamma=2.0, cls_loss_weight=2.0, bbox_loss_weight=0.25,
         cls_cost_weight=2.0, bbox_cost_weight=0.25, code_weights=CODE_WEIGHTS,
-        top_k=300, score_threshold=0.0, post_center_range=POST_CENTER_RANGE,
+        top_k=300, score_threshold=0.0, post_center_range=POST_CENTER_RANGE, cross_attention=attention,
     )
 
 
 def _trans_nuscenes(classes: tuple[str, ...]) -> TransHeadConfig:
-    # 4 sampling points per head and level: Deformable DETR's default. (FUTR3D's LiDAR cross-attention
-    # reads each level at the reference point only, with sigmoid weights: docs/design.md §1 says why not.)
-    return _trans_head(classes, channels=256, queries=600, layers=6, heads=8, points=4, ffn=512, dropout=0.1,
-                       attention_dropout=0.1)
+    # The paper's LiDAR cross-attention (its config's `FUTR3DCrossAtten` with num_points=1): every level
+    # read once at the reference point, sigmoid weights, no value projection.
+    return _trans_head(classes, channels=256, queries=600, layers=6, heads=8, points=1, ffn=512, dropout=0.1,
+                       attention_dropout=0.1, attention=CrossAttention.REFERENCE_POINT)
 
 
 def _trans_lite(classes: tuple[str, ...]) -> TransHeadConfig:
@@ -637,13 +655,13 @@ def _trans_lite(classes: tuple[str, ...]) -> TransHeadConfig:
     # the objects of a frame several times. The self-attention's weight dropout is off: its random mask
     # over B x heads x Q x Q weights took ~70 ms a layer at batch 4 (a third of the head's forward).
     return _trans_head(classes, channels=128, queries=300, layers=3, heads=8, points=4, ffn=256, dropout=0.1,
-                       attention_dropout=0.0)
+                       attention_dropout=0.0, attention=CrossAttention.DEFORMABLE)
 
 
 def _trans_tiny(classes: tuple[str, ...]) -> TransHeadConfig:
     # The smallest that still overfits one frame (tests/test_trans_head.py); no dropout, so it does so fast.
     return _trans_head(classes, channels=32, queries=50, layers=2, heads=4, points=2, ffn=64, dropout=0.0,
-                       attention_dropout=0.0)
+                       attention_dropout=0.0, attention=CrossAttention.DEFORMABLE)
 
 
 _PRESETS = {Preset.TINY: _tiny, Preset.LITE: _lite, Preset.NUSCENES: _nuscenes, Preset.NUSCENES_CENTER: _nuscenes_center}
@@ -781,7 +799,7 @@ def config_differences(a: DetectorConfig, b: DetectorConfig) -> list[str]:
 __all__ = [
     "FusionMode", "GateMode", "HeadKind", "Preset", "InputConfig", "VoxelConfig", "LidarStreamConfig",
     "RadarStreamConfig", "FusionConfig", "PaintConfig", "QueryRadarConfig", "NeckConfig", "HeadConfig",
-    "TransHeadConfig", "DetectorConfig", "preset", "PRESET_NAMES", "config_differences", "LrSchedule",
+    "CrossAttention", "TransHeadConfig", "DetectorConfig", "preset", "PRESET_NAMES", "config_differences", "LrSchedule",
     "StepSchedule", "StepRecipe", "step_recipe", "TrainConfig",
 
 ]

@@ -57,6 +57,7 @@ from lirafusion.data.augment import (
 from lirafusion.data.frame import Frame
 from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, GTPaste, GTPasteConfig, build_gt_database
 from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.data.stamp import read_stamp
 from lirafusion.errors import DatasetError, RunFolderError
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import evaluate
@@ -68,7 +69,6 @@ from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import Batch, frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
-from lirafusion.sim.datasets import read_stamp
 
 log = logging.getLogger(__name__)
 

@@ -14,17 +14,17 @@ import pytest
 
 from app.context import AppContext
 from app.frame_source import open_dataset
-from app.models import ModelZoo
-from lirafusion.zoo import VARIANTS
+from app.models import ModelRunner
+from lirafusion.zoo.variants import VARIANTS
 
 # What the tests' tiny zoo backs by a random init: the six CenterHead variants. The TransHead's and the
 # baselines' stay untrained there, so the same fixture shows both sides of every selector.
 RANDOM_INIT = tuple(v.name for v in VARIANTS)
 
 
-def tiny_zoo(root, **kw) -> ModelZoo:
+def tiny_zoo(root, **kw) -> ModelRunner:
     """The tiny preset over an empty zoo folder, the six CenterHead variants at random init."""
-    return ModelZoo("tiny", zoo_dir=root / "no-zoo", random_init=RANDOM_INIT, **kw)
+    return ModelRunner("tiny", zoo_dir=root / "no-zoo", random_init=RANDOM_INIT, **kw)
 
 
 class HeadlessTab:

@@ -43,7 +43,7 @@ from lirafusion.config import FusionMode, GateMode, HeadKind
 from lirafusion.data.frame import Boxes
 from lirafusion.model.timings import StageTimings
 from lirafusion.paper_tables import TABLE_II, TABLE_VII, TABLE_VIII
-from lirafusion.zoo import APP_VARIANTS, VARIANTS
+from lirafusion.zoo.variants import APP_VARIANTS, VARIANTS
 
 WAIT_S = 120
 

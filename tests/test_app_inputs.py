@@ -11,7 +11,7 @@ from drive_factory import write_tiny_dataset
 from app.context import AppContext
 from app.frame_source import open_dataset
 from app.inference import InferenceKey
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.prediction import ModelSettings
 from lirafusion.config import FusionMode, GateMode, preset
 from lirafusion.data.nuscenes_frames import NuScenesFrames
@@ -33,7 +33,7 @@ def setup(tmp_path_factory):
     zoo_cfg = preset("tiny", fusion=FusionMode.FULL, gate=GateMode.CHANNEL_SPECIFIC)
     zoo_cfg = dataclasses.replace(zoo_cfg, input=dataclasses.replace(zoo_cfg.input, lidar_sweeps=2, radar_sweeps=3))
     save_checkpoint(tmp / "zoo" / "full_cs" / "model", build_detector(zoo_cfg), zoo_cfg)  # lirafusion/zoo.py's layout
-    zoo = ModelZoo("tiny", checkpoint=tmp / "user" / "model", zoo_dir=tmp / "zoo")
+    zoo = ModelRunner("tiny", checkpoint=tmp / "user" / "model", zoo_dir=tmp / "zoo")
     ctx = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
     yield root, drive, ctx, user_cfg, zoo_cfg
     ctx.close()

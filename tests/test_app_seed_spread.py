@@ -19,7 +19,7 @@ from app.context import AppContext
 from app.controller import Slot
 from app.frame_source import open_dataset
 from app.metrics_panel import SceneMetrics
-from app.models import SEED_MODELS, ModelZoo
+from app.models import SEED_MODELS, ModelRunner
 from app.prediction import ModelSettings
 from app.seed_spread import SeedRow, SeedSpread, SeedState, seed_spread_markdown
 from app.viewer_session import ViewerSession
@@ -59,7 +59,7 @@ def setup(tmp_path_factory):
              "lo": [_save(zoo_dir, "lo", LO, k) for k in range(2)]}
     stems["early"][2].with_suffix(".safetensors").write_bytes(b"not a safetensors file")
     stems["lo"][1].with_suffix(".json").write_text("{ truncated")
-    zoo = ModelZoo("tiny", zoo_dir=zoo_dir)  # no random init: every other variant is untrained
+    zoo = ModelRunner("tiny", zoo_dir=zoo_dir)  # no random init: every other variant is untrained
     ctx = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
     yield root, drive, ctx, stems
     ctx.close()
@@ -207,7 +207,7 @@ def test_the_block_shows_progress_and_the_spread_of_what_is_in():
     rows = (SeedRow(0, Path("z/full_cs"), True, SeedState.DONE, m[0], frames_done=3),
             SeedRow(1, Path("z/full_cs/seed1"), False, SeedState.DONE, m[1], frames_done=3),
             SeedRow(2, Path("z/full_cs/seed2"), False, SeedState.RUNNING, frames_done=2))
-    zoo = ModelZoo("tiny", zoo_dir=Path("no-zoo"))
+    zoo = ModelRunner("tiny", zoo_dir=Path("no-zoo"))
     st = SeedSpread("scene-0061", FULL, zoo.describe(FULL), rows, 3)
     md = seed_spread_markdown(st)
     assert "| 2 | computing 2/3 … |  |" in md and "once every seed is evaluated (2/3 so far)" in md

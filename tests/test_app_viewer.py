@@ -16,11 +16,11 @@ from app.compare import compare
 from app.controller import Slot
 from app.export import results_dict
 from app.frame_source import open_dataset
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.prediction import ModelSettings
 from app.viewer_session import ViewerSession
 from lirafusion.config import FusionMode, GateMode, HeadKind
-from lirafusion.zoo import APP_VARIANTS, BASELINES, VARIANTS, heads_for, variant_for
+from lirafusion.zoo.variants import APP_VARIANTS, BASELINES, VARIANTS, heads_for, variant_for
 
 WAIT_S = 120  # tiny models take well under a second alone; the shared 2-core machine can be busy
 
@@ -150,11 +150,11 @@ def test_zoo_checkpoint_backs_its_variant(tmp_path):
 
     cfg = preset("tiny", fusion=FusionMode.MIDDLE, gate=GateMode.CHANNEL_CONSTANT)
     save_checkpoint(tmp_path / "middle_cc" / "model", build_detector(cfg), cfg)  # lirafusion/zoo.py's layout
-    zoo = ModelZoo("tiny", zoo_dir=tmp_path)
+    zoo = ModelRunner("tiny", zoo_dir=tmp_path)
     spec = zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT))
     assert spec.checkpoint == tmp_path / "middle_cc" / "model" and "(middle_cc)" in spec.name
     assert zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_SPECIFIC)).checkpoint is None
-    assert ModelZoo("lite", zoo_dir=tmp_path).spec(  # a zoo of another preset is not used
+    assert ModelRunner("lite", zoo_dir=tmp_path).spec(  # a zoo of another preset is not used
         ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is None
     loaded = zoo.model(spec)
     assert loaded.config == cfg
@@ -165,14 +165,14 @@ def test_zoo_checkpoint_backs_its_variant(tmp_path):
     assert spec.checkpoint == tmp_path / "trans_middle_cc" / "model" and spec.variant.name == "trans_middle_cc"
     assert zoo.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint.parent.name == "middle_cc"
     assert not zoo.spec(ModelSettings(True, FusionMode.FULL, head=HeadKind.TRANS)).runnable  # no folder, no random init
-    user = ModelZoo("tiny", checkpoint=tmp_path / "trans_middle_cc", zoo_dir=tmp_path / "none")
+    user = ModelRunner("tiny", checkpoint=tmp_path / "trans_middle_cc", zoo_dir=tmp_path / "none")
     assert user.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT, HeadKind.TRANS)).runnable
     assert not user.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).runnable
     assert user.runnable_variants() == (spec.variant,)
-    user = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc" / "model.json", zoo_dir=tmp_path / "none")
+    user = ModelRunner("tiny", checkpoint=tmp_path / "middle_cc" / "model.json", zoo_dir=tmp_path / "none")
     assert user.spec(ModelSettings(False, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint is not None
     assert user.spec(ModelSettings(True, FusionMode.FULL)).checkpoint is None
-    folder = ModelZoo("tiny", checkpoint=tmp_path / "middle_cc", zoo_dir=tmp_path / "none")  # a zoo variant's folder
+    folder = ModelRunner("tiny", checkpoint=tmp_path / "middle_cc", zoo_dir=tmp_path / "none")  # a zoo variant's folder
     assert folder.spec(ModelSettings(True, FusionMode.MIDDLE, GateMode.CHANNEL_CONSTANT)).checkpoint == tmp_path / "middle_cc" / "model"
 
 

@@ -29,7 +29,7 @@ from lirafusion.model.checkpoint_files import read_checkpoint_config
 from lirafusion.model.detector import build_detector
 from lirafusion.model.predict import predict
 from lirafusion.sim.datasets import generate, preset_config, with_duration
-from lirafusion.zoo import ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -43,7 +43,8 @@ from lirafusion.model.center_head import (
 )
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.inputs import GtBoxes, frames_to_batch
-from lirafusion.zoo import VARIANTS, checkpoint_dir
+from lirafusion.zoo.store import checkpoint_dir
+from lirafusion.zoo.variants import VARIANTS
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

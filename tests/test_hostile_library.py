@@ -35,7 +35,7 @@ from lirafusion.model.checkpoint import load_checkpoint, save_checkpoint
 from lirafusion.model.checkpoint_files import checkpoint_paths
 from lirafusion.model.detector import build_detector
 from lirafusion.train import gt_database_for, load_state, train
-from lirafusion.zoo import ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -240,13 +240,13 @@ def test_item6_resume_redoes_an_interrupted_final_validation(dataset, tmp_path, 
 
 
 def test_item6_publish_refuses_a_checkpoint_whose_validation_is_not_the_last(tmp_path):
-    from lirafusion import zoo
+    from lirafusion.zoo import store
 
     run = tmp_path / "run"
     shutil.copytree(ZOO_DIR / "lo", run)  # its checkpoint ends with epoch 3's validation
     write_history(run / "metrics.json", [_result(3), _result(4)])
     with pytest.raises(ValueError, match=r"validation \(epoch 3\) is not the run's last \(4"):
-        zoo.publish(run, "lo", zoo=tmp_path / "zoo")
+        store.publish(run, "lo", zoo=tmp_path / "zoo")
     assert not (tmp_path / "zoo").exists()
 
 
@@ -311,17 +311,17 @@ def test_item7_checkpoint_pair_is_replaced_together(tiny_ckpt, tmp_path, monkeyp
 
 
 def test_item7_zoo_publish_copies_atomically(tmp_path, request):
-    from lirafusion import zoo
+    from lirafusion.zoo import store
 
     run = tmp_path / "run"
     shutil.copytree(ZOO_DIR / "lo", run)
     write_history(run / "metrics.json", [_result(3)])
-    out = zoo.publish(run, "lo", zoo=tmp_path / "zoo")
+    out = store.publish(run, "lo", zoo=tmp_path / "zoo")
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     write_history(run / "metrics.json", [_result(2), _result(3)])
     request.getfixturevalue("crash_after_temp")
     with pytest.raises(OSError, match="crash before replace"):
-        zoo.publish(run, "lo", zoo=tmp_path / "zoo")
+        store.publish(run, "lo", zoo=tmp_path / "zoo")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 

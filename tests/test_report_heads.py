@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import pytest
 
-from lirafusion import report
+from lirafusion.zoo import report
 from lirafusion.classes import CLASSES, CLASSES_7
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, band_name
 from lirafusion.paper_tables import TABLE_I, TABLE_II, TABLE_IV
-from lirafusion.report import _paper_comparison, render, untrained_entry
-from lirafusion.zoo import KNOWN_VARIANTS, train_command, variant_named
+from lirafusion.zoo.report import _paper_comparison, render, untrained_entry
+from lirafusion.zoo.schedule import train_command
+from lirafusion.zoo.variants import KNOWN_VARIANTS, variant_named
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

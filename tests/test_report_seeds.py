@@ -11,11 +11,11 @@ import logging
 import matplotlib.image
 import pytest
 
-from lirafusion import report
+from lirafusion.zoo import report
 from lirafusion.classes import CLASSES
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, band_name
-from lirafusion.report import render, untrained_entry, write_nds_chart
-from lirafusion.zoo import KNOWN_VARIANTS
+from lirafusion.zoo.report import render, untrained_entry, write_nds_chart
+from lirafusion.zoo.variants import KNOWN_VARIANTS
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

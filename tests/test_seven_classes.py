@@ -25,10 +25,11 @@ from lirafusion.eval.validation import ValidationResult, max_difference
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.detector import build_detector
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
-from lirafusion.report import build_report
+from lirafusion.zoo.report import build_report
 from lirafusion.run_files import HISTORY_FILE, VAL_METRICS_FILE
 from lirafusion.train import TrainConfig, augmentation_schedule, load_train_data, train, validate
-from lirafusion.zoo import ALL_VARIANTS, checkpoint_dir, publish
+from lirafusion.zoo.store import checkpoint_dir, publish
+from lirafusion.zoo.variants import ALL_VARIANTS
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

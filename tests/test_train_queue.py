@@ -10,11 +10,11 @@ import shutil
 import pytest
 from drive_factory import write_tiny_dataset
 
-from lirafusion import zoo
+from lirafusion.zoo import schedule, store, variants
 from lirafusion.errors import DataFileError, RunFolderError
 from lirafusion.eval.validation import read_history
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
-from lirafusion.train_queue import (
+from lirafusion.zoo.queue import (
     EPOCH_STATE,
     StudyRule,
     load_queue,
@@ -70,7 +70,7 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
 
     study = json.loads(study_file.read_text())
     assert study["body_epochs"] == 2 and study["runs"]["lo"]["epochs"] == [1, 2]
-    assert study["zoo_schedule"] == zoo.zoo_schedule(zoo.CENTER, 2)
+    assert study["zoo_schedule"] == schedule.zoo_schedule(variants.CENTER, 2)
     runs = tmp_path / "runs"
     assert (runs / "study-lo" / EPOCH_STATE.format(2)).exists()
     # Seed 0 of lo is the study run forked after epoch 2, finished with the decayed epoch 3.
@@ -80,12 +80,12 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
     assert history[:2] == read_history(runs / "study-lo" / "metrics.json")[:2]
     assert "forked from" in (runs / "lo" / "train.log").read_text()
     for name, seed in (("lo", 0), ("middle_cc", 1)):
-        d = zoo.checkpoint_dir(zoo.variant_named(name), zoo_dir, seed)
+        d = store.checkpoint_dir(variants.variant_named(name), zoo_dir, seed)
         assert d is not None
         train = read_checkpoint_meta(d / "model.json").extra["train"]
         assert (train["epochs"], train["seed"], train["paste_epochs"]) == (3, seed, 2)
         assert train["step"]["decay_epochs"] == [2] and train["lr"] == 5e-4
-    assert zoo.seed_dirs(zoo.variant_named("middle_cc"), zoo_dir).keys() == {1}
+    assert store.seed_dirs(variants.variant_named("middle_cc"), zoo_dir).keys() == {1}
     # Started again, it finds everything done and trains nothing.
     assert queue.run() == 0 and all(line.endswith("published") for line in queue.status())
     # On another machine (no runs/ folders), what is published is not trained again, the study included.

@@ -12,19 +12,9 @@ from drive_factory import write_tiny_dataset
 from commands import build_parser, main
 from lirafusion.config import FusionMode, GateMode, HeadKind, preset
 from lirafusion.train import TrainConfig, train
-from lirafusion.zoo import (
-    APP_VARIANTS,
-    BASELINES,
-    KNOWN_VARIANTS,
-    LEGACY_SCHEDULE,
-    VARIANTS,
-    baseline_variant,
-    checkpoint_dir,
-    heads_for,
-    publish,
-    train_command,
-    variant_for,
-)
+from lirafusion.zoo.schedule import LEGACY_SCHEDULE, train_command
+from lirafusion.zoo.store import checkpoint_dir, publish
+from lirafusion.zoo.variants import APP_VARIANTS, BASELINES, KNOWN_VARIANTS, VARIANTS, baseline_variant, heads_for, variant_for
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -54,7 +44,8 @@ def test_variants_cover_the_app_toggles():
     assert variant_for("full", "channel_constant").name == "full_cc"
     assert variant_for(FusionMode.EARLY, GateMode.CHANNEL_CONSTANT).name == "early"  # no gates in early
     assert variant_for("full", "channel_specific").name == "full_cs"  # never the extra radar-dropout model
-    from lirafusion.zoo import EXTRA_VARIANTS, train_command
+    from lirafusion.zoo.schedule import train_command
+    from lirafusion.zoo.variants import EXTRA_VARIANTS
 
     assert train_command(EXTRA_VARIANTS[0]).endswith("--radar-dropout 0.25 --out runs/full_cs_radar_dropout")
     assert ("--lr 0.0005 --warmup-iters 200 --epochs 10 --decay-epochs 9 --paste-epochs 9 --val-every 10 --seed 2 "
@@ -96,10 +87,10 @@ def test_every_head_fusion_gate_and_classes_choice_is_one_variant():
 
 
 def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
-    import lirafusion.zoo as zoo
+    from lirafusion.zoo import schedule
 
     assert all(checkpoint_dir(v, tmp_path) is None for v in KNOWN_VARIANTS)  # an empty zoo: nothing trained
-    monkeypatch.setattr(zoo, "ZOO_BODY_EPOCHS", None)  # before the convergence study: the first zoo's schedule
+    monkeypatch.setattr(schedule, "ZOO_BODY_EPOCHS", None)  # before the convergence study: the first zoo's schedule
     assert train_command(by_name("full_cs")) == (
         f"python main.py train --preset lite --fusion full --gate channel_specific {LEGACY_SCHEDULE} --out runs/full_cs")
     assert train_command(by_name("trans_full_cc")) == (
@@ -115,12 +106,12 @@ def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
         "--out runs/trans_full_cc-seed1")
     parser = build_parser()
     for body in (None, 7):
-        monkeypatch.setattr(zoo, "ZOO_BODY_EPOCHS", body)
+        monkeypatch.setattr(schedule, "ZOO_BODY_EPOCHS", body)
         for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
             for seed in (0, 2):
                 args = parser.parse_args(shlex.split(train_command(v, seed=seed))[2:])
                 assert (args.head, args.fusion, args.gate, args.seven_classes, args.out, args.seed) == (
-                    v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{zoo.run_name(v, seed)}", seed)
+                    v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{schedule.run_name(v, seed)}", seed)
                 assert (args.schedule == "step") == (v.head is HeadKind.TRANS or body is not None)
                 assert args.epochs == (3 if body is None else 8)
 
@@ -144,7 +135,7 @@ def _finished_run(run, cfg):
 
 def test_publish_takes_the_new_names_and_only_their_own_runs(tmp_path):
     run = _finished_run(tmp_path / "run", preset("tiny", "lo"))
-    with pytest.raises(ValueError, match="head center, fusion lo, 10 classes, zoo variant trans_lo is head trans"):
+    with pytest.raises(ValueError, match="head center, fusion lo, 10 classes, zoo variant trans_lo is preset tiny, head trans"):
         publish(run, "trans_lo", zoo=tmp_path / "zoo")
     with pytest.raises(ValueError, match="7 classes"):
         publish(run, "centerpoint_7", zoo=tmp_path / "zoo")
@@ -190,7 +181,7 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
     tta = json.loads(out.read_text())
     assert tta["tta"] is True and "difference_to_committed" not in tta and 0 <= tta["overall"]["nd_score"] <= 1
     # The report renders the paper's tables from the same checkpoint.
-    from lirafusion.report import build_report
+    from lirafusion.zoo.report import build_report
 
     text, results = build_report(tmp_path / "zoo", root, drive.version)
     assert "| middle_cc |" in text and "radar on vs off" in text
@@ -210,7 +201,7 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
     assert results["variants"]["middle_cc"]["difference_to_committed"] <= 1e-6
     assert "## Reproduction" in text
     # A second report over the unchanged checkpoint keeps its accuracy numbers instead of re-running it.
-    import lirafusion.report as report
+    import lirafusion.zoo.report as report
 
     monkeypatch.setattr(report, "evaluate_variant", lambda *a, **k: pytest.fail("unchanged variant re-evaluated"))
     _, again = build_report(tmp_path / "zoo", root, drive.version, previous=results)
@@ -225,7 +216,7 @@ def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):
 
 
 def test_report_compares_gains_over_lidar_only_with_the_published_ones_of_the_same_head():
-    from lirafusion.report import _paper_comparison
+    from lirafusion.zoo.report import _paper_comparison
 
     def entry(nds, m):
         return {"radar_on": {"overall": {"nd_score": nds, "mean_ap": m}}}

@@ -14,18 +14,12 @@ import pytest
 from drive_factory import write_tiny_dataset
 
 from app.frame_source import open_dataset
-from app.models import ModelZoo
+from app.models import ModelRunner
 from app.prediction import ModelSettings
-from lirafusion import zoo
+from lirafusion.zoo import schedule
 from lirafusion.config import FusionMode, GateMode
-from lirafusion.zoo import (
-    ALL_VARIANTS,
-    VARIANTS,
-    ZOO_DIR,
-    checkpoint_dir,
-    seed_dirs,
-    variant_for,
-)
+from lirafusion.zoo.store import ZOO_DIR, checkpoint_dir, seed_dirs
+from lirafusion.zoo.variants import ALL_VARIANTS, VARIANTS, variant_for
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -52,16 +46,16 @@ def test_every_variant_is_committed_with_its_training_record(variant):
 
 
 def _trained_on_a_zoo_schedule(train: dict, seed: int) -> bool:
-    """The first zoo's one schedule (3 epochs, bf16, seed 0), or the convergence study's (lirafusion/zoo.py)."""
+    """The first zoo's one schedule (3 epochs, bf16, seed 0), or the convergence study's (lirafusion/zoo/schedule.py)."""
     if (train["epochs"], train["bf16"], train["seed"], seed) == (3, True, 0, 0):
         return True
-    body = zoo.ZOO_BODY_EPOCHS
+    body = schedule.ZOO_BODY_EPOCHS
     return (body is not None and train["seed"] == seed and train["schedule"] == "step"
-            and (train["epochs"], train["paste_epochs"], train["step"]["decay_epochs"]) == (body + zoo.FINAL_EPOCHS, body, [body]))
+            and (train["epochs"], train["paste_epochs"], train["step"]["decay_epochs"]) == (body + schedule.FINAL_EPOCHS, body, [body]))
 
 
 def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
-    zoo = ModelZoo("lite")
+    zoo = ModelRunner("lite")
     root, drive = write_tiny_dataset(tmp_path, n_keyframes=1)
     frames = open_dataset(root, drive.version, zoo.input_config)
     frame = frames.frame(frames.token(0, 0))
@@ -89,7 +83,7 @@ def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):
 
 def test_app_bf16_precision_keeps_the_trained_detections(tmp_path):
     root, drive = write_tiny_dataset(tmp_path, n_keyframes=1)
-    fp32, bf16 = ModelZoo("lite"), ModelZoo("lite", precision="bf16")
+    fp32, bf16 = ModelRunner("lite"), ModelRunner("lite", precision="bf16")
     frames = open_dataset(root, drive.version, fp32.input_config)
     frame = frames.frame(frames.token(0, 0))
     settings = ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_SPECIFIC)
@@ -98,4 +92,4 @@ def test_app_bf16_precision_keeps_the_trained_detections(tmp_path):
     top_a, top_b = np.sort(a.boxes.scores)[::-1][:5], np.sort(b.boxes.scores)[::-1][:5]
     assert np.abs(top_a - top_b).max() < 0.05
     with pytest.raises(ValueError, match="precision"):
-        ModelZoo("lite", precision="fp16")
+        ModelRunner("lite", precision="fp16")

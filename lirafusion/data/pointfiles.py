@@ -12,7 +12,6 @@ import logging
 import math
 import os
 import re
-import stat
 import struct
 from dataclasses import dataclass
 from functools import cached_property
@@ -22,6 +21,7 @@ import numpy as np
 
 from lirafusion.data.schema import LIDAR_FILE
 from lirafusion.errors import DataFileError
+from lirafusion.files import ReadCap, check_input, open_input, read_input
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,14 @@ _FIRST_XYZ = struct.Struct("<3f")  # x y z lead every point
 _RADAR_SIZES = [str(RADAR_DTYPE[n].itemsize) for n in RADAR_FIELD_NAMES]
 _RADAR_TYPES = [_PCD_TYPE[RADAR_DTYPE[n].kind] for n in RADAR_FIELD_NAMES]
 LIDAR_BYTES_PER_POINT = 4 * len(LIDAR_FILE)
+# The most points a sweep file may hold, known from its size before a byte is read: the detector's row
+# indices ride in float32 columns, exact below 2^24 (lirafusion/model/detector.py). A real HDL-32E sweep has ~35k.
+MAX_SWEEP_POINTS = 2**24
+LIDAR_CAP = ReadCap(MAX_SWEEP_POINTS * LIDAR_BYTES_PER_POINT, f"a LiDAR sweep: 2^24 points of {LIDAR_BYTES_PER_POINT} bytes")
+# An ARS 408 sweep reports at most a few hundred clusters; 2^20 points is far beyond any real file.
+MAX_RADAR_POINTS = 2**20
+RADAR_CAP = ReadCap(MAX_RADAR_POINTS * RADAR_DTYPE.itemsize + 64 * 1024,
+                    f"a radar sweep: 2^20 points of {RADAR_DTYPE.itemsize} bytes and its header")
 
 
 @dataclass(frozen=True)
@@ -86,19 +94,14 @@ class RadarFilter:
 
 
 def lidar_bin_points(path: str | Path) -> int:
-    """The number of points in a `.pcd.bin`, from its size; the checks `read_lidar_bin` makes before reading."""
+    """The number of points in a `.pcd.bin`, from its size; the checks `read_lidar_bin` makes before reading
+    (a regular file, at most MAX_SWEEP_POINTS points, whole points)."""
     path = path if isinstance(path, Path) else Path(path)
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise DataFileError(path, "LiDAR file does not exist") from None
-    except OSError as e:
-        raise DataFileError(path, f"cannot read LiDAR file: {e.strerror or e}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise DataFileError(path, "is a directory, not a LiDAR .pcd.bin file")
-    if not stat.S_ISREG(st.st_mode):
-        raise DataFileError(path, "is not a regular file (a pipe, socket or device), not a LiDAR .pcd.bin file")
-    size = st.st_size
+    size = check_input(path, "LiDAR file", LIDAR_CAP).st_size
+    return _lidar_points(path, size)
+
+
+def _lidar_points(path: Path, size: int) -> int:
     if size % LIDAR_BYTES_PER_POINT:
         raise DataFileError(
             path,
@@ -116,8 +119,9 @@ def read_lidar_bin_into(path: str | Path, out: np.ndarray) -> None:
         raise ValueError(f"{path}: the buffer must be C-contiguous (n, {len(LIDAR_FILE)}) little-endian float32, got {out.dtype} {out.shape}")
     view = out.reshape(-1).view(np.uint8)
     size = len(view)
+    fd, _ = open_input(path, "LiDAR file", LIDAR_CAP)
     try:
-        with open(path, "rb", buffering=0) as f:
+        with open(fd, "rb", buffering=0, closefd=False) as f:
             got = 0
             while got < size:
                 n = f.readinto(view[got:])
@@ -126,10 +130,10 @@ def read_lidar_bin_into(path: str | Path, out: np.ndarray) -> None:
                 got += n
             if got == size and f.read(1):
                 got += 1  # grown since it was sized
-    except FileNotFoundError:
-        raise DataFileError(path, "LiDAR file does not exist") from None
     except OSError as e:
         raise DataFileError(path, f"cannot read LiDAR file: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
     if got != size:
         raise DataFileError(path, f"LiDAR file changed while being read ({size} bytes, read {'more' if got > size else got})")
 
@@ -171,16 +175,7 @@ def read_radar_pcd_payload(path: str | Path) -> tuple[bytes, int, int]:
     empty sweep): what `read_radar_pcd` makes its array of, for callers that join several files'
     points into one array (one concatenate of structured arrays costs more than the 20 reads)."""
     path = path if isinstance(path, Path) else Path(path)
-    try:
-        # Reading a pipe would block or give a partial file; say what the path is instead.
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise DataFileError(path, f"is {'a directory' if stat.S_ISDIR(st.st_mode) else 'not a regular file'}, not a radar PCD file")
-        raw = _read_all(path, st.st_size)
-    except FileNotFoundError:
-        raise DataFileError(path, "radar file does not exist") from None
-    except OSError as e:
-        raise DataFileError(path, f"cannot read radar file: {e.strerror or e}") from None
+    raw = read_input(path, "radar file", RADAR_CAP)
     width, height, points, pos = _radar_header(path, raw)
     if height != 1:
         raise DataFileError(path, f"radar PCD HEIGHT is {height}; nuScenes radar files are unorganized (HEIGHT 1)")
@@ -199,22 +194,6 @@ def read_radar_pcd_payload(path: str | Path) -> tuple[bytes, int, int]:
     if points and all(math.isnan(v) for v in _FIRST_XYZ.unpack_from(raw, pos)):
         points = 0
     return raw, pos, points
-
-
-def _read_all(path: Path, size: int) -> bytes:
-    # A raw descriptor and one read of the size stat gave (+1 to see the end): open().read() (a
-    # buffered reader, an isatty and an fstat per file) measured 2.2x slower, 0.70 vs 0.32 ms for 20 files.
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_BINARY", 0))
-    try:
-        data = os.read(fd, size + 1)
-        if len(data) <= size:
-            return data
-        chunks = [data]
-        while chunk := os.read(fd, 1 << 16):
-            chunks.append(chunk)
-        return b"".join(chunks)
-    finally:
-        os.close(fd)
 
 
 # The header our writer and nuScenes write, up to WIDTH: files that start with it are read without

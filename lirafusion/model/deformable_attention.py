@@ -1,11 +1,18 @@
-"""Multi-scale deformable cross-attention (Deformable DETR) over BEV maps, in plain torch.
+"""The TransHead's two cross-attentions over BEV maps, in plain torch (docs/design.md §1 "Neck and heads";
+`CrossAttention` in config.py picks one).
 
-Each query looks at `num_points` locations per head and per map level around its reference point:
-location = reference (normalized BEV x, y in [0, 1]) + a learned offset (in cells of that level, so
-divided by the level's width / height). The value maps (a learned projection of the maps) are sampled
-bilinearly there with `F.grid_sample` (align_corners=False: 0 and 1 are the outer edges of the first
-and last cells, the BEV raster's geometry; zeros outside the map); the samples are summed with learned
-weights (a softmax over levels x points per head) and projected (docs/design.md §1 "Neck and heads").
+`MultiScaleDeformableAttention` (Deformable DETR's, FUTR3D master's LiDAR attention): each query looks at
+`num_points` locations per head and per map level around its reference point: location = reference
+(normalized BEV x, y in [0, 1]) + a learned offset (in cells of that level, so divided by the level's
+width / height). The value maps (a learned projection of the maps) are sampled bilinearly there with
+`F.grid_sample` (align_corners=False: 0 and 1 are the outer edges of the first and last cells, the BEV
+raster's geometry; zeros outside the map); the samples are summed with learned weights (a softmax over
+levels x points per head) and projected.
+
+`ReferencePointAttention` (LiRaFusion's LiDAR attention, FUTR3D's with one point): each level is read
+once, at the reference point itself, from the maps as they are (no value projection, no offsets, no
+heads); the level samples are summed with one sigmoid weight per level predicted from the query, then
+projected. The same bilinear sampling (`deformable_sample` with one head and one point).
 
 `deformable_sample_naive` is a per-query loop of explicit bilinear interpolation; it exists for the
 tests, which check the fast path against it (values and gradients).
@@ -154,4 +161,44 @@ class MultiScaleDeformableAttention(nn.Module):
         return self.output_proj(sampled.to(self.output_proj.weight.dtype))
 
 
-__all__ = ["MultiScaleDeformableAttention", "deformable_sample", "deformable_sample_naive"]
+class ReferencePointAttention(nn.Module):
+    """LiRaFusion's LiDAR cross-attention: query (B, Q, C) + reference points (B, Q, 2) over L maps (B, C, H_l, W_l).
+
+    out = output_proj(sum_l sigmoid(w_l(query)) * bilinear(map_l, reference)): one read per level at the
+    reference point, weights independent per level (they need not sum to 1), the maps unprojected."""
+
+    def __init__(self, embed_dims: int, num_levels: int):
+        super().__init__()
+        self.embed_dims, self.num_levels = embed_dims, num_levels
+        self.attention_weights = nn.Linear(embed_dims, num_levels)
+        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # FUTR3D's init: zero weight map (every level starts at sigmoid 0.5), Xavier output projection.
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def level_weights(self, query: torch.Tensor) -> torch.Tensor:
+        """(B, Q, C) -> (B, Q, L) sigmoid weights, fp32."""
+        return self.attention_weights(query).float().sigmoid()
+
+    def forward(self, query: torch.Tensor, reference_points: torch.Tensor, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """query (B, Q, C) (content + position), reference_points (B, Q, 2) normalized x, y -> (B, Q, C)."""
+        if len(maps) != self.num_levels:
+            raise ValueError(f"reference-point attention built for {self.num_levels} levels, got {len(maps)} maps")
+        b, c = maps[0].shape[:2]
+        if c != self.embed_dims:
+            raise ValueError(f"reference-point attention built for {self.embed_dims} channels, got maps of {c}")
+        q = query.shape[1]
+        # One head of C channels, one point per level: the reference point itself on every level.
+        values = [m[:, None] for m in maps]
+        locations = reference_points.float()[:, :, None, None, None, :].expand(b, q, 1, self.num_levels, 1, 2)
+        weights = self.level_weights(query).view(b, q, 1, self.num_levels, 1)
+        sampled = deformable_sample(values, locations, weights)
+        return self.output_proj(sampled.to(self.output_proj.weight.dtype))
+
+
+__all__ = ["MultiScaleDeformableAttention", "ReferencePointAttention", "deformable_sample", "deformable_sample_naive"]

@@ -41,9 +41,9 @@ from lirafusion.data.sweeps import KeyframeReference, SweepFile, assemble_lidar,
 from lirafusion.errors import DataFileError, LiraFusionError
 from lirafusion.files import read_json
 from lirafusion.geometry import lwh_to_wlh, transform_matrix
-from lirafusion.model.checkpoint_files import folder_checkpoint
 from lirafusion.model.detector import Detections
 from lirafusion.model.inputs import Batch, crop_to_range
+from lirafusion.zoo.store import default_checkpoint  # noqa: F401  (main.py detect's model without --checkpoint)
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,6 @@ LIDAR_SUFFIX = ".pcd.bin"
 RADAR_SUFFIX = ".pcd"
 # nuScenes names a sweep <log>__<CHANNEL>__<timestamp µs>.pcd(.bin): the number before the suffix.
 NAME_TIMESTAMP = re.compile(r"_(\d+)\.pcd(?:\.bin)?$")
-# Zoo preference: with radar, the fullest fusion; without, the LiDAR-only model first.
-ZOO_ORDER_WITH_RADAR = ("full_cs", "full_cc", "middle_cs", "middle_cc", "early", "lo")
-ZOO_ORDER_LIDAR_ONLY = ("lo", "early", "full_cs", "full_cc", "middle_cs", "middle_cc")
 
 
 class UsageError(LiraFusionError):
@@ -267,19 +264,6 @@ def fewer_sweeps_warning(inputs: InputConfig, got: DetectInputs, uses_radar: boo
     if not short:
         return None
     return f"the model was trained {' and '.join(short)} (keyframe included): expect lower accuracy"
-
-
-def default_checkpoint(zoo: Path, with_radar: bool) -> Path:
-    """The zoo checkpoint for these inputs, or UsageError saying how to get one."""
-    order = ZOO_ORDER_WITH_RADAR if with_radar else ZOO_ORDER_LIDAR_ONLY
-    for name in order:
-        d = zoo / name
-        if folder_checkpoint(d) is not None:
-            return d
-    raise UsageError(
-        f"no --checkpoint given and no zoo checkpoint in {zoo} (looked for {', '.join(order)}); pass "
-        "--checkpoint <stem | .safetensors | folder> or train one (python main.py train ...)"
-    )
 
 
 def boxes_to_json(boxes: Boxes) -> list[dict]:

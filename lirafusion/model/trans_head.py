@@ -2,9 +2,10 @@
 
 Object queries (a learned embedding split into a content part and a position part; reference points
 = sigmoid of a linear map of the position part, normalized x y z over the point range) pass through
-N decoder layers: self-attention (queries among themselves), deformable cross-attention over every
-FPN level around the reference point (`deformable_attention.py`), FFN, each with a residual and a
-LayerNorm; the cross-attention's residual also adds an MLP embedding of the reference point (FUTR3D's
+N decoder layers: self-attention (queries among themselves), cross-attention over every FPN level at
+or around the reference point (`deformable_attention.py`: the paper's one read per level at the reference
+point with sigmoid weights, or Deformable DETR's multi-scale deformable attention; `CrossAttention`),
+FFN, each with a residual and a LayerNorm; the cross-attention's residual also adds an MLP embedding of the reference point (FUTR3D's
 `pos_encoder`), so a query knows where it currently is. After every layer a classification branch
 gives class logits and a regression branch a box code; its centre part refines the reference point
 (iterative box refinement: new = sigmoid(delta + inverse_sigmoid(old)), detached for the next layer).
@@ -34,9 +35,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from lirafusion.classes import CLASSES
-from lirafusion.config import TransHeadConfig
+from lirafusion.config import CrossAttention, TransHeadConfig
 from lirafusion.model.center_head import DecodedBoxes, global_normalizer
-from lirafusion.model.deformable_attention import MultiScaleDeformableAttention
+from lirafusion.model.deformable_attention import MultiScaleDeformableAttention, ReferencePointAttention
 from lirafusion.model.hungarian import HungarianAssigner
 from lirafusion.model.inputs import GtBoxes
 from lirafusion.model.radar_query_sampling import EncodedRadar, ModalityFusion, QueryRadarSampler, RadarPointEncoder
@@ -92,17 +93,24 @@ class TransTargets:
 
 
 class DecoderLayer(nn.Module):
-    """Self-attention -> deformable cross-attention -> FFN, each residual + LayerNorm (FUTR3D's
+    """Self-attention -> cross-attention over the FPN maps -> FFN, each residual + LayerNorm (FUTR3D's
     operation order: self_attn, norm, cross_attn, norm, ffn, norm)."""
 
     def __init__(self, embed: int, heads: int, levels: int, points: int, ffn: int, dropout: float,
                  attention_dropout: float, radar_sampler: QueryRadarSampler | None = None,
-                 modality_fusion: ModalityFusion | None = None):
+                 modality_fusion: ModalityFusion | None = None,
+                 cross_attention: CrossAttention = CrossAttention.DEFORMABLE):
         super().__init__()
         if (radar_sampler is None) != (modality_fusion is None):
             raise ValueError("a decoder layer reads radar with both a radar sampler and a modality fusion, or neither")
         self.self_attn = nn.MultiheadAttention(embed, heads, dropout=attention_dropout, batch_first=True)
-        self.cross_attn = MultiScaleDeformableAttention(embed, heads, levels, points)
+        self.cross_attn: MultiScaleDeformableAttention | ReferencePointAttention
+        if cross_attention is CrossAttention.REFERENCE_POINT:
+            if points != 1:
+                raise ValueError(f"the reference-point cross-attention reads 1 point per level, not {points}")
+            self.cross_attn = ReferencePointAttention(embed, levels)
+        else:
+            self.cross_attn = MultiScaleDeformableAttention(embed, heads, levels, points)
         # FUTR3D's `pos_encoder`: where the query's reference point is, added to the cross-attention output.
         self.ref_embed = nn.Sequential(nn.Linear(3, embed), nn.LayerNorm(embed), nn.ReLU(inplace=True),
                                        nn.Linear(embed, embed), nn.LayerNorm(embed))
@@ -179,7 +187,7 @@ class TransHead(nn.Module):
         fusions = list(modality_fusions) if modality_fusions is not None else [None] * config.decoder_layers
         self.layers = nn.ModuleList(
             DecoderLayer(c, config.num_heads, config.fpn_levels, config.num_points, config.ffn_channels, config.dropout,
-                         config.attention_dropout, samplers[i], fusions[i])
+                         config.attention_dropout, samplers[i], fusions[i], config.cross_attention)
             for i in range(config.decoder_layers))
         self.cls_branches = nn.ModuleList(_cls_branch(c, n) for _ in range(config.decoder_layers))
         self.reg_branches = nn.ModuleList(_reg_branch(c) for _ in range(config.decoder_layers))
@@ -202,7 +210,7 @@ class TransHead(nn.Module):
         return self.radar_encoder is not None
 
     def reset_parameters(self) -> None:
-        # Deformable DETR's transformer init: Xavier for every matrix of the decoder, then the deformable
+        # Deformable DETR's transformer init: Xavier for every matrix of the decoder, then the cross-
         # attention's own init; the reference-point map Xavier with zero bias; class bias at prior 0.01.
         for layer in self.layers:
             for p in layer.parameters():

@@ -37,6 +37,7 @@ from lirafusion.data.drive import Annotation, Drive, Pose, Scene, Sweep
 from lirafusion.data.nuscenes_writer import write_dataset
 from lirafusion.data.pointfiles import RADAR_DTYPE
 from lirafusion.data.schema import LIDAR_FILE
+from lirafusion.data.stamp import STAMP_NAME, read_stamp
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import DatasetError
 from lirafusion.sim.scenes import KEYFRAME_HZ, LIDAR_SWEEPS_PER_KEYFRAME, SceneRequest, SceneSimulator
@@ -48,7 +49,6 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 # Bump when the simulator's output changes, so cached datasets are regenerated. 2: mesh agents and
 # clutter cast by Embree with a rolling shutter, a quarter of bench val rainy (issue 14).
 SIM_VERSION = 2
-STAMP_NAME = "lirafusion_sim.json"
 CACHE_DIR_NAME = ".sim_cache"
 DATA_ENV = "LIRAFUSION_DATA"
 DEFAULT_DATA_HOME = Path("~/.cache/lirafusion")
@@ -224,10 +224,6 @@ def _memmap(path: Path, dtype: np.dtype, width: int | None) -> np.ndarray:
 
 
 # ----- generation -------------------------------------------------------------------------------
-
-
-def read_stamp(dataroot: Path) -> dict | None:
-    return _read_json(Path(dataroot) / STAMP_NAME)
 
 
 @contextlib.contextmanager

@@ -9,14 +9,14 @@ runtime (IV), mAP by distance (V), by weather (VI), the fusion ablation (VII) an
 stage, and how far the recomputed metrics are from each checkpoint's committed val_metrics.json. Every
 model is scored over the classes it predicts, and its gains are compared with the published table of its
 own head (TransHead: Table I, CenterHead: Table II). A zoo variant not trained yet is a row saying so,
-with the command that trains it (`zoo.train_command`), never numbers.
+with the command that trains it (`zoo.schedule.train_command`), never numbers.
 
 Evaluating a variant runs it twice over the validation split (radar on and off); a variant whose
 checkpoint and dataset are unchanged since the previous report (same fingerprint in the JSON beside
 it) keeps its accuracy numbers, so adding one model re-evaluates one model. Latency is measured anew
 every time (it depends on the machine's load); `--fresh` recomputes every variant, `--fresh NAME ...` those named.
 
-Seeds: a variant may be committed with several training seeds (`zoo.seed_dirs`: its folder is seed 0, the
+Seeds: a variant may be committed with several training seeds (`zoo.store.seed_dirs`: its folder is seed 0, the
 model the app toggles; `seed<k>/` the others). Every seed is evaluated (and cached by its own fingerprint);
 latency is measured for seed 0 only. In the JSON a variant's entry is seed 0's, as before, plus `seeds`:
 seed ("0", "1", ...) -> that seed's accuracy entry (radar_on, radar_off, num_frames, evaluated, threads,
@@ -80,14 +80,10 @@ from lirafusion.paper_tables import (
     PaperTable,
 )
 from lirafusion.run_files import VAL_METRICS_FILE
-from lirafusion.sim.datasets import read_stamp
-from lirafusion.zoo import (
-    KNOWN_VARIANTS,
-    Variant,
-    seed_dirs,
-    train_command,
-    variant_for,
-)
+from lirafusion.data.stamp import read_stamp
+from lirafusion.zoo.schedule import train_command
+from lirafusion.zoo.store import seed_dirs
+from lirafusion.zoo.variants import KNOWN_VARIANTS, Variant, variant_for, variant_of
 
 log = logging.getLogger(__name__)
 
@@ -195,12 +191,6 @@ def difference_to_committed(stem: Path, radar_on: dict) -> tuple[float | None, s
 _CACHED_FIELDS = ("radar_on", "radar_off", "num_frames", "evaluated", "threads")
 
 
-def _same_model(a: DetectorConfig, b: DetectorConfig) -> bool:
-    """Whether two seeds' checkpoints are the same variant (head, fusion, gate, classes): only those pool."""
-    return (a.head_kind, a.fusion.mode, a.fusion.gate, tuple(a.classes)) == (b.head_kind, b.fusion.mode, b.fusion.gate,
-                                                                             tuple(b.classes))
-
-
 def _previous_seed(old: dict | None, seed: int) -> dict | None:
     """A seed's entry in an earlier report's variant entry; one written before seeds is seed 0's."""
     if old is None:
@@ -252,9 +242,11 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
             else:
                 cfg = read_checkpoint_config(stem)  # the weights only when the seed is evaluated anew
                 assert base_cfg is not None
-                if not _same_model(cfg, base_cfg):  # a mean over different models would describe neither
-                    log.warning("report: %s is not the same model as %s's seed 0 (head, fusion, gate or classes "
-                                "differ); left out of its seeds", d, v.name)
+                # Only seeds of the same model pool (`variant_of`: preset, head, fusion, gate, classes): a mean over
+                # different models would describe neither.
+                if variant_of(cfg) != variant_of(base_cfg):
+                    log.warning("report: %s is %s, %s's seed 0 is %s; left out of its seeds", d,
+                                variant_of(cfg).describe(), v.name, variant_of(base_cfg).describe())
                     continue
             frames = frames_of(cfg)
             tokens = frames.sample_tokens(frames.split_scene_names(split))

@@ -11,15 +11,15 @@ is done is read back from the folders, so stopping the queue (or losing the mach
 again resumes every run from its last finished epoch, and skips what is already published.
 
 The convergence study (docs/design.md §1 "Zoo schedule"): each study run trains at the zoo's constant lr
-with GT paste (`zoo.zoo_schedule(head, None)`), one epoch per step of the queue, validated every epoch,
+with GT paste (`zoo.schedule.zoo_schedule(head, None)`), one epoch per step of the queue, validated every epoch,
 its state kept per epoch. A run is flat at the first epoch e where its NDS gained less than
 `StudyRule.min_gain` a epoch over the last `window` epochs. Once every study run is flat (or reached
 `max_epochs`), the study's length N is the largest flat epoch: the queue writes it into the study file
-(zoo.STUDY_FILE), and that is the zoo's schedule from then on (zoo.ZOO_SCHEDULE). Each study run is then
+(zoo.schedule.STUDY_FILE), and that is the zoo's schedule from then on (zoo.schedule.ZOO_SCHEDULE). Each study run is then
 forked at its epoch-N state into the zoo's seed-0 run folder, which finishes the schedule (FINAL_EPOCHS at
 lr / 10 without paste): the study's runs are the zoo's seed-0 lo and full_cs. Zoo runs wait for the study.
 
-A finished zoo run is published (`zoo.publish`) and, with `--commit`, committed with git, path by path.
+A finished zoo run is published (`zoo.store.publish`) and, with `--commit`, committed with git, path by path.
 """
 
 from __future__ import annotations
@@ -37,18 +37,18 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from lirafusion import zoo
 from lirafusion.errors import DataFileError, LiraFusionError, RunFolderError
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
 from lirafusion.files import atomic_write_json
 from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
 from lirafusion.train import load_state
+from lirafusion.zoo import schedule, store, variants
 
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parent.parent
-QUEUE_FILE = zoo.QUEUE_FILE
+QUEUE_FILE = schedule.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
 STUDY_PREFIX = "study-"
 EPOCH_STATE = "state-epoch{}.pt"  # a study run's state after each epoch (the fork point is picked late)
@@ -77,14 +77,14 @@ class StudyRule:
 
 @dataclass(frozen=True)
 class QueuedRun:
-    variant: zoo.Variant
+    variant: variants.Variant
     seed: int
     study: bool
     line: int  # in the queue file, for messages
 
     @property
     def name(self) -> str:
-        return f"{STUDY_PREFIX}{self.variant.name}" if self.study else zoo.run_name(self.variant, self.seed)
+        return f"{STUDY_PREFIX}{self.variant.name}" if self.study else schedule.run_name(self.variant, self.seed)
 
 
 def read_queue(path: Path) -> list[QueuedRun]:
@@ -102,13 +102,13 @@ def read_queue(path: Path) -> list[QueuedRun]:
             if len(words) != 2:
                 raise ValueError("expected `study <variant>` or `<variant> <seed>`")
             if words[0] == "study":
-                run = QueuedRun(zoo.variant_named(words[1]), 0, True, n)
+                run = QueuedRun(variants.variant_named(words[1]), 0, True, n)
                 if run.variant.train_args or run.variant.seven_classes:
                     raise ValueError("a study run is one of the plain 10-class variants (no extra training flags)")
             else:
                 if not words[1].isdigit():
                     raise ValueError(f"seed {words[1]!r} is not a non-negative integer")
-                run = QueuedRun(zoo.variant_named(words[0]), int(words[1]), False, n)
+                run = QueuedRun(variants.variant_named(words[0]), int(words[1]), False, n)
         except ValueError as e:
             raise DataFileError(Path(path), f"line {n}: {raw.strip()!r}: {e}") from None
         if any(r.name == run.name for r in runs):
@@ -144,7 +144,7 @@ def finished_run(run_dir: Path, command: str) -> bool:
 
 def published(run: QueuedRun, command: str, zoo_dir: Path) -> bool:
     """Whether the zoo holds this run, trained with `command`'s schedule (not an older zoo model)."""
-    d = zoo.checkpoint_dir(run.variant, zoo_dir, run.seed)
+    d = store.checkpoint_dir(run.variant, zoo_dir, run.seed)
     if d is None:
         return False
     try:
@@ -181,7 +181,7 @@ class Study:
         return [h.nd_score or 0.0 for h in history]
 
     def decided(self) -> int | None:
-        return zoo.study_body_epochs(self.study_file)
+        return schedule.study_body_epochs(self.study_file)
 
     def decide(self) -> int | None:
         """The study's length once every run is flat (or at the cap), else None."""
@@ -203,11 +203,11 @@ class Study:
             nds = self.nds(hist)
             runs[name] = {"epochs": [h.epoch for h in hist], "NDS": nds, "mAP": [h.mean_ap or 0.0 for h in hist],
                           "flat_epoch": self.rule.flat_epoch(nds), "threads": sorted({h.threads for h in hist if h.threads})}
-        out = {"rule": dataclasses.asdict(self.rule), "final_epochs": zoo.FINAL_EPOCHS,
-               "schedule": zoo.zoo_schedule(zoo.CENTER, None), "runs": runs, "body_epochs": body_epochs,
+        out = {"rule": dataclasses.asdict(self.rule), "final_epochs": schedule.FINAL_EPOCHS,
+               "schedule": schedule.zoo_schedule(variants.CENTER, None), "runs": runs, "body_epochs": body_epochs,
                "written": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}"}
         if body_epochs is not None:
-            out["zoo_schedule"] = zoo.zoo_schedule(zoo.CENTER, body_epochs)
+            out["zoo_schedule"] = schedule.zoo_schedule(variants.CENTER, body_epochs)
         atomic_write_json(self.study_file, out, indent=2)
 
     def kept_dir(self, run: QueuedRun) -> Path:
@@ -326,10 +326,10 @@ def git_commit(paths: list[Path], message: str) -> None:
 class Queue:
     runs: list[QueuedRun]
     runs_dir: Path = RUNS_DIR
-    zoo_dir: Path = zoo.ZOO_DIR
-    study_file: Path = zoo.STUDY_FILE
+    zoo_dir: Path = store.ZOO_DIR
+    study_file: Path = schedule.STUDY_FILE
     rule: StudyRule = StudyRule()
-    preset: str = "lite"
+    preset: str = store.ZOO_PRESET
     parallel: int = 2
     threads: int = 1
     workers: int = 1
@@ -346,7 +346,7 @@ class Queue:
         body = self.study.decided()
         target = None
         if body is not None:
-            target = self._here(zoo.train_command(run.variant, self.preset, run.seed, body_epochs=body))
+            target = self._here(schedule.train_command(run.variant, self.preset, run.seed, body_epochs=body))
             if published(run, target, self.zoo_dir):
                 return None  # also a study run whose folders are gone (another machine): nothing to redo
         if run.study:
@@ -366,7 +366,7 @@ class Queue:
 
     def _forked(self, run: QueuedRun) -> bool:
         """Whether a study run's zoo folder exists as its fork; another folder in that place is an error."""
-        d = self.runs_dir / zoo.run_name(run.variant, 0)
+        d = self.runs_dir / schedule.run_name(run.variant, 0)
         if not d.exists():
             return False
         if not (d / FORK_MARKER).exists():
@@ -376,8 +376,8 @@ class Queue:
 
     def study_command(self, run: QueuedRun, epochs: int) -> str:
         """A study run trained to `epochs`: the zoo's open-ended schedule (constant lr, paste throughout)."""
-        schedule = f"{zoo.zoo_schedule(run.variant.head, None, 0)} --epochs {epochs}"
-        return self._here(zoo.variant_command(run.variant, self.preset, schedule, run.name))
+        flags = f"{schedule.zoo_schedule(run.variant.head, None, 0)} --epochs {epochs}"
+        return self._here(schedule.variant_command(run.variant, self.preset, flags, run.name))
 
     def _here(self, command: str) -> str:
         """A zoo command as this queue runs it: its workers and extra flags, into its runs folder."""
@@ -426,15 +426,15 @@ class Queue:
                      f"; the study picked {body} epochs" if body else "")
             if self.commit:
                 git_commit(written, f"convergence study: {run.variant.name} epoch {epochs}"
-                           + (f"; the zoo schedule is {body} + {zoo.FINAL_EPOCHS} epochs" if body else ""))
+                           + (f"; the zoo schedule is {body} + {schedule.FINAL_EPOCHS} epochs" if body else ""))
             return
         if finished_run(out_dir, job.command):
-            dst = zoo.publish(out_dir, run.variant.name, self.zoo_dir, run.seed)
+            dst = store.publish(out_dir, run.variant.name, self.zoo_dir, run.seed)
             log.info("queue: %s published to %s", run.name, dst)
             if self.commit:
                 val = history_of(out_dir)[-1]
                 git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({self.study.decided()}"
-                           f" + {zoo.FINAL_EPOCHS} epochs): val NDS {val.nd_score} mAP {val.mean_ap}")
+                           f" + {schedule.FINAL_EPOCHS} epochs): val NDS {val.nd_score} mAP {val.mean_ap}")
         else:
             log.error("queue: %s exited 0 without a finished checkpoint of its schedule in %s; see %s. Skipped "
                       "until the queue is started again", run.name, out_dir, job.out)
@@ -458,7 +458,7 @@ class Queue:
             snapshot(self.runs_dir / run.name)
         body = self.study.decided()
         if run.study and body is not None:
-            run_dir = self.runs_dir / zoo.run_name(run.variant, 0)
+            run_dir = self.runs_dir / schedule.run_name(run.variant, 0)
             if not run_dir.exists() and trained_epochs(self.runs_dir / run.name) >= body:
                 fork(self.runs_dir / run.name, run_dir, body)
 
@@ -533,7 +533,7 @@ class Queue:
                 log.info("queue: the convergence study picked %d epochs", body)
                 if self.commit:
                     git_commit([self.study_file], f"convergence study: the zoo schedule is {body} + "
-                               f"{zoo.FINAL_EPOCHS} epochs")
+                               f"{schedule.FINAL_EPOCHS} epochs")
 
     def _done(self, run: QueuedRun) -> bool:
         """Published at the study's schedule (a run waiting for an undecided study is not done)."""
