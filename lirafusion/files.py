@@ -143,26 +143,34 @@ def open_input(path: str | Path, what: str, cap: ReadCap, missing_hint: str = ""
 
 
 def read_input(path: str | Path, what: str, cap: ReadCap, missing_hint: str = "") -> bytes:
-    """An input file's bytes: `open_input`'s checks, then one read of the size it has (+1 to see the
-    end: a raw descriptor, no buffered reader); a file grown past `cap` meanwhile is refused, unread."""
+    """An input file's bytes: `open_input`'s checks, then reads of the size it has (+1 to see the end:
+    a raw descriptor, no buffered reader); a file grown past `cap` meanwhile is refused, unread."""
     path = Path(path)
     fd, st = open_input(path, what, cap, missing_hint)
     try:
-        data = os.read(fd, st.st_size + 1)
-        if len(data) <= st.st_size:
-            return data
-        chunks, total = [data], len(data)
-        while chunk := os.read(fd, min(1 << 20, cap.max_bytes + 1 - total)):
-            chunks.append(chunk)
-            total += len(chunk)
-            if total > cap.max_bytes:
-                raise DataFileError(path, f"{what} grew past the cap of {cap.max_bytes} bytes "
-                                          f"({_mib(cap.max_bytes)}) for {cap.why} while being read")
-        return b"".join(chunks)
+        return _read_bounded(path, fd, st.st_size, what, cap)
     except OSError as e:
         raise _os_error(path, e, what) from None
     finally:
         os.close(fd)
+
+
+# One read() returns at most ~2 GiB on Linux: bigger files take several.
+_READ_CHUNK = 1 << 30
+
+
+def _read_bounded(path: Path, fd: int, size: int, what: str, cap: ReadCap) -> bytes:
+    data = os.read(fd, min(size + 1, _READ_CHUNK))
+    if len(data) <= size and len(data) < _READ_CHUNK:
+        return data  # the common case: one read of a small file
+    chunks, total = [data], len(data)
+    while chunk := os.read(fd, min(_READ_CHUNK, cap.max_bytes + 1 - total)):
+        chunks.append(chunk)
+        total += len(chunk)
+        if total > cap.max_bytes:
+            raise DataFileError(path, f"{what} grew past the cap of {cap.max_bytes} bytes "
+                                      f"({_mib(cap.max_bytes)}) for {cap.why} while being read")
+    return b"".join(chunks)
 
 
 def decode_text(path: Path, data: bytes, what: str) -> str:
@@ -189,13 +197,35 @@ def _unique_pairs(path: Path, what: str):
     return hook
 
 
+# What a JSON document of ours starts with, after whitespace: every file the project reads as JSON
+# is an object or a list.
+_JSON_START = frozenset(b"{[")
+_JSON_SPACE = b" \t\r\n"
+_SNIFF = 4096
+
+
 def read_json(path: str | Path, what: str, missing_hint: str = "", cap: ReadCap = JSON_CAP,
               unique_keys: bool = False) -> Any:
-    """A JSON file's content, or DataFileError naming the file: missing, not a regular file, over `cap`,
-    not UTF-8, not JSON, nested too deeply for the parser (a damaged or hostile sidecar), or (with
-    `unique_keys`) an object with a repeated key, which a plain read would silently collapse."""
+    """A JSON file's content (an object or a list), or DataFileError naming the file: missing, not a
+    regular file, over `cap`, not starting like JSON (checked on its first bytes, before the rest is
+    read: a sparse or zero-filled file is refused unread), not UTF-8, not JSON, nested too deeply for
+    the parser (a damaged or hostile sidecar), or (with `unique_keys`) an object with a repeated key,
+    which a plain read would silently collapse."""
     path = Path(path)
-    text = decode_text(path, read_input(path, what, cap, missing_hint), what)
+    fd, st = open_input(path, what, cap, missing_hint)
+    try:
+        head = os.pread(fd, _SNIFF, 0)
+        first = head.lstrip(_JSON_SPACE)[:1]
+        # Only a file too big to just parse is refused here; a small one gets the parser's message.
+        if st.st_size > _SNIFF and (not first or first[0] not in _JSON_START):
+            shown = f"byte 0x{first[0]:02x}" if first else f"only whitespace in its first {len(head)} bytes"
+            raise DataFileError(path, f"{what} is not a JSON object or list (starts with {shown})")
+        data = _read_bounded(path, fd, st.st_size, what, cap)
+    except OSError as e:
+        raise _os_error(path, e, what) from None
+    finally:
+        os.close(fd)
+    text = decode_text(path, data, what)
     try:
         if unique_keys:
             return json.loads(text, object_pairs_hook=_unique_pairs(path, what))
