@@ -41,7 +41,7 @@ from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.errors import LiraFusionError
 from lirafusion.files import atomic_write_text
 from lirafusion.precision import PRECISION_CHOICES
-from lirafusion.zoo.store import ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR, default_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from lirafusion.model.checkpoint import load_checkpoint
     from lirafusion.model.detect import (
-        LIDAR_SUFFIX, UsageError, assemble_files, boxes_to_json, channel_files, default_checkpoint, detect_inputs,
+        LIDAR_SUFFIX, UsageError, assemble_files, boxes_to_json, channel_files, check_files, detect_inputs,
         expand_files, fewer_sweeps_warning, format_table, order_sweeps, radar_files, read_poses, sample_inputs,
     )
     from lirafusion.model.detector import apply_precision
@@ -123,9 +123,7 @@ def _run(args: argparse.Namespace) -> int:
         radar = {ch: order_sweeps(files, poses, ch) for ch, files in radar_files(args.radar).items()}
         calibrations = channel_files(args.calibration, "calibration", (LIDAR_CHANNEL, *RADAR_CHANNELS))
         with_radar = bool(radar)
-        for f in lidar:
-            if f.path.stat().st_size == 0:
-                log.warning("%s: empty LiDAR file (no points); expect no boxes from it", f.path)
+        check_files(lidar, radar, poses, calibrations)
     ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, with_radar)
     model, config = load_checkpoint(ckpt, map_location=args.device)
     precision = apply_precision(model, args.precision, args.device)

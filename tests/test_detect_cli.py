@@ -29,7 +29,7 @@ from lirafusion.model.checkpoint_files import read_checkpoint_config
 from lirafusion.model.detector import build_detector
 from lirafusion.model.predict import predict
 from lirafusion.sim.datasets import generate, preset_config, with_duration
-from lirafusion.zoo.store import ZOO_DIR
+from lirafusion.zoo.store import ZOO_DIR, default_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -276,8 +276,8 @@ def test_default_checkpoint_prefers_fusion_with_radar_and_lidar_only_without(fil
         (tmp_path / name).mkdir()
         for f in ("model.safetensors", "model.json"):
             (tmp_path / name / f).write_bytes((files / "ckpt" / f).read_bytes())
-    assert detect.default_checkpoint(tmp_path, with_radar=True).name == "full_cs"
-    assert detect.default_checkpoint(tmp_path, with_radar=False).name == "lo"
+    assert default_checkpoint(tmp_path, with_radar=True).name == "full_cs"
+    assert default_checkpoint(tmp_path, with_radar=False).name == "lo"
 
 
 @pytest.mark.parametrize("case", ["missing_lidar", "bad_channel", "bad_pair", "corrupt_radar", "corrupt_lidar",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import shutil
@@ -86,6 +87,61 @@ def test_every_head_fusion_gate_and_classes_choice_is_one_variant():
     assert variant_for("full", "channel_constant", "center", seven_classes=True).name == "full_cc"  # no 7-class full
 
 
+# The one identity rule (`variant_of`), pinned on configs: (preset, fusion, gate, head, seven classes) of the config
+# -> the zoo variant it is at its own preset (None: the zoo has none), and whether it is lite's variant of that name.
+IDENTITY_TABLE = [
+    (("lite", "lo", "channel_specific", "center", False), "lo", True),
+    (("lite", "lo", "channel_constant", "center", False), "lo", True),  # no gate outside middle fusion
+    (("lite", "early", "channel_constant", "center", False), "early", True),
+    (("lite", "full", "channel_constant", "center", False), "full_cc", True),
+    (("lite", "middle", "channel_specific", "center", False), "middle_cs", True),
+    (("lite", "middle", "channel_constant", "center", False), "middle_cc", True),
+    (("lite", "full", "channel_specific", "center", False), "full_cs", True),
+    (("lite", "lo", "channel_specific", "trans", False), "trans_lo", True),
+    (("lite", "early", "channel_constant", "trans", False), "trans_early", True),
+    (("lite", "middle", "channel_constant", "trans", False), "trans_middle_cc", True),
+    (("lite", "full", "channel_specific", "trans", False), "trans_full_cs", True),
+    (("lite", "query", "channel_constant", "trans", False), "futr3d_lr", True),
+    (("lite", "paint", "channel_specific", "center", False), "ezfusion_lr", True),
+    (("lite", "paint", "channel_constant", "trans", False), "trans_ezfusion_lr", True),
+    (("lite", "lo", "channel_specific", "center", True), "centerpoint_7", True),  # 7 classes
+    (("lite", "full", "channel_specific", "center", True), None, False),  # 7-class fusion: no zoo variant
+    (("tiny", "lo", "channel_specific", "center", False), "lo", False),  # another preset: lo at tiny, not lite's
+    (("tiny", "middle", "channel_constant", "trans", False), "trans_middle_cc", False),
+]
+
+
+@pytest.mark.parametrize("spec, name, is_lite", IDENTITY_TABLE, ids=lambda x: "-".join(map(str, x)) if isinstance(x, tuple) else None)
+def test_variant_of_is_the_one_identity_rule(spec, name, is_lite):
+    from lirafusion.zoo.variants import variant_named, variant_of
+
+    preset_name, fusion, gate, head, seven = spec
+    got = variant_of(preset(preset_name, fusion, gate, seven_classes=seven, head=head))
+    assert got.preset == preset_name
+    assert (got.variant.name if got.variant is not None else None) == name
+    if name is not None:
+        assert (got == variant_named(name).identity("lite")) == is_lite
+        assert got == variant_named(name).identity(preset_name)  # the variant's own config at that preset
+
+
+def test_variant_of_compares_classes_as_a_set_and_trained_flags_not_at_all():
+    from lirafusion.zoo.variants import EXTRA_VARIANTS, variant_named, variant_of
+
+    cfg = preset("lite", "lo", head="trans")
+    shuffled = cfg.replace(trans_head=dataclasses.replace(cfg.trans_head, classes=tuple(reversed(cfg.classes))))
+    assert shuffled.classes != cfg.classes and variant_of(shuffled) == variant_of(cfg)
+    assert variant_of(shuffled).variant is variant_named("trans_lo")
+    # full_cs_radar_dropout differs in how it was trained, not in what it is: its models are full_cs models.
+    dropout = EXTRA_VARIANTS[0]
+    assert dropout.identity("lite") == variant_named("full_cs").identity("lite")
+    assert variant_of(dropout.config("lite")).variant is variant_named("full_cs")
+    # The identity tells what it is in one line (publish's and the report's messages).
+    assert variant_of(preset("tiny", "middle", "channel_constant")).describe() == (
+        "preset tiny, head center, fusion middle, gate channel_constant, 10 classes")
+    assert variant_of(preset("lite", "lo", "channel_constant", seven_classes=True)).describe() == (
+        "preset lite, head center, fusion lo, 7 classes")
+
+
 def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
     from lirafusion.zoo import schedule
 
@@ -145,6 +201,22 @@ def test_publish_takes_the_new_names_and_only_their_own_runs(tmp_path):
     assert checkpoint_dir(by_name("centerpoint_7"), publish(seven, "centerpoint_7", zoo=tmp_path / "zoo").parent)
     assert checkpoint_dir(by_name("lo"), publish(run, "lo", zoo=tmp_path / "zoo").parent)
     assert checkpoint_dir(by_name("trans_lo"), tmp_path / "zoo") is None
+    # The zoo now holds tiny models: a model of another preset is refused, whatever its variant.
+    other = _finished_run(tmp_path / "run_lite", preset("lite", "lo"))
+    with pytest.raises(ValueError, match="the run is a lite model; the zoo .* holds tiny models"):
+        publish(other, "lo", zoo=tmp_path / "zoo", seed=1)
+    assert not (tmp_path / "zoo" / "lo" / "seed1").exists()
+
+
+def test_publish_refuses_a_model_whose_preset_is_not_the_committed_zoos(tmp_path, monkeypatch):
+    from lirafusion.zoo import store
+
+    monkeypatch.setattr(store, "ZOO_DIR", tmp_path / "zoo")  # stands in for assets/zoo: its preset is ZOO_PRESET
+    assert store.zoo_preset(tmp_path / "zoo") == store.ZOO_PRESET == "lite"
+    run = _finished_run(tmp_path / "run", preset("tiny", "lo"))
+    with pytest.raises(ValueError, match="the run is a tiny model; the zoo .* holds lite models"):
+        publish(run, "lo", zoo=tmp_path / "zoo", seed=1)
+    assert not (tmp_path / "zoo").exists()
 
 
 def test_eval_reproduces_published_metrics(tmp_path, monkeypatch):

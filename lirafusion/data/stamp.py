@@ -7,15 +7,19 @@ nuScenes) has no stamp.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from lirafusion.errors import DataFileError
+from lirafusion.files import read_json
 
 STAMP_NAME = "lirafusion_sim.json"
 
 
 def read_stamp(dataroot: Path) -> dict | None:
-    """The folder's stamp, None where it has none or it is unreadable."""
+    """The folder's stamp, None where it has none or it is unreadable (not a JSON object, not a regular file):
+    a folder with a damaged stamp is then treated as one the simulator did not write."""
     try:
-        return json.loads((Path(dataroot) / STAMP_NAME).read_text())
-    except (OSError, json.JSONDecodeError):
+        stamp = read_json(Path(dataroot) / STAMP_NAME, "dataset stamp")
+    except DataFileError:
         return None
+    return stamp if isinstance(stamp, dict) else None

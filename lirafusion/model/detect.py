@@ -1,6 +1,6 @@
 """Detection on your own point files or on one dataset sample (`main.py detect`): the sweeps put
-together by the loader's own code (`lirafusion/data/sweeps.py`), a zoo checkpoint picked for them,
-the boxes written.
+together by the loader's own code (`lirafusion/data/sweeps.py`), the boxes written (which zoo checkpoint
+runs without --checkpoint is `lirafusion.zoo.store.default_checkpoint`).
 
 Files. The newest LiDAR sweep is the keyframe: its sensor frame is the frame the model works in and
 the boxes come back in. A sweep's time is the "timestamp" of its --poses entry, else the number that
@@ -34,16 +34,16 @@ from lirafusion.data.calibration import load_calibration_json, standard_mounts
 from lirafusion.data.drive import Pose
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.nuscenes_frames import NuScenesFrames
-from lirafusion.data.pointfiles import RadarFilter
+from lirafusion.data.pointfiles import RADAR_CAP, RadarFilter, lidar_bin_points
+from lirafusion.data.pose_json import MAX_EGO_TRANSLATION_M, MAX_TIMESTAMP_US, pose_from_json, timestamp_us
 from lirafusion.data.schema import LIDAR, RADAR
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.sweeps import KeyframeReference, SweepFile, assemble_lidar, assemble_radar
 from lirafusion.errors import DataFileError, LiraFusionError
-from lirafusion.files import read_json
+from lirafusion.files import check_input, read_json
 from lirafusion.geometry import lwh_to_wlh, transform_matrix
 from lirafusion.model.detector import Detections
 from lirafusion.model.inputs import Batch, crop_to_range
-from lirafusion.zoo.store import default_checkpoint  # noqa: F401  (main.py detect's model without --checkpoint)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,9 @@ LIDAR_SUFFIX = ".pcd.bin"
 RADAR_SUFFIX = ".pcd"
 # nuScenes names a sweep <log>__<CHANNEL>__<timestamp µs>.pcd(.bin): the number before the suffix.
 NAME_TIMESTAMP = re.compile(r"_(\d+)\.pcd(?:\.bin)?$")
+# The widest spread of sweep times one frame may have: the model is trained on sweeps within ~0.5 s
+# (9 older LiDAR sweeps at 20 Hz); seconds further the dt column is far outside anything it saw.
+MAX_SWEEP_SPAN_S = 5.0
 
 
 class UsageError(LiraFusionError):
@@ -148,17 +151,12 @@ def radar_files(values: list[str]) -> dict[str, list[Path]]:
     return {ch: expand_files(paths, RADAR_SUFFIX, "radar") for ch, paths in grouped.items()}
 
 
-def _number_list(rec: dict, key: str, n: int, source: Path, name: str) -> list[float]:
-    v = rec.get(key)
-    if not isinstance(v, list) or len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        raise DataFileError(source, f"entry {name!r}: {key!r} must be a list of {n} numbers, got {v!r}")
-    return v
-
-
 def read_poses(path: Path) -> EgoPoses:
     """A --poses JSON: {file name: {"translation": [x, y, z], "rotation": [w, x, y, z], "timestamp": µs}}
-    (timestamp optional); a key's folders are ignored, so nuScenes' `filename` works as a key."""
-    raw = read_json(path, "poses file")
+    (timestamp optional); a key's folders are ignored, so nuScenes' `filename` works as a key. Every
+    number is checked before any work (`lirafusion/data/pose_json.py`): finite, a unit quaternion,
+    timestamps in range."""
+    raw = read_json(path, "poses file", unique_keys=True)
     if not isinstance(raw, dict):
         raise DataFileError(path, "poses must be a JSON object {file name: {translation, rotation, timestamp}}")
     entries: dict[str, EgoPose] = {}
@@ -168,19 +166,21 @@ def read_poses(path: Path) -> EgoPoses:
             raise DataFileError(path, f"entry {key!r} must be an object with translation, rotation (w x y z), timestamp")
         if name in entries:
             raise DataFileError(path, f"two entries for the file name {name}")
+        where = f"entry {key!r}:"
         stamp = rec.get("timestamp")
-        if stamp is not None and (not isinstance(stamp, int) or isinstance(stamp, bool)):
-            raise DataFileError(path, f"entry {key!r}: timestamp must be a whole number of µs, got {stamp!r}")
-        pose = Pose(_number_list(rec, "translation", 3, path, key), _number_list(rec, "rotation", 4, path, key))
-        if not np.linalg.norm(pose.rotation) > 0:
-            raise DataFileError(path, f"entry {key!r}: rotation is not a quaternion (w x y z), got {rec['rotation']}")
-        entries[name] = EgoPose(pose, stamp)
+        stamp = None if stamp is None else timestamp_us(path, where, stamp)
+        entries[name] = EgoPose(pose_from_json(path, where, rec, MAX_EGO_TRANSLATION_M), stamp)
     return EgoPoses(path, entries)
 
 
 def name_timestamp(path: Path) -> int | None:
     m = NAME_TIMESTAMP.search(path.name)
-    return int(m.group(1)) if m else None
+    if not m:
+        return None
+    stamp = int(m.group(1))
+    if stamp >= MAX_TIMESTAMP_US:
+        raise UsageError(f"{path}: the timestamp {m.group(1)} in its name is out of range: µs since 1970, below 2^53")
+    return stamp
 
 
 def order_sweeps(paths: list[Path], poses: EgoPoses | None, what: str) -> list[TimedFile]:
@@ -200,7 +200,42 @@ def order_sweeps(paths: list[Path], poses: EgoPoses | None, what: str) -> list[T
     for a, b in pairwise(files):
         if a.timestamp_us == b.timestamp_us:
             raise UsageError(f"{a.path} and {b.path}: the same timestamp {a.timestamp_us}")
+    _check_span(files[0], files[-1], what)
     return files
+
+
+def _check_span(a: TimedFile, b: TimedFile, what: str) -> None:
+    if a.timestamp_us is None or b.timestamp_us is None:
+        return
+    span = abs(a.timestamp_us - b.timestamp_us) * 1e-6
+    if span > MAX_SWEEP_SPAN_S:
+        raise UsageError(f"{a.path} and {b.path}: {what} sweeps {span:.6g} s apart; the sweeps of one frame lie "
+                         f"within {MAX_SWEEP_SPAN_S:g} s (nuScenes' are ~0.5 s); check their timestamps")
+
+
+def check_radar_times(lidar: list[TimedFile], radar: dict[str, list[TimedFile]]) -> None:
+    """Each radar channel's newest sweep within MAX_SWEEP_SPAN_S of the LiDAR keyframe (both timed)."""
+    for ch, files in radar.items():
+        _check_span(lidar[0], files[0], f"the LiDAR keyframe and {ch}'s newest")
+
+
+def check_files(lidar: list[TimedFile], radar: dict[str, list[TimedFile]], poses: EgoPoses | None,
+                calibrations: dict[str, Path]) -> None:
+    """Everything `assemble_files` will read, checked before the model loads: each point file is a
+    regular file within its cap (a LiDAR file of whole points), each sweep has its --poses entry, each
+    calibration is a valid mount, and each radar channel's newest sweep lies near the LiDAR keyframe."""
+    for f in lidar:
+        if lidar_bin_points(f.path) == 0:
+            log.warning("%s: empty LiDAR file (no points); expect no boxes from it", f.path)
+    for files in radar.values():
+        for f in files:
+            check_input(f.path, "radar file", RADAR_CAP)
+    if poses is not None:
+        for f in [*lidar, *(f for files in radar.values() for f in files)]:
+            poses.get(f.path)
+    for path in calibrations.values():
+        load_calibration_json(path)
+    check_radar_times(lidar, radar)
 
 
 def _mount(channel: str, calibrations: dict[str, Path]) -> np.ndarray:

@@ -47,7 +47,7 @@ from lirafusion.zoo import schedule, store, variants
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parent.parent.parent
 QUEUE_FILE = schedule.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
 STUDY_PREFIX = "study-"
