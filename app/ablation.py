@@ -161,24 +161,27 @@ def _fmt(v: float | None, digits: int = 3) -> str:
 
 _HEAD_NAMES = {"center": "CenterHead", "trans": "TransHead"}
 RADAR_OFF_MARK = "†"  # marks a radar-off row of a model trained with radar in every frame
+RADAR_OFF_MARK_ASCII = "*"  # the chart's (OpenCV's font has ASCII only)
 
 
-def short_label(settings: ModelSettings) -> str:
+def short_label(settings: ModelSettings, ascii_only: bool = False) -> str:
     """A row's name in the narrow tables and the chart: `full_cs +r`, `full_cs −r`, `lo`."""
     s = settings.canonical()
     if not s.fusion.uses_radar:
         return s.variant.name
-    return f"{s.variant.name} {'+r' if s.radar else '−r'}"
+    off = "-r" if ascii_only else "−r"
+    return f"{s.variant.name} {'+r' if s.radar else off}"
 
 
 def _trained_with_radar_dropout(settings: ModelSettings) -> bool:
     return "--radar-dropout" in settings.variant.train_args
 
 
-def _row_name(r: AblationRow) -> str:
+def _row_name(r: AblationRow, ascii_only: bool = False) -> str:
     s = r.settings
-    mark = RADAR_OFF_MARK if s.fusion.uses_radar and not s.radar and not _trained_with_radar_dropout(s) else ""
-    return f"{short_label(s)}{mark}"
+    marked = s.fusion.uses_radar and not s.radar and not _trained_with_radar_dropout(s)
+    mark = (RADAR_OFF_MARK_ASCII if ascii_only else RADAR_OFF_MARK) if marked else ""
+    return f"{short_label(s, ascii_only)}{mark}"
 
 
 def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = (), preset: str = "") -> str:
@@ -221,9 +224,10 @@ def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = (), pre
     tables = sorted({r.paper.table for r in status.rows if r.paper is not None}, key=_ROMAN.index)
     heads = sorted({_HEAD_NAMES.get(r.settings.head.value, r.settings.head.value) for r in status.rows})
     if tables:
-        quoted = ", ".join(f"{t} ({_TABLE_HEADS[t]})" for t in tables)
-        lines += ["", f"*Paper rows: Table{'s' if len(tables) > 1 else ''} {quoted}: the paper's TransHead (FUTR3D) "
-                      "models, full size, trained and evaluated on real nuScenes (val), radar on. Our rows: the app's "
+        heads_quoted = sorted({_TABLE_HEADS[t] for t in tables})
+        lines += ["", f"*Paper rows: Table{'s' if len(tables) > 1 else ''} {', '.join(tables)}: the paper's "
+                      f"{' / '.join(heads_quoted)} models, full size, trained and evaluated on real nuScenes (val), "
+                      "radar on. Our rows: the app's "
                       f"{' / '.join(heads)} models{f' ({preset} preset)' if preset else ''} on this scene's "
                       f"{status.frames_total // max(len(status.rows), 1)} keyframes (the simulator's data unless "
                       "`--dataroot` names real nuScenes). Other data, head and size: compare the order of the rows, "
@@ -277,7 +281,9 @@ def ablation_chart(status: AblationStatus, width: int = CHART_WIDTH_PX) -> np.nd
     """(H, W, 3) uint8 RGB, one row per setting: our mAP and NDS as horizontal bars on an axis scaled to our
     values, and the paper's on an axis of their own (its values are 5-20 times ours), so neither is a sliver."""
     rows = status.rows
-    label_w, gap, top, bottom = 96, 18, 44, 22
+    names = [_row_name(r, ascii_only=True) for r in rows]
+    label_w = 8 + max((cv2.getTextSize(n, _FONT, 0.36, 1)[0][0] for n in names), default=60)
+    gap, top, bottom = 18, 44, 22
     h = top + max(len(rows), 1) * CHART_ROW_PX + bottom
     img = np.full((h, width, 3), 255, np.uint8)
     ours = [v for r in rows if r.metrics is not None for v in (r.metrics.mean_ap, r.metrics.nds) if not math.isnan(v)]
@@ -301,7 +307,7 @@ def ablation_chart(status: AblationStatus, width: int = CHART_WIDTH_PX) -> np.nd
     bar_h = (CHART_ROW_PX - 6) // 2
     for i, r in enumerate(rows):
         y = top + i * CHART_ROW_PX + 3
-        cv2.putText(img, _row_name(r), (4, y + bar_h + 4), _FONT, 0.36, _TEXT, 1, cv2.LINE_AA)
+        cv2.putText(img, names[i], (4, y + bar_h + 4), _FONT, 0.36, _TEXT, 1, cv2.LINE_AA)
         for (x0, x1), vmax, vals in ((ax, ours_max, (r.metrics.mean_ap, r.metrics.nds) if r.metrics else None),
                                      (px, paper_max, (r.paper.mean_ap, r.paper.nds) if r.paper and has_paper else None)):
             if vals is None:

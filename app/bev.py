@@ -128,24 +128,28 @@ def draw_ego(img: np.ndarray, view: BevView, frame: Frame) -> None:
 
 def draw_metres(img: np.ndarray, view: BevView) -> None:
     """Ticks every TICK_STEP_M along the bottom and left edges, labelled in metres from the LiDAR origin
-    (x along the bottom, y up the left), and a SCALE_BAR_M scale bar in the bottom-right corner."""
+    (x along the bottom, y up the left; the unit in the bottom-left corner), and a SCALE_BAR_M scale bar in
+    the bottom-right corner. Labels too near a corner are left out, so none overlaps another."""
     n = int(view.extent_m // TICK_STEP_M)
-    h = img.shape[0]
+    h, w = img.shape[:2]
+    margin_px = 28  # no label this near a corner: the unit, the title and the scale bar live there
     for k in range(-n, n + 1):
         v = k * TICK_STEP_M
         col, row = view.to_pixels(np.array([[v, v]]))[0]
         c, r = int(round(col)), int(round(row))
         cv2.line(img, (c, h - 1), (c, h - 8), MARK_COLOR, 1)
         cv2.line(img, (0, r), (7, r), MARK_COLOR, 1)
-        if k:
-            text = f"{v:+.0f}"
-            tw = cv2.getTextSize(text, FONT, 0.35, 1)[0][0]
+        if not k:
+            continue
+        text = f"{v:+.0f}"
+        tw = cv2.getTextSize(text, FONT, 0.35, 1)[0][0]
+        if margin_px <= c - tw // 2 and c + tw // 2 <= w - margin_px:
             cv2.putText(img, text, (c - tw // 2, h - 11), FONT, 0.35, MARK_COLOR, 1, cv2.LINE_AA)
+        if margin_px <= r <= h - margin_px:
             cv2.putText(img, text, (10, r + 4), FONT, 0.35, MARK_COLOR, 1, cv2.LINE_AA)
-    cv2.putText(img, "x m", (img.shape[1] - 120, h - 11), FONT, 0.35, MARK_COLOR, 1, cv2.LINE_AA)
-    cv2.putText(img, "y m", (10, 40), FONT, 0.35, MARK_COLOR, 1, cv2.LINE_AA)
+    cv2.putText(img, "m", (4, h - 11), FONT, 0.4, MARK_COLOR, 1, cv2.LINE_AA)
     bar = int(round(SCALE_BAR_M / view.m_per_px))
-    x1, y = img.shape[1] - 12, h - 30
+    x1, y = w - 12, h - 30
     cv2.line(img, (x1 - bar, y), (x1, y), MARK_COLOR, 3)
     for x in (x1 - bar, x1):
         cv2.line(img, (x, y - 5), (x, y + 5), MARK_COLOR, 1)

@@ -29,7 +29,8 @@ COLORBAR_WIDTH_PX = 60
 TEXT_COLOR = (20, 20, 20)
 TICK_STEP_M = 10.0
 AXIS_MARGIN_PX = (30, 18)  # (left, bottom) margin of the labelled panel axes
-LABEL_STEP_M = 20.0  # axis labels every 20 m (ticks every 10 m)
+LABEL_STEP_M = 20.0  # axis labels every 20 m (ticks every 10 m) on maps wider than LABEL_STEP_SPAN_M
+LABEL_STEP_SPAN_M = 60.0  # narrower maps (the tiny preset's 25.6 m) get a label on every tick
 FORWARD_ARROW_FRACTION = 0.12  # the forward arrow's length, as a fraction of the map's width
 MARK_COLOR = (255, 255, 255)  # ego dot and arrow: white with a black outline, visible on every viridis colour
 OUTLINE_COLOR = (0, 0, 0)
@@ -100,16 +101,18 @@ def with_axes(img: np.ndarray, geometry: MapGeometry | None) -> np.ndarray:
     h, w = img.shape[:2]
     out = np.full((h + bottom, w + left, 3), 255, np.uint8)
     out[:h, left:] = img
-    for x in geometry.ticks(0, LABEL_STEP_M):
+    span = max(geometry.x_range[1] - geometry.x_range[0], geometry.y_range[1] - geometry.y_range[0])
+    step = LABEL_STEP_M if span > LABEL_STEP_SPAN_M else TICK_STEP_M
+    for x in geometry.ticks(0, step):
         c = left + _ipt(geometry.to_pixels([[x, 0.0]], (h, w))[0])[0]
         cv2.line(out, (c, h), (c, h + 4), TEXT_COLOR, 1)
-        text = f"{x:.0f}"
+        text = f"{x + 0.0:.0f}"  # + 0.0: no "-0"
         tw = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.33, 1)[0][0]
         _put_text(out, text, (min(max(c - tw // 2, left), w + left - tw), h + 14), 0.33)
-    for y in geometry.ticks(1, LABEL_STEP_M):
+    for y in geometry.ticks(1, step):
         r = _ipt(geometry.to_pixels([[0.0, y]], (h, w))[0])[1]
         cv2.line(out, (left - 4, r), (left, r), TEXT_COLOR, 1)
-        _put_text(out, f"{y:.0f}", (1, min(max(r + 4, 9), h - 1)), 0.33)
+        _put_text(out, f"{y + 0.0:.0f}", (1, min(max(r + 4, 9), h - 1)), 0.33)
     _put_text(out, "m", (3, h + 14), 0.33)
     return out
 

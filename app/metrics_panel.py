@@ -323,7 +323,7 @@ def normalisation_note(m: SceneMetrics | None = None) -> str:
         ceiling = (f" This scene has {len(m.classes_present)} of {m.num_classes} classes, so mAP is at most "
                    f"{m.ceiling:.2f}.")
     return ("mAP / NDS: the devkit's policy, a class absent from the scene counts as AP 0 (and TP errors 1)." + ceiling
-            + " mAP by distance band and *mAP present* average the classes present (in the band) only.")
+            + " mAP by distance band and \"mAP present\" average the classes present (in the band) only.")
 
 
 class SceneMetricsCache:

@@ -314,7 +314,10 @@ def test_ablation_fills_every_variant_and_a_row_switches_the_viewer(session, ctx
     # The panel: a row per setting, the chart, a full progress bar.
     session._on_ablation_change()
     md = session.panels.ablation.table.content
-    assert md.count("\n| ") == 1 + 11 and "| lo | – |" in md and "| full_cc | off |" in md
+    # Two narrow tables (ours beside the paper's, then by distance band): a header and 11 rows each.
+    assert md.count("\n| ") == 2 * (1 + 11) and "| lo | " in md and "| full_cc −r† | " in md
+    assert "| setting | mAP | NDS | paper mAP | paper NDS |" in md and "| setting | mAP present | 0-20m |" in md
+    assert "counts as AP 0" in md and "TransHead" in md and "no radar dropout" in md
     assert session.panels.ablation.progress.value == pytest.approx(100.0)
     assert session.panels.ablation.chart.visible and session.panels.ablation.chart.image.shape[2] == 3
     # "Show this variant": the viewer switches to the row's setting, widgets included.
@@ -325,8 +328,15 @@ def test_ablation_fills_every_variant_and_a_row_switches_the_viewer(session, ctx
     assert (m.radar.value, m.fusion.value, m.gate.value) == (False, "middle", "channel_constant")
     assert session.controller.wait_for_predictions(WAIT_S)
     assert session.controller.shown(Slot.A).model_name.startswith("tiny/middle_cc")
+    # Unticked: the finished rows stay (cached), the table says live updating is off; ticked again, nothing reruns.
     session.on_ablation_live(False)
-    assert session.ablation.status().scene is None
+    st = session.ablation.status()
+    assert st.paused and not st.running and all(r.metrics is not None for r in st.rows)
+    md = ablation_markdown(st)
+    assert "live updating off, 11 of 11 rows kept" in md and md.count("\n| ") == 2 * (1 + 11)
+    runs = ctx.worker.runs
+    session.on_ablation_live(True)
+    assert session.ablation.wait(WAIT_S) and ctx.worker.runs == runs and not session.ablation.status().paused
 
 
 def test_ablation_follows_the_scene_and_yields_to_toggles(ctx):
@@ -363,4 +373,21 @@ def test_paper_numbers_come_from_the_paper_tables():
     assert cp7.table == "II" and cp7.nds == pytest.approx(TABLE_II.row("CenterPoint-7").values["NDS"] / 100)
     assert paper_numbers(ModelSettings(True, FusionMode.QUERY, head=HeadKind.TRANS)) is None  # not quoted
     empty = AblationStatus("s", (), 0, 0, True)
-    assert ablation_chart(empty).shape == (300, 560, 3) and "scene s" in ablation_markdown(empty)
+    assert ablation_chart(empty).shape[1:] == (560, 3) and "scene s" in ablation_markdown(empty)
+
+
+def test_the_chart_scales_to_the_data_and_gives_the_paper_its_own_axis():
+    from app.ablation import AblationRow, RowState, nice_max
+    from app.metrics_panel import SceneMetrics
+
+    assert [nice_max(v) for v in (0.13, 0.2, 0.667, 0.03, 0.0)] == [0.2, 0.2, 1.0, 0.05, 1.0]
+    full = ModelSettings(True, FusionMode.FULL, GateMode.CHANNEL_SPECIFIC).canonical()
+    m = SceneMetrics(0.05, 0.10, 3, "")
+    st = AblationStatus("s", (AblationRow(full, RowState.DONE, m, None, paper_numbers(full), 3),), 3, 3, False)
+    img = ablation_chart(st).astype(int)[30:]  # below the legend
+    blue = (np.abs(img - np.array([0, 114, 178])).sum(axis=2) < 30).any(axis=0).nonzero()[0]
+    # Two blue (mAP) bars: ours on an axis ending at 0.2 (0.05 a quarter of it), the paper's on 0..1.
+    runs = np.split(blue, np.flatnonzero(np.diff(blue) > 1) + 1)
+    assert len(runs) == 2
+    ours, paper = (len(r) for r in runs)
+    assert ours > 0.2 * paper  # 0.05 on a 0..1 axis would be a twelfth of the paper's 0.601 bar

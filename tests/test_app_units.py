@@ -191,16 +191,18 @@ def test_gate_images():
 
 def test_metrics_rows_render_as_markdown_and_text():
     nan = math.nan
-    table = FrameTable(2.0, 0.3, (ClassRow("car", 2, 1, 0, 0.5, 0.21, 0.4), ClassRow("pedestrian", 0, 3, 1, nan, nan, nan)),
-                       ClassRow("all", 2, 4, 1, 0.25, 0.21, 0.4))
+    table = FrameTable(2.0, 0.3, (ClassRow("car", 2, 1, 0, 0.5, 0.21, 0.4, 3.0), ClassRow("pedestrian", 0, 3, 1, nan, nan, nan)),
+                       ClassRow("all", 2, 4, 1, 0.25, 0.21, 0.4, 3.0))
     s = FrameSummary("tiny/full_cs (random init, seed 0)", "full_cs, radar OFF", table, None,
                      (LatencyRow("voxelize", 1.26), LatencyRow("decode", 2.0)), 3.26, 1000, 0)
     md = summary_markdown(s)
-    assert "| car | 2 | 1 | 0 | 0.500 | 0.21 | 0.40 |" in md and "| pedestrian | 0 | 3 | 1 | – |" in md
+    assert "| class | TP | FP | FN | AP | ATE m | AOE rad | AVE m/s |" in md
+    assert "| car | 2 | 1 | 0 | 0.500 | 0.21 | 3.00 | 0.40 |" in md and "| pedestrian | 0 | 3 | 1 | – |" in md
     assert "| voxelize | 1.3 |" in md and "| **total** | **3.3** |" in md
     assert md.endswith("model input: 1000 LiDAR, 0 radar points")
     text = summary_text(s)
     assert "TP 2  FP 4  FN 1" in text and "frame AP 0.250" in text and "voxelize: 1.3" in text
+    assert "AOE 3.00 rad" in text and "no matched boxes" in text
     assert "|" not in text and "*" not in text and text.endswith("model input: 1000 LiDAR, 0 radar points")
     failed = summary_markdown(FrameSummary("m", "lo", None, "per-frame metrics failed: boom", (), 0.0, 1, 0))
     assert "per-frame metrics failed: boom" in failed
