@@ -1,6 +1,9 @@
 """`main.py queue`: train the zoo's run list (assets/zoo_queue.txt), a few runs side by side, resumable.
 
-    python main.py queue [--file assets/zoo_queue.txt] [--parallel 2] [--threads 1] [--commit] [--status]
+    python main.py queue [--file assets/zoo_queue.txt] [--parallel 2] [--threads 1] [--commit]
+    python main.py queue --status     where each run stands, its measured and estimated core-minutes, the total left
+    python main.py queue --pause      stop the runs training now (SIGSTOP to each run's process group) ...
+    python main.py queue --resume     ... and let them go on (SIGCONT): no epoch is lost
 
 The convergence study first (`study <variant>` lines: lo and full_cs, epoch by epoch until flat), then
 every `<variant> <seed>` line at the schedule the study picked (lirafusion/zoo/queue.py). Start it again
@@ -12,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from commands.args import positive_int
+from commands.args import non_negative_int, positive_int
 from lirafusion.zoo.schedule import QUEUE_FILE
 
 
@@ -22,19 +25,29 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--file", type=Path, default=QUEUE_FILE, help="the run list (default: %(default)s)")
     p.add_argument("--parallel", type=positive_int, default=2, help="runs side by side (default 2: one a core here)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads of each run (default 1)")
-    p.add_argument("--workers", type=int, default=1, help="data-loading workers of each run (default 1)")
+    p.add_argument("--workers", type=non_negative_int, default=1, help="data-loading workers of each run (default 1)")
     p.add_argument("--commit", action="store_true",
                    help="git-commit each published run and each study epoch's curves, path by path")
     p.add_argument("--runs", type=Path, help="run folders' parent (default: runs/ in the repository)")
     p.add_argument("--train-args", default="", help="appended to every `main.py train`, e.g. \"--dataroot DIR\"")
-    p.add_argument("--status", action="store_true", help="print where each run stands and exit")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--status", action="store_true",
+                      help="print where each run stands, its measured and estimated core-minutes, and exit")
+    what.add_argument("--pause", action="store_true",
+                      help="stop every run training now (by the queue's pid files beside its locks) and exit")
+    what.add_argument("--resume", action="store_true", help="let the paused runs go on, and exit")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from lirafusion.zoo.queue import RUNS_DIR, load_queue
+    from lirafusion.zoo.queue import RUNS_DIR, load_queue, signal_runs
     from lirafusion.zoo.schedule import STUDY_FILE
 
+    if args.pause or args.resume:
+        names = signal_runs(args.runs or RUNS_DIR, pause=args.pause)
+        verb = "paused" if args.pause else "resumed"
+        print(f"{verb} {len(names)} run(s)" + (f": {', '.join(names)}" if names else " (none is training)"))
+        return 0
     queue = load_queue(args.file, parallel=args.parallel, threads=args.threads, workers=args.workers,
                        commit=args.commit, curves_png=STUDY_FILE.parent / "curves.png",
                        runs_dir=args.runs or RUNS_DIR, extra_args=args.train_args)

@@ -15,7 +15,6 @@ numbers; `--fresh` recomputes every variant, `--fresh NAME ...` those named. Lat
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 from pathlib import Path
@@ -28,7 +27,8 @@ from commands.args import (
     positive_int,
     resolve_dataset,
 )
-from lirafusion.files import atomic_write_json, atomic_write_text
+from lirafusion.errors import DataFileError
+from lirafusion.files import atomic_write_json, atomic_write_text, read_json
 from lirafusion.zoo.store import ZOO_DIR
 from lirafusion.zoo.variants import KNOWN_VARIANTS
 
@@ -61,7 +61,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from lirafusion.zoo.report import build_report, write_nds_chart
+    from lirafusion.zoo.report import FRESH_HINT, build_report, check_previous, write_nds_chart
 
     previous_path = args.out.with_suffix(".json")
     if previous_path == args.out:
@@ -73,14 +73,16 @@ def run(args: argparse.Namespace) -> int:
     for name in args.fresh or ():  # a misspelt name would otherwise be ignored, after a long report
         if name not in {v.name for v in KNOWN_VARIANTS}:
             raise BadInput(f"--fresh {name}: not a zoo variant; variants are {[v.name for v in KNOWN_VARIANTS]}")
+    previous = None
+    if args.fresh != [] and previous_path.exists():  # checked before the (long) evaluation
+        try:
+            doc = read_json(previous_path, "previous report")
+        except DataFileError as e:
+            raise DataFileError(previous_path, e.problem + FRESH_HINT) from None
+        previous = check_previous(doc, previous_path)
     dataroot, version = resolve_dataset(args.dataroot, args.version, REPORT_DATASET)
     torch.set_num_threads(args.threads)
-    previous = None
-    if args.fresh != [] and previous_path.exists():
-        try:
-            previous = json.loads(previous_path.read_text())
-        except (json.JSONDecodeError, RecursionError):
-            log.warning("%s: unreadable previous report; evaluating every variant", previous_path)
+
     def link(path: Path) -> str:  # relative to the report, as Markdown resolves it
         return Path(os.path.relpath(path.resolve(), args.out.parent.resolve())).as_posix()
 

@@ -36,7 +36,7 @@ def test_run_list_is_read_in_order_and_bad_lines_name_the_line(tmp_path):
         with pytest.raises(DataFileError, match=why) as e:
             read_queue(f)
         assert str(f) in str(e.value)
-    with pytest.raises(DataFileError, match="unreadable"):
+    with pytest.raises(DataFileError, match="queue file does not exist"):
         read_queue(tmp_path / "missing.txt")
 
 
@@ -65,7 +65,7 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
              "--train-split mini_train --val-split mini_val")
     queue = load_queue(queue_file, runs_dir=tmp_path / "runs", zoo_dir=zoo_dir, study_file=study_file, rule=rule,
                        preset="tiny", parallel=2, workers=0, extra_args=extra)
-    assert queue.status()[1].split()[1:] == ["waits", "for", "the", "convergence", "study"]
+    assert queue.run_status(queue.runs[1]).where == "waits for the convergence study"
     assert queue.run() == 0
 
     study = json.loads(study_file.read_text())
@@ -87,7 +87,10 @@ def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_pa
         assert train["step"]["decay_epochs"] == [2] and train["lr"] == 5e-4
     assert store.seed_dirs(variants.variant_named("middle_cc"), zoo_dir).keys() == {1}
     # Started again, it finds everything done and trains nothing.
-    assert queue.run() == 0 and all(line.endswith("published") for line in queue.status())
+    assert queue.run() == 0 and all(queue.run_status(r).where == "published" for r in queue.runs)
+    lines = queue.status()  # each published run's cost measured from its log, nothing left
+    assert all(" published " in line and "measured " in line and "left" not in line for line in lines[:2])
+    assert lines[2].startswith("total left: est. 0 core-min")
     # On another machine (no runs/ folders), what is published is not trained again, the study included.
     shutil.rmtree(runs)
     assert all(queue.next_command(r) is None for r in queue.runs)

@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import json
 import logging
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -37,13 +39,15 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
+import torch
+
 from lirafusion.errors import DataFileError, LiraFusionError, RunFolderError
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
-from lirafusion.files import atomic_write_json
+from lirafusion.files import TEXT_CAP, atomic_write_json, read_json, read_text
 from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
-from lirafusion.train import load_state
-from lirafusion.zoo import schedule, store, variants
+from lirafusion.train import device_name, load_state
+from lirafusion.zoo import costs, schedule, store, variants
 
 log = logging.getLogger(__name__)
 
@@ -87,12 +91,15 @@ class QueuedRun:
         return f"{STUDY_PREFIX}{self.variant.name}" if self.study else schedule.run_name(self.variant, self.seed)
 
 
+# The seeds `main.py train --seed` takes (numpy, torch and the data order all take them).
+MAX_SEED = 2**31 - 1
+
+
 def read_queue(path: Path) -> list[QueuedRun]:
-    """The runs a queue file lists, in order; a bad line is an error naming the file and the line."""
-    try:
-        text = Path(path).read_text()
-    except OSError as e:
-        raise DataFileError(Path(path), f"unreadable queue file ({e.strerror or e})") from None
+    """The runs a queue file lists, in order; a bad line is an error naming the file and the line. The file is
+    read through the bounded opener (`lirafusion.files`): a FIFO, a device or a folder is refused unread, and
+    so is a file that is not UTF-8 or lists no run."""
+    text = read_text(path, "queue file", TEXT_CAP)
     runs: list[QueuedRun] = []
     for n, raw in enumerate(text.splitlines(), 1):
         words = raw.split("#", 1)[0].split()
@@ -106,8 +113,10 @@ def read_queue(path: Path) -> list[QueuedRun]:
                 if run.variant.train_args or run.variant.seven_classes:
                     raise ValueError("a study run is one of the plain 10-class variants (no extra training flags)")
             else:
-                if not words[1].isdigit():
+                if not (words[1].isascii() and words[1].isdigit()):
                     raise ValueError(f"seed {words[1]!r} is not a non-negative integer")
+                if int(words[1]) > MAX_SEED:
+                    raise ValueError(f"seed {words[1]} is out of range (0 .. {MAX_SEED})")
                 run = QueuedRun(variants.variant_named(words[0]), int(words[1]), False, n)
         except ValueError as e:
             raise DataFileError(Path(path), f"line {n}: {raw.strip()!r}: {e}") from None
@@ -116,6 +125,8 @@ def read_queue(path: Path) -> list[QueuedRun]:
         if not run.study and run.seed == 0 and any(r.study and r.variant == run.variant for r in runs):
             raise DataFileError(Path(path), f"line {n}: seed 0 of {run.variant.name} is its study run's")
         runs.append(run)
+    if not runs:
+        raise DataFileError(Path(path), "queue file lists no runs (one `<variant> <seed>` or `study <variant>` a line)")
     return runs
 
 
@@ -306,8 +317,86 @@ def _spawn(run: QueuedRun, command: str, runs_dir: Path, threads: int, lock: int
     with open(out, "ab") as f:
         f.write(f"\n==== {datetime.now(UTC):%Y-%m-%d %H:%M:%S} {command}\n".encode())
         # The child inherits the lock: a queue stopped without its runs leaves them locked while they train.
-        process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT, pass_fds=(lock,))
+        # Its own process group (with its data-loading workers): `queue --pause` stops the group, nothing else.
+        process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT, pass_fds=(lock,),
+                                   start_new_session=True)
+    write_pid_file(runs_dir, run.name, process.pid, argv)
     return Job(run, command, process, time.monotonic(), out, lock)
+
+
+# ----- pausing the runs (`main.py queue --pause` / `--resume`) --------------------------------------
+
+
+def _locks(runs_dir: Path) -> Path:
+    return Path(runs_dir) / "locks"
+
+
+def pid_path(runs_dir: Path, name: str) -> Path:
+    """A running run's process group and command, beside its lock (runs/locks/<run>.pid)."""
+    return _locks(runs_dir) / f"{name}.pid"
+
+
+def write_pid_file(runs_dir: Path, name: str, pgid: int, argv: list[str]) -> None:
+    atomic_write_json(pid_path(runs_dir, name), {"pgid": pgid, "argv": list(argv)})
+
+
+@dataclass(frozen=True)
+class RunningRun:
+    name: str
+    pgid: int  # its process group: the training process and its data-loading workers
+
+
+def _lock_held(runs_dir: Path, name: str) -> bool:
+    fd = run_lock(runs_dir, name)
+    if fd is None:
+        return True
+    os.close(fd)
+    return False
+
+
+def _cmdline(pid: int) -> list[str] | None:
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return None
+    return raw.decode(errors="replace").split("\0")[:-1]
+
+
+def running_runs(runs_dir: Path) -> list[RunningRun]:
+    """The runs training now, by their pid files: only those whose run lock is held and whose process still
+    runs the recorded command (a stale file, or a pid the system gave to another program, is never signalled)."""
+    locks = _locks(runs_dir)
+    if not locks.is_dir():
+        return []
+    out = []
+    for p in sorted(locks.glob("*.pid")):
+        name = p.name.removesuffix(".pid")
+        try:
+            doc = read_json(p, "run pid file")
+            pgid, argv = doc["pgid"], doc["argv"]
+            if not isinstance(pgid, int) or isinstance(pgid, bool) or pgid <= 1 or not isinstance(argv, list):
+                raise ValueError("pgid / argv of the wrong kind")
+        except (LiraFusionError, KeyError, TypeError, ValueError) as e:
+            log.warning("queue: %s: not a run's pid file (%s); skipped", p, e)
+            continue
+        if _lock_held(runs_dir, name) and _cmdline(pgid) == argv:
+            out.append(RunningRun(name, pgid))
+    return out
+
+
+def signal_runs(runs_dir: Path, pause: bool) -> list[str]:
+    """SIGSTOP (pause) or SIGCONT every running run's process group; the names signalled. Each pause and
+    resume is recorded beside the run's lock, so measured epoch times leave the stopped time out (costs.py)."""
+    done = []
+    for r in running_runs(runs_dir):
+        try:
+            os.killpg(r.pgid, signal.SIGSTOP if pause else signal.SIGCONT)
+        except ProcessLookupError:  # ended meanwhile
+            continue
+        with open(costs.pauses_path(_locks(runs_dir), r.name), "a") as f:
+            f.write(json.dumps({"event": "pause" if pause else "resume", "time": time.time()}) + "\n")
+        done.append(r.name)
+    return done
 
 
 def git_commit(paths: list[Path], message: str) -> None:
@@ -340,6 +429,8 @@ class Queue:
     def __post_init__(self) -> None:
         self.study = Study([r for r in self.runs if r.study], self.runs_dir, self.study_file, self.rule)
         self.failed: set[str] = set()
+        self._figures: dict[variants.Variant, costs.StepCost | None] = {}  # `_figure`, once per queue
+        self._own_figures: dict[variants.Variant, costs.StepCost | None] = {}
 
     # What each run does next: a command, or None (done, or waiting).
     def next_command(self, run: QueuedRun) -> str | None:
@@ -496,6 +587,7 @@ class Queue:
                 time.sleep(POLL_S)
                 for job in [j for j in jobs if j.process.poll() is not None]:
                     jobs.remove(job)
+                    pid_path(self.runs_dir, job.run.name).unlink(missing_ok=True)
                     log.info("queue: %s ended (exit %d) after %.0f s", job.run.name, job.process.returncode,
                              time.monotonic() - job.started)
                     try:
@@ -508,8 +600,13 @@ class Queue:
             log.warning("queue: interrupted; stopping %d run(s) (each resumes from its last epoch)", len(jobs))
             for job in jobs:
                 job.process.terminate()
+                try:
+                    os.killpg(job.process.pid, signal.SIGCONT)  # a paused run gets its SIGTERM only once resumed
+                except ProcessLookupError:
+                    pass
             for job in jobs:
                 job.process.wait()
+                pid_path(self.runs_dir, job.run.name).unlink(missing_ok=True)
             raise
         waiting = [r.name for r in self.runs if r.name not in self.failed and not self._done(r)]
         if self.failed or waiting:
@@ -553,25 +650,150 @@ class Queue:
             os.close(lock)
         return False
 
-    def status(self) -> list[str]:
-        """One line a run: where it stands (for `main.py queue --status`)."""
-        lines = []
+    # ----- where each run stands, and what it costs (`main.py queue --status`) -----
+
+    def run_status(self, run: QueuedRun) -> RunStatus:
+        """Where one run stands, its measured and estimated core-minutes (`costs`). Never raises: a run whose
+        folders cannot be read is a status saying why (a warning), and the others are still told."""
+        try:
+            return self._run_status(run)
+        except (LiraFusionError, OSError, ValueError) as e:
+            problem = (str(e).splitlines() or [type(e).__name__])[0]
+            log.warning("queue: %s: %s", run.name, problem)
+            try:
+                measured = self._measured(run, None)
+            except (LiraFusionError, OSError, ValueError):
+                measured = None
+            return RunStatus(run.name, "cannot tell", measured, None, problem=problem)
+
+    def _run_status(self, run: QueuedRun) -> RunStatus:
         body = self.study.decided()
+        cmd = self.next_command(run)
+        measured = self._measured(run, cmd)
+        figure = self._figure(run.variant)
+
+        def left(epochs: int, validations: int, bound: bool = False, where: str = "") -> RunStatus:
+            est = figure.core_minutes(epochs, validations) if figure is not None else None
+            return RunStatus(run.name, where, measured, est, bound, figure)
+
+        if run.study and (body is None or cmd is not None and self._out_dir(cmd).name == run.name):
+            hist = history_of(self.runs_dir / run.name)
+            where = f"study: {len(hist)} epochs" + (f", NDS {hist[-1].nd_score:.4f}" if hist else "")
+            if body is None:  # open-ended: to the cap at most, then the zoo run's last epoch
+                rest = self.rule.max_epochs - len(hist)
+                return left(rest + schedule.FINAL_EPOCHS, rest + 1, bound=True, where=where)
+            return left(body - len(hist) + schedule.FINAL_EPOCHS, body - len(hist) + 1, where=where)
+        if cmd is None and body is None:  # its length is the study's: at most the cap, validated once
+            return left(self.rule.max_epochs + schedule.FINAL_EPOCHS, 1, bound=True,
+                        where="waits for the convergence study")
+        if cmd is None:
+            return RunStatus(run.name, "published", measured, 0.0)
+        total, every = int(_flag(cmd, "--epochs")), int(_flag(cmd, "--val-every"))
+        done = measured.epochs_done if measured is not None and self._out_dir(cmd).exists() else 0
+        vals = sum(1 for e in range(done + 1, total + 1) if e % every == 0 or e == total)
+        return left(total - done, vals, where=f"{done} of {total} epochs" if done else "not started")
+
+    def _measured(self, run: QueuedRun, cmd: str | None) -> costs.MeasuredLog | None:
+        """The run's own training log: its run folder's, else (published, or a fresh clone) the committed one."""
+        folders = [self._out_dir(cmd)] if cmd is not None else []
+        folders += [self.runs_dir / run.name]
+        if run.study:
+            folders.append(self.study.kept_dir(run))
+        committed = store.checkpoint_dir(run.variant, self.zoo_dir, run.seed)
+        if committed is not None and cmd is None and self.study.decided() is not None:  # published by this queue
+            folders.append(committed)
+        for d in folders:
+            if (d / RUN_LOG).exists():
+                return costs.measure_run(d, _locks(self.runs_dir))
+        return None
+
+    def _figure(self, variant: variants.Variant) -> costs.StepCost | None:
+        """The variant's measured cost per step (`costs.StepCost`): its own runs' logs, this machine's first,
+        then the committed ones; else the nearest measured variant's (same head and radar, then same head)."""
+        if variant not in self._figures:
+            own = self._own_figure(variant)
+            if own is None:
+                ranked = sorted((v for v in variants.KNOWN_VARIANTS if v != variant),
+                                key=lambda v: (v.head is not variant.head, v.fusion.uses_radar != variant.fusion.uses_radar))
+                for v in ranked:
+                    other = self._own_figure(v)
+                    if other is not None:
+                        own = dataclasses.replace(other, borrowed_from=v.name)
+                        break
+            self._figures[variant] = own
+        return self._figures[variant]
+
+    def _own_figure(self, variant: variants.Variant) -> costs.StepCost | None:
+        if variant in self._own_figures:
+            return self._own_figures[variant]
+        folders = []
+        if Path(self.runs_dir).is_dir():
+            folders += sorted(d for d in Path(self.runs_dir).iterdir() if d.is_dir() and (
+                d.name in (variant.name, f"{STUDY_PREFIX}{variant.name}")
+                or d.name.startswith(f"{variant.name}-{store.SEED_PREFIX}")))
+        folders.append(self.study_file.parent / variant.name)
+        folders += list(store.seed_dirs(variant, self.zoo_dir).values())
+        # A log that does not name its device (the first zoo's: another machine, bf16) is no figure for here.
+        found = [c for d in folders if (d / RUN_LOG).exists()
+                 and (m := costs.measure_run(d, _locks(self.runs_dir))) is not None and (c := costs.step_cost(m))
+                 and c.device != "?"]
+        here = [c for c in found if c.device == _THIS_DEVICE]  # the same CPU first: another's steps cost otherwise
+        self._own_figures[variant] = (here or found or [None])[0]
+        return self._own_figures[variant]
+
+    def status(self) -> list[str]:
+        """One line a run: where it stands and its core-minutes, measured and estimated; then the total left
+        and where each estimate's figure comes from (for `main.py queue --status`)."""
+        lines, total, bound, unknown, figures = [], 0.0, False, [], {}
         for run in self.runs:
-            d = self.runs_dir / run.name
-            cmd = self.next_command(run)
-            if run.study and body is None:
-                hist = history_of(d)
-                where = f"study: {len(hist)} epochs" + (f", NDS {hist[-1].nd_score:.4f}" if hist else "")
-            elif cmd is None and body is None:
-                where = "waits for the convergence study"
-            elif cmd is None:
-                where = "published"
-            else:
-                dd = self._out_dir(cmd)
-                where = f"{trained_epochs(dd)} of {_flag(cmd, '--epochs')} epochs" if dd.exists() else "not started"
-            lines.append(f"{run.name:<28} {where}")
+            st = self.run_status(run)
+            lines.append(st.line())
+            if st.left is None and st.where != "published":
+                unknown.append(run.name)
+            elif st.left:
+                total += st.left
+                bound |= st.upper_bound
+            if st.figure is not None and st.left:
+                figures[run.variant.name] = st.figure
+        le = "≤ " if bound else ""
+        lines.append(f"total left: est. {le}{total:.0f} core-min ({le}{total / 60:.1f} core-hours) over "
+                     f"{len(self.runs) - len(unknown)} runs" + (
+                         f"; not estimated: {', '.join(unknown)}" if unknown else ""))
+        if bound:
+            lines.append(f"  (≤: runs waiting for the convergence study are estimated at its cap, "
+                         f"{self.rule.max_epochs} + {schedule.FINAL_EPOCHS} epochs)")
+        by_figure: dict[str, list[str]] = {}
+        for name, f in figures.items():
+            by_figure.setdefault(f.describe(), []).append(name)
+        for figure, names in by_figure.items():
+            lines.append(f"  estimated for {', '.join(names)}: {figure}")
         return lines
+
+
+_THIS_DEVICE = device_name(torch.device("cpu"))
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """One run of the queue as `--status` tells it."""
+
+    name: str
+    where: str
+    measured: costs.MeasuredLog | None  # its own training log, measured
+    left: float | None  # estimated core-minutes still to spend; None: not estimated
+    upper_bound: bool = False  # estimated to the convergence study's cap (its length is not picked yet)
+    figure: costs.StepCost | None = None  # what the estimate is made of
+    problem: str | None = None  # why where it stands cannot be told
+
+    def line(self) -> str:
+        cost = [f"measured {self.measured.core_minutes:.0f} core-min" if self.measured and self.measured.epochs
+                else "measured -"]
+        if self.left is None:
+            cost.append("est. - left" + (" (no measured run to go by)" if self.problem is None else ""))
+        elif self.left:
+            cost.append(f"est. {'≤ ' if self.upper_bound else ''}{self.left:.0f} core-min left")
+        where = self.where if self.problem is None else f"{self.where}: {self.problem}"
+        return f"{self.name:<28} {where:<36} {'; '.join(cost)}"
 
 
 def load_queue(path: Path = QUEUE_FILE, **kwargs) -> Queue:

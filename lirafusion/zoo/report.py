@@ -59,6 +59,7 @@ from lirafusion.eval.seed_stats import (
     format_gain,
     format_spread,
 )
+from lirafusion.errors import DataFileError, LiraFusionError
 from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
 from lirafusion.files import atomic_write_bytes
 from lirafusion.model.checkpoint import load_checkpoint
@@ -178,17 +179,76 @@ def fingerprint(stem: Path, dataroot: Path, split: str) -> str:
 
 def difference_to_committed(stem: Path, radar_on: dict) -> tuple[float | None, str | None]:
     """(largest difference between recomputed radar-on metrics and the committed val_metrics.json, why they
-    were not compared): (None, None) without committed metrics, (None, reason) when those are of other data."""
+    were not compared): (None, None) without committed metrics, (None, reason) when those are of other data.
+    Raises DataFileError naming the file when it is damaged (`build_report` skips that comparison)."""
     committed = stem.parent / VAL_METRICS_FILE
     if not committed.exists():
         return None, None
-    metrics = ValidationResult.read(committed).metrics
-    other = data_difference(radar_on["overall"], metrics)
-    return (None, other) if other else (max_difference(radar_on["overall"], metrics), None)
+    try:
+        metrics = ValidationResult.read(committed).metrics
+        other = data_difference(radar_on["overall"], metrics)
+        return (None, other) if other else (max_difference(radar_on["overall"], metrics), None)
+    except DataFileError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as e:  # valid JSON, not metrics of ours
+        raise DataFileError(committed, f"committed metrics are damaged ({type(e).__name__}: {e})") from None
+
+
+# What goes wrong with one zoo file (a checkpoint half, a committed metrics file) and is reported as a skip,
+# not a crash: the other variants and seeds are still evaluated (docs/design.md §4 "Failing cleanly").
+SKIPPABLE = (LiraFusionError, OSError, ValueError)
 
 
 # What a seed's accuracy entry holds (the fields kept from an earlier report when its fingerprint matches).
 _CACHED_FIELDS = ("radar_on", "radar_off", "num_frames", "evaluated", "threads")
+
+
+FRESH_HINT = "; run `main.py report --fresh` to evaluate every variant anew (it rewrites this file)"
+
+
+def check_previous(doc, path: Path) -> dict:
+    """An earlier report's JSON as `build_report` reads it (`previous`), checked for shape before any work: a
+    variant entry and each of its seeds' entries an object, their cached numbers of the right kinds. Raises
+    DataFileError naming the file, the first wrong field and the flag that starts afresh."""
+    def bad(where: str, what: str) -> DataFileError:
+        return DataFileError(path, f"not a report's JSON: {where} is not {what}{FRESH_HINT}")
+
+    if not isinstance(doc, dict):
+        raise bad("the document", "an object")
+    variants = doc.get("variants", {})
+    if not isinstance(variants, dict):
+        raise bad("variants", "an object")
+    for name, e in variants.items():
+        if not isinstance(e, dict):
+            raise bad(f"variants.{name}", "an object")
+        seeds = e.get("seeds")
+        if seeds is not None and not (isinstance(seeds, dict) and all(isinstance(k, str) and k.isdigit() for k in seeds)):
+            raise bad(f"variants.{name}.seeds", "an object keyed by seed numbers")
+        for where, s in [(f"variants.{name}", e), *((f"variants.{name}.seeds.{k}", x) for k, x in (seeds or {}).items())]:
+            _check_seed_entry(s, where, bad)
+    return doc
+
+
+def _check_seed_entry(s, where: str, bad) -> None:
+    if not isinstance(s, dict):
+        raise bad(where, "an object")
+    kinds = {"fingerprint": (str,), "evaluated": (str,), "num_frames": (int,), "threads": (int,)}
+    for k, types in kinds.items():
+        if k in s and (not isinstance(s[k], types) or isinstance(s[k], bool)):
+            raise bad(f"{where}.{k}", f"a {types[0].__name__}")
+    for k in ("radar_on", "radar_off"):
+        if k not in s:
+            continue
+        m = s[k]
+        if not isinstance(m, dict) or not isinstance(m.get("overall"), dict):
+            raise bad(f"{where}.{k}", "an object with the `overall` metrics")
+        for metric in ("nd_score", "mean_ap"):
+            v = m["overall"].get(metric)
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+                raise bad(f"{where}.{k}.overall.{metric}", "a number")
+        for group in ("by_distance", "by_weather"):
+            if group in m and not (isinstance(m[group], dict) and all(isinstance(x, dict) for x in m[group].values())):
+                raise bad(f"{where}.{k}.{group}", "an object of metrics objects")
 
 
 def _previous_seed(old: dict | None, seed: int) -> dict | None:
@@ -198,6 +258,15 @@ def _previous_seed(old: dict | None, seed: int) -> dict | None:
     if "seeds" not in old:
         return old if seed == 0 else None
     return (old.get("seeds") or {}).get(str(seed))
+
+
+def _one_line(e: BaseException) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0]
+
+
+def _display(d: Path, zoo: Path) -> str:
+    """A seed folder as the report names it: relative to the zoo when inside it."""
+    return d.relative_to(zoo).as_posix() if d.is_relative_to(zoo) else str(d)
 
 
 def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None = None,
@@ -217,13 +286,18 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
     split = eval_split_for(version)
     results: dict = {"dataroot": str(dataroot), "version": version, "split": split, "latency_threads": latency_threads,
                      "head": None, "variants": {},
-                     "not_trained": {v.name: untrained_entry(v) for v, dirs in known if 0 not in dirs}}
+                     "not_trained": {v.name: untrained_entry(v) for v, dirs in known if 0 not in dirs},
+                     "skipped": []}
     frames_for: dict = {}  # one loader per input config: every seed of a variant reads the same frames
 
     def frames_of(cfg: DetectorConfig) -> NuScenesFrames:
         if cfg.input not in frames_for:
             frames_for[cfg.input] = NuScenesFrames.for_inputs(dataroot, version, cfg.input)
         return frames_for[cfg.input]
+
+    def skip(what: Path | str, problem: str) -> None:
+        log.warning("report: %s: %s; skipped, the rest is reported", what, problem)
+        results["skipped"].append(f"{what}: {problem}")
 
     for v, dirs in present:
         old_variant = ((previous or {}).get("variants") or {}).get(v.name)
@@ -232,15 +306,26 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
         base_cfg: DetectorConfig | None = None
         for seed, d in dirs.items():
             stem = folder_checkpoint(d)
+            if stem is None:  # removed since
+                continue
             model = None
-            if seed == 0:
-                model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
-                base_cfg = cfg
-                if cfg.head_kind is not v.head:  # a folder copied in by hand: the checkpoint's own head decides its tables
-                    log.warning("report: %s holds a %s model, the zoo's %s is a %s one; reporting it as %s", d,
-                                model_head(cfg), v.name, HEAD_NAMES[v.head], model_head(cfg))
-            else:
-                cfg = read_checkpoint_config(stem)  # the weights only when the seed is evaluated anew
+            try:
+                if seed == 0:
+                    model, cfg = load_checkpoint(stem)  # once: the accuracy runs in fp32, then latency in fp32 and bf16
+                    base_cfg = cfg
+                    if cfg.head_kind is not v.head:  # a folder copied in by hand: the checkpoint's own head decides its tables
+                        log.warning("report: %s holds a %s model, the zoo's %s is a %s one; reporting it as %s", d,
+                                    model_head(cfg), v.name, HEAD_NAMES[v.head], model_head(cfg))
+                else:
+                    cfg = read_checkpoint_config(stem)  # the weights only when the seed is evaluated anew
+                key = fingerprint(stem, Path(dataroot), split)
+            except SKIPPABLE as e:
+                skip(d, f"unreadable checkpoint ({_one_line(e)})")
+                if seed == 0:  # no seed 0, no row: the variant is listed as not reported, with why
+                    results["not_trained"][v.name] = {**untrained_entry(v), "problem": f"{_display(d, zoo)}: {_one_line(e)}"}
+                    break
+                continue
+            if seed != 0:
                 assert base_cfg is not None
                 # Only seeds of the same model pool (`variant_of`: preset, head, fusion, gate, classes): a mean over
                 # different models would describe neither.
@@ -250,7 +335,6 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
                     continue
             frames = frames_of(cfg)
             tokens = frames.sample_tokens(frames.split_scene_names(split))
-            key = fingerprint(stem, Path(dataroot), split)
             old = _previous_seed(old_variant, seed)
             if old is not None and old.get("fingerprint") == key and v.name not in refresh:
                 log.info("report: %s seed %d unchanged since the previous report; keeping its accuracy numbers",
@@ -258,15 +342,24 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
                 got = {k: old[k] for k in _CACHED_FIELDS if k in old}
             else:
                 if model is None:
-                    model, _ = load_checkpoint(stem)
+                    try:
+                        model, _ = load_checkpoint(stem)
+                    except SKIPPABLE as e:
+                        skip(d, f"unreadable checkpoint ({_one_line(e)})")
+                        continue
                 log.info("report: %s seed %d over %d %s frames", v.name, seed, len(tokens), split)
                 got = {"radar_on": evaluate_variant(model, cfg, frames, tokens, True), "num_frames": len(tokens),
                        "evaluated": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}", "threads": torch.get_num_threads()}
                 if v.fusion.uses_radar:
                     got["radar_off"] = evaluate_variant(model, cfg, frames, tokens, False)
             got["fingerprint"] = key
-            got["folder"] = d.relative_to(zoo).as_posix() if d.is_relative_to(zoo) else str(d)
-            got["difference_to_committed"], got["committed_other_data"] = difference_to_committed(stem, got["radar_on"])
+            got["folder"] = _display(d, zoo)
+            try:
+                got["difference_to_committed"], got["committed_other_data"] = difference_to_committed(stem, got["radar_on"])
+            except DataFileError as e:  # the seed's own numbers stand; only the comparison is lost
+                skip(e.path, f"{e.problem}; its seed is reported without the comparison")
+                got["difference_to_committed"], got["committed_other_data"] = None, None
+                got["committed_unreadable"] = e.problem
             seeds[str(seed)] = got
             if seed == 0:
                 entry = {**got, "head": model_head(cfg), "sensor": "LR" if v.fusion.uses_radar else "LO",
@@ -280,8 +373,12 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
                     entry["latency_ms_bf16"] = latency_ms(model, cfg, frames, tokens)
                 finally:
                     torch.set_num_threads(eval_threads)
+        if "0" not in seeds:
+            continue
         entry["seeds"] = seeds
         results["variants"][v.name] = entry
+    if not results["variants"]:
+        raise LiraFusionError(f"{zoo}: no zoo checkpoint could be read: " + "; ".join(results["skipped"]))
     # The heads of the evaluated models ("CenterHead", "TransHead/CenterHead"); each entry's `head` is its own.
     results["head"] = "/".join(h for h in HEADS if any(e["head"] == h for e in results["variants"].values()))
     return render(results, chart=chart, convergence=convergence), results
@@ -395,7 +492,10 @@ class _Group:
         """A row of a variant without a checkpoint: the command that trains it (in the main table; the other
         tables point there), its value cells and Seeds column empty."""
         e = self.untrained[name]
-        note = f"not trained (command: `{e['command']}`)" if command else f"not trained (command: see Table {self.main.number})"
+        if e.get("problem"):  # committed, but its seed-0 checkpoint could not be read (see "Skipped")
+            note = f"not reported: {e['problem']}" if command else f"not reported (see Table {self.main.number})"
+        else:
+            note = f"not trained (command: `{e['command']}`)" if command else f"not trained (command: see Table {self.main.number})"
         return [_label(name), e["sensor"], note, *([""] * (n_values - 1)), ""]
 
 
@@ -449,6 +549,9 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
         SEEDS_NOTE,
         "",
     ]
+    if results.get("skipped"):
+        lines += ["**Skipped** (each named in the log too; the rest is reported): "
+                  + "; ".join(f"`{s}`" for s in results["skipped"]) + ".", ""]
     for g in groups:
         lines += _head_note(g)
         lines += _main_table(g)
@@ -490,6 +593,7 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
             rows.append([name, k, s.get("evaluated", "-"), str(s.get("threads", "-")), _f(_dig(s, MAP), 6),
                          _f(_dig(s, NDS), 6),
                          "not compared (other data)" if s.get("committed_other_data") else
+                         "not compared (damaged val_metrics.json)" if s.get("committed_unreadable") else
                          "-" if s.get("difference_to_committed") is None else f"{s['difference_to_committed']:.3g}"])
             if s.get("committed_other_data"):
                 other[name if k == "0" else f"{name} seed {k}"] = s["committed_other_data"]
