@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from app.defaults import MAX_PORT
@@ -26,43 +27,79 @@ class BadOutput(BadInput):
 def _parse(text: str, kind: type):
     try:
         return kind(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {'a whole number' if kind is int else 'a number'}, got {text!r}") from None
+    except ValueError:  # also an integer of more digits than Python converts
+        shown = text if len(text) <= 40 else text[:37] + "..."
+        raise argparse.ArgumentTypeError(f"expected {'a whole number' if kind is int else 'a number'}, got {shown!r}") from None
 
 
-def positive_int(text: str) -> int:
-    n = _parse(text, int)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
+def _shown(text: str) -> str:
+    return text if len(text) <= 40 else f"{text[:37]}... ({len(text)} characters)"
 
 
-def non_negative_int(text: str) -> int:
-    n = _parse(text, int)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {n}")
-    return n
+@dataclass(frozen=True)
+class IntRange:
+    """An argparse type: a whole number in lo..hi. The refusal names the value and the range; argparse
+    puts the flag before it ("argument --workers: must be a whole number in 0 .. 64, got -1")."""
+
+    lo: int
+    hi: int
+
+    def __call__(self, text: str) -> int:
+        n = _parse(text, int)
+        if not self.lo <= n <= self.hi:
+            raise argparse.ArgumentTypeError(f"must be a whole number in {self.lo} .. {self.hi}, got {_shown(text)}")
+        return n
+
+    def __repr__(self) -> str:  # argparse's fallback name of a type
+        return f"a whole number in {self.lo} .. {self.hi}"
 
 
-def positive_float(text: str) -> float:
-    x = _parse(text, float)
-    if not 0.0 < x < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
-    return x
+@dataclass(frozen=True)
+class FloatRange:
+    """An argparse type: a finite number in (lo, hi] (`lo_open`) or [lo, hi]."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+
+    def __call__(self, text: str) -> float:
+        x = _parse(text, float)
+        above = x > self.lo if self.lo_open else x >= self.lo
+        if not (math.isfinite(x) and above and x <= self.hi):
+            raise argparse.ArgumentTypeError(f"must be a number in {self._range()}, got {_shown(text)}")
+        return x
+
+    def _range(self) -> str:
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]"
+
+    def __repr__(self) -> str:
+        return f"a number in {self._range()}"
 
 
-def probability(text: str) -> float:
-    x = _parse(text, float)
-    if math.isnan(x) or not 0.0 <= x <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text}")
-    return x
+# Every numeric flag's range, one place (issue 26: a flag out of range is refused where it is parsed,
+# before it overflows a C integer or silently means nothing).
+INT32_MAX = 2**31 - 1
+positive_int = IntRange(1, INT32_MAX)  # a count with no tighter bound
+non_negative_int = IntRange(0, INT32_MAX)
+SEED = IntRange(0, INT32_MAX)  # numpy, torch and the data order all take it
+WORKERS = IntRange(0, 64)  # data-loading processes
+THREADS = IntRange(1, 256)  # torch threads
+PARALLEL = IntRange(1, 64)  # runs or jobs side by side
+EPOCHS = IntRange(1, 10_000)
+BATCH_SIZE = IntRange(1, 4096)
+STEPS = IntRange(1, 10**9)  # optimizer steps
+WARMUP_ITERS = IntRange(0, 10**9)
+SCENES = IntRange(1, 10_000)  # simulated scenes (nuScenes has 1000)
+FRAME_INDEX = IntRange(0, 10**6)
+IMAGE_PIXELS = IntRange(16, 8192)  # a rendered image's side: 8192^2 RGBA is 256 MB
+LEARNING_RATE = FloatRange(0.0, 10.0, lo_open=True)
+SECONDS = FloatRange(0.0, 7 * 24 * 3600.0, lo_open=True)
+probability = FloatRange(0.0, 1.0)
+positive_float = FloatRange(0.0, 1e12, lo_open=True)
 
 
 def port_number(text: str) -> int:
-    n = _parse(text, int)
-    if not 1 <= n <= MAX_PORT:
-        raise argparse.ArgumentTypeError(f"must be a port in 1..{MAX_PORT}, got {n}")
-    return n
+    return IntRange(1, MAX_PORT)(text)
 
 
 def _writable_folder(folder: Path, flag: str, target: Path) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from commands.args import check_output_dir, positive_int
+from commands.args import PARALLEL, SCENES, SEED, check_output_dir
 
 # lirafusion.sim.datasets.Preset's values, written out: importing the simulator (OpenCV) would slow --help.
 SIM_PRESETS = ("demo", "bench")
@@ -22,10 +22,10 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=SIM_PRESETS, default="demo",
                    help="demo: 4 v1.0-mini scenes (the app's default data); bench: v1.0-trainval train/val scenes")
     p.add_argument("--out", required=True, help="dataroot to write (created if missing)")
-    p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0); the same seed gives identical files")
-    p.add_argument("--scenes", type=positive_int, default=None,
+    p.add_argument("--seed", type=SEED, default=0, help=f"dataset seed, {SEED!r} (default 0); the same seed gives identical files")
+    p.add_argument("--scenes", type=SCENES, default=None,
                    help="number of scenes (bench keeps its 7:3 train/val proportion; demo takes the first N)")
-    p.add_argument("--jobs", type=positive_int, default=1,
+    p.add_argument("--jobs", type=PARALLEL, default=1,
                    help="scenes simulated in parallel worker processes (default 1); the files do not depend on it")
     p.add_argument("--keep-cache", action="store_true", help="keep the per-scene cache after writing")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -22,7 +22,7 @@ from lirafusion.classes import CLASS_INDEX  # noqa: E402
 from lirafusion.data.drive import Annotation  # noqa: E402
 from lirafusion.data.frame import Boxes  # noqa: E402
 from lirafusion.data.nuscenes_writer import write_dataset  # noqa: E402
-from lirafusion.errors import DatasetError  # noqa: E402
+from lirafusion.errors import DataFileError, DatasetError  # noqa: E402
 from lirafusion.eval.bike_racks import racks_from_tables  # noqa: E402
 from lirafusion.eval.config import TP_METRICS, DetectionConfig  # noqa: E402
 from lirafusion.eval.detection_metrics import evaluate  # noqa: E402
@@ -208,7 +208,7 @@ def test_errors_name_the_problem(tmp_path, dataset):
         eval_split_for("v2")
     with pytest.raises(DatasetError, match="no such folder"):
         load_nuscenes(tmp_path, VERSION)
-    with pytest.raises(DatasetError, match="results file does not exist"):
+    with pytest.raises(DataFileError, match="results file does not exist"):
         run_detection_eval(tmp_path / "none.json", root, VERSION, nusc=nusc)
     half = PredictionSet(gt.samples.tokens[:3], BoxTable.empty())
     path = write_results(tmp_path / "half.json", results_dict(half))

@@ -342,10 +342,13 @@ def test_item12_calibration_values_are_checked(tmp_path, rec, named):
         load_calibration_json(path)
 
 
-def test_item12_calibration_quaternion_is_normalised(tmp_path):
+def test_item12_calibration_quaternion_is_normalised_only_when_nearly_unit(tmp_path):
     path = tmp_path / "calib.json"
-    path.write_text(json.dumps({"translation": [1, 2, 3], "rotation": [2, 0, 0, 0]}))
+    path.write_text(json.dumps({"translation": [1, 2, 3], "rotation": [1.0005, 0, 0, 0]}))
     assert load_calibration_json(path).mount.rotation.tolist() == [1, 0, 0, 0]
+    path.write_text(json.dumps({"translation": [1, 2, 3], "rotation": [2, 0, 0, 0]}))  # issue 26: a typo, not a rotation
+    with pytest.raises(DataFileError, match=r"'rotation' \[2.0, 0.0, 0.0, 0.0\] has norm 2;"):
+        load_calibration_json(path)
 
 
 # --- item 13: messages that say what is wrong ------------------------------------------------------

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 from nuscenes.eval.detection.utils import category_to_detection_name
-from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 
 from lirafusion.classes import CLASS_INDEX
 from lirafusion.config import InputConfig
 from lirafusion.data.frame import Boxes, Frame, GroundTruth
+from lirafusion.data.nuscenes_tables import load_nuscenes
 from lirafusion.data.pointfiles import RadarFilter
 from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.sweeps import (
@@ -85,10 +85,7 @@ class NuScenesFrames:
         missing = [t for t in NUSCENES_TABLES if not (table_root / f"{t}.json").is_file()]
         if missing:
             raise DatasetError(f"{table_root}: missing nuScenes tables {', '.join(t + '.json' for t in missing)}")
-        try:
-            self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
-        except Exception as e:  # the devkit asserts or raises KeyError on broken tables
-            raise DatasetError(f"{table_root}: the nuScenes devkit cannot load these tables: {type(e).__name__}: {e}") from e
+        self.nusc = load_nuscenes(self.dataroot, version)
         self._matrices: dict[str, np.ndarray] = {}
         self._paths: dict[str, Path] = {}
         self._scenes = self._index_scenes()

@@ -42,6 +42,7 @@ from lirafusion.data.pointfiles import RADAR_DTYPE, write_lidar_bin, write_radar
 from lirafusion.data.schema import LIDAR_FILE
 from lirafusion.data.sensors import LIDAR_CHANNEL
 from lirafusion.errors import DatasetError
+from lirafusion.files import TABLE_CAP, read_input
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +102,7 @@ class Vocabulary:
 
     @classmethod
     def load(cls, tables_dir: Path = TABLES_DIR) -> "Vocabulary":
-        raw = {t: (tables_dir / f"{t}.json").read_bytes() for t in VOCABULARY_TABLES}
+        raw = {t: read_input(tables_dir / f"{t}.json", "vocabulary table", TABLE_CAP) for t in VOCABULARY_TABLES}
         tables = {t: json.loads(b) for t, b in raw.items()}
         return cls(
             raw=raw,

@@ -19,11 +19,12 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from lirafusion.data.pointfiles import (
-    RADAR_DTYPE, RadarFilter, all_finite, lidar_bin_points, nonfinite_rows, read_lidar_bin_into,
+    MAX_SWEEP_POINTS, RADAR_DTYPE, RadarFilter, all_finite, lidar_bin_points, nonfinite_rows, read_lidar_bin_into,
     read_radar_pcd_payload,
 )
 from lirafusion.data.schema import LIDAR, LIDAR_FILE, RADAR, select_rows
 from lirafusion.data.sensors import RADAR_CHANNELS
+from lirafusion.errors import DataFileError
 from lirafusion.geometry import invert_transform
 
 # The sweep transform (assemble_lidar's 5x5 matrix) relies on these column positions.
@@ -190,6 +191,9 @@ def _assemble_lidar(keyframe: Path, keyframe_us: int, older: Sequence[SweepFile]
     paths = [keyframe, *(s.path for s in older)]
     counts = [lidar_bin_points(path) for path in paths]
     bounds = np.cumsum([0, *counts]).tolist()
+    if bounds[-1] >= MAX_SWEEP_POINTS:  # known from the sizes: refused before a byte is read
+        raise DataFileError(keyframe, f"its {len(paths)} LiDAR sweeps hold {bounds[-1]} points together; "
+                                      f"a frame holds fewer than 2^24 ({MAX_SWEEP_POINTS}, lirafusion/data/pointfiles.py)")
     raw = _scratch.get("raw", bounds[-1])
     for path, a, b in zip(paths, bounds[:-1], bounds[1:]):
         read_lidar_bin_into(path, raw[a:b])

@@ -7,7 +7,6 @@ filter keeps every bike, which is what the devkit does on a sample with no rack 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -15,6 +14,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from lirafusion.errors import DataFileError, DatasetError
+from lirafusion.files import TABLE_CAP, read_json
 from lirafusion.geometry import quaternion_to_matrix
 
 RACK_CATEGORY = "static_object.bicycle_rack"
@@ -118,13 +118,8 @@ def racks_from_tables(dataroot: str | Path, version: str) -> dict[str, RackBoxes
     folder = Path(dataroot) / version
     tables = {}
     for name in ("category", "instance", "sample_annotation"):
-        path = folder / f"{name}.json"
-        try:
-            tables[name] = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise DataFileError(path, f"table {name}.json is missing; is {folder} a nuScenes version folder?") from None
-        except json.JSONDecodeError as e:
-            raise DataFileError(path, f"not valid JSON: {e}") from None
+        tables[name] = read_json(folder / f"{name}.json", "nuScenes table",
+                                 f"; is {folder} a nuScenes version folder?", cap=TABLE_CAP)
     try:
         rack_cats = {c["token"] for c in tables["category"] if c["name"] == RACK_CATEGORY}
         rack_instances = {i["token"] for i in tables["instance"] if i["category_token"] in rack_cats}

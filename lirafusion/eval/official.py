@@ -22,15 +22,16 @@ from nuscenes.eval.common.loaders import load_gt, load_gt_of_sample_tokens
 from nuscenes.eval.detection.data_classes import DetectionBox
 from nuscenes.eval.detection.data_classes import DetectionConfig as DevkitConfig
 from nuscenes.eval.detection.evaluate import DetectionEval
-from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 
 from lirafusion.classes import CLASS_INDEX, CLASSES
 from lirafusion.data.nuscenes_frames import is_rain_description
+from lirafusion.data.nuscenes_tables import load_nuscenes
 from lirafusion.errors import DatasetError
 from lirafusion.eval.bike_racks import RACK_CATEGORY, RackBoxes, RackTable
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, NO_ATTRIBUTE, DetectionConfig
 from lirafusion.eval.eval_set import BoxTable, GroundTruthSet, SampleInfo
+from lirafusion.files import RESULTS_CAP, check_input
 from lirafusion.geometry import transform_matrix
 
 log = logging.getLogger(__name__)
@@ -44,18 +45,6 @@ def eval_split_for(version: str) -> str:
         return EVAL_SPLITS[version]
     except KeyError:
         raise ValueError(f"no evaluation split for version {version!r}; known versions are {list(EVAL_SPLITS)}") from None
-
-
-def load_nuscenes(dataroot: str | Path, version: str):
-    """A devkit NuScenes object, with a clear error when the folder is not a dataset."""
-    folder = Path(dataroot) / version
-    if not folder.is_dir():
-        raise DatasetError(f"{folder}: no such folder; a nuScenes dataroot holds its tables in <dataroot>/<version>/")
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):
-            return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    except Exception as e:  # the devkit asserts or raises KeyError on broken tables
-        raise DatasetError(f"{folder}: the nuScenes devkit cannot load these tables: {type(e).__name__}: {e}") from e
 
 
 def to_eval_boxes(tokens: Sequence[str], table: BoxTable, ego_translation: np.ndarray | None = None):
@@ -159,8 +148,7 @@ def run_detection_eval(
     if None); plots are not rendered.
     """
     results_path = Path(results_path)
-    if not results_path.is_file():
-        raise DatasetError(f"{results_path}: results file does not exist")
+    check_input(results_path, "results file", RESULTS_CAP)  # the devkit opens it itself: no FIFO, no device
     nusc = nusc or load_nuscenes(dataroot, version)
     cfg = devkit_config(config or DetectionConfig.cvpr_2019())
     split = eval_split_for(version)

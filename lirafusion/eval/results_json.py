@@ -26,7 +26,7 @@ from lirafusion.data.frame import Boxes, Frame
 from lirafusion.errors import DataFileError
 from lirafusion.eval.config import ATTRIBUTE_INDEX, ATTRIBUTES, CVPR_2019_MAX_BOXES_PER_SAMPLE, NO_ATTRIBUTE
 from lirafusion.eval.eval_set import BoxTable, PredictionSet
-from lirafusion.files import atomic_write_text, read_json
+from lirafusion.files import RESULTS_CAP, atomic_write_text, read_json
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,8 @@ def _check_entry(entry: Any, token: str) -> str | None:
 def read_results(path: str | Path, max_boxes: int = CVPR_2019_MAX_BOXES_PER_SAMPLE) -> ResultsFile:
     """Read and check a results file; errors name the file, the sample and the entry."""
     path = Path(path)
-    data = read_json(path, "results file")
+    # A sample key given twice would silently keep only its last list of boxes: refused.
+    data = read_json(path, "results file", cap=RESULTS_CAP, unique_keys=True)
     if not isinstance(data, dict) or "results" not in data or "meta" not in data:
         raise DataFileError(path, 'a results file is a JSON object with "meta" and "results"')
     meta, results = data["meta"], data["results"]

@@ -22,7 +22,7 @@ from torch import nn
 
 from lirafusion.config import DetectorConfig, config_differences
 from lirafusion.errors import CheckpointError, DataFileError
-from lirafusion.files import atomic_write_bytes, atomic_write_text
+from lirafusion.files import WEIGHTS_CAP, atomic_write_bytes, atomic_write_text, check_input
 from lirafusion.model.checkpoint_files import (
     CHECKPOINT_FORMAT,
     CheckpointMeta,
@@ -83,6 +83,11 @@ def _open_error(weights: Path, e: Exception) -> DataFileError:
     return DataFileError(weights, f"not a readable safetensors file: {e}")
 
 
+def _check_weights(weights: Path) -> None:
+    """safetensors opens (and maps) the path itself: a FIFO would hang it, a device map it. Refused first."""
+    check_input(weights, "checkpoint weights", WEIGHTS_CAP)
+
+
 def _refuse(weights: Path, what: str, problems: list[str]) -> CheckpointError:
     shown = "; ".join(problems[:12]) + (f"; ... {len(problems) - 12} more" if len(problems) > 12 else "")
     return CheckpointError(f"{weights}: {what}: {shown}")
@@ -91,6 +96,7 @@ def _refuse(weights: Path, what: str, problems: list[str]) -> CheckpointError:
 def header_shapes(path: str | Path) -> dict[str, tuple[int, ...]]:
     """Tensor name -> shape from a safetensors header, without reading (or allocating) the tensors."""
     weights, _ = checkpoint_paths(path)
+    _check_weights(weights)
     try:
         with safe_open(str(weights), framework="pt") as f:
             return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
@@ -106,6 +112,7 @@ def nonfinite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
 def load_weights(model: nn.Module, path: str | Path, map_location: str | torch.device = "cpu") -> None:
     """Load a checkpoint's tensors into an existing model; any mismatch raises CheckpointError naming it."""
     weights, _ = checkpoint_paths(path)
+    _check_weights(weights)
     try:
         state = load_file(str(weights), device=str(map_location))
     except (SafetensorError, OSError, ValueError) as e:
