@@ -265,13 +265,17 @@ def generate(preset: Preset | str | SimConfig, out_dir: str | Path, seed: int = 
         per_scene = _lidar_sweeps_per_scene(cfg.duration_s)
         with tqdm(total=per_scene * len(todo), desc=f"simulating {cfg.preset}", unit="sweep", disable=not progress) as bar:
             if jobs <= 1 or len(todo) <= 1:
-                for e in todo:
-                    bar.set_postfix_str(f"{e.name}{' (rain)' if e.rain else ''}")
-                    simulate_to_cache(e, seed, cfg.duration_s, cache / e.name, bar)
+                # One job, one core: unlimited, OpenBLAS and OpenMP would spin the second core on the
+                # simulator's small matrix products for no gain (half the CPU time went there).
+                with _single_threaded():
+                    for e in todo:
+                        bar.set_postfix_str(f"{e.name}{' (rain)' if e.rain else ''}")
+                        simulate_to_cache(e, seed, cfg.duration_s, cache / e.name, bar)
             else:
                 _simulate_parallel(todo, seed, cfg.duration_s, cache, min(int(jobs), len(todo)), bar, per_scene)
-        scenes = [load_cached_scene(cache / e.name) for e in cfg.scenes]
-        write_dataset(Drive(cfg.version, scenes), root, progress=progress, overwrite=True)
+        with _single_threaded():
+            scenes = [load_cached_scene(cache / e.name) for e in cfg.scenes]
+            write_dataset(Drive(cfg.version, scenes), root, progress=progress, overwrite=True)
         del scenes  # release the memory maps before the cache goes
         (root / STAMP_NAME).write_text(json.dumps(stamp, indent=1))
         if not keep_cache:
@@ -289,8 +293,14 @@ def _simulate_scene_job(entry: SceneEntry, seed: int, duration_s: float, folder:
 
 @contextlib.contextmanager
 def _single_threaded() -> Iterator[None]:
-    with threadpool_limits(1):
-        yield
+    """BLAS, OpenMP and OpenCV on one thread (Embree's casts are given their thread count per call)."""
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        cv2.setNumThreads(cv_threads)
 
 
 def _die_with_parent() -> None:

@@ -127,6 +127,10 @@ class Reflectors:
     loss_db: np.ndarray  # (K,)
 
 
+_DRIVABLE_LUT = np.zeros(256, np.uint8)
+_DRIVABLE_LUT[[Material.ASPHALT, Material.LANE_PAINT]] = 255
+
+
 @dataclass
 class GroundMap:
     """Ground material raster in nuScenes' map convention: pixel (row H-1, col 0) at global (0, 0)."""
@@ -146,8 +150,8 @@ class GroundMap:
 
     def drivable_mask(self) -> np.ndarray:
         """uint8 mask, 255 on the carriageway (asphalt and its markings), 0 elsewhere."""
-        m = self.material
-        return np.where((m == Material.ASPHALT) | (m == Material.LANE_PAINT), 255, 0).astype(np.uint8)
+        # A 256-entry table lookup: one pass over the raster (np.where over it took ~0.6 s a scene).
+        return cv2.LUT(np.ascontiguousarray(self.material, np.uint8), _DRIVABLE_LUT)
 
 
 @dataclass
