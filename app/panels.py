@@ -149,6 +149,8 @@ def show_applicable(widgets: dict, note, settings: ModelSettings) -> dict[str, s
     md = inert_markdown(inert)
     if note.content != md:
         note.content = md
+    if note.visible != bool(md):  # an empty markdown still takes a line
+        note.visible = bool(md)
     return inert
 
 

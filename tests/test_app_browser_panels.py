@@ -1,0 +1,107 @@
+"""Issue 24 in the real browser (headless Debian Chromium, Playwright, as tests/test_app_browser.py): a control
+with no effect in the current setting is disabled and says why, and the live ablation's tables show every
+column inside the control panel at 1280 px, with their footnotes.
+
+Needs `/usr/bin/chromium` and the `playwright` package (see tests/test_app_browser.py).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from drive_factory import write_tiny_dataset
+from test_app_browser import CHROMIUM, CHROMIUM_FLAGS, TIMEOUT_MS
+
+VIEWPORT = {"width": 1280, "height": 800}
+SLACK_PX = 1.0  # sub-pixel rounding of the layout
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    from app.frame_source import open_dataset
+    from app_fixtures import tiny_zoo
+
+    from app.server import InspectionApp
+
+    root, drive = write_tiny_dataset(tmp_path_factory.mktemp("browser-panels"), n_scenes=1, n_keyframes=2)
+    zoo = tiny_zoo(root)
+    a = InspectionApp(open_dataset(root, drive.version, zoo.input_config), zoo, port=0)
+    a.start()
+    yield a
+    a.stop()
+
+
+@pytest.fixture(scope="module")
+def page(app, tmp_path_factory):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+    if not shutil.which(CHROMIUM) and not __import__("os").path.exists(CHROMIUM):
+        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
+    with sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, args=CHROMIUM_FLAGS,
+            headless=True, viewport=VIEWPORT,
+        )
+        pg = ctx.new_page()
+        pg.goto(app.url)
+        pg.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+        yield pg
+        ctx.close()
+
+
+def _choose(page, label: str, option: str) -> None:
+    """Pick `option` in the dropdown labelled `label`, as a user does (open it, click the option)."""
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def test_a_control_with_no_effect_is_disabled_and_says_why(app, page):
+    session = next(iter(app.sessions.values()))
+    gating, radar = page.get_by_label("gating", exact=True), page.get_by_label("radar", exact=True)
+    assert gating.is_enabled() and radar.is_enabled()
+    _choose(page, "fusion", "lo")
+    page.get_by_text("lo has no gates", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    assert gating.is_disabled() and radar.is_disabled()
+    assert session.panels.model.gate.hint.startswith("no effect now: lo has no gates")
+    assert page.get_by_text("Their values are kept", exact=False).first.is_visible()
+    _choose(page, "fusion", "early")  # radar applies again, gating still not
+    page.get_by_text("early fusion stacks the points", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    assert gating.is_disabled() and radar.is_enabled()
+    _choose(page, "fusion", "full")
+    page.get_by_text("no effect now", exact=False).first.wait_for(state="hidden", timeout=TIMEOUT_MS)
+    assert gating.is_enabled() and radar.is_enabled() and session.state.model.fusion.value == "full"
+
+
+def test_the_ablation_tables_show_every_column_at_1280_px(app, page):
+    from app.ablation import live_by_default
+
+    session = next(iter(app.sessions.values()))
+    page.get_by_text("Ablation (live)", exact=True).click()
+    live = page.get_by_label("run ablation toggles live", exact=True)
+    assert live.is_checked() == live_by_default()  # off on a 2-core machine: it would compete with toggles
+    if not live.is_checked():
+        live.click()
+    assert session.ablation.wait(TIMEOUT_MS / 1000)
+    page.get_by_text("mAP present", exact=True).first.wait_for(timeout=TIMEOUT_MS)
+    page.get_by_text("paper NDS", exact=True).first.scroll_into_view_if_needed()
+    st = session.ablation.status()
+    page.get_by_text(f"{st.frames_total}/{st.frames_total} detections", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    # Every table of the control panel (the ablation's two, the metrics panel's): each header cell ends inside
+    # the table's container, the container does not scroll sideways, and everything is inside the viewport.
+    tables = page.evaluate("""() => [...document.querySelectorAll('table')].map(t => {
+        const box = t.parentElement;
+        return {heads: [...t.querySelectorAll('th')].map(h => [h.textContent, h.getBoundingClientRect().right]),
+                right: box.getBoundingClientRect().right, scroll: box.scrollWidth, client: box.clientWidth};
+    })""")
+    heads = [h for t in tables for h, _ in t["heads"]]
+    assert {"paper mAP", "paper NDS", "mAP present", "30-50m"} <= set(heads), heads
+    for t in tables:
+        assert t["scroll"] <= t["client"] + SLACK_PX, json.dumps(t)
+        assert all(r <= min(t["right"], VIEWPORT["width"]) + SLACK_PX for _, r in t["heads"]), json.dumps(t)
+    for note in ("counts as AP 0", "TransHead", "no radar dropout"):
+        assert page.get_by_text(note, exact=False).first.is_visible(), note
+    # Unticked, the finished rows stay.
+    live.click()
+    page.get_by_text("live updating off", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    assert page.get_by_text("paper NDS", exact=True).first.is_visible()
