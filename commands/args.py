@@ -86,6 +86,7 @@ WORKERS = IntRange(0, 64)  # data-loading processes
 THREADS = IntRange(1, 256)  # torch threads
 PARALLEL = IntRange(1, 64)  # runs or jobs side by side
 EPOCHS = IntRange(1, 10_000)
+EPOCH_COUNT = IntRange(0, 10_000)  # epochs of something, none allowed
 BATCH_SIZE = IntRange(1, 4096)
 STEPS = IntRange(1, 10**9)  # optimizer steps
 WARMUP_ITERS = IntRange(0, 10**9)

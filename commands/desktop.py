@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from commands.app_args import add_app_args, open_app
-from commands.args import check_output_file, non_negative_int, positive_float
+from commands.args import FRAME_INDEX, SECONDS, check_output_file
 from lirafusion.errors import LiraFusionError
 
 
@@ -17,9 +17,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p = subparsers.add_parser("desktop", parents=[common], help="the frame browser in a native Open3D window")
     add_app_args(p)
     p.add_argument("--scene", default=None, help="scene to open (default: the first)")
-    p.add_argument("--frame", type=non_negative_int, default=0)
+    p.add_argument("--frame", type=FRAME_INDEX, default=0)
     p.add_argument("--screenshot", default=None, help="save a PNG of the window once drawn (tests, docs)")
-    p.add_argument("--quit-after", type=positive_float, default=None, help="close the window after this many seconds")
+    p.add_argument("--quit-after", type=SECONDS, default=None, help="close the window after this many seconds")
     p.set_defaults(func=run)
 
 

@@ -21,7 +21,7 @@ import logging
 import tempfile
 from pathlib import Path
 
-from commands.args import BadInput, add_dataset_args, check_output_file, positive_int, resolve_dataset
+from commands.args import BATCH_SIZE, THREADS, BadInput, add_dataset_args, check_output_file, resolve_dataset
 from lirafusion.errors import LiraFusionError
 
 log = logging.getLogger(__name__)
@@ -40,9 +40,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     src.add_argument("--checkpoint", type=Path, help="a checkpoint (stem, .safetensors, or a zoo folder) to run first")
     add_dataset_args(p, f"{CHECKPOINT_DATASET} (with --checkpoint; --results needs --dataroot)")
     p.add_argument("--radar", choices=("on", "off"), default="on", help="with --checkpoint: feed the model radar or not")
-    p.add_argument("--batch-size", type=positive_int, default=None,
+    p.add_argument("--batch-size", type=BATCH_SIZE, default=None,
                    help="with --checkpoint: frames per forward (default: the batch size validation uses)")
-    p.add_argument("--threads", type=positive_int, default=None,
+    p.add_argument("--threads", type=THREADS, default=None,
                    help="with --checkpoint: torch threads (default: those the committed val_metrics.json records, "
                         "else torch's default). The float sums of a GEMM depend on the thread count, so metrics "
                         "recomputed with other threads than the committed ones differ by ~1e-6; the zoo's were "

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from commands.args import non_negative_int, positive_int
+from commands.args import PARALLEL, THREADS, WORKERS
 from lirafusion.zoo.schedule import QUEUE_FILE
 
 
@@ -23,9 +23,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p = subparsers.add_parser("queue", parents=[common], help="train the zoo's run list (convergence study, seeds)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--file", type=Path, default=QUEUE_FILE, help="the run list (default: %(default)s)")
-    p.add_argument("--parallel", type=positive_int, default=2, help="runs side by side (default 2: one a core here)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads of each run (default 1)")
-    p.add_argument("--workers", type=non_negative_int, default=1, help="data-loading workers of each run (default 1)")
+    p.add_argument("--parallel", type=PARALLEL, default=2, help="runs side by side (default 2: one a core here)")
+    p.add_argument("--threads", type=THREADS, default=1, help="torch threads of each run (default 1)")
+    p.add_argument("--workers", type=WORKERS, default=1, help="data-loading workers of each run (default 1)")
     p.add_argument("--commit", action="store_true",
                    help="git-commit each published run and each study epoch's curves, path by path")
     p.add_argument("--runs", type=Path, help="run folders' parent (default: runs/ in the repository)")

@@ -6,7 +6,7 @@ import argparse
 import logging
 
 from commands.app_args import add_app_args, open_app
-from commands.args import check_output_dir, positive_int, probability
+from commands.args import IMAGE_PIXELS, check_output_dir, probability
 
 log = logging.getLogger(__name__)
 
@@ -23,9 +23,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                         "lo|early|middle|full|paint|query), or VARIANT[:radar|:no-radar] with a zoo variant's name "
                         "(trans_full_cs, futr3d_lr, centerpoint_7, ...); default full:channel_specific:radar")
     p.add_argument("--out", default="renders", help="output folder (default ./renders)")
-    p.add_argument("--width", type=positive_int, default=1280)
-    p.add_argument("--height", type=positive_int, default=720)
-    p.add_argument("--bev-size", type=positive_int, default=800, help="BEV image side, pixels")
+    p.add_argument("--width", type=IMAGE_PIXELS, default=1280)
+    p.add_argument("--height", type=IMAGE_PIXELS, default=720)
+    p.add_argument("--bev-size", type=IMAGE_PIXELS, default=800, help="BEV image side, pixels")
     p.add_argument("--score-threshold", type=probability, default=0.3)
     p.add_argument("--no-gt", action="store_true", help="leave the ground-truth boxes out")
     p.set_defaults(func=run)

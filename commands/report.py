@@ -20,11 +20,11 @@ import os
 from pathlib import Path
 
 from commands.args import (
+    THREADS,
     BadInput,
     BadOutput,
     add_dataset_args,
     check_output_file,
-    positive_int,
     resolve_dataset,
 )
 from lirafusion.errors import DataFileError
@@ -49,10 +49,10 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=REPORT_FILE)
     p.add_argument("--fresh", nargs="*", metavar="VARIANT", default=None,
                    help="re-evaluate these variants (none named: all), even if unchanged")
-    p.add_argument("--threads", type=positive_int, default=1,
+    p.add_argument("--threads", type=THREADS, default=1,
                    help="torch threads for the accuracy runs (default 1: the zoo's validation ran with 1, and the "
                         "last digits of the metrics depend on it)")
-    p.add_argument("--latency-threads", type=positive_int, default=2, help="torch threads for the latency table")
+    p.add_argument("--latency-threads", type=THREADS, default=2, help="torch threads for the latency table")
     p.add_argument("--chart", type=Path, default=None,
                    help=f"the NDS-over-seeds chart (PNG; default: {CHART_NAME} beside --out), linked from the report")
     p.set_defaults(func=run)
