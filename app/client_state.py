@@ -41,6 +41,7 @@ class GateModality(str, Enum):
 DEFAULT_SCORE_THRESHOLD = 0.3  # above the head's 0.1 decode floor (docs/design.md §1), so the view is not cluttered
 DEFAULT_POINT_SIZE_M = 0.06  # world units: about a LiDAR return's footprint at 20 m
 DEFAULT_FPS = 2.0  # nuScenes keyframes are 2 Hz: real time
+MIN_FPS = 0.1
 MAX_FPS = 20.0
 
 

@@ -11,6 +11,7 @@ import logging
 import socket
 import threading
 import time
+import warnings
 
 import viser
 
@@ -72,6 +73,56 @@ def is_loopback(host: str) -> bool:
     return all(ipaddress.ip_address(addr[0].split("%")[0]).is_loopback for _, addr in _addresses(host, 0))
 
 
+class OneLineClientErrors(logging.Filter):
+    """A tab's malformed websocket message as one log line, not a traceback.
+
+    viser decodes a tab's messages in its connection handler (a message that does not decode ends the
+    connection: websockets logs "connection handler failed") and applies GUI updates in event-loop tasks (a
+    value that does not cast ends the task: asyncio logs "Task exception was never retrieved"). Both carry a
+    full traceback of library code that says nothing the exception's own line does not.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        text = record.getMessage()
+        if text == "connection handler failed":
+            what = "a tab's connection closed on a malformed message"
+        elif text.startswith("Task exception was never retrieved") and "_handle_incoming_message" in text:
+            what = "a tab's message was ignored"
+            exc = exc or _task_exception(text)
+        else:
+            return True
+        record.msg, record.args = "%s: %s", (what, _one_line(exc))
+        record.exc_info, record.exc_text, record.stack_info = None, None, None
+        record.levelno, record.levelname = logging.WARNING, "WARNING"
+        return True
+
+
+def _one_line(exc) -> str:
+    if isinstance(exc, BaseException):
+        return f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
+    return str(exc or "unknown error")
+
+
+def _task_exception(text: str) -> str:
+    """The `exception=...` part of asyncio's task repr in its message."""
+    i = text.find("exception=")
+    return text[i + len("exception="):].rstrip(">").strip() if i >= 0 else "unknown error"
+
+
+_CLIENT_ERROR_FILTER = OneLineClientErrors()
+
+
+def quiet_client_errors() -> None:
+    """Install `OneLineClientErrors` on the loggers that report a tab's malformed messages (idempotent)."""
+    for name in ("websockets.server", "asyncio"):
+        logger = logging.getLogger(name)
+        if _CLIENT_ERROR_FILTER not in logger.filters:
+            logger.addFilter(_CLIENT_ERROR_FILTER)
+    # A tab closed while its session is built: the rest of the build goes to a closed connection, as it should.
+    warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
+
+
 class InspectionApp:
     def __init__(self, source: FrameSource, zoo: ModelRunner, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  warmup: bool = True, live_ablation: bool = True):
@@ -82,6 +133,9 @@ class InspectionApp:
         self.host, self.port = host, port
         self.server = None
         self.sessions: dict[int, ViewerSession] = {}
+        self._building: set[int] = set()  # client ids whose session is being built
+        self._gone: set[int] = set()  # client ids that disconnected before their session was registered
+        self._stopped = False
         self._lock = threading.Lock()
         self.connected = threading.Event()  # set on the first connection (tests, benchmarks)
 
@@ -91,6 +145,7 @@ class InspectionApp:
         return f"http://{self.host}:{port}"
 
     def start(self) -> str:
+        quiet_client_errors()
         self.server = viser.ViserServer(host=self.host, port=self.port, label=APP_TITLE, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False, show_share_button=False)
         self.server.on_client_connect(self._on_connect)
@@ -102,25 +157,57 @@ class InspectionApp:
         return self.url
 
     def _on_connect(self, client) -> None:
+        """Build the tab's session. viser runs this and `_on_disconnect` on its thread pool, so a tab closed
+        while its session is being built gets its disconnect first: the session is closed here then."""
+        cid = client.client_id
+        with self._lock:
+            if cid in self._gone or self._stopped:
+                self._gone.discard(cid)
+                return  # closed before its session was started: nothing to build
+            self._building.add(cid)
         try:
-            session = ViewerSession(client, self.ctx, client_id=client.client_id)
+            session = ViewerSession(client, self.ctx, client_id=cid)
         except Exception:  # one tab's failure must not take the server down
-            log.exception("tab %d: building the viewer failed", client.client_id)
+            with self._lock:
+                self._building.discard(cid)
+                self._gone.discard(cid)
+            log.exception("tab %d: building the viewer failed", cid)
             return
         with self._lock:
-            self.sessions[client.client_id] = session
+            self._building.discard(cid)
+            closed = cid in self._gone or self._stopped
+            self._gone.discard(cid)
+            if not closed:
+                self.sessions[cid] = session
+            n = len(self.sessions)
+        if closed:
+            session.close()
+            log.info("tab %d closed while its viewer was built (%d open)", cid, n)
+            return
         self.connected.set()
-        log.info("tab %d connected (%d open)", client.client_id, len(self.sessions))
+        log.info("tab %d connected (%d open)", cid, n)
 
     def _on_disconnect(self, client) -> None:
+        cid = client.client_id
         with self._lock:
-            session = self.sessions.pop(client.client_id, None)
+            session = self.sessions.pop(cid, None)
+            if session is None:
+                # Its connect callback has not registered it yet (building, or not started): that callback
+                # closes it (viser submits a client's connect before its disconnect).
+                self._gone.add(cid)
+            n = len(self.sessions)
         if session is not None:
             session.close()
-        log.info("tab %d disconnected (%d open)", client.client_id, len(self.sessions))
+        log.info("tab %d disconnected (%d open)", cid, n)
+
+    def open_sessions(self) -> int:
+        """Sessions alive: registered, or being built (tests)."""
+        with self._lock:
+            return len(self.sessions) + len(self._building)
 
     def stop(self) -> None:
         with self._lock:
+            self._stopped = True  # a session still being built closes itself when done
             sessions = list(self.sessions.values())
             self.sessions.clear()
         for s in sessions:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import threading
 import time
 from dataclasses import replace
@@ -36,7 +37,7 @@ from app.ablation import (
     settings_of_label,
 )
 from app.bev import BevView, BoxLayer, render_bev
-from app.client_state import ClientState, step_frame
+from app.client_state import MAX_FPS, MIN_FPS, ClientState, step_frame
 from app.compare import compare
 from app.context import AppContext
 from app.controller import DetectionController, Slot, SlotChange
@@ -84,7 +85,10 @@ def _guarded(fn):
         try:
             return fn(self, *a, **kw)
         except Exception as e:
-            log.exception("tab %s: %s failed", self.client_id, fn.__name__)
+            if isinstance(e, ValueError):  # a value the tab sent that is not one of the widget's (one line)
+                log.warning("tab %s: %s refused: %s", self.client_id, fn.__name__, e)
+            else:
+                log.exception("tab %s: %s failed", self.client_id, fn.__name__)
             self.status.content = f"⚠ {fn.__name__} failed: {type(e).__name__}: {e}"
             return None
 
@@ -208,7 +212,9 @@ class ViewerSession:
     @_guarded
     def on_fps(self, fps: float) -> None:
         with self._lock:
-            self._set_state(fps=fps)
+            if not math.isfinite(fps):
+                raise ValueError(f"fps {fps} is not a number")
+            self._set_state(fps=min(max(fps, MIN_FPS), MAX_FPS))  # the widget's range: a tab may send any number
 
     def _play_loop(self) -> None:
         while self.state.playing and not self._closed:

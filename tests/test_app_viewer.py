@@ -260,7 +260,7 @@ def test_gui_toggles_change_model_and_radar_input(session, server):
     session.panels.model.fusion.value = "lo"
     assert session.controller.wait_for_predictions(WAIT_S)
     assert session.controller.shown(Slot.A).model_name.startswith("tiny/lo")
-    assert "no gated middle fusion" in session.panels.gates.caption.content
+    assert "lo has no gates" in session.panels.gates.caption.content  # the panel says why (app.panels.inert_controls)
 
 
 def test_new_setting_never_shows_stale_boxes(session, server, ctx):
