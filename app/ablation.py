@@ -191,8 +191,11 @@ def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = (), pre
     skipped = (f"\n\nNot trained, so not in the table: {', '.join(untrained)} (the model panel gives the command "
                "that trains each).") if untrained else ""
     if status.scene is None:
+        cores = "" if live_by_default() else (
+            f" It starts off on this machine ({usable_cpus()} cores): its model runs would share them with your "
+            "toggles.")
         return ("live ablation: off. Tick *run ablation toggles live* to evaluate every trained variant on this "
-                "scene in the background (results are kept when you untick it)." + skipped)
+                "scene in the background (results are kept when you untick it)." + cores + skipped)
     done = sum(r.metrics is not None for r in status.rows)
     live = not status.paused
     state = ("" if live else f" · live updating off, {done} of {len(status.rows)} rows kept (cached); tick to go on")

@@ -154,6 +154,10 @@ def _put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
 
 
+def _text_width(text: str, scale: float) -> int:
+    return cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+
+
 def colorbar(height_px: int, width_px: int = COLORBAR_WIDTH_PX) -> np.ndarray:
     """A vertical colour bar over GATE_RANGE (top = 1) with tick labels, white background."""
     img = np.full((height_px, width_px, 3), 255, np.uint8)
@@ -188,7 +192,8 @@ def grid_image(g: np.ndarray, k: int = GRID_CHANNELS, tile_px: int = TILE_PX, co
     cols = min(cols, len(tiles))
     rows = (len(tiles) + cols - 1) // cols
     label_h = 16
-    out = np.full((rows * (tile_px + label_h), cols * tile_px, 3), 255, np.uint8)
+    width = max(cols * tile_px, _text_width(names[0], 0.38) + 6)  # a single tile's label is wider than it
+    out = np.full((rows * (tile_px + label_h), width, 3), 255, np.uint8)
     for i, (m, name) in enumerate(zip(tiles, names)):
         r, c = divmod(i, cols)
         y0, x0 = r * (tile_px + label_h), c * tile_px
@@ -231,21 +236,31 @@ def panel_image(gates: GateArrays, modality: GateModality, scale: int, view: Gat
 def summary_image(gates: GateArrays, tile_px: int = TILE_PX, geometry: MapGeometry | None = None) -> np.ndarray:
     """Every modality and scale: each row a labelled `grid_image`, one shared colour bar (for PNG export); with
     the geometry, a first line saying what the marks on every tile are."""
-    rows = []
+    grids, heads = [], []
     for modality in (GateModality.LIDAR, GateModality.RADAR):
         for s in range(gates.num_scales):
             g = gate_tensor(gates, modality, s)
-            grid = grid_image(g, tile_px=tile_px, cols=1 + GRID_CHANNELS if g.shape[0] > 1 else 1, geometry=geometry)
-            head = np.full((20, grid.shape[1], 3), 255, np.uint8)
-            _put_text(head, f"{modality.value} gates, scale {s}: {g.shape[0]} x {g.shape[1]} x {g.shape[2]}", (3, 15), 0.45)
-            rows.append(np.concatenate([head, grid], axis=0))
-    width = max(r.shape[1] for r in rows)
+            grids.append(grid_image(g, tile_px=tile_px, cols=1 + GRID_CHANNELS if g.shape[0] > 1 else 1,
+                                    geometry=geometry))
+            heads.append(f"{modality.value} gates, scale {s}: {g.shape[0]} x {g.shape[1]} x {g.shape[2]}")
+    notes = []
     if geometry is not None:
         (x0, x1), (y0, y1) = geometry.x_range, geometry.y_range
-        note = np.full((20, width, 3), 255, np.uint8)
-        _put_text(note, f"each tile: x {x0:.1f}..{x1:.1f} m (right), y {y0:.1f}..{y1:.1f} m (up); "
-                        "white dot: the ego, arrow: forward, ticks every 10 m", (3, 14), 0.4)
-        rows.insert(0, note)
+        notes = [f"each tile: x {x0:.1f}..{x1:.1f} m (right), y {y0:.1f}..{y1:.1f} m (up);",
+                 "white dot: the ego, arrow: forward, ticks every 10 m"]
+    # As wide as the widest grid or line of text (a channel-constant model's grids are one tile wide).
+    width = max([g.shape[1] for g in grids] + [_text_width(t, 0.45) + 6 for t in heads]
+                + [_text_width(t, 0.4) + 6 for t in notes])
+    rows = []
+    for text in notes:
+        note = np.full((18, width, 3), 255, np.uint8)
+        _put_text(note, text, (3, 13), 0.4)
+        rows.append(note)
+    for grid, text in zip(grids, heads):
+        head = np.full((20, width, 3), 255, np.uint8)
+        _put_text(head, text, (3, 15), 0.45)
+        rows.append(head)
+        rows.append(grid)
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
     return with_colorbar(np.concatenate(rows, axis=0))
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from app import gates as gate_images
 from app import scene_draw
-from app.ablation import live_by_default
+from app.ablation import AblationStatus, ablation_markdown, live_by_default
 from app.client_state import MAX_FPS, ClientState, ColorMode, GateModality, GateView
 from app.frame_source import FrameSource
 from app.models import VariantInfo, Weights, display_path
@@ -350,7 +350,7 @@ class AblationPanel:
                      "with 2 cores or fewer (its model runs would compete with your toggles); unticking keeps "
                      "the finished rows")
             self.progress = gui.add_progress_bar(0.0, animated=False)  # animated: a CSS loop, costly in software GL
-            self.table = gui.add_markdown("")
+            self.table = gui.add_markdown("" if live else ablation_markdown(AblationStatus(None, (), 0, 0, False)))
             self.chart = gui.add_image(BLANK_GATES, format="png", visible=False)
             # A dropdown needs an option: without trained variants it holds a placeholder, and the button is off.
             self.choice = gui.add_dropdown("variant", labels or [NO_TRAINED_VARIANT], initial_value=(labels or [NO_TRAINED_VARIANT])[0])
