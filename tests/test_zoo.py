@@ -142,6 +142,27 @@ def test_variant_of_compares_classes_as_a_set_and_trained_flags_not_at_all():
         "preset lite, head center, fusion lo, 7 classes")
 
 
+def test_detect_default_checkpoint_goes_by_its_order_and_the_identity_rule(tmp_path, caplog):
+    import logging
+
+    from lirafusion.model.checkpoint import save_checkpoint
+    from lirafusion.model.detector import build_detector
+    from lirafusion.zoo.store import NoZooCheckpoint, default_checkpoint, default_order
+
+    assert [v.name for v in default_order(True)] == ["full_cs", "full_cc", "middle_cs", "middle_cc", "early", "lo"]
+    assert [v.name for v in default_order(False)] == ["lo", "early", "full_cs", "full_cc", "middle_cs", "middle_cc"]
+    with pytest.raises(NoZooCheckpoint, match="no --checkpoint given and no zoo checkpoint"):
+        default_checkpoint(tmp_path, with_radar=True)
+    lo, cc = preset("tiny", "lo"), preset("tiny", "middle", "channel_constant")
+    save_checkpoint(tmp_path / "lo" / "model", build_detector(lo), lo)
+    assert default_checkpoint(tmp_path, with_radar=True) == tmp_path / "lo"  # the only one there
+    save_checkpoint(tmp_path / "middle_cs" / "model", build_detector(cc), cc)  # a middle_cc model in middle_cs's place
+    with caplog.at_level(logging.WARNING):
+        assert default_checkpoint(tmp_path, with_radar=True) == tmp_path / "middle_cs"  # used, with a warning
+    assert "gate channel_constant" in caplog.text and "not zoo variant middle_cs" in caplog.text
+    assert default_checkpoint(tmp_path, with_radar=False) == tmp_path / "lo"
+
+
 def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
     from lirafusion.zoo import schedule
 

@@ -43,7 +43,7 @@ import torch
 
 from lirafusion.errors import DataFileError, LiraFusionError, RunFolderError
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
-from lirafusion.files import TEXT_CAP, atomic_write_json, read_json, read_text
+from lirafusion.files import TEXT_CAP, atomic_write_json, atomic_write_text, read_json, read_text
 from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
 from lirafusion.train import device_name, load_state
@@ -393,8 +393,9 @@ def signal_runs(runs_dir: Path, pause: bool) -> list[str]:
             os.killpg(r.pgid, signal.SIGSTOP if pause else signal.SIGCONT)
         except ProcessLookupError:  # ended meanwhile
             continue
-        with open(costs.pauses_path(_locks(runs_dir), r.name), "a") as f:
-            f.write(json.dumps({"event": "pause" if pause else "resume", "time": time.time()}) + "\n")
+        record = costs.pauses_path(_locks(runs_dir), r.name)
+        before = read_text(record, "pause record", TEXT_CAP) if record.exists() else ""
+        atomic_write_text(record, before + json.dumps({"event": "pause" if pause else "resume", "time": time.time()}) + "\n")
         done.append(r.name)
     return done
 
