@@ -1,18 +1,20 @@
 """The TransHead's two LiDAR cross-attentions (`CrossAttention`: the paper's reference-point read, Deformable
 DETR's multi-scale deformable attention) side by side on a preset: training speed, then a short overfit.
 
-    .venv/bin/python benchmarks/bench_trans_attention.py [--preset lite|tiny] [--threads 1]
-        [--repeats 7] [--batch-size 4] [--boxes 30] [--overfit-steps 60] [--overfit-preset lite]
+    .venv/bin/python benchmarks/bench_trans_attention.py [--preset lite|tiny|nuscenes] [--threads 1]
+        [--repeats 7] [--batch-size 4] [--boxes 30] [--overfit-preset lite] [--overfit-frames 2]
+        [--overfit-steps 100] [--overfit-threads 2] [--seed 0]
 
 Speed: the FPN + TransHead of `preset(..., head="trans")` (full fusion) on random maps of the preset's fused
 BEV shapes, `--batch-size` frames of `--boxes` random boxes each: forward, loss and backward, timed per
 kind; the kinds take turns repeat by repeat, so a busy spell on a shared machine slows both alike. Min and
 median of `--repeats` after one warm-up. Everything else about the two heads is the preset's.
 
-Overfit: the whole detector of `--overfit-preset` (full fusion, TransHead) on one simulator `demo` frame
-(generated on first use), as tests/test_model_overfit.py does it (AdamW without weight decay, BN momentum
-0.1, grad-norm clip 35), the same seed and frame for both kinds: the loss every 10 steps, and at the end how
-many ground-truth boxes have a same-class detection within 1 m scoring over 0.3. A benchmark: it prints
+Overfit: the whole detector of `--overfit-preset` (full fusion, TransHead) on `--overfit-frames` keyframes
+of one simulated `demo` scene (generated into a temporary folder), all of them one batch at every step,
+as tests/test_model_overfit.py trains (AdamW without weight decay, lr 1e-3, BN momentum 0.1, grad-norm
+clip 35), the same seed and frames for both kinds: the loss every 10 steps, and at the end how many
+ground-truth boxes have a same-class detection within 1 m scoring over 0.3. A benchmark: it prints
 numbers and asserts nothing.
 """
 
@@ -44,7 +46,7 @@ MATCH_M, MATCH_SCORE = 1.0, 0.3
 
 
 def with_attention(cfg: DetectorConfig, kind: CrossAttention) -> DetectorConfig:
-    """The preset's TransHead with the other cross-attention: the deformable one keeps the preset's points
+    """The preset's TransHead with cross-attention `kind`: the deformable one keeps the preset's points
     (Deformable DETR's 4 where the preset reads 1), the reference-point one reads 1."""
     t = cfg.trans_head
     assert t is not None
@@ -106,26 +108,33 @@ def speed(args: argparse.Namespace) -> None:
               f"median {statistics.median(ts) * 1e3:7.1f} ms over {len(ts)}")
 
 
-def demo_frame(cfg: DetectorConfig):
+def demo_frames(cfg: DetectorConfig, count: int, tmp: Path):
+    """`count` keyframes of one demo scene, simulated long enough for them (2 keyframes a second)."""
     from lirafusion.data.nuscenes_frames import NuScenesFrames
-    from lirafusion.sim.datasets import ensure_dataset
+    from lirafusion.sim.datasets import generate, preset_config, with_duration
 
-    root, version = ensure_dataset("demo", progress=False)
-    loader = NuScenesFrames.for_inputs(root, version, cfg.input)
+    seconds = 1.0 + 0.5 * count  # the first keyframes lack the preset's sweeps: skip them
+    sim = with_duration(preset_config("demo", n_scenes=1), seconds)
+    root = generate(sim, tmp / "data", seed=0, progress=False)
+    loader = NuScenesFrames.for_inputs(root, sim.version, cfg.input)
     tokens = loader.sample_tokens()
-    return loader.frame(tokens[len(tokens) // 4])  # a scene's first frames have fewer sweeps
+    return [loader.frame(t) for t in tokens[-count:]]
 
 
 def overfit(args: argparse.Namespace) -> None:
+    import tempfile
+
+    torch.set_num_threads(args.overfit_threads)
     base = preset(args.overfit_preset, fusion=FusionMode.FULL, head=HeadKind.TRANS)
-    frame = demo_frame(base)
-    batch = frames_to_batch([frame], base.input, with_targets=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        frames = demo_frames(base, args.overfit_frames, Path(tmp))
+    batch = frames_to_batch(frames, base.input, with_targets=True)
     assert batch.gt is not None
-    gt = batch.gt[0]
-    print(f"overfit {args.overfit_preset}: frame {frame.token}, {len(gt.labels)} boxes, {args.overfit_steps} steps, "
-          f"lr {OVERFIT_LR}")
+    n_boxes = sum(len(g.labels) for g in batch.gt)
+    print(f"overfit {args.overfit_preset}: {len(frames)} frames, {n_boxes} boxes, one batch, {args.overfit_steps} steps, "
+          f"lr {OVERFIT_LR}, {torch.get_num_threads()} thread(s)")
     for kind in CrossAttention:
-        torch.manual_seed(0)
+        torch.manual_seed(args.seed)
         model = build_detector(with_attention(base, kind))
         for m in model.modules():
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -146,16 +155,18 @@ def overfit(args: argparse.Namespace) -> None:
         per_step = (time.perf_counter() - t0) / args.overfit_steps
         model.eval()
         with torch.no_grad():
-            dets = model.detect(batch)[0].boxes
+            dets = model.detect(batch)
         found = 0
-        boxes, labels = gt.boxes.numpy(), gt.labels.numpy()
-        for box, label in zip(boxes, labels):
-            d = np.linalg.norm(dets.center[:, :2] - box[:2], axis=1)
-            ok = (dets.labels == label) & (d <= MATCH_M) & (dets.scores > MATCH_SCORE)
-            found += bool(ok.any())
+        for frame_dets, gt in zip(dets, batch.gt):
+            boxes, labels, d_boxes = gt.boxes.numpy(), gt.labels.numpy(), frame_dets.boxes
+            for box, label in zip(boxes, labels):
+                d = np.linalg.norm(d_boxes.center[:, :2] - box[:2], axis=1)
+                ok = (d_boxes.labels == label) & (d <= MATCH_M) & (d_boxes.scores > MATCH_SCORE)
+                found += bool(ok.any())
         marks = ", ".join(f"{i}: {curve[i - 1]:.2f}" for i in [1, *range(10, args.overfit_steps + 1, 10)])
-        print(f"overfit {args.overfit_preset} {kind.value:16s} loss at step {marks}; {per_step:.2f} s a step; "
-              f"{found}/{len(labels)} boxes found (same class within {MATCH_M} m, score > {MATCH_SCORE})")
+        print(f"overfit {args.overfit_preset} {kind.value:16s} loss at step {marks}; min {min(curve):.2f}; "
+              f"{per_step:.2f} s a step; {found}/{n_boxes} boxes found (same class within {MATCH_M} m, "
+              f"score > {MATCH_SCORE})")
 
 
 def main() -> None:
@@ -165,8 +176,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--boxes", type=int, default=30)
-    ap.add_argument("--overfit-steps", type=int, default=60, help="0: no overfit")
+    ap.add_argument("--overfit-steps", type=int, default=100, help="0: no overfit")
     ap.add_argument("--overfit-preset", choices=["lite", "tiny"], default="lite")
+    ap.add_argument("--overfit-frames", type=int, default=2)
+    ap.add_argument("--overfit-threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0, help="the overfit's initial weights (the same for both kinds)")
     ap.add_argument("--no-speed", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")

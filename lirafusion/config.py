@@ -654,13 +654,18 @@ def _trans_lite(classes: tuple[str, ...]) -> TransHeadConfig:
     # 3 layers costs what the CenterHead costs (inference, batch 1: 148 against 99 ms) and still exceeds
     # the objects of a frame several times. The self-attention's weight dropout is off: its random mask
     # over B x heads x Q x Q weights took ~70 ms a layer at batch 4 (a third of the head's forward).
-    return _trans_head(classes, channels=128, queries=300, layers=3, heads=8, points=4, ffn=256, dropout=0.1,
-                       attention_dropout=0.0, attention=CrossAttention.DEFORMABLE)
+    # (Those timings had the deformable attention.) The paper's reference-point attention, measured against
+    # it (benchmarks/bench_trans_attention.py, docs/design.md §1 "Neck and heads"): 390 against 675 ms a
+    # training step of FPN + head, and the lower loss in a 100-step overfit of 2 frames.
+    return _trans_head(classes, channels=128, queries=300, layers=3, heads=8, points=1, ffn=256, dropout=0.1,
+                       attention_dropout=0.0, attention=CrossAttention.REFERENCE_POINT)
 
 
 def _trans_tiny(classes: tuple[str, ...]) -> TransHeadConfig:
     # The smallest that still overfits one frame (tests/test_trans_head.py); no dropout, so it does so fast.
     return _trans_head(classes, channels=32, queries=50, layers=2, heads=4, points=2, ffn=64, dropout=0.0,
+    # It keeps the deformable attention, so the suite's tiny-model tests cover the other kind too
+    # (tests/test_trans_head_attention.py builds tiny models with the paper's).
                        attention_dropout=0.0, attention=CrossAttention.DEFORMABLE)
 
 

@@ -97,16 +97,14 @@ def _old_targets(head, gt, height, width, device):
             draw_gaussians(heat[b], cls, ix, iy, radius)
             n = len(boxes)
             vel = boxes[:, [GT_VX, GT_VY]]
-            known = torch.isfinite(vel).all(1)
             code = torch.cat([
                 torch.stack([cx - ix, cy - iy], 1), boxes[:, [GT_Z]], boxes[:, [GT_L, GT_W, GT_H]].log(),
                 torch.stack([boxes[:, GT_YAW].sin(), boxes[:, GT_YAW].cos()], 1), torch.nan_to_num(vel, nan=0.0),
             ], 1)
             box[b, :n] = code
             index[b, :n] = iy * width + ix
-            w = head.code_weights.to(device).expand(n, -1).clone()
-            w[~known, -2:] = 0.0
-            weight[b, :n] = w
+            # An unknown (NaN) velocity trains toward 0 at the normal weight (docs/design.md §1 "Recipes").
+            weight[b, :n] = head.code_weights.to(device).expand(n, -1)
         out.append(TaskTargets(heat, box, index, weight, (weight[..., 0] > 0).sum().float()))
     return out
 

@@ -16,10 +16,11 @@ import torch
 from test_model_detector import SCENE_BOXES, SCENE_LABELS, VARIANTS, best_matches, make_frame
 
 from lirafusion.classes import CLASSES, CLASSES_7
-from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind, preset
+from lirafusion.config import CrossAttention, DetectorConfig, FusionMode, GateMode, HeadKind, preset
 from lirafusion.errors import ConfigError
 from lirafusion.model.checkpoint import load_checkpoint, save_checkpoint
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
+from lirafusion.model.deformable_attention import ReferencePointAttention
 from lirafusion.model.detector import build_detector
 from lirafusion.model.fpn import FPN
 from lirafusion.model.inputs import Batch, GtBoxes, frames_to_batch
@@ -281,8 +282,9 @@ def test_nuscenes_trans_model_has_the_papers_shapes():
     cfg = preset("nuscenes", head=HeadKind.TRANS)
     model = build_detector(cfg).eval()
     assert model.neck.in_channels == (256, 512) and len(model.head.layers) == 6
-    attn = model.head.layers[0].cross_attn
-    assert (attn.num_heads, attn.num_levels, attn.num_points) == (8, 4, 4)
+    attn = model.head.layers[0].cross_attn  # the paper's: each of the 4 levels read at the reference point
+    assert isinstance(attn, ReferencePointAttention) and attn.num_levels == 4
+    assert model.head.layers[0].self_attn.num_heads == 8
     assert model.head.layers[0].ffn[0].out_features == 512 and model.head.query_embedding.num_embeddings == 600
     with torch.no_grad():
         maps = model.neck([torch.randn(1, 256, 128, 128), torch.randn(1, 512, 64, 64)])
@@ -319,7 +321,8 @@ def test_trans_presets_carry_the_papers_numbers_and_round_trip_through_json():
     t = cfg.trans_head
     assert cfg.head_kind is HeadKind.TRANS and cfg.head is None and cfg.neck is None
     assert (t.fpn_channels, t.fpn_levels, t.num_queries, t.decoder_layers, t.num_heads, t.num_points, t.ffn_channels) == \
-        (256, 4, 600, 6, 8, 4, 512)
+        (256, 4, 600, 6, 8, 1, 512)
+    assert t.cross_attention is CrossAttention.REFERENCE_POINT
     assert (t.cls_loss_weight, t.bbox_loss_weight, t.cls_cost_weight, t.bbox_cost_weight) == (2.0, 0.25, 2.0, 0.25)
     assert (t.focal_alpha, t.focal_gamma, t.dropout, t.top_k) == (0.25, 2.0, 0.1, 300)
     assert t.code_weights == (1.0,) * 8 + (0.2, 0.2) and t.post_center_range == (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)

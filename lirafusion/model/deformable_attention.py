@@ -11,8 +11,9 @@ levels x points per head) and projected.
 
 `ReferencePointAttention` (LiRaFusion's LiDAR attention, FUTR3D's with one point): each level is read
 once, at the reference point itself, from the maps as they are (no value projection, no offsets, no
-heads); the level samples are summed with one sigmoid weight per level predicted from the query, then
-projected. The same bilinear sampling (`deformable_sample` with one head and one point).
+heads: one weight per level for all channels); the level samples are summed with one sigmoid weight per
+level predicted from the query (independent, they need not sum to 1), then projected. The same bilinear
+sampling (`deformable_sample` with one head and one point).
 
 `deformable_sample_naive` is a per-query loop of explicit bilinear interpolation; it exists for the
 tests, which check the fast path against it (values and gradients).
@@ -175,8 +176,11 @@ class ReferencePointAttention(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        # FUTR3D's init: zero weight map (every level starts at sigmoid 0.5), Xavier output projection.
-        nn.init.zeros_(self.attention_weights.weight)
+        # The official model's effective init: its attention zeroes the weight map, but the transformer's
+        # init then gives every matrix of the decoder Xavier and re-inits only Deformable DETR attentions,
+        # so the weight map trains from Xavier (zero bias: levels start near sigmoid 0.5). Xavier output
+        # projection, zero bias.
+        nn.init.xavier_uniform_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)

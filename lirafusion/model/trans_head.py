@@ -3,12 +3,13 @@
 Object queries (a learned embedding split into a content part and a position part; reference points
 = sigmoid of a linear map of the position part, normalized x y z over the point range) pass through
 N decoder layers: self-attention (queries among themselves), cross-attention over every FPN level at
-or around the reference point (`deformable_attention.py`: the paper's one read per level at the reference
-point with sigmoid weights, or Deformable DETR's multi-scale deformable attention; `CrossAttention`),
-FFN, each with a residual and a LayerNorm; the cross-attention's residual also adds an MLP embedding of the reference point (FUTR3D's
-`pos_encoder`), so a query knows where it currently is. After every layer a classification branch
-gives class logits and a regression branch a box code; its centre part refines the reference point
-(iterative box refinement: new = sigmoid(delta + inverse_sigmoid(old)), detached for the next layer).
+or around the reference point (`deformable_attention.py`, `CrossAttention`: the paper's one read per
+level at the reference point with sigmoid weights, or Deformable DETR's multi-scale deformable
+attention), FFN, each with a residual and a LayerNorm; the cross-attention's residual also adds an MLP
+embedding of the reference point (FUTR3D's `pos_encoder`), so a query knows where it currently is.
+After every layer a classification branch gives class logits and a regression branch a box code; its
+centre part refines the reference point (iterative box refinement: new = sigmoid(delta +
+inverse_sigmoid(old)), detached for the next layer).
 
 Box code (10 values): cx cy cz in metres in the LiDAR frame (the sigmoid output scaled to the point
 range, as FUTR3D's head does), log l, log w, log h, sin yaw, cos yaw, vx, vy. Training matches the
