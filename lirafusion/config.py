@@ -663,9 +663,9 @@ def _trans_lite(classes: tuple[str, ...]) -> TransHeadConfig:
 
 def _trans_tiny(classes: tuple[str, ...]) -> TransHeadConfig:
     # The smallest that still overfits one frame (tests/test_trans_head.py); no dropout, so it does so fast.
-    return _trans_head(classes, channels=32, queries=50, layers=2, heads=4, points=2, ffn=64, dropout=0.0,
     # It keeps the deformable attention, so the suite's tiny-model tests cover the other kind too
     # (tests/test_trans_head_attention.py builds tiny models with the paper's).
+    return _trans_head(classes, channels=32, queries=50, layers=2, heads=4, points=2, ffn=64, dropout=0.0,
                        attention_dropout=0.0, attention=CrossAttention.DEFORMABLE)
 
 
