@@ -50,12 +50,16 @@ def test_a_special_queue_file_is_refused_unread_in_one_line(kind, tmp_path):
     if kind == "fifo":
         os.mkfifo(path)  # no writer: a blocking read would wait for ever
     t0 = time.monotonic()
-    done = subprocess.run([sys.executable, "main.py", "queue", "--file", str(path), "--status"], cwd=REPO,
-                          capture_output=True, text=True, timeout=120, preexec_fn=_limited)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
+    # A wrapper process runs the command and reports its peak RSS (its only child's, whatever ran before here).
+    wrapper = ("import resource, subprocess, sys; rc = subprocess.run(sys.argv[1:]).returncode; "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, rc)")
+    done = subprocess.run([sys.executable, "-c", wrapper, sys.executable, "main.py", "queue", "--file", str(path),
+                           "--status"], cwd=REPO, capture_output=True, text=True, timeout=120, preexec_fn=_limited)
+    peak_kib, rc = map(int, done.stdout.split())
+    assert rc == 2 and "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and str(path) in lines[0] and "not a regular file" in lines[0]
-    assert time.monotonic() - t0 < 60
+    assert time.monotonic() - t0 < 60 and peak_kib < 500 * 1024  # issue 26: within seconds, under 500 MB
 
 
 def test_bad_queue_files_name_the_file_and_the_problem(tmp_path, caplog):
