@@ -5,7 +5,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from commands.args import add_dataset_args, non_negative_int, positive_float, positive_int, probability, resolve_dataset
+from commands.args import (
+    BATCH_SIZE,
+    EPOCH_COUNT,
+    EPOCHS,
+    LEARNING_RATE,
+    SEED,
+    STEPS,
+    WARMUP_ITERS,
+    WORKERS,
+    BadInput,
+    FloatRange,
+    add_dataset_args,
+    probability,
+    resolve_dataset,
+)
 from lirafusion.config import (
     ONE_CYCLE_LR,
     PRESET_NAMES,
@@ -19,6 +33,7 @@ from lirafusion.config import (
 )
 
 TRAIN_DATASET = "bench"
+BETA = FloatRange(0.0, 0.9999)  # AdamW's beta1
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
@@ -33,67 +48,135 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                    help="center: SECONDFPN + CenterHead; trans: FPN + TransHead (FUTR3D's decoder)")
     p.add_argument("--seven-classes", action="store_true", help="the paper's 7-class CenterHead setting")
     add_dataset_args(p, TRAIN_DATASET)
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds a run)")
+    p.add_argument("--out", help="run folder (resumed if it holds a run); required unless --print-recipe")
     p.add_argument("--overwrite", action="store_true",
-                   help="train into a folder that holds a finished checkpoint and no state to resume, replacing it")
+                   help="start afresh in a folder that holds a run: its training state and checkpoint are replaced")
+    p.add_argument("--init-from", metavar="RUN_OR_CHECKPOINT",
+                   help="start a fresh run from another run's or checkpoint's weights: tensors of the same name and "
+                        "shape are copied, inputs a layer gains start at zero, the rest is initialised as usual "
+                        "(the budgeted protocol's fine-tune from lo; ignored when --out resumes)")
+    p.add_argument("--print-recipe", action="store_true",
+                   help="print the run's recipe beside its official config's and every departure with its reason, "
+                        "then exit")
     d = TrainConfig()
     p.add_argument("--schedule", choices=[s.value for s in LrSchedule],
-                   help="lr schedule (default: the head's, one_cycle for center, step for trans)")
-    p.add_argument("--epochs", type=positive_int,
-                   help=f"default: {d.epochs} (one_cycle), the preset's recipe with step (nuscenes: "
-                        f"{step_recipe('nuscenes').epochs})")
-    p.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="per process")
-    p.add_argument("--lr", type=positive_float,
+                   help="lr schedule (default: the paper presets' official config's; else the head's, one_cycle for "
+                        "center, step for trans)")
+    p.add_argument("--epochs", type=EPOCHS,
+                   help=f"default: the official config's at the paper presets; else {d.epochs} (one_cycle) or the "
+                        f"preset's step recipe (lite: {step_recipe('lite').epochs})")
+    p.add_argument("--batch-size", type=BATCH_SIZE, help=f"per process (default {d.batch_size})")
+    p.add_argument("--lr", type=LEARNING_RATE,
                    help=f"peak (one_cycle, default {ONE_CYCLE_LR:g}) or base lr (step, default the preset's recipe: "
                         f"nuscenes {step_recipe('nuscenes').lr:g})")
-    p.add_argument("--warmup-iters", type=non_negative_int,
+    p.add_argument("--warmup-iters", type=WARMUP_ITERS,
                    help="step schedule: linear warm-up iterations from lr/3 (default: the preset's recipe, nuscenes "
                         f"{step_recipe('nuscenes').schedule.warmup_iters})")
-    p.add_argument("--decay-epochs", type=positive_int, nargs="+", metavar="EPOCH",
+    p.add_argument("--decay-epochs", type=EPOCHS, nargs="+", metavar="EPOCH",
                    help="step schedule: lr x 0.1 from each of these (0-based) epochs on (default: the preset's recipe, "
                         f"nuscenes {' '.join(map(str, step_recipe('nuscenes').schedule.decay_epochs))})")
-    p.add_argument("--workers", type=non_negative_int, default=d.workers)
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--workers", type=WORKERS, default=d.workers)
+    p.add_argument("--seed", type=SEED, default=d.seed)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast in training")
     p.add_argument("--no-gt-paste", action="store_true")
-    p.add_argument("--paste-epochs", type=non_negative_int,
+    p.add_argument("--paste-epochs", type=EPOCH_COUNT,
                    help="paste GT objects in the first N epochs (default: all but the last ~18 %%, the paper's fade-out)")
     p.add_argument("--paste-lidar-only", action="store_true", help="GT paste without the objects' radar returns (the paper)")
     p.add_argument("--no-augment", action="store_true")
-    p.add_argument("--class-balanced", action="store_true", help="CBGS class-balanced sampling")
+    p.add_argument("--class-balanced", action=argparse.BooleanOptionalAction, default=None,
+                   help="CBGS class-balanced sampling (default: on at the paper presets, as every official config; "
+                        "off at lite and tiny)")
+    p.add_argument("--beta1", type=BETA, nargs=2, metavar=("AT_PEAK", "AT_ENDS"),
+                   help="one_cycle: AdamW beta1 at the lr peak and at both ends (default: CenterPoint-7's 0.805 0.9 at "
+                        "the paper presets, torch's 0.85 0.95 else)")
     p.add_argument("--radar-dropout", type=probability, default=d.radar_dropout,
                    help="probability that a training frame has no radar (robustness to radar failure; default 0)")
-    p.add_argument("--max-steps", type=positive_int)
-    p.add_argument("--val-every", type=positive_int, default=d.val_every, help="validate every N epochs (and after the last)")
+    p.add_argument("--max-steps", type=STEPS)
+    p.add_argument("--val-every", type=EPOCHS, default=d.val_every, help="validate every N epochs (and after the last)")
     p.add_argument("--train-split", default=d.train_split)
     p.add_argument("--val-split", default=d.val_split)
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from lirafusion.train import default_schedule, train
+# The flag behind each recipe item (`lirafusion.zoo.schedule.Recipe.items`): a departure it asked for names it.
+ITEM_FLAGS = {"schedule": "schedule", "epochs": "epochs", "lr": "lr", "warm-up": "warmup_iters",
+              "decay epochs": "decay_epochs", "beta1": "beta1", "GT paste": ("paste_epochs", "no_gt_paste"),
+              "CBGS": "class_balanced", "batch per process": "batch_size"}
 
-    det = preset(args.preset, args.fusion, args.gate, seven_classes=args.seven_classes, head=args.head)
-    det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data
-    schedule = LrSchedule(args.schedule) if args.schedule else default_schedule(det.head_kind)
-    step = None
+
+def flag_reasons(args: argparse.Namespace) -> dict[str, str]:
+    """item -> "set by --flag" for every recipe item a flag on this command line sets."""
+    out = {}
+    for item, names in ITEM_FLAGS.items():
+        given = []
+        for n in (names,) if isinstance(names, str) else names:
+            value = getattr(args, n)
+            if value is False and n == "class_balanced":  # --no-class-balanced
+                given.append("--no-class-balanced")
+            elif value not in (None, False):
+                given.append("--" + n.replace("_", "-"))
+        if given:
+            out[item] = "set by " + ", ".join(given)
+    return out
+
+
+def train_config(args: argparse.Namespace, det) -> TrainConfig:
+    """The TrainConfig a command line asks for: at the paper presets the official config's schedule
+    (`lirafusion.zoo.schedule.official_train_fields`), elsewhere the head's defaults; flags override either."""
+    from lirafusion.train import default_schedule
+    from lirafusion.zoo.schedule import PAPER_PRESETS, official_train_fields
+
+    base = official_train_fields(det) if det.preset in {p.value for p in PAPER_PRESETS} else {}
+    schedule = LrSchedule(args.schedule) if args.schedule else base.get("schedule", default_schedule(det.head_kind))
+    step = base.get("step") if schedule is LrSchedule.STEP else None
     if args.warmup_iters is not None or args.decay_epochs is not None:
         if schedule is not LrSchedule.STEP:
             raise ValueError(f"--warmup-iters / --decay-epochs shape the step schedule; this run uses {schedule.value}")
-        recipe = step_recipe(args.preset).schedule
+        recipe = step or step_recipe(args.preset).schedule
         step = dataclasses.replace(
             recipe, warmup_iters=recipe.warmup_iters if args.warmup_iters is None else args.warmup_iters,
             decay_epochs=recipe.decay_epochs if args.decay_epochs is None else tuple(sorted(args.decay_epochs)))
+    if args.beta1 is not None and schedule is not LrSchedule.ONE_CYCLE:
+        raise ValueError(f"--beta1 shapes the one_cycle schedule's momentum; this run uses {schedule.value}")
     epochs = args.epochs
     if epochs is None:
-        epochs = step_recipe(args.preset).epochs if schedule is LrSchedule.STEP else TrainConfig.epochs
-    dataroot, version = resolve_dataset(args.dataroot, args.version, TRAIN_DATASET)
-    cfg = TrainConfig(
-        epochs=epochs, batch_size=args.batch_size, lr=args.lr, schedule=schedule, step=step, workers=args.workers,
-        seed=args.seed,
-        bf16=args.bf16, gt_paste=not args.no_gt_paste, paste_epochs=args.paste_epochs, paste_radar=not args.paste_lidar_only,
-        augment=not args.no_augment, class_balanced=args.class_balanced, radar_dropout=args.radar_dropout,
-        max_steps=args.max_steps, val_every=args.val_every, train_split=args.train_split, val_split=args.val_split,
+        if "epochs" in base:
+            epochs = base["epochs"]
+        else:
+            epochs = step_recipe(args.preset).epochs if schedule is LrSchedule.STEP else TrainConfig.epochs
+    # An official lr goes with its own schedule only (a step run's base lr is no one-cycle peak).
+    lr = args.lr if args.lr is not None else (base.get("lr") if schedule is base.get("schedule") else None)
+    fields = {k: v for k, v in base.items() if k not in ("schedule", "step", "epochs", "lr")}
+    if args.paste_epochs is not None:
+        fields["paste_epochs"] = args.paste_epochs
+    elif "paste_epochs" in fields:  # the official fade: paste off for its last N epochs, whatever the length
+        fields["paste_epochs"] = max(epochs - (base["epochs"] - base["paste_epochs"]), 0)
+    if args.beta1 is not None:
+        fields["beta1"] = tuple(args.beta1)
+    if args.class_balanced is not None:
+        fields["class_balanced"] = args.class_balanced
+    if args.batch_size is not None:
+        fields["batch_size"] = args.batch_size
+    return TrainConfig(
+        epochs=epochs, lr=lr, schedule=schedule, step=step, workers=args.workers, seed=args.seed, bf16=args.bf16,
+        gt_paste=not args.no_gt_paste, paste_radar=not args.paste_lidar_only, augment=not args.no_augment,
+        radar_dropout=args.radar_dropout, max_steps=args.max_steps, val_every=args.val_every,
+        train_split=args.train_split, val_split=args.val_split, init_from=args.init_from, **fields,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    from lirafusion.train import resolve_schedule, train
+    from lirafusion.zoo.schedule import recipe_report
+
+    det = preset(args.preset, args.fusion, args.gate, seven_classes=args.seven_classes, head=args.head)
+    det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data
+    cfg = train_config(args, det)
+    if args.print_recipe:
+        print("\n".join(recipe_report(resolve_schedule(cfg, det), det, flag_reasons(args))))
+        return 0
+    if args.out is None:
+        raise BadInput("train: --out is required (the run folder), unless --print-recipe")
+    dataroot, version = resolve_dataset(args.dataroot, args.version, TRAIN_DATASET)
     train(cfg, det, dataroot, version, args.out, overwrite=args.overwrite)
     return 0

@@ -453,6 +453,7 @@ class DetectorConfig:
 NUSCENES_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 NUSCENES_LIDAR_SWEEPS = 10  # keyframe + 9 sweeps (LoadPointsFromMultiSweeps sweeps_num=9)
 NUSCENES_RADAR_SWEEPS = 4  # keyframe + 3 (LoadRadarPointsMultiSweeps_lirafusion sweeps_num=4)
+FUTR3D_LO_MAX_POINTS = 10  # FUTR3D-LO's voxel cap (its config's max_num_points; LiRaFusion's is 15)
 # mmdet3d CenterPoint nuScenes settings, kept by the paper's configs.
 CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
@@ -707,7 +708,13 @@ def preset(
     if p not in _TRANS_PRESETS:
         raise ValueError(f"preset {p.value!r} is the paper's CenterHead setting; its TransHead setting is 'nuscenes'")
     classes = tuple(c for t in tasks for c in t)
-    return cfg.replace(neck=None, head=None, head_kind=HeadKind.TRANS, trans_head=_TRANS_PRESETS[p](classes))
+    cfg = cfg.replace(neck=None, head=None, head_kind=HeadKind.TRANS, trans_head=_TRANS_PRESETS[p](classes))
+    if p is Preset.NUSCENES and fc.mode is FusionMode.LO:
+        # FUTR3D-LO's official config (`futr3d-lo.py`) caps voxels at 10 points; the LiRaFusion config at 15
+        # (docs/design.md §1 "Recipes").
+        cfg = cfg.replace(lidar=dataclasses.replace(cfg.lidar, voxel=dataclasses.replace(
+            cfg.lidar.voxel, max_points_per_voxel=FUTR3D_LO_MAX_POINTS)))
+    return cfg
 
 
 # --- JSON round trip -------------------------------------------------------------------------------
@@ -904,6 +911,10 @@ class TrainConfig:
     pct_start: float = 0.4  # one-cycle: mmdet3d's cyclic schedule for CenterPoint peaks at 40 %
     div_factor: float = 10.0
     final_div_factor: float = 1e4
+    # One-cycle: AdamW's beta1 at the lr peak and at both ends (it cycles against the lr). None: torch's
+    # OneCycleLR default, 0.85 / 0.95; the paper presets' CenterHead runs take CenterPoint-7's 0.805 / 0.9
+    # (`lirafusion.zoo.schedule`, docs/design.md §1 "Recipes"). Added later: absent in older run configs.
+    beta1: tuple[float, float] | None = None
     step: StepSchedule | None = None  # step: None = the preset's recipe (STEP_RECIPES)
     bf16: bool = False  # autocast the forward in bf16 (CPU AMX / GPU); measured per machine
     workers: int = 2
@@ -923,4 +934,7 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "val"
     log_every: int = 1
+    # Warm start (`train --init-from`, lirafusion/warm_start.py): a checkpoint or run folder whose matching
+    # tensors a fresh run starts from; a resumed run ignores it (its state holds the weights).
+    init_from: str | None = None
     extra: dict = field(default_factory=dict)

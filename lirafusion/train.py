@@ -334,9 +334,10 @@ def optimisation(model, cfg: TrainConfig, total_steps: int, steps_per_epoch: int
         per_epoch = steps_per_epoch if steps_per_epoch is not None else max(1, total_steps // max(cfg.epochs, 1))
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, partial(cfg.step.factor, steps_per_epoch=per_epoch))
         return optimizer, scheduler
+    momentum = {} if cfg.beta1 is None else {"base_momentum": cfg.beta1[0], "max_momentum": cfg.beta1[1]}
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=cfg.pct_start,
-        div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor,
+        div_factor=cfg.div_factor, final_div_factor=cfg.final_div_factor, **momentum,
     )
     return optimizer, scheduler
 
@@ -493,7 +494,8 @@ def train(
         optimizer, scheduler = optimisation(model, cfg, total_steps, steps_per_epoch)
         if cfg.schedule is LrSchedule.STEP and info.is_main:
             assert cfg.step is not None
-            late = [e for e in cfg.step.decay_epochs if e >= cfg.epochs]
+            # A decay at the run's length is none (FUTR3D-LO's step=[38] of 38 epochs); past it, a mistake.
+            late = [e for e in cfg.step.decay_epochs if e > cfg.epochs]
             if late:
                 log.warning("step schedule: decay epochs %s are not reached in %d epochs (lr never drops there)",
                             late, cfg.epochs)

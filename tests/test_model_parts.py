@@ -305,7 +305,9 @@ def test_center_head_targets_then_decode_recovers_the_boxes():
     targets = head.targets([gt], h, w, torch.device("cpu"))
     assert [float(t.num_objects) for t in targets] == [1.0, 1.0, 2.0]
     assert [int(t.heatmap.eq(1).sum()) for t in targets] == [1, 1, 2]
-    assert float(targets[1].weight[0, 0, -2:].sum()) == 0.0  # NaN velocity: no velocity loss
+    # NaN velocity: a target of 0 at the normal weight (the official loader's; docs/design.md §1 "Recipes").
+    torch.testing.assert_close(targets[1].weight[0, 0], head.code_weights)
+    assert (targets[1].box[0, 0, -2:] == 0).all()
     assert torch.isfinite(targets[1].box).all()
 
     preds = []

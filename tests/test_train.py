@@ -147,8 +147,10 @@ def test_train_command_line(dataset, tmp_path, capsys):
     meta = json.loads((tmp_path / "run" / "model.json").read_text())
     assert (meta["preset"], meta["fusion"], meta["gate"]) == ("tiny", "middle", "channel_constant")
     assert meta["extra"]["train"]["epochs"] == 1 and "NDS" in meta["extra"]["val"]
-    for bad, why in ((["--epochs", "0"], "at least 1"), (["--lr", "-1"], "above 0"), (["--workers", "x"], "whole number"),
-                     (["--radar-dropout", "2"], "probability"),
+    for bad, why in ((["--epochs", "0"], "--epochs: must be a whole number in 1 .."), (["--lr", "-1"], "--lr: must be a number in (0"),
+                     (["--workers", "x"], "whole number"), (["--seed", "9" * 26], "--seed: must be a whole number in 0 .."),
+                     (["--beta1", "0.9", "1.5"], "--beta1: must be a number in [0"),
+                     (["--radar-dropout", "2"], "--radar-dropout: must be a number in [0, 1]"),
                      (["--fusion", "late"], "invalid choice")):
         with pytest.raises(SystemExit):
             main(["train", "--out", str(tmp_path / "bad"), *bad])

@@ -53,7 +53,7 @@ class TaskTargets:
     heatmap: torch.Tensor  # (B, classes, H, W)
     box: torch.Tensor  # (B, M, 10) box code, NaN velocity replaced by 0
     index: torch.Tensor  # (B, M) int64 flat cell y * W + x
-    weight: torch.Tensor  # (B, M, 10): object mask x code weights, 0 where velocity is unknown
+    weight: torch.Tensor  # (B, M, 10): object mask x code weights (an unknown velocity trains toward 0)
     num_objects: torch.Tensor  # () float
 
 
@@ -496,7 +496,6 @@ class CenterHead(nn.Module):
             radius = radius.floor().long().clamp(min=cfg.min_radius)
             draw_gaussians(heat.view(bsz * nc, height, width), frame * nc + channel, ix, iy, radius)
             vel = boxes[:, [GT_VX, GT_VY]]
-            known = torch.isfinite(vel).all(1)
             code = torch.cat([
                 torch.stack([cx - ix, cy - iy], 1), boxes[:, [GT_Z]], boxes[:, [GT_L, GT_W, GT_H]].log(),
                 torch.stack([boxes[:, GT_YAW].sin(), boxes[:, GT_YAW].cos()], 1), torch.nan_to_num(vel, nan=0.0),
@@ -504,7 +503,8 @@ class CenterHead(nn.Module):
             box[frame, task, rank] = code
             index[frame, task, rank] = iy * width + ix
             w = self.code_weights.to(device).expand(len(boxes), -1).clone()
-            w[~known, -2:] = 0.0  # unknown velocity (a track's only annotation): no velocity loss
+            # An unknown velocity (NaN: a track's only annotation) is a target of 0 at the normal weight, as
+            # the official loader trains it (docs/design.md §1 "Recipes").
             weight[frame, task, rank] = w
         num_objects = (weight[..., 0] > 0).sum((0, 2)).float()
         pos = heat.eq(1)

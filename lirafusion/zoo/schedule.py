@@ -1,16 +1,20 @@
-"""How the zoo's variants are trained: the zoo's schedule (its length the convergence study's) and the
-`main.py train` / publish commands of each variant and seed (docs/design.md §1 "Zoo schedule").
+"""How the zoo's variants are trained: the zoo's schedule (its length the convergence study's), the
+`main.py train` / publish commands of each variant and seed (docs/design.md §1 "Zoo schedule"), and every
+variant's recipe beside the official config it is measured against (docs/design.md §1 "Recipes").
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
-from lirafusion.config import HeadKind
-from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR
-from lirafusion.zoo.variants import CENTER, TRANS, Variant
+from lirafusion.config import DetectorConfig, FusionMode, HeadKind, LrSchedule, Preset, StepSchedule, TrainConfig
+from lirafusion.data.augment import gt_paste_epochs
+from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR, ZOO_PRESET
+from lirafusion.zoo.variants import CENTER, TRANS, KNOWN_VARIANTS, Variant
 
 log = logging.getLogger(__name__)
 
@@ -24,10 +28,24 @@ log = logging.getLogger(__name__)
 STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
 QUEUE_FILE = ZOO_DIR.parent / "zoo_queue.txt"  # the run list `main.py queue` trains (lirafusion/zoo/queue.py)
 FINAL_EPOCHS = 1
+
+
+@dataclass(frozen=True)
+class HeadRate:
+    """A head's lr and warm-up steps in the zoo's step schedule."""
+
+    lr: float
+    warmup_iters: int
+
+    def flags(self) -> str:
+        return f"--lr {self.lr} --warmup-iters {self.warmup_iters}"
+
+
 # The lr and warm-up of each head: the CenterHead trains at half the one-cycle peak the first zoo used
 # (1e-3 was its peak for 40 % of a run; held constant for many epochs at batch 4, half of it); the
 # TransHead at the paper's 2e-4. 200 warm-up steps (of 280 an epoch) from lr / 3.
-HEAD_LR = {CENTER: "--lr 0.0005 --warmup-iters 200", TRANS: "--lr 0.0002 --warmup-iters 200"}
+HEAD_RATE = {CENTER: HeadRate(0.0005, 200), TRANS: HeadRate(0.0002, 200)}
+HEAD_LR = {head: rate.flags() for head, rate in HEAD_RATE.items()}
 # "No decay / paste every epoch" while the study runs (epochs far past any run's length).
 OPEN_ENDED = 1000
 # The committed models trained before the study (simulator v1, 3 epochs, one seed): the schedule their
@@ -85,7 +103,10 @@ def run_name(variant: Variant, seed: int = 0) -> str:
 def train_command(variant: Variant, preset: str = "lite", seed: int = 0, body_epochs: int | None = None) -> str:
     """The command that trains a variant at a seed (on the bench data, made on first use) into runs/.
 
-    The schedule is the zoo's (`ZOO_SCHEDULE`; with `body_epochs`, the study's schedule of that length)."""
+    The schedule is the zoo's (`ZOO_SCHEDULE`; with `body_epochs`, the study's schedule of that length); at a
+    paper preset, the official config's (`main.py train`'s default there: no schedule flags)."""
+    if preset in {p.value for p in PAPER_PRESETS}:
+        return variant_command(variant, preset, f"--seed {seed}", run_name(variant, seed))
     body = ZOO_BODY_EPOCHS if body_epochs is None else body_epochs
     if body:
         schedule = zoo_schedule(variant.head, body, seed)
@@ -109,3 +130,284 @@ def publish_command(variant: Variant, seed: int = 0) -> str:
     """The command that copies the finished run of `train_command` into the zoo."""
     return (f"python -c \"from lirafusion.zoo.store import publish; publish('runs/{run_name(variant, seed)}', "
             f"'{variant.name}', seed={seed})\"")
+
+
+def zoo_train_config(head: HeadKind = CENTER, body_epochs: int | None = None, seed: int = 0) -> TrainConfig:
+    """The TrainConfig `main.py train` makes of `zoo_schedule(head, body_epochs, seed)` at `lite` once the
+    study has picked `body_epochs` (tests/test_recipes.py parses the flags and compares)."""
+    if body_epochs is None:
+        raise ValueError("the open-ended study schedule has no fixed length; pass body_epochs")
+    rate, total = HEAD_RATE[head], body_epochs + FINAL_EPOCHS
+    return TrainConfig(epochs=total, lr=rate.lr, schedule=LrSchedule.STEP,
+                       step=StepSchedule(rate.warmup_iters, 1.0 / 3.0, (body_epochs,)), paste_epochs=body_epochs,
+                       val_every=total, seed=seed)
+
+
+# ----- recipes: what each variant trains with, beside the official config it is measured against -----
+
+
+class OfficialConfig(str, Enum):
+    """The training configs of the official LiRaFusion repository (`plugin/lirafusion/configs/`)."""
+
+    CENTERPOINT_7 = "lidar_only/centerpoint_7.py"  # CenterPoint-7, the paper's only CenterHead config
+    FUTR3D_LO = "lidar_only/futr3d-lo.py"  # FUTR3D-LO
+    LIRAFUSION = "lidar_radar/lidar_radar_lirafusion_futr3d.py"  # LiRaFusion (full, channel-specific, TransHead)
+
+
+# AdamW's default beta1: what a step-schedule run holds throughout (no config sets a momentum there), and what
+# CenterPoint-7's cyclic momentum starts and ends at. torch's OneCycleLR cycles it 0.95 -> 0.85 -> 0.95 unless told.
+ADAMW_BETA1 = 0.9
+TORCH_ONE_CYCLE_BETA1 = (0.85, 0.95)
+# CenterPoint-7's momentum_config: cyclic, target_ratio (0.8947368421052632, 1) of AdamW's 0.9 (0.9 -> 0.805 -> 0.9).
+CENTERPOINT_7_BETA1 = (ADAMW_BETA1 * 0.8947368421052632, ADAMW_BETA1)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How a model is trained, item by item, in the terms the official configs state it."""
+
+    schedule: LrSchedule
+    epochs: int
+    lr: float  # one-cycle: the peak; step: the base lr after warm-up
+    lr_start_div: float | None  # one-cycle: the run starts at lr / this ...
+    lr_end_div: float | None  # ... and ends at that start / this
+    up_fraction: float | None  # one-cycle: the share of the run the lr rises
+    beta1: tuple[float, float]  # AdamW beta1 at the lr peak and at the ends (step: constant)
+    warmup_iters: int | None  # step: linear warm-up from lr x warmup_ratio
+    warmup_ratio: float | None
+    decay_epochs: tuple[int, ...] | None  # step: lr x 0.1 from these 0-based epochs on (mmcv's `step`)
+    paste_off_epochs: int  # GT paste switched off for the last N epochs (the fade; all epochs: no paste)
+    paste_radar: bool  # pasted objects bring their radar returns (False for a model without radar)
+    class_balanced: bool  # CBGS
+    max_points_per_voxel: int
+    cross_attention: str | None  # the TransHead's LiDAR cross-attention (None: a CenterHead)
+    batch_per_process: int
+    weight_decay: float
+    grad_clip: float
+
+    def items(self) -> tuple[tuple[str, str], ...]:
+        """(item, value) in the order `--print-recipe` and the design table show them; n/a items left out."""
+        one = self.schedule is LrSchedule.ONE_CYCLE
+        rows = [("schedule", self.schedule.value), ("epochs", str(self.epochs)),
+                ("lr", f"{self.lr:g} peak" if one else f"{self.lr:g}")]
+        if one:
+            rows += [("lr start / end", f"peak/{self.lr_start_div:g} -> start/{self.lr_end_div:g}"),
+                     ("lr rise", f"{self.up_fraction:g} of the run")]
+        else:
+            rows += [("warm-up", f"{self.warmup_iters} iterations from lr x {self.warmup_ratio:.3g}"),
+                     ("decay epochs", _epochs(self.decay_epochs))]
+        b = self.beta1
+        rows += [("beta1", f"{b[1]:.4g} -> {b[0]:.4g} -> {b[1]:.4g}" if b[0] != b[1] else f"{b[0]:g}"),
+                 ("GT paste", "off" if self.paste_off_epochs >= self.epochs else
+                  "every epoch" if self.paste_off_epochs == 0 else f"off for the last {self.paste_off_epochs}"),
+                 ("paste radar", "yes" if self.paste_radar else "no"),
+                 ("CBGS", "yes" if self.class_balanced else "no"),
+                 ("points per voxel", str(self.max_points_per_voxel))]
+        if self.cross_attention is not None:
+            rows.append(("cross-attention", self.cross_attention))
+        rows += [("batch per process", str(self.batch_per_process)), ("weight decay", f"{self.weight_decay:g}"),
+                 ("grad clip", f"{self.grad_clip:g}")]
+        return tuple(rows)
+
+
+def _epochs(epochs: tuple[int, ...] | None) -> str:
+    return "[" + ", ".join(map(str, epochs or ())) + "]"
+
+
+def _step_recipe(epochs: int, decay: tuple[int, ...], paste_off: int, points: int, batch: int) -> Recipe:
+    # The FUTR3D / LiRaFusion TransHead configs: AdamW 2e-4, wd 0.01, clip 35, mmcv `step` with 500 linear
+    # warm-up iterations from lr / 3, CBGS, FadeOjectSampleHook(num_last_epochs), FUTR3DCrossAtten num_points=1.
+    return Recipe(LrSchedule.STEP, epochs, 2e-4, None, None, None, (ADAMW_BETA1, ADAMW_BETA1), 500, 1.0 / 3.0, decay,
+                  paste_off, False, True, points, "reference_point", batch, 0.01, 35.0)
+
+
+# The numbers of each official config, as its file states them (docs/design.md §1 "Recipes"). Their GT paste
+# (`ObjectSample`) is LiDAR points only.
+OFFICIAL_RECIPES: dict[OfficialConfig, Recipe] = {
+    # lr=1e-4 with the cyclic policy's target_ratio (10, 1e-4): 1e-4 -> 1e-3 over 40 % -> 1e-8; 20 epochs;
+    # no fade hook (paste every epoch); CBGSDataset; max_num_points 10; 4 samples per GPU.
+    OfficialConfig.CENTERPOINT_7: Recipe(LrSchedule.ONE_CYCLE, 20, 1e-3, 10.0, 1e4, 0.4, CENTERPOINT_7_BETA1, None,
+                                         None, None, 0, False, True, 10, None, 4, 0.01, 35.0),
+    # 38 epochs, step=[38] (the lr never drops inside the run), fade the last 2, max_num_points 10, 2 per GPU.
+    OfficialConfig.FUTR3D_LO: _step_recipe(38, (38,), 2, 10, 2),
+    # 40 epochs, step=[37] (the last 3 at lr / 10), fade the last 7, max_num_points 15, 8 per GPU.
+    OfficialConfig.LIRAFUSION: _step_recipe(40, (37,), 7, 15, 8),
+}
+
+# The paper's setting of each head: the CenterHead's config is at nuscenes_center, the TransHead's at nuscenes.
+PAPER_PRESET = {CENTER: Preset.NUSCENES_CENTER, TRANS: Preset.NUSCENES}
+PAPER_PRESETS = frozenset(PAPER_PRESET.values())
+
+
+def official_config(config: DetectorConfig) -> OfficialConfig:
+    """The official config a model is measured against: its own where the repository has one (CenterPoint-7,
+    FUTR3D-LO, LiRaFusion full_cs), else the nearest of the same head: every CenterHead model CenterPoint-7's
+    (the only CenterHead config published), every TransHead model with radar LiRaFusion's."""
+    if config.head_kind is CENTER:
+        return OfficialConfig.CENTERPOINT_7
+    return OfficialConfig.FUTR3D_LO if config.fusion.mode is FusionMode.LO else OfficialConfig.LIRAFUSION
+
+
+def is_own_config(config: DetectorConfig) -> bool:
+    """Whether `official_config(config)` is this very model's config rather than the nearest one."""
+    official, mode = official_config(config), config.fusion.mode
+    seven = len(config.classes) == 7
+    if official is OfficialConfig.CENTERPOINT_7:
+        return mode is FusionMode.LO and seven and config.preset == Preset.NUSCENES_CENTER.value
+    if official is OfficialConfig.FUTR3D_LO:
+        return not seven and config.preset == Preset.NUSCENES.value
+    return (mode is FusionMode.FULL and config.fusion.gate.value == "channel_specific" and not seven
+            and config.preset == Preset.NUSCENES.value)
+
+
+def official_train_fields(config: DetectorConfig) -> dict:
+    """The TrainConfig fields that make a run follow its official config's schedule (`main.py train` at the
+    paper presets starts from these; flags override them)."""
+    r = OFFICIAL_RECIPES[official_config(config)]
+    fields = {"schedule": r.schedule, "epochs": r.epochs, "lr": r.lr, "class_balanced": r.class_balanced,
+              "paste_epochs": r.epochs - r.paste_off_epochs, "weight_decay": r.weight_decay, "grad_clip": r.grad_clip}
+    if r.schedule is LrSchedule.ONE_CYCLE:
+        fields.update(div_factor=r.lr_start_div, final_div_factor=r.lr_end_div, pct_start=r.up_fraction, beta1=r.beta1)
+    else:
+        fields["step"] = StepSchedule(r.warmup_iters, r.warmup_ratio, r.decay_epochs)
+    return fields
+
+
+def recipe_of(cfg: TrainConfig, config: DetectorConfig) -> Recipe:
+    """The recipe a run trains with: `cfg` resolved (`lirafusion.train.resolve_schedule`) and its detector."""
+    if cfg.schedule is None or cfg.lr is None or (cfg.schedule is LrSchedule.STEP and cfg.step is None):
+        raise ValueError("recipe_of needs a resolved TrainConfig (lirafusion.train.resolve_schedule)")
+    one = cfg.schedule is LrSchedule.ONE_CYCLE
+    if not cfg.gt_paste:
+        paste_off = cfg.epochs
+    else:
+        until = gt_paste_epochs(cfg.epochs) if cfg.paste_epochs is None else min(cfg.paste_epochs, cfg.epochs)
+        paste_off = cfg.epochs - until
+    beta1 = (cfg.beta1 or TORCH_ONE_CYCLE_BETA1) if one else (ADAMW_BETA1, ADAMW_BETA1)
+    step = cfg.step
+    attention = config.trans_head.cross_attention.value if config.trans_head is not None else None
+    return Recipe(cfg.schedule, cfg.epochs, cfg.lr, cfg.div_factor if one else None,
+                  cfg.final_div_factor if one else None, cfg.pct_start if one else None, tuple(beta1),
+                  None if one else step.warmup_iters, None if one else step.warmup_ratio,
+                  None if one else tuple(step.decay_epochs), paste_off,
+                  cfg.paste_radar and config.fusion.mode.uses_radar and paste_off < cfg.epochs,
+                  cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, cfg.batch_size,
+                  cfg.weight_decay, cfg.grad_clip)
+
+
+@dataclass(frozen=True)
+class Departure:
+    """One item where a run's recipe is not its official config's, and why."""
+
+    item: str
+    official: str
+    ours: str
+    reason: str
+
+    def line(self) -> str:
+        return f"{self.item}: {self.ours} (official {self.official}): {self.reason}"
+
+
+# Why a run at a paper preset departs from its official config where no flag asked for it.
+PAPER_REASONS = {
+    "batch per process": "one process per machine here (torchrun scales it); the official batch is per GPU",
+    "paste radar": "a pasted object keeps its radar returns, so the fused input stays consistent "
+                   "(docs/design.md §1 'Training recipe and augmentation'; --paste-lidar-only for the official)",
+    "points per voxel": "the nuscenes preset is the TransHead setting's grid; the CenterHead's official one is "
+                        "nuscenes_center",
+    "cross-attention": "the preset's TransHead attention (docs/design.md §1 'Neck and heads')",
+}
+# Items whose reason holds at every preset.
+ANY_PRESET_REASONS = ("batch per process", "paste radar")
+# Why a run at lite / tiny departs: the preset is not the paper's.
+LITE_REASON = ("the lite preset trains on a 2-core budget, not the paper's (docs/design.md §1 'Zoo schedule and "
+               "the convergence study', §2)")
+TINY_REASON = "the tiny preset exists for tests"
+
+
+def departures(ours: Recipe, official: Recipe, preset_name: str,
+               flag_reasons: dict[str, str] | None = None) -> list[Departure]:
+    """Every item where `ours` differs from `official`, with its reason: a flag that asked for it
+    (`flag_reasons`: item -> reason), else the preset's."""
+    flag_reasons = flag_reasons or {}
+    theirs = dict(official.items())
+    out = []
+    for item, value in ours.items():
+        if theirs.get(item, "n/a") == value:
+            continue
+        if item in flag_reasons:
+            reason = flag_reasons[item]
+        elif item in ANY_PRESET_REASONS or preset_name in {p.value for p in PAPER_PRESETS}:
+            reason = PAPER_REASONS.get(item, "differs from the official config")
+        else:
+            reason = TINY_REASON if preset_name == Preset.TINY.value else LITE_REASON
+        out.append(Departure(item, theirs.get(item, "n/a"), value, reason))
+    return out
+
+
+def recipe_report(cfg: TrainConfig, config: DetectorConfig, flag_reasons: dict[str, str] | None = None) -> list[str]:
+    """What `main.py train --print-recipe` prints: the run's recipe beside its official config's, then each
+    departure with its reason."""
+    official = official_config(config)
+    ours, theirs = recipe_of(cfg, config), OFFICIAL_RECIPES[official]
+    which = "its own" if is_own_config(config) else "the nearest"
+    lines = [f"recipe of a {config.preset} {config.head_kind.value} {config.fusion.mode.value} model "
+             f"({len(config.classes)} classes); official config: {official.value} ({which})",
+             f"  {'item':<18} {'this run':<34} official"]
+    theirs_items = dict(theirs.items())
+    lines += [f"  {item:<18} {value:<34} {theirs_items.get(item, 'n/a')}" for item, value in ours.items()]
+    found = departures(ours, theirs, config.preset, flag_reasons)
+    lines.append(f"departures from the official config: {len(found) or 'none'}")
+    lines += [f"  {d.line()}" for d in found]
+    return lines
+
+
+def paper_train_config(config: DetectorConfig) -> TrainConfig:
+    """What `main.py train` at a paper preset trains a model with when no flag says otherwise."""
+    return TrainConfig(**official_train_fields(config))
+
+
+def _paper_departures(variant: Variant) -> list[Departure]:
+    config = variant.config(PAPER_PRESET[variant.head].value)
+    cfg = paper_train_config(config)  # complete: schedule, lr and (step) the step schedule are the official's
+    return departures(recipe_of(cfg, config), OFFICIAL_RECIPES[official_config(config)], config.preset)
+
+
+def _lite_zoo_summary(variant: Variant) -> str:
+    """The lite zoo's recipe of a variant (`zoo_schedule` with the convergence study's length N)."""
+    config, rate = variant.config(ZOO_PRESET), HEAD_RATE[variant.head]
+    parts = [f"step, lr {rate.lr:g}, warm-up {rate.warmup_iters} from lr/3", f"N + {FINAL_EPOCHS} epochs, decay [N]",
+             f"paste off the last {FINAL_EPOCHS}" + (" (with radar)" if config.fusion.mode.uses_radar else ""),
+             "no CBGS", f"batch {TrainConfig.batch_size}", f"{config.lidar.voxel.max_points_per_voxel} points per voxel"]
+    if config.trans_head is not None:
+        parts.append(f"{config.trans_head.cross_attention.value} attention")
+    if variant.train_args:
+        parts.append(variant.train_args)
+    return ", ".join(parts)
+
+
+def official_table() -> list[str]:
+    """docs/design.md §1 "Recipes": the official configs' numbers, item by item."""
+    configs = list(OfficialConfig)
+    rows = [dict(OFFICIAL_RECIPES[c].items()) for c in configs]
+    step = dict(OFFICIAL_RECIPES[OfficialConfig.LIRAFUSION].items())
+    one = [item for item in rows[0] if item not in step]  # the one-cycle's own items go after its lr
+    items = list(step)
+    items[items.index("lr") + 1:items.index("lr") + 1] = one
+    lines = ["| item | " + " | ".join(f"`{c.value.split('/')[-1]}`" for c in configs) + " |",
+             "| --- |" + " --- |" * len(configs)]
+    lines += [f"| {item} | " + " | ".join(r.get(item, "n/a") for r in rows) + " |" for item in items]
+    return lines
+
+
+def recipe_table() -> list[str]:
+    """docs/design.md §1 "Recipes": every variant's official config, what a run at its paper preset departs
+    from it by (no flags), and the lite zoo's recipe (tests/test_recipes.py keeps the doc equal to this)."""
+    lines = ["| variant | official config | ours at the paper preset (departures) | ours in the lite zoo |",
+             "| --- | --- | --- | --- |"]
+    for v in KNOWN_VARIANTS:
+        config = v.config(PAPER_PRESET[v.head].value)
+        official = f"`{official_config(config).value.split('/')[-1]}`" + ("" if is_own_config(config) else " (nearest)")
+        paper = "; ".join(f"{d.item} {d.ours}" for d in _paper_departures(v)) or "none"
+        lines.append(f"| {v.name} | {official} | {PAPER_PRESET[v.head].value}: {paper} | {_lite_zoo_summary(v)} |")
+    return lines
