@@ -151,6 +151,10 @@ class ModelRunner:
         self._user_config: DetectorConfig | None = (
             read_checkpoint_config(self._user_checkpoint) if self._user_checkpoint is not None else None
         )
+        if self._user_config is not None and variant_of(self._user_config).variant is None:
+            # e.g. a 7-class fusion model: no toggle is that model, so none runs it (say so, once)
+            log.warning("--checkpoint %s is %s: no zoo variant is that model, so no toggle runs it",
+                        checkpoint_label(self._user_checkpoint), variant_of(self._user_config).describe())
         self._models: dict[ModelSpec, object] = {}
         self._seed_models: OrderedDict[ModelSpec, object] = OrderedDict()  # LRU, at most SEED_MODELS
         self._configs: dict[ModelSpec, DetectorConfig] = {}

@@ -163,6 +163,28 @@ def test_detect_default_checkpoint_goes_by_its_order_and_the_identity_rule(tmp_p
     assert default_checkpoint(tmp_path, with_radar=False) == tmp_path / "lo"
 
 
+def test_the_app_backs_a_variant_with_the_users_checkpoint_by_variant_of(tmp_path, caplog):
+    import logging
+
+    from app.models import ModelRunner
+    from lirafusion.model.checkpoint import save_checkpoint
+    from lirafusion.model.detector import build_detector
+    from lirafusion.zoo.variants import variant_named
+
+    lo_cc = preset("tiny", "lo", "channel_constant")  # lo has no gate: this is an `lo` model
+    save_checkpoint(tmp_path / "user" / "model", build_detector(lo_cc), lo_cc)
+    runner = ModelRunner("tiny", checkpoint=tmp_path / "user", zoo_dir=tmp_path / "zoo")
+    assert runner.variant_spec(variant_named("lo")).checkpoint.parent == tmp_path / "user"
+    assert all(runner.variant_spec(v).checkpoint is None for v in APP_VARIANTS if v.name != "lo")
+    seven_full = preset("tiny", "full", seven_classes=True)  # no zoo variant is this model
+    save_checkpoint(tmp_path / "seven" / "model", build_detector(seven_full), seven_full)
+    with caplog.at_level(logging.WARNING):
+        runner = ModelRunner("tiny", checkpoint=tmp_path / "seven", zoo_dir=tmp_path / "zoo")
+    assert ("is preset tiny, head center, fusion full, gate channel_specific, 7 classes: no zoo variant is that model"
+            in caplog.text)
+    assert all(runner.variant_spec(v).checkpoint is None for v in APP_VARIANTS)
+
+
 def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
     from lirafusion.zoo import schedule
 
