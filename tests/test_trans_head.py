@@ -100,9 +100,10 @@ def test_loss_per_layer_ignores_unknown_velocity_and_handles_frames_without_boxe
     assert all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
     torch.testing.assert_close(losses["total"], sum(v for k, v in losses.items() if k != "total"))
     losses["total"].backward()
-    # One matched query per layer in frame 0, none in frame 1; the NaN velocity gives no gradient.
+    # One matched query per layer in frame 0, none in frame 1; the NaN velocity trains toward 0 as a known one
+    # (docs/design.md §1 "Recipes").
     assert codes.grad[:, 0, :, :8].abs().sum() > 0
-    assert codes.grad[..., 8:].abs().max() == 0
+    assert codes.grad[:, 0, :, 8:].abs().sum() > 0
     assert codes.grad[:, 1].abs().max() == 0
     assert all(p.grad is not None for p in head.parameters())
 

@@ -86,7 +86,7 @@ class TransPreds:
 @dataclass
 class TransTargets:
     """One frame's boxes the head can learn: class channels, box codes (velocity 0 where unknown), and
-    per-code weights (the config's code weights, 0 on an unknown velocity)."""
+    per-code weights (the config's code weights; an unknown velocity trains toward 0 as a known one)."""
 
     channels: torch.Tensor  # (K,) int64 into the head's classes
     codes: torch.Tensor  # (K, 10)
@@ -272,9 +272,9 @@ class TransHead(nn.Module):
         ok &= (boxes[:, GT_X] >= x0) & (boxes[:, GT_X] <= x1) & (boxes[:, GT_Y] >= y0) & (boxes[:, GT_Y] <= y1)
         boxes, channel = boxes[ok], channel[ok]
         code = encode_boxes(boxes)
-        known = torch.isfinite(code[:, CODE_VX:]).all(1)
+        # An unknown velocity (NaN) is a target of 0 at the normal weight, as the official loader trains it
+        # (docs/design.md §1 "Recipes").
         weights = self.code_weights.expand(len(code), -1).clone()
-        weights[~known, CODE_VX:] = 0.0  # an unknown velocity (NaN) teaches nothing
         return TransTargets(channel, torch.nan_to_num(code, nan=0.0), weights)
 
     def loss(self, preds: TransPreds, gt: Sequence[GtBoxes]) -> dict[str, torch.Tensor]:
