@@ -185,6 +185,30 @@ def test_the_app_backs_a_variant_with_the_users_checkpoint_by_variant_of(tmp_pat
     assert all(runner.variant_spec(v).checkpoint is None for v in APP_VARIANTS)
 
 
+def test_backing_and_seed_checkpoints_say_which_checkpoint_backs_a_variant_or_why_none(tmp_path):
+    from lirafusion.model.checkpoint import save_checkpoint
+    from lirafusion.model.detector import build_detector
+    from lirafusion.zoo.store import backing, seed_checkpoints
+    from lirafusion.zoo.variants import variant_named
+
+    zoo = tmp_path / "zoo"
+    lo, cc = preset("tiny", "lo"), preset("tiny", "middle", "channel_constant")
+    for folder, cfg in (("lo", lo), ("lo/seed1", lo), ("lo/seed2", cc), ("lo/seed3", lo), ("middle_cs", cc)):
+        save_checkpoint(zoo / folder / "model", build_detector(cfg), cfg)
+    (zoo / "lo" / "seed3" / "model.json").write_text("{")
+    v = variant_named("lo")
+    b = backing(v, "tiny", zoo)
+    assert b.checkpoint == zoo / "lo" / "model" and b.note == ""
+    assert backing(v, "lite", zoo).checkpoint is None and "is a tiny checkpoint, not lite" in backing(v, "lite", zoo).note
+    wrong = backing(variant_named("middle_cs"), "tiny", zoo)  # a middle_cc model in middle_cs's folder
+    assert wrong.checkpoint is None and "is middle_cc (preset tiny" in wrong.note and "not middle_cs" in wrong.note
+    assert backing(variant_named("early"), "tiny", zoo) == type(b)(variant_named("early"), zoo / "early", None)
+    seeds = seed_checkpoints(v, "tiny", zoo, loaded=b.checkpoint)
+    assert [(s.seed, s.checkpoint is not None, s.loaded) for s in seeds] == [
+        (0, True, True), (1, True, False), (2, False, False), (3, False, False)]
+    assert "is middle_cc" in seeds[2].problem and "DataFileError" in seeds[3].problem
+
+
 def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
     from lirafusion.zoo import schedule
 
