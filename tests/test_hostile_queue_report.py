@@ -162,10 +162,10 @@ def test_status_lists_every_run_on_a_fresh_clone_and_past_a_bad_run(tmp_path, ca
         lines = queue.status()
     assert not runs.exists()  # --status writes nothing
     assert [line.split()[0] for line in lines[:4]] == ["study-lo", "study-full_cs", "early", "middle_cc-seed1"]
-    assert "cannot tell: " in lines[0] and "the committed study" in lines[0] and "measured 8 core-min" in lines[0]
+    assert "study: 3 epochs committed, 0 here: restore " in lines[0] and "runs/study-lo to go on" in lines[0]
+    assert "measured 8 core-min" in lines[0]  # the committed study log's
     assert "study: 0 epochs" in lines[1] and "waits for the convergence study" in lines[2]
     assert lines[4].startswith("total left: est. ≤ ") and "not estimated: study-lo" in lines[4]
-    assert "study-lo" in caplog.text
     # A run folder whose files are damaged is that run's line; the others are still told.
     _history(runs / "study-lo" / "metrics.json", [0.1, 0.2, 0.25])
     (runs / "study-full_cs").mkdir(parents=True)

@@ -660,11 +660,17 @@ class Queue:
             return self._run_status(run)
         except (LiraFusionError, OSError, ValueError) as e:
             problem = (str(e).splitlines() or [type(e).__name__])[0]
-            log.warning("queue: %s: %s", run.name, problem)
             try:
                 measured = self._measured(run, None)
+                committed = self.study.committed_epochs(run) if run.study else 0
+                done = trained_epochs(self.runs_dir / run.name) if committed else 0
             except (LiraFusionError, OSError, ValueError):
-                measured = None
+                measured, committed, done = None, 0, 0
+            if isinstance(e, RunFolderError) and committed > done:  # a fresh clone: the study's folder is elsewhere
+                return RunStatus(run.name, f"study: {committed} epochs committed, {done} here", measured, None,
+                                 problem=f"restore {store.display_path(self.runs_dir / run.name)} to go on (the queue "
+                                         "never restarts a committed study)")
+            log.warning("queue: %s: %s", run.name, problem)
             return RunStatus(run.name, "cannot tell", measured, None, problem=problem)
 
     def _run_status(self, run: QueuedRun) -> RunStatus:
