@@ -25,7 +25,7 @@ from lirafusion.geometry import bev_corners
 DEFAULT_EXTENT_M = 51.2
 DEFAULT_SIZE_PX = 800
 BOX_THICKNESS_PX = 2
-RADAR_RADIUS_PX = 3
+RADAR_RADIUS_PX = 3  # at DEFAULT_SIZE_PX, scaled with the view
 # The heading tick runs from the box centre through the middle of its front face and this far beyond it,
 # so it pokes out of the box and a box facing backwards reads as such even where boxes overlap.
 HEADING_TICK_BEYOND_M = 1.0
@@ -109,7 +109,8 @@ def draw_boxes(img: np.ndarray, view: BevView, layer: BoxLayer) -> None:
         start, tip = (view.to_pixels(e) for e in velocity_arrow_ends(b))
         for s, e in zip(start, tip):
             length = float(np.linalg.norm(e - s))
-            cv2.arrowedLine(img, _pt(s), _pt(e), layer.color, 1, cv2.LINE_AA, tipLength=min(0.4, 8.0 / max(length, 1.0)))
+            cv2.arrowedLine(img, _pt(s), _pt(e), layer.color, layer.thickness // 2 + 1, cv2.LINE_AA,
+                            tipLength=min(0.4, 8.0 / max(length, 1.0)))
 
 
 def draw_ego(img: np.ndarray, view: BevView, frame: Frame) -> None:
@@ -170,9 +171,10 @@ def render_bev(
     pts = pts[order]
     _splat(img, view.to_pixels(LIDAR.cols(pts, "x", "y")),
            colormap.apply(LIDAR.col(pts, "z"), *HEIGHT_RANGE_M, name="viridis"))
+    radius = max(1, round(RADAR_RADIUS_PX * view.size_px / DEFAULT_SIZE_PX))  # small views: dots, not blobs
     if show_radar and len(frame.radar):
         for p in np.round(view.to_pixels(RADAR.cols(frame.radar, "x", "y"))).astype(np.int32):  # <= a few hundred
-            cv2.circle(img, (int(p[0]), int(p[1])), RADAR_RADIUS_PX, colormap.RADAR_COLOR, -1, cv2.LINE_AA)
+            cv2.circle(img, (int(p[0]), int(p[1])), radius, colormap.RADAR_COLOR, -1, cv2.LINE_AA)
     for layer in layers:
         draw_boxes(img, view, layer)
     draw_ego(img, view, frame)

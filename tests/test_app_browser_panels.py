@@ -87,6 +87,24 @@ def test_the_ablation_tables_show_every_column_at_1280_px(app, page):
     page.get_by_text("paper NDS", exact=True).first.scroll_into_view_if_needed()
     st = session.ablation.status()
     page.get_by_text(f"{st.frames_total}/{st.frames_total} detections", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    # The metrics panel with matched boxes (the random init matches none): the frame's GT as predictions, one
+    # car turned around, shown as the panel shows a frame's summary.
+    from dataclasses import replace
+
+    import numpy as np
+
+    from app.controller import Slot
+    from app.metrics_panel import frame_summary, summary_markdown
+
+    frame, shown = session.frame, session.controller.shown(Slot.A)
+    gt = frame.gt.boxes
+    yaw = gt.yaw.copy()
+    yaw[0] += np.pi
+    boxes = replace(gt, yaw=yaw, scores=np.full(len(gt), 0.9, np.float32))
+    md = summary_markdown(frame_summary(frame, replace(shown, boxes=boxes), 0.3))
+    assert "| heading err |" in md
+    session.panels.metrics.frame.content = md
+    page.get_by_text("heading err", exact=True).first.wait_for(timeout=TIMEOUT_MS)
     # Every table of the control panel (the ablation's two, the metrics panel's): each header cell ends inside
     # the table's container, the container does not scroll sideways, and everything is inside the viewport.
     tables = page.evaluate("""() => [...document.querySelectorAll('table')].map(t => {
@@ -95,7 +113,7 @@ def test_the_ablation_tables_show_every_column_at_1280_px(app, page):
                 right: box.getBoundingClientRect().right, scroll: box.scrollWidth, client: box.clientWidth};
     })""")
     heads = [h for t in tables for h, _ in t["heads"]]
-    assert {"paper mAP", "paper NDS", "mAP present", "30-50m"} <= set(heads), heads
+    assert {"paper mAP", "paper NDS", "mAP present", "30-50m", "AOE rad", "heading err"} <= set(heads), heads
     for t in tables:
         assert t["scroll"] <= t["client"] + SLACK_PX, json.dumps(t)
         assert all(r <= min(t["right"], VIEWPORT["width"]) + SLACK_PX for _, r in t["heads"]), json.dumps(t)
