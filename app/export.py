@@ -36,8 +36,7 @@ def results_dict(frames_and_predictions: Sequence[tuple[Frame, Prediction]], err
         for f, p in frames_and_predictions:
             m = per_frame_metrics(f, p, 0.0)
             d = frame_errors_dict(f, p.boxes, m.pred_match)
-            d.update(ate=None if math.isnan(m.ate) else m.ate, ave=None if math.isnan(m.ave) else m.ave,
-                     tp=m.tp, fp=m.fp, fn=m.fn, dist_th=m.dist_th)
+            d.update(ate=None if math.isnan(m.ate) else m.ate, tp=m.tp, fp=m.fp, fn=m.fn, dist_th=m.dist_th)
             out["meta"]["errors"][f.sample_token] = d
     return out
 

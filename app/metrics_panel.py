@@ -120,12 +120,23 @@ def _nanmean(values) -> float:
     return float(v.mean()) if len(v) else float("nan")
 
 
-def orientation_errors(errors: Sequence[BoxError]) -> tuple[dict[str, float], float]:
-    """AOE (rad) per class and over all matched boxes (box-weighted, as the frame's ATE / AVE)."""
+def _per_class_mean(errors: Sequence[BoxError], value: Callable[[BoxError], float]) -> tuple[dict[str, float], float]:
     per: dict[str, list[float]] = {}
     for e in errors:
-        per.setdefault(e.name, []).append(e.yaw_err_rad)
-    return {c: _nanmean(v) for c, v in per.items()}, _nanmean(e.yaw_err_rad for e in errors)
+        per.setdefault(e.name, []).append(value(e))
+    return {c: _nanmean(v) for c, v in per.items()}, _nanmean(value(e) for e in errors)
+
+
+def orientation_errors(errors: Sequence[BoxError]) -> tuple[dict[str, float], float]:
+    """AOE (rad) per class and over all matched boxes (box-weighted, as the frame's ATE / AVE)."""
+    return _per_class_mean(errors, lambda e: e.yaw_err_rad)
+
+
+def velocity_errors(errors: Sequence[BoxError]) -> tuple[dict[str, float], float]:
+    """AVE (m/s) per class and over the matched boxes, without the ones the devkit leaves out (cones,
+    barriers, unknown GT velocity). `per_frame`'s AVE counts barriers (a parked barrier's 0 m/s pulls
+    the frame's mean down), so the panel and the JSON take this one."""
+    return _per_class_mean(errors, lambda e: e.velocity_err_mps)
 
 
 @dataclass(frozen=True)
@@ -167,12 +178,17 @@ def per_frame_metrics(frame: Frame, pred: Prediction, score_threshold: float):
     return compute(frame, pred.boxes, score_threshold=score_threshold)
 
 
-def frame_table(m, errors: Sequence[BoxError] = ()) -> FrameTable:
-    aoe, aoe_all = orientation_errors(errors)
+def frame_table(m, errors: Sequence[BoxError] | None = None) -> FrameTable:
+    """The panel's rows; with the matched boxes' errors, AOE and the devkit's AVE (`velocity_errors`)."""
     nan = float("nan")
-    rows = tuple(ClassRow(name, c.tp, c.fp, c.fn, c.ap, c.ate, c.ave, aoe.get(name, nan)) for name, c in m.classes.items())
+    if errors is None:
+        aoe, aoe_all, ave, ave_all = {}, nan, {n: c.ave for n, c in m.classes.items()}, m.ave
+    else:
+        (aoe, aoe_all), (ave, ave_all) = orientation_errors(errors), velocity_errors(errors)
+    rows = tuple(ClassRow(name, c.tp, c.fp, c.fn, c.ap, c.ate, ave.get(name, nan), aoe.get(name, nan))
+                 for name, c in m.classes.items())
     return FrameTable(m.dist_th, m.score_threshold, rows,
-                      ClassRow("all", m.tp, m.fp, m.fn, m.mean_ap, m.ate, m.ave, aoe_all))
+                      ClassRow("all", m.tp, m.fp, m.fn, m.mean_ap, m.ate, ave_all, aoe_all))
 
 
 def frame_summary(frame: Frame, pred: Prediction, score_threshold: float) -> FrameSummary:
@@ -273,6 +289,8 @@ def frame_metrics_dict(frame: Frame, pred: Prediction, score_threshold: float) -
     d.update(frame_errors_dict(frame, pred.boxes, m.pred_match))
     for name, aoe in d.pop("aoe_by_class").items():
         d["classes"][name]["aoe"] = aoe
+    for name, ave in d.pop("ave_by_class").items():
+        d["classes"][name]["ave"] = ave
     return {
         "sample_token": frame.sample_token, "scene": frame.scene_name, "model": pred.model_name,
         "settings": pred.settings.label, "score_threshold": score_threshold,
@@ -283,14 +301,16 @@ def frame_metrics_dict(frame: Frame, pred: Prediction, score_threshold: float) -
 
 
 def frame_errors_dict(frame: Frame, preds: Boxes, pred_match: np.ndarray) -> dict:
-    """`aoe` (rad, over the matched boxes), `aoe_by_class` and `boxes` (every matched box's errors)."""
+    """`aoe` (rad) and `ave` (m/s, the devkit's: `velocity_errors`) over the matched boxes, each `_by_class`
+    too, and `boxes` (every matched box's errors)."""
     errors = box_errors(frame, preds, pred_match)
-    by_class, aoe = orientation_errors(errors)
+    (aoe_by, aoe), (ave_by, ave) = orientation_errors(errors), velocity_errors(errors)
 
     def f(x: float) -> float | None:
         return None if math.isnan(x) else float(x)
 
-    return {"aoe": f(aoe), "aoe_by_class": {c: f(v) for c, v in by_class.items()},
+    return {"aoe": f(aoe), "aoe_by_class": {c: f(v) for c, v in aoe_by.items()},
+            "ave": f(ave), "ave_by_class": {c: f(v) for c, v in ave_by.items()},
             "boxes": [e.to_dict() for e in errors]}
 
 

@@ -196,6 +196,12 @@ def test_box_errors_find_the_backwards_box_and_the_still_prediction(frame):
     d = frame_metrics_dict(frame, pred, 0.5)
     assert d["metrics"]["aoe"] is not None and len(d["metrics"]["boxes"]) == len(boxes)
     assert {"yaw_err_rad", "velocity_err_mps", "pred_speed_mps", "gt_speed_mps"} <= set(d["metrics"]["boxes"][0])
+    # AVE as the devkit takes it: none for the barrier (its parked 0 m/s would pull the mean down), the car's
+    # whole speed (predicted still), and the frame's over the boxes that have one.
+    classes = d["metrics"]["classes"]
+    assert classes["barrier"]["ave"] is None and classes["car"]["ave"] == pytest.approx(gt_speed[_car(boxes)], abs=1e-4)
+    defined = [e.velocity_err_mps for e in s.boxes if not math.isnan(e.velocity_err_mps)]
+    assert d["metrics"]["ave"] == pytest.approx(np.mean(defined)) and s.table.total.ave == pytest.approx(np.mean(defined))
 
 
 def test_exported_json_carries_each_frames_errors(frame):
