@@ -274,18 +274,47 @@ class GroundHeight:
     z: np.ndarray  # (ny, nx) float32
     resolution: float = GROUND_HEIGHT_RESOLUTION_M
     origin: tuple[float, float] = (0.0, 0.0)
+    _flat: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         """Bilinear height at world xy (..., 2); clamped at the grid's border."""
         xy = np.asarray(xy, np.float64)
+        return self.height_xy(xy[..., 0], xy[..., 1])
+
+    def height_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """`height` with x and y apart (float64 arrays of one shape): the same operations in the same
+        order, so the same bits, with the node values gathered from a flat float64 copy of z (the
+        float32 values convert exactly) and fewer temporaries (the ray caster calls it per sweep)."""
         ny, nx = self.z.shape
-        fx = np.clip((xy[..., 0] - self.origin[0]) / self.resolution, 0.0, nx - 1.000001)
-        fy = np.clip((xy[..., 1] - self.origin[1]) / self.resolution, 0.0, ny - 1.000001)
-        j, i = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-        ax, ay = fx - j, fy - i
-        z = self.z
-        return ((1 - ay) * ((1 - ax) * z[i, j] + ax * z[i, j + 1])
-                + ay * ((1 - ax) * z[i + 1, j] + ax * z[i + 1, j + 1]))
+        flat = self._flat
+        if flat is None or flat.size != self.z.size:
+            flat = self._flat = self.z.astype(np.float64).reshape(-1)
+        fx = np.subtract(x, self.origin[0], dtype=np.float64)
+        fx /= self.resolution
+        np.clip(fx, 0.0, nx - 1.000001, out=fx)
+        fy = np.subtract(y, self.origin[1], dtype=np.float64)
+        fy /= self.resolution
+        np.clip(fy, 0.0, ny - 1.000001, out=fy)
+        j = fx.astype(np.int64)  # fx >= 0: truncation is the floor
+        k = fy.astype(np.int64)
+        ax, ay = fx - j, fy - k
+        k *= nx
+        k += j
+        bx = 1 - ax
+        top = bx * flat.take(k)
+        top += ax * flat.take(k + 1)
+        k += nx
+        bottom = bx * flat.take(k)
+        bottom += ax * flat.take(k + 1)
+        top *= 1 - ay
+        bottom *= ay
+        top += bottom
+        return top
+
+    @property
+    def z_range(self) -> tuple[float, float]:
+        """The lowest and highest node (the bilinear height never leaves this range)."""
+        return float(self.z.min()), float(self.z.max())
 
     def node_xy(self) -> tuple[np.ndarray, np.ndarray]:
         """World x (nx,) and y (ny,) of the grid nodes."""

@@ -77,6 +77,11 @@ DROPOUT_FRACTION = 0.005
 # scattered blobs, not walls. Depth inside ~ exponential with this mean, capped at the crown's depth.
 FOLIAGE_MEAN_DEPTH_M = 0.8
 FOLIAGE_MAX_DEPTH_M = 2.5
+# Rays cast into the agents' scene (Lidar._rays_reaching): cylinders are widened by these margins, far
+# more than float32 rounding in Embree and here (~1e-5 m at these coordinates).
+REACH_MARGIN_M = 0.05
+REACH_MARGIN_RAD = 1e-3
+REACH_MARGIN_SLOPE = 1e-3
 INTENSITY_NOISE = 1.5  # reflectivity counts, one sigma; the sensor reports integers
 RETRO_INTENSITY_MIN = 101.0
 
@@ -126,6 +131,7 @@ class Lidar:
         self.self_hits: RayHits | None = None
         self.self_first_row = 0
         self.self_reflectance = 0.0
+        self._tilt: tuple[np.ndarray, np.ndarray, float] | None = None  # Lidar._column_geometry's cache
 
     def mount_on(self, body: Solids, sensor_to_vehicle: np.ndarray, reflectance: float) -> None:
         """Fix the sensor on a vehicle whose body (solids in the vehicle frame) some rays always hit.
@@ -209,7 +215,8 @@ class Lidar:
         # Per column one rotation: a batched (n_cols, rows, 3) @ (n_cols, 3, 3) product.
         dirs_w = np.matmul(dirs_grid[:, r0:], rot.transpose(0, 2, 1)).reshape(-1, 3)
         orig_w = np.repeat(column_poses[:, :3, 3], n_rows - r0, axis=0)
-        hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup)
+        dyn_rays = self._rays_reaching(column_poses, dirs_w.reshape(n_cols, n_rows - r0, 3), dynamic)
+        hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup, dyn_rays)
         n = len(self.dirs)
         surf = SurfaceHits(np.full((n_cols, n_rows), np.inf, np.float32), np.zeros((n_cols, n_rows), np.int16),
                            np.zeros((n_cols, n_rows), np.float32), np.zeros((n_cols, n_rows), np.float32),
@@ -243,6 +250,84 @@ class Lidar:
             motion[on_agent] = v_out * (ray_time[on_agent] - agent_time[k])[:, None]
         sw = self.returns(surf, orig_out, dirs_out, weather, rng, motion=motion, ray_time=ray_time)
         return sw
+
+    def _rays_reaching(self, column_poses: np.ndarray, dirs_w: np.ndarray, mesh: TriMesh) -> np.ndarray:
+        """Indices (column-major over dirs_w (n_cols, rows, 3), world directions) of the rays that can hit
+        `mesh` within range: those whose column and row reach an owner's bounding cylinder (issue 25).
+
+        Conservative, so casting only these gives the same hits as casting all: a column is kept when its
+        azimuth is within the angle the cylinder (widened by how far the sensor moves over the sweep)
+        subtends from the sweep's mean origin, a row when its slope, from the column's own origin, meets
+        the cylinder's height range somewhere over the cylinder's horizontal extent. Hits beyond the range
+        are dropped whatever they are, so cylinders out of range need no rays.
+        """
+        n_cols, n_live = dirs_w.shape[:2]
+        owners, center, radius, z_range = mesh.owner_cylinders()
+        none = np.zeros(0, np.int64)
+        if not len(owners):
+            return none
+        orig = column_poses[:, :3, 3]
+        o_ref = orig[:, :2].mean(axis=0)
+        spread = float(np.sqrt(((orig[:, :2] - o_ref) ** 2).sum(axis=1).max()))
+        radius = radius + REACH_MARGIN_M
+        v = center - o_ref
+        dist = np.hypot(v[:, 0], v[:, 1])
+        near = np.flatnonzero(dist - radius - spread <= self.spec.max_range_m)
+        if not len(near):
+            return none
+        center, radius, v, dist = center[near], radius[near], v[near], dist[near]
+        z_lo, z_hi = z_range[near, 0] - REACH_MARGIN_M, z_range[near, 1] + REACH_MARGIN_M
+        q, sign, slope, dev = self._column_geometry(column_poses, dirs_w)
+        wide = radius + spread
+        half = np.arcsin(np.minimum(wide / np.maximum(dist, 1e-9), 1.0)) + dev + REACH_MARGIN_RAD
+        phi = sign * np.arctan2(v[:, 1], v[:, 0])
+        # Column ranges [lo, hi) per agent over the increasing column azimuths q (spanning about one turn).
+        shift = 2 * np.pi * np.arange(-2, 3)
+        lo = np.searchsorted(q, (phi - half)[:, None] + shift, side="left")
+        hi = np.searchsorted(q, (phi + half)[:, None] + shift, side="right")
+        everywhere = dist <= wide  # the cylinder reaches the sensor's path: every column
+        lo[everywhere], hi[everywhere] = 0, 0
+        lo[everywhere, 0], hi[everywhere, 0] = 0, n_cols
+        count = np.maximum(hi - lo, 0).reshape(-1)
+        total = int(count.sum())
+        if not total:
+            return none
+        a = np.repeat(np.repeat(np.arange(len(near)), len(shift)), count)
+        c = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + np.repeat(lo.reshape(-1), count)
+        # Rows: slopes from the column's origin through the cylinder's (distance, height) rectangle.
+        d_c = np.hypot(center[a, 0] - orig[c, 0], center[a, 1] - orig[c, 1])
+        s_lo, s_hi = np.maximum(d_c - radius[a], 0.0), d_c + radius[a]
+        dz_lo, dz_hi = z_lo[a] - orig[c, 2], z_hi[a] - orig[c, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k_min = np.minimum(dz_lo / s_hi, np.where(s_lo > 0, dz_lo / s_lo, np.where(dz_lo > 0, np.inf, -np.inf)))
+            k_max = np.maximum(dz_hi / s_hi, np.where(s_lo > 0, dz_hi / s_lo, np.where(dz_hi < 0, -np.inf, np.inf)))
+        k = slope[c]
+        ok = (k >= k_min[:, None] - REACH_MARGIN_SLOPE) & (k <= k_max[:, None] + REACH_MARGIN_SLOPE)
+        hit = np.zeros(n_cols * n_live, bool)
+        p, j = np.nonzero(ok)
+        hit[c[p] * n_live + j] = True
+        return np.flatnonzero(hit)
+
+    def _column_geometry(self, column_poses: np.ndarray, dirs_w: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, float]:
+        """Per column its azimuth (a reference row's, unwrapped and made increasing by `sign`), per ray its
+        slope dz / |dxy|, and the largest azimuth difference between a column's rays and its reference row.
+        Slopes and differences do not change under rotations about the vertical, so they are computed once
+        per tilt of the columns' frames (the third rows of their rotations; the ego turns only about z)."""
+        ref = dirs_w.shape[1] // 2
+        psi = np.unwrap(np.arctan2(dirs_w[:, ref, 1].astype(np.float64), dirs_w[:, ref, 0]))
+        sign = 1.0 if psi[-1] >= psi[0] else -1.0
+        q = sign * psi
+        if not (np.diff(q) > 0).all():  # not one monotonic turn: treat every column as reachable
+            q = np.linspace(-4 * np.pi, 4 * np.pi, len(psi))
+        key = column_poses[:, 2, :3]
+        cached = self._tilt
+        if cached is None or cached[0].shape != key.shape or not np.array_equal(cached[0], key):
+            d = dirs_w.astype(np.float64)
+            az = np.arctan2(d[..., 1], d[..., 0])
+            dev = float(np.abs((az - az[:, ref, None] + np.pi) % (2 * np.pi) - np.pi).max())
+            slope = d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-12)
+            cached = self._tilt = (key.copy(), slope, dev)
+        return q, sign, cached[1], cached[2]
 
     # --- what comes back ---------------------------------------------------------------------------
 

@@ -28,6 +28,8 @@ from lirafusion.sim.mesh import TriMesh
 OWNER_GROUND = -4
 OWNER_NONE = -5
 GROUND_ITERATIONS = 3
+# Over the highest grid node: a bilinear blend of equal nodes can round an ulp above them (~1e-17 m).
+HEIGHT_BOUND_MARGIN_M = 1e-6
 # Embree's threads: the simulator runs one scene per process (datasets.py), two processes on two cores.
 EMBREE_THREADS = 1
 
@@ -55,40 +57,46 @@ class MeshCaster:
     """Casts rays against a static mesh (built once), a per-call dynamic mesh and the ground plane."""
 
     def __init__(self, static: TriMesh, ground_z: float = 0.0, threads: int = EMBREE_THREADS, ground_height=None):
-        """`ground_height(xy) -> z` (e.g. clutter.GroundHeight.height): a gently varying ground (road
-        crown, ~2 %) on top of the plane z = ground_z; None: flat."""
+        """`ground_height`: a gently varying ground (road crown, ~2 %) on top of the plane z = ground_z, a
+        clutter.GroundHeight (its `height_xy` and `z_range` are used) or any `f(xy) -> z`; None: flat."""
         self.static = static
         self.ground_z = float(ground_z)
         self.threads = int(threads)
         self.ground_height = ground_height
         self._static_scene = _scene(static)
 
-    def _cast_one(self, scene, rays: o3d.core.Tensor, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
-                  from_static: np.ndarray, is_static: bool) -> None:
+    def _cast_one(self, scene, rays: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
+                  from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
+        """Cast `rays` (R, 6), or only rays[subset], into `scene`; keep the nearer hits."""
         if scene is None:
             return
-        out = scene.cast_rays(rays, nthreads=self.threads)
+        # Each ray is traced on its own (rtcIntersect1): which other rays share the call changes nothing.
+        out = scene.cast_rays(o3d.core.Tensor(rays if subset is None else rays[subset]), nthreads=self.threads)
         t = out["t_hit"].numpy()
-        closer = np.flatnonzero(t < t_best)
-        t_best[closer] = t[closer]
-        tri_best[closer] = out["primitive_ids"].numpy()[closer]
-        normal[closer] = out["primitive_normals"].numpy()[closer]
-        from_static[closer] = is_static
+        ref = t_best if subset is None else t_best[subset]
+        closer = np.flatnonzero(t < ref)
+        at = closer if subset is None else subset[closer]
+        t_best[at] = t[closer]
+        tri_best[at] = out["primitive_ids"].numpy()[closer]
+        normal[at] = out["primitive_normals"].numpy()[closer]
+        from_static[at] = is_static
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
-             ground_material=None) -> SurfaceHits:
+             ground_material=None, dynamic_rays: np.ndarray | None = None) -> SurfaceHits:
         """Nearest hit per ray. `origins`, `dirs` (R, 3) world frame, dirs unit. `ground_material(xy)` gives
-        the ground's material per hit xy (e.g. world.GroundMap.lookup); default asphalt."""
+        the ground's material per hit xy (e.g. world.GroundMap.lookup); default asphalt. `dynamic_rays`:
+        the indices of the only rays that can hit `dynamic` (None: any), the others skip its scene."""
         origins = np.ascontiguousarray(origins, np.float32).reshape(-1, 3)
         dirs = np.ascontiguousarray(dirs, np.float32).reshape(-1, 3)
         n = len(dirs)
-        rays = o3d.core.Tensor(np.concatenate([origins, dirs], axis=1))
+        rays = np.concatenate([origins, dirs], axis=1)
         t_best = np.full(n, np.inf, np.float32)
         tri = np.zeros(n, np.uint32)
         normal = np.zeros((n, 3), np.float32)
         from_static = np.zeros(n, bool)
         self._cast_one(self._static_scene, rays, t_best, tri, normal, from_static, True)
-        self._cast_one(_scene(dynamic), rays, t_best, tri, normal, from_static, False)
+        if dynamic_rays is None or len(dynamic_rays):
+            self._cast_one(_scene(dynamic), rays, t_best, tri, normal, from_static, False, dynamic_rays)
 
         material = np.zeros(n, np.int16)
         refl = np.zeros(n, np.float32)
@@ -111,7 +119,7 @@ class MeshCaster:
         with np.errstate(divide="ignore", invalid="ignore"):
             tg = np.where(down, (self.ground_z - origins[:, 2]) / dz, np.inf).astype(np.float32)
         if self.ground_height is not None:
-            tg = self._on_height_field(origins, dirs, down, tg)
+            tg = self._on_height_field(origins, dirs, down, tg, t_best, max_range)
         g = down & (tg > 0) & (tg < t_best)
         t_best[g] = tg[g]
         owner[g] = OWNER_GROUND
@@ -127,17 +135,37 @@ class MeshCaster:
         owner[far] = OWNER_NONE
         return SurfaceHits(t_best, material, refl, cos, owner)
 
-    def _on_height_field(self, origins: np.ndarray, dirs: np.ndarray, down: np.ndarray, tg: np.ndarray) -> np.ndarray:
+    def _on_height_field(self, origins: np.ndarray, dirs: np.ndarray, down: np.ndarray, tg: np.ndarray,
+                         t_best: np.ndarray | None = None, max_range: float = np.inf) -> np.ndarray:
         """Ray/ground distances over a height field by fixed-point iteration from the flat plane: the ground
         slopes by a few per cent at most, so at the grazing angles here each step shrinks the error ~10x
-        and three steps reach the millimetre. Steps (kerbs) are solids in the static mesh, not ground."""
+        and three steps reach the millimetre. Steps (kerbs) are solids in the static mesh, not ground.
+
+        Rays whose ground hit can neither be nearer than their mesh hit `t_best` nor within `max_range`
+        are not iterated (their ground distance is inf: the ground cannot be what they return). Every
+        iterate is (ground_z + h - o_z) / d_z with h between the grid's lowest and highest node, and
+        rounding is monotonic, so the iterates cannot fall below that bound at the highest node."""
         idx = np.flatnonzero(down & np.isfinite(tg))
-        if not len(idx):
-            return tg
-        o, d, t = origins[idx].astype(np.float64), dirs[idx].astype(np.float64), tg[idx].astype(np.float64)
-        for _ in range(GROUND_ITERATIONS):
-            xy = o[:, :2] + t[:, None] * d[:, :2]
-            t = (self.ground_z + self.ground_height(xy) - o[:, 2]) / d[:, 2]
+        gh = self.ground_height
+        height_xy = getattr(gh, "height_xy", None)
+        z_range = getattr(gh, "z_range", None)
         out = tg.copy()
+        if len(idx) and z_range is not None and t_best is not None:
+            o_z, d_z = origins[idx, 2].astype(np.float64), dirs[idx, 2].astype(np.float64)
+            t_min = ((self.ground_z + (z_range[1] + HEIGHT_BOUND_MARGIN_M) - o_z) / d_z).astype(np.float32)
+            useful = (t_min < t_best[idx]) & (t_min <= max_range)
+            out[idx[~useful]] = np.inf
+            idx = idx[useful]
+        if not len(idx):
+            return out
+        o, d, t = origins[idx].astype(np.float64), dirs[idx].astype(np.float64), tg[idx].astype(np.float64)
+        ox, oy, oz = o[:, 0], o[:, 1], o[:, 2]
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        for _ in range(GROUND_ITERATIONS):
+            if height_xy is not None:
+                h = height_xy(ox + t * dx, oy + t * dy)
+            else:
+                h = gh(o[:, :2] + t[:, None] * d[:, :2])
+            t = (self.ground_z + h - oz) / dz
         out[idx] = np.where(t > 0, t, np.inf).astype(np.float32)
         return out

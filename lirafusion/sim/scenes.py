@@ -139,7 +139,7 @@ class SceneSimulator:
         self.world = self.scenario.world
         self._static_occluders = self.world.occluders  # buildings and walls as boxes (radar occlusion)
         gh = self.world.ground_height
-        self.caster = MeshCaster(self._static_mesh(), ground_height=None if gh is None else gh.height)
+        self.caster = MeshCaster(self._static_mesh(), ground_height=gh)
         self._column_time = self.lidar.column_times(self.mount_tf[LIDAR_CHANNEL])
         self._plan_time()
         self._kf = [_KeyframeRecord() for _ in self.keyframe_timestamps]
