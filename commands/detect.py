@@ -86,22 +86,29 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
 
-def _run(args: argparse.Namespace) -> int:
+def _check_device(name: str) -> None:
     import torch
 
-    from lirafusion.model.checkpoint import load_checkpoint
-    from lirafusion.model.detect import (
-        LIDAR_SUFFIX, UsageError, assemble_files, boxes_to_json, channel_files, check_files, detect_inputs,
-        expand_files, fewer_sweeps_warning, format_table, order_sweeps, radar_files, read_poses, sample_inputs,
-    )
-    from lirafusion.model.detector import apply_precision
+    from lirafusion.data.user_sweeps import UsageError
 
     try:
-        device = torch.device(args.device)
+        device = torch.device(name)
     except (RuntimeError, ValueError):
-        raise UsageError(f"--device {args.device!r}: not a torch device (cpu, cuda, cuda:1)") from None
+        raise UsageError(f"--device {name!r}: not a torch device (cpu, cuda, cuda:1)") from None
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise UsageError(f"--device {args.device}: CUDA is not available here; use --device cpu")
+        raise UsageError(f"--device {name}: CUDA is not available here; use --device cpu")
+
+
+def _run(args: argparse.Namespace) -> int:
+    # Every input is checked before torch and the devkit are imported (~400 MB, seconds): a bad file
+    # is refused at once (lirafusion/data/user_sweeps.py).
+    from lirafusion.data.nuscenes_tables import load_nuscenes
+    from lirafusion.data.user_sweeps import (
+        LIDAR_SUFFIX, UsageError, channel_files, check_files, expand_files, order_sweeps, radar_files, read_poses,
+    )
+    from lirafusion.files import WEIGHTS_CAP, check_input
+    from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
+
     if args.out is not None:
         if not args.out.parent.is_dir():
             raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
@@ -113,7 +120,11 @@ def _run(args: argparse.Namespace) -> int:
         if args.radar or args.poses or args.calibration:
             raise UsageError("--sample takes its sweeps, poses and mounts from the dataset; "
                              "--radar, --poses and --calibration go with --lidar")
+        if args.dataroot is None:
+            _check_device(args.device)  # before resolve_dataset generates the demo data
         dataroot, version = resolve_dataset(args.dataroot, args.version, SAMPLE_DATASET)
+        # The tables before torch and the model: a bad one is refused without them (~300 MB).
+        nusc = load_nuscenes(dataroot, version)
         with_radar = True
     else:
         if args.dataroot is not None or args.version is not None:
@@ -125,13 +136,24 @@ def _run(args: argparse.Namespace) -> int:
         with_radar = bool(radar)
         check_files(lidar, radar, poses, calibrations)
     ckpt = args.checkpoint if args.checkpoint is not None else default_checkpoint(args.zoo, with_radar)
+    read_checkpoint_meta(ckpt)
+    check_input(checkpoint_paths(ckpt)[0], "checkpoint weights", WEIGHTS_CAP)
+
+    _check_device(args.device)
+
+    from lirafusion.model.checkpoint import load_checkpoint
+    from lirafusion.model.detect import (
+        assemble_files, boxes_to_json, detect_inputs, fewer_sweeps_warning, format_table, sample_inputs,
+    )
+    from lirafusion.model.detector import apply_precision
+
     model, config = load_checkpoint(ckpt, map_location=args.device)
     precision = apply_precision(model, args.precision, args.device)
     log.info("checkpoint %s: preset %s, fusion %s, gate %s, %s; trained with %d LiDAR and %d radar sweeps", ckpt,
              config.preset, config.fusion.mode.value, config.fusion.gate.value, precision.value,
              config.input.lidar_sweeps, config.input.radar_sweeps)
     if args.sample is not None:
-        inputs = sample_inputs(dataroot, version, args.sample, config.input)
+        inputs = sample_inputs(dataroot, version, args.sample, config.input, nusc)
     else:
         inputs = assemble_files(lidar, radar, config.input, poses, calibrations)
         if radar and not config.fusion.mode.uses_radar:

@@ -34,11 +34,6 @@ from lirafusion.geometry import global_boxes_to_lidar, transform_matrix
 
 log = logging.getLogger(__name__)
 
-NUSCENES_TABLES = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
-    "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
-)
-
 # nuScenes writes the weather into the scene description ("Rain, ..."); "after rain" means wet roads
 # with no precipitation falling, which is not what the rain breakdown is about.
 _RAIN = re.compile(r"(?<!after )\brain", re.IGNORECASE)
@@ -71,7 +66,9 @@ class NuScenesFrames:
         lidar_sweeps: int = 9,
         radar_sweeps: int = 3,
         radar_filter: RadarFilter = RadarFilter(),
+        nusc=None,
     ):
+        """`nusc`: the devkit object of these tables, already loaded (`load_nuscenes`), else loaded here."""
         self.dataroot = Path(dataroot)
         self.version = version
         if lidar_sweeps < 0 or radar_sweeps < 0:
@@ -79,13 +76,7 @@ class NuScenesFrames:
         self.lidar_sweeps = lidar_sweeps
         self.radar_sweeps = radar_sweeps
         self.radar_filter = radar_filter
-        table_root = self.dataroot / version
-        if not table_root.is_dir():
-            raise DatasetError(f"{table_root}: no such folder; a nuScenes dataroot holds its tables in <dataroot>/<version>/")
-        missing = [t for t in NUSCENES_TABLES if not (table_root / f"{t}.json").is_file()]
-        if missing:
-            raise DatasetError(f"{table_root}: missing nuScenes tables {', '.join(t + '.json' for t in missing)}")
-        self.nusc = load_nuscenes(self.dataroot, version)
+        self.nusc = nusc if nusc is not None else load_nuscenes(self.dataroot, version)
         self._matrices: dict[str, np.ndarray] = {}
         self._paths: dict[str, Path] = {}
         self._scenes = self._index_scenes()

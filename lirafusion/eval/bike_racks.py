@@ -13,7 +13,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from lirafusion.errors import DataFileError, DatasetError
+from lirafusion.errors import DatasetError
 from lirafusion.files import TABLE_CAP, read_json
 from lirafusion.geometry import quaternion_to_matrix
 
