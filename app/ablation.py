@@ -239,7 +239,7 @@ def ablation_markdown(status: AblationStatus, untrained: Sequence[str] = (), pre
         lines += ["", f"*{RADAR_OFF_MARK} radar off on a model trained with radar in every frame (no radar "
                       "dropout): its fusion has never seen a frame without radar, so empty radar features pull it "
                       "off what it learned, and it can score below `lo`, which was trained on LiDAR alone. "
-                      "`full_cs_radar_dropout` is the variant trained for a lost radar.*"]
+                      "`full_cs_radar_dropout` (the report's sensor-failure table) is the model trained for a lost radar.*"]
     return "\n".join(lines) + skipped
 
 
