@@ -254,9 +254,10 @@ def _umask() -> int:
 
 
 def _new_file_mode(path: Path) -> int:
-    """The mode the written file gets: the target's if it exists, else what open() would give it."""
+    """The mode the written file gets: the target's permission bits if it exists (never its set-id
+    bits), else what open() would give a new file."""
     try:
-        return stat.S_IMODE(os.stat(path).st_mode)
+        return os.stat(path).st_mode & 0o777
     except OSError:
         return 0o666 & ~_umask()
 
