@@ -54,7 +54,9 @@ class ClientState:
     classes: frozenset[str] = frozenset(CLASSES)
     show_gt: bool = True
     show_pred: bool = True
-    show_labels: bool = True
+    # Off until asked: each label is a scene node, and in software WebGL they cost about a third of every
+    # render (benchmarks/bench_app.py --trace).
+    show_labels: bool = False
     color_mode: ColorMode = ColorMode.HEIGHT
     point_size: float = DEFAULT_POINT_SIZE_M
     show_radar: bool = True

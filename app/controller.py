@@ -70,6 +70,7 @@ class DetectionController:
         self._want: dict[Slot, InferenceKey | None] = {Slot.A: None, Slot.B: None}
         self._shown: dict[Slot, Prediction] = {}
         self._errors: dict[Slot, BaseException] = {}
+        self._cached: dict[Slot, bool] = {}  # whether the slot's wanted key was in the worker's cache when asked
         self._closed = False
         self.requested_at = time.perf_counter()  # when a wanted key last changed (latency benchmark)
 
@@ -104,6 +105,11 @@ class DetectionController:
     def wanted(self, slot: Slot) -> InferenceKey | None:
         with self._lock:
             return self._want[slot]
+
+    def was_cached(self, slot: Slot) -> bool:
+        """Whether the slot's current request was answered from the cache (no model run for it)."""
+        with self._lock:
+            return self._cached.get(slot, False)
 
     def error(self, slot: Slot) -> BaseException | None:
         with self._lock:
@@ -158,6 +164,7 @@ class DetectionController:
             self._worker.cancel(self._requester(slot))
             return
         fut = self._worker.request(self._requester(slot), key)
+        self._cached[slot] = fut.done()
         fut.add_done_callback(functools.partial(self._on_done, slot, key))  # runs now when cached
 
     def _on_done(self, slot: Slot, key: InferenceKey, fut: Future) -> None:

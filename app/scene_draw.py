@@ -25,6 +25,7 @@ NODE_RADAR = "/points/radar"
 NODE_RADAR_VELOCITY = "/points/radar_velocity"
 NODE_BOXES = "/boxes"  # + "/gt", "/pred", "/pred_b", "/only_a", "/only_b"
 NODE_LABELS = "/labels"  # + "/gt/<i>", "/pred/<i>", ...
+NODE_VELOCITY = "/velocity"  # + "/pred", "/pred_b": predicted velocity arrows
 NODE_EGO = "/ego"
 NODE_GATE_GROUND = "/gates/ground"
 
@@ -42,7 +43,9 @@ RADAR_ARROW_MIN_SPEED_MPS = 0.2  # slower returns are static clutter: no arrow (
 RADAR_ARROW_HEAD_M = 0.5
 RADAR_ARROW_HEAD_ANGLE_RAD = np.deg2rad(25.0)
 RADAR_POINT_SIZE_FACTOR = 4.0  # radar points are sparse: draw them larger than LiDAR points
-MAX_LABELS = 200  # labels are one scene node each; beyond this only the highest scores get one
+# Labels are one scene node each, and a far pedestrian's label covers the near cars': each kind labels its
+# MAX_LABELS boxes nearest the sensor (its score breaks ties), the rest are boxes only.
+MAX_LABELS = 12
 BOX_LINE_THICKNESS_M = 0.04  # world units: visible from the default 30 m camera distance
 LABEL_HEIGHT_OFFSET_M = 0.3
 # The nuScenes ego vehicle is a Renault Zoe: 4.084 x 1.730 x 1.562 m (manufacturer's data), its ego frame
@@ -91,11 +94,31 @@ def radar_arrow_segments(frame: Frame, horizon_s: float = RADAR_ARROW_HORIZON_S)
     Line segments, not viser's mesh arrows: a few hundred mesh arrows cost the browser seconds per frame
     in software WebGL (measured: 12 s vs 3 s per frame step with the demo data, benchmarks/bench_app.py).
     """
-    a = radar_arrows(frame, horizon_s)
+    return arrow_segments(radar_arrows(frame, horizon_s), RADAR_ARROW_MIN_SPEED_MPS * horizon_s)
+
+
+def velocity_arrows(boxes: Boxes, horizon_s: float = RADAR_ARROW_HORIZON_S) -> np.ndarray:
+    """(N, 2, 3) float32 start/end of each box's predicted velocity arrow: from its top centre to where the
+    top centre would be `horizon_s` later (the radar arrows' horizon, so the two compare at a glance)."""
+    start = boxes.center.astype(np.float32).copy()
+    start[:, 2] += 0.5 * boxes.lwh[:, 2]
+    vel = np.zeros_like(start)
+    vel[:, :2] = np.nan_to_num(boxes.velocity[:, :2]) if len(boxes) else 0.0
+    return np.stack([start, start + vel * horizon_s], axis=1)
+
+
+def velocity_arrow_segments(boxes: Boxes, horizon_s: float = RADAR_ARROW_HORIZON_S) -> np.ndarray:
+    """(3K, 2, 3) float32 arrows of the boxes predicted to move (above the radar arrows' speed floor)."""
+    return arrow_segments(velocity_arrows(boxes, horizon_s), RADAR_ARROW_MIN_SPEED_MPS * horizon_s)
+
+
+def arrow_segments(a: np.ndarray, min_length: float) -> np.ndarray:
+    """(3K, 2, 3) float32 shaft and two head barbs of each (start, end) arrow in `a` at least `min_length` long
+    in xy."""
     d = a[:, 1] - a[:, 0]
     length = np.linalg.norm(d[:, :2], axis=1)
-    a, d, length = a[length >= RADAR_ARROW_MIN_SPEED_MPS * horizon_s], d[length >= RADAR_ARROW_MIN_SPEED_MPS * horizon_s], \
-        length[length >= RADAR_ARROW_MIN_SPEED_MPS * horizon_s]
+    keep = length >= min_length
+    a, d, length = a[keep], d[keep], length[keep]
     if not len(a):
         return np.zeros((0, 2, 3), np.float32)
     u = d / length[:, None]
@@ -181,6 +204,17 @@ def chase_view(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return -CHASE_BACK_M * fwd + np.array([0.0, 0.0, CHASE_UP_M]), CHASE_AHEAD_M * fwd
 
 
+TOP_HEIGHT_M = 70.0  # the top-down camera's height: the 50 m around the ego fill the view
+TOP_AHEAD_M = 10.0  # its centre, ahead of the ego: more road ahead than behind
+
+
+def top_view(frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(eye, target, up): straight down on the ego from above, its forward up the screen."""
+    fwd = ego_forward(frame)
+    target = TOP_AHEAD_M * fwd + np.array([0.0, 0.0, ground_z(frame)])
+    return target + np.array([0.0, 0.0, TOP_HEIGHT_M]), target, fwd
+
+
 def ground_z(frame: Frame) -> float:
     """Height of the ground under the ego in the LiDAR frame: minus the sensor's mounting height."""
     return float(-frame.lidar_to_ego[2, 3])
@@ -206,6 +240,7 @@ class DrawCounts:
 
     segments: int = 0
     labels: int = 0
+    arrows: int = 0  # predicted velocity arrows
 
 
 def draw_points(scene, frame: Frame, mode: ColorMode, point_size: float, show_radar: bool, show_arrows: bool) -> None:
@@ -240,8 +275,7 @@ def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labe
     scene.add_line_segments(node, seg, color, thickness=BOX_LINE_THICKNESS_M)
     n_labels = 0
     if labels:
-        order = np.argsort(-boxes.scores) if boxes.scores is not None else np.arange(len(boxes))
-        order = order[:MAX_LABELS]
+        order = label_order(boxes)[:MAX_LABELS]
         texts = box_label_texts(boxes)
         pos = label_positions(boxes, kind)
         anchor = label_anchor(kind)
@@ -253,9 +287,28 @@ def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labe
     return DrawCounts(len(seg), n_labels)
 
 
+def label_order(boxes: Boxes) -> np.ndarray:
+    """Box indices nearest the sensor first (xy distance); among equals, the higher score first."""
+    dist = np.round(np.hypot(boxes.center[:, 0], boxes.center[:, 1]), 1)
+    score = boxes.scores if boxes.scores is not None else np.zeros(len(boxes))
+    return np.lexsort((-score, dist))
+
+
+def draw_velocities(scene, kind: str, boxes: Boxes, color: tuple[int, int, int]) -> int:
+    """The boxes' predicted velocity arrows as one line-segment node (`/velocity/<kind>`); the arrows drawn."""
+    node = f"{NODE_VELOCITY}/{kind}"
+    seg = velocity_arrow_segments(boxes)
+    if not len(seg):
+        scene.remove_by_name(node)
+        return 0
+    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_THICKNESS_M)
+    return len(seg) // 3
+
+
 def clear_boxes(scene, kind: str) -> None:
     scene.remove_by_name(f"{NODE_BOXES}/{kind}")
     scene.remove_by_name(f"{NODE_LABELS}/{kind}")
+    scene.remove_by_name(f"{NODE_VELOCITY}/{kind}")
 
 
 def draw_ego(scene, frame: Frame) -> None:
@@ -281,4 +334,5 @@ def legend_html() -> str:
         sw(colormap.EGO_COLOR, "ego vehicle"),
     ]
     return ('<div style="font-size:12px;line-height:1.6">' + "<br>".join(items)
-            + "<br>box X marks the front face; the top line points along the heading</div>")
+            + "<br>box X marks the front face; the top line points along the heading; an arrow from a "
+            "prediction's top is its predicted velocity (1 s), beside the radar's</div>")

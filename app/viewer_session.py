@@ -17,6 +17,7 @@ stand in for a tab's) and assigning GUI values (viser runs update callbacks sync
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 import math
@@ -74,6 +75,7 @@ SCREENSHOT_TIMEOUT_S = 15.0
 ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress changes every model run
 SEEDS_REFRESH_S = 0.5  # the Seeds block's: its progress changes every model run too
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
+VIEW_CHASE, VIEW_TOP = "chase", "top-down"
 BOX_COLORS = {Slot.A: colormap.PRED_COLOR, Slot.B: colormap.PRED_B_COLOR}
 
 
@@ -109,11 +111,15 @@ class ViewerSession:
         self.controller = DetectionController(ctx.worker, self._on_detections, lock=self._lock)
         self.controller.set_settings(Slot.A, self._slot_settings(self.state.model))
         self._loading_frame = False  # show_frame draws the detections once, after the controller's calls
+        self._gates_key: tuple | None = None  # what the gates panel shows (`_update_gates`)
+        self._gates_prediction = None
         self._player: threading.Thread | None = None
+        self.played: collections.deque[int] = collections.deque(maxlen=1000)  # frames playback showed (tests)
         self._closed = False
         self.last_draw_latency_s: float | None = None  # wanted key changed -> boxes drawn, server side (benchmarks)
         self.points_drawn = 0  # point-cloud sends (the tests check that box-only changes send none)
         self._frame_info = ""
+        self._last_change = "opened"  # what the tab's last edit changed, for the status line
         self._chart_rows: tuple | None = None  # the ablation rows the chart shows (redrawn when they change)
         self._ablation_refresh = Throttle(self._on_ablation_change, ABLATION_REFRESH_S)
         self.ablation = AblationRunner(ctx.worker, ctx.scene_metrics, ctx.source.frame, self._ablation_refresh,
@@ -127,6 +133,8 @@ class ViewerSession:
         self.scene.configure_environment_map(None)
         self.scene.configure_default_lights(True, cast_shadow=False)
         self.status = self.gui.add_markdown("loading…")
+        self.views = self.gui.add_button_group("view", (VIEW_CHASE, VIEW_TOP))
+        self.views.on_click(lambda _: self.on_view(str(self.views.value)))
         self.warm_line = self.gui.add_markdown("", visible=False)
         self.panels = self._build_panels()
         add_legend(self.gui)
@@ -134,11 +142,24 @@ class ViewerSession:
             ctx.warmup.subscribe(self._on_warmup)
             self._on_warmup(*ctx.warmup.progress())
         self.show_frame()
-        if self.client is not None and self.frame is not None:
-            eye, target = scene_draw.chase_view(self.frame)
-            self.client.camera.up_direction = (0.0, 0.0, 1.0)
-            self.client.camera.position = tuple(float(v) for v in eye)
-            self.client.camera.look_at = tuple(float(v) for v in target)
+        self.on_view(VIEW_CHASE)
+
+    @_guarded
+    def on_view(self, view: str) -> None:
+        """The camera: behind the ego (chase), or straight down on it with its forward up the screen (top-down)."""
+        if self.client is None or self.frame is None:
+            return
+        if view == VIEW_TOP:
+            eye, target, up = scene_draw.top_view(self.frame)
+        elif view == VIEW_CHASE:
+            (eye, target), up = scene_draw.chase_view(self.frame), np.array([0.0, 0.0, 1.0])
+        else:
+            raise ValueError(f"unknown view {view!r}")
+        cam = self.client.camera
+        with self.client.atomic():
+            cam.up_direction = tuple(float(v) for v in up)
+            cam.position = tuple(float(v) for v in eye)
+            cam.look_at = tuple(float(v) for v in target)
 
     def _build_panels(self) -> Panels:
         g, st, lock = self.gui, self.state, self._lock
@@ -181,6 +202,7 @@ class ViewerSession:
             if label not in labels:
                 raise ValueError(f"unknown scene {label!r}")
             self._set_state(scene_index=labels.index(label), frame_index=0)
+            self._last_change = f"scene {self.ctx.source.scenes[self.state.scene_index].name}"
             self.show_frame()
 
     @_guarded
@@ -193,6 +215,7 @@ class ViewerSession:
             if self.frame is not None and self.frame.sample_token == self.ctx.source.token(self.state.scene_index, index):
                 return  # already shown (the slider echoing a frame set here)
             self._set_state(frame_index=index)
+            self._last_change = f"frame {index + 1}/{self._n_frames()}"
             self.show_frame(move_slider=move_slider or index != wanted)
 
     def step(self, delta: int, wrap: bool = False) -> None:
@@ -217,13 +240,16 @@ class ViewerSession:
             self._set_state(fps=min(max(fps, MIN_FPS), MAX_FPS))  # the widget's range: a tab may send any number
 
     def _play_loop(self) -> None:
+        """Every keyframe in turn, none skipped: each is shown (with its boxes) for at least 1/fps. A frame
+        whose boxes take longer is held until they are drawn, and the next follows at once."""
         while self.state.playing and not self._closed:
             t0 = time.monotonic()
             self.step(+1, wrap=True)
+            self.played.append(self.state.frame_index)
             if self.state.show_pred:
                 # Playback shows every frame with its boxes: wait for them (a failure returns at once).
                 self.controller.wait_for_predictions(PLAY_WAIT_S)
-            time.sleep(max(0.0, 1.0 / max(self.state.fps, 1e-3) - (time.monotonic() - t0)))
+            time.sleep(max(0.0, t0 + 1.0 / self.state.fps - time.monotonic()))
 
     # ----- callbacks: model and display -----
 
@@ -247,6 +273,12 @@ class ViewerSession:
                 self._apply_model({"head": v.head, "fusion": v.fusion, "seven_classes": v.seven_classes}, echo=True)
 
     def _apply_model(self, changes: dict, echo: bool) -> None:
+        """(Under the lock.) See `_apply_model_now`: its messages go to the tab as one batch, so the page lays
+        out its panels and renders its scene once per toggle (bench_app.py --trace)."""
+        with self._atomic():
+            self._apply_model_now(changes, echo)
+
+    def _apply_model_now(self, changes: dict, echo: bool) -> None:
         """(Under the lock.) Change the tab's model setting, normalised to its variant's head and classes, and
         make the widgets show it. `echo`: write the changed fields' widgets too (a change made here, not by
         them). A widget the user edited is not written back (a newer edit of theirs may be waiting for the
@@ -255,6 +287,7 @@ class ViewerSession:
         wanted = replace(old, **changes)
         model = wanted.normalized()
         self._set_state(model=model)
+        self._last_change = describe_change(old, model)
         m = self.panels.model
         # Their callbacks find the state already set: no extra request. An edit the variant overrides (the
         # CenterHead with `query`) is written back even when nothing else changes.
@@ -266,12 +299,16 @@ class ViewerSession:
             return
         if baseline_label(model) != baseline_label(old):
             m.baseline.value = baseline_label(model)
-        self.controller.set_settings(Slot.A, self._slot_settings(model))
-        # The controller drew what changed in the scene; the panels also say when there is nothing to wait for.
-        with self._atomic():
-            self._update_metrics()
-            self._update_gates()
-            self._update_compare()
+        # Drawn once, after the controller's calls: a cached result arrives inside `set_settings`, and drawing
+        # the dropped state first would send every panel twice.
+        self._loading_frame = True
+        try:
+            self.controller.set_settings(Slot.A, self._slot_settings(model))
+        finally:
+            self._loading_frame = False
+        self._draw_detections(Slot.A)
+        if self.controller.shown(Slot.A) is not None:
+            self.last_draw_latency_s = time.perf_counter() - self.controller.requested_at
         self._update_model_info()
         self._update_frame_info()
         self._update_scene_metrics()
@@ -304,10 +341,14 @@ class ViewerSession:
     @_guarded
     def on_boxes(self, **changes) -> None:
         with self._lock, self._atomic():
+            t0 = time.perf_counter()
             self._set_state(**changes)
             self.redraw_boxes()
             if "score_threshold" in changes:
                 self._update_metrics()
+            self._last_change = ", ".join(f"threshold {v:.2f}" if k == "score_threshold" else k.replace("_", " ")
+                                          for k, v in changes.items())
+            self._report_pending(time.perf_counter() - t0)  # a redraw: no request, no model run
 
     @_guarded
     def on_points(self, **changes) -> None:
@@ -332,12 +373,12 @@ class ViewerSession:
             return
         if self._loading_frame:
             return
-        with self._atomic():
+        with self._atomic():  # boxes, panels and status in one batch
             self._draw_detections(change.slot)
-        if change.prediction is not None:
-            if change.slot is Slot.A:
-                self.last_draw_latency_s = time.perf_counter() - self.controller.requested_at
-            self._report_pending()
+            if change.prediction is not None:
+                if change.slot is Slot.A:
+                    self.last_draw_latency_s = time.perf_counter() - self.controller.requested_at
+                self._report_pending()
 
     def _draw_detections(self, slot: Slot | None = None) -> None:
         """Predicted boxes and the panels that show slot A's prediction; `slot` None (a new frame): all of it,
@@ -350,7 +391,8 @@ class ViewerSession:
             self._update_gates()
             self._update_frame_info()
 
-    def _report_pending(self) -> None:
+    def _report_pending(self, redraw_s: float | None = None) -> None:
+        """The status line. `redraw_s`: the edit only redrew (display settings): its time, marked cached."""
         pending = self.controller.pending()
         if pending:
             self.status.content = "computing detections: " + "; ".join(
@@ -362,8 +404,10 @@ class ViewerSession:
             self.status.content = (f"no detections: zoo variant `{untrained}` is not trained "
                                    "(the Model panel gives the command that trains it)")
         elif p is not None:
-            self.status.content = (f"detections: {p.model_name}, {len(p.boxes)} boxes before the threshold, "
-                                   f"{p.timings.total:.0f} ms")
+            self.status.content = status_text(
+                self._last_change, p, len(self.visible_boxes(Slot.A)),
+                self.last_draw_latency_s if redraw_s is None else redraw_s,
+                redraw_s is not None or self.controller.was_cached(Slot.A))
 
     def _upcoming(self) -> list[str]:
         """The keyframes playback reaches next (prefetched), none while paused."""
@@ -407,6 +451,8 @@ class ViewerSession:
             finally:
                 self._loading_frame = False
             self._draw_detections()
+            if self.controller.shown(Slot.A) is not None:
+                self.last_draw_latency_s = time.perf_counter() - self.controller.requested_at
             self._report_pending()
             self._update_scene_metrics()
             self._update_seeds()
@@ -464,7 +510,9 @@ class ViewerSession:
                 scene_draw.clear_boxes(self.scene, slot.value)
                 self.counts[slot.value] = scene_draw.DrawCounts()
             else:
-                self.counts[slot.value] = scene_draw.draw_boxes(self.scene, slot.value, boxes, BOX_COLORS[slot], st.show_labels)
+                counts = scene_draw.draw_boxes(self.scene, slot.value, boxes, BOX_COLORS[slot], st.show_labels)
+                counts.arrows = scene_draw.draw_velocities(self.scene, slot.value, boxes, BOX_COLORS[slot])
+                self.counts[slot.value] = counts
         self._update_compare()
 
     # ----- panels -----
@@ -552,6 +600,12 @@ class ViewerSession:
 
     def _update_gates(self) -> None:
         p, st, panel = self.controller.shown(Slot.A), self.state, self.panels.gates
+        # What the panel shows depends on these only: an unchanged key sends nothing (no PNG re-encoded).
+        key = (st.model, st.gate_scale, st.gate_modality, st.gate_view, st.gate_channel, st.drape_gates,
+               self.frame.sample_token if self.frame is not None else None)
+        if key == self._gates_key and p is self._gates_prediction:
+            return
+        self._gates_key, self._gates_prediction = key, p
         untrained = self._untrained(st.model)
         if untrained is not None:
             panel.show_untrained(untrained)
@@ -702,6 +756,31 @@ class ViewerSession:
         self._seeds_refresh.close()
         self.seeds.stop()
         self.controller.close()
+
+
+def describe_change(old: ModelSettings, new: ModelSettings) -> str:
+    """What a model edit changed, in the status line's words: `radar OFF`, `fusion middle`, `gating cc`..."""
+    parts = []
+    if new.radar != old.radar:
+        parts.append("radar on" if new.radar else "radar OFF")
+    if new.fusion != old.fusion:
+        parts.append(f"fusion {new.fusion.value}")
+    if new.gate != old.gate:
+        parts.append(f"gating {new.gate.value}")
+    if new.head != old.head:
+        parts.append(f"head {new.head.value}")
+    if new.seven_classes != old.seven_classes:
+        parts.append("7 classes" if new.seven_classes else "10 classes")
+    return ", ".join(parts) or "no change"
+
+
+def status_text(change: str, p, drawn: int, request_s: float | None, cached: bool) -> str:
+    """The status line: what changed, the variant, the boxes drawn, and this request's time (click to drawn,
+    server side), `(cached)` when no model ran for it. The model's own time is only shown when it ran now."""
+    when = "" if request_s is None else f", {request_s * 1e3:.0f} ms"
+    how = " (cached)" if cached else f" (model {p.timings.total:.0f} ms)"
+    return (f"**{change}** → {p.settings.label}: **{drawn} boxes drawn** "
+            f"({len(p.boxes)} above the decoder's floor){when}{how}")
 
 
 def _plural(n: int, what: str) -> str:

@@ -29,6 +29,125 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 TIMEOUT_MS = 600_000
 
+# --trace: what the page does between a click and the new boxes (viser's websocket lives in a worker, out of
+# the page's sight): every requestAnimationFrame callback (start, duration: three.js renders there, in software WebGL), the
+# main thread's long tasks, and when the model-input text changed.
+TRACE_JS = """
+(() => {
+  const T = window.__trace = {frames: [], long: [], clicks: [], text: []};
+  const raf = window.requestAnimationFrame.bind(window);
+  window.requestAnimationFrame = (cb) => raf((t) => { const s = performance.now(); cb(t); T.frames.push([s, performance.now() - s]); });
+  try { new PerformanceObserver((l) => { for (const e of l.getEntries()) T.long.push([e.startTime, e.duration]); })
+          .observe({type: "longtask", buffered: true}); } catch (e) {}
+  document.addEventListener("pointerdown", () => T.clicks.push(performance.now()), true);
+  const re = /model input:/;
+  new MutationObserver((ms) => { for (const m of ms) { const n = m.target.nodeType === 3 ? m.target.parentElement : m.target;
+      const txt = (n && n.textContent) || "";
+      if (re.test(txt) && txt.length < 2000) { T.text.push([performance.now(), txt.slice(0, 200)]); break; } } })
+    .observe(document.documentElement, {subtree: true, childList: true, characterData: true});
+})();
+"""
+
+
+class MessageTrace:
+    """Every message the server queues for a tab, by type: count and msgpack bytes (binary arrays included)."""
+
+    def __init__(self):
+        import msgspec
+        from viser.infra import _infra
+
+        self.on = False
+        self.rows: list[tuple[str, int]] = []
+        orig = _infra.WebsockMessageHandler.queue_message
+        trace = self
+
+        def queue_message(handler, message):
+            if trace.on:
+                bufs: list = []
+                n = len(msgspec.msgpack.encode(message.as_serializable_dict(bufs))) + sum(b.nbytes for b in bufs)
+                name = type(message).__name__
+                if name == "GuiUpdateMessage":
+                    name += "(" + ",".join(sorted(message.updates)) + ")"
+                trace.rows.append((name, n))
+            orig(handler, message)
+
+        _infra.WebsockMessageHandler.queue_message = queue_message
+
+    def start(self) -> None:
+        self.rows, self.on = [], True
+
+    def report(self) -> str:
+        self.on = False
+        by: dict[str, list[int]] = {}
+        for name, n in self.rows:
+            by.setdefault(name, []).append(n)
+        parts = sorted(by.items(), key=lambda kv: -sum(kv[1]))
+        total = sum(n for _, n in self.rows)
+        return (f"{len(self.rows)} messages, {total / 1024:.1f} KiB: "
+                + ", ".join(f"{k} x{len(v)} {sum(v) / 1024:.1f} KiB" for k, v in parts[:10]))
+
+
+class TimelineTrace:
+    """Chromium's own timeline (CDP Tracing, devtools.timeline) of one toggle: the renderer main thread's time
+    by event (Layout, Paint, RunTask, FunctionCall, ...), self time, top events."""
+
+    CATEGORIES = "devtools.timeline,disabled-by-default-devtools.timeline,v8.execute,blink,gpu,cc"
+
+    def __init__(self, cdp):
+        self.cdp, self.events, self.verbose = cdp, [], bool(os.environ.get("BENCH_APP_TIMELINE_VERBOSE"))
+        cdp.on("Tracing.dataCollected", lambda e: self.events.extend(e["value"]))
+        self.done = False
+        cdp.on("Tracing.tracingComplete", lambda e: setattr(self, "done", True))
+
+    def start(self) -> None:
+        self.events, self.done = [], False
+        self.cdp.send("Tracing.start", {"categories": self.CATEGORIES, "transferMode": "ReportEvents"})
+
+    def stop(self, page) -> str:
+        self.cdp.send("Tracing.end")
+        for _ in range(200):
+            if self.done:
+                break
+            page.wait_for_timeout(50)
+        ev = self.events
+        names = {(e.get("pid"), e.get("tid")): e["args"]["name"] for e in ev
+                 if e.get("ph") == "M" and e.get("name") == "thread_name"}
+        by_thread: dict[str, dict[str, float]] = {}
+        for e in ev:
+            if e.get("ph") != "X" or "dur" not in e:
+                continue
+            t = names.get((e.get("pid"), e.get("tid")), "?")
+            d = by_thread.setdefault(t, {})
+            d[e["name"]] = d.get(e["name"], 0.0) + e["dur"] / 1e3
+        gpu = [e for e in ev if e.get("ph") == "X" and e.get("name") == "WebGL" and "dur" in e]
+        reads = [e for e in ev if e.get("ph") == "X" and e.get("name") == "GLES2::ReadPixels" and "dur" in e]
+        out = [f"WebGL work in the GPU process {sum(e['dur'] for e in gpu) / 1e3:.0f} ms in {len(gpu)} tasks "
+               f"(max {max((e['dur'] for e in gpu), default=0) / 1e3:.0f}); the page waited on {len(reads)} canvas "
+               f"read-backs {sum(e['dur'] for e in reads) / 1e3:.0f} ms"]
+        for t in ("CrRendererMain", "CrGpuMain") if self.verbose else ():
+            d = by_thread.get(t)
+            if d:
+                top = sorted(d.items(), key=lambda kv: -kv[1])[:8]
+                out.append(f"{t}: " + ", ".join(f"{k} {v:.0f}" for k, v in top))
+        return " | ".join(out) + " (ms, nested events overlap)"
+
+
+def page_trace(page, since_ms: float) -> str:
+    """The page's trace after `since_ms` (page clock): click, websocket frames, rAF work, long tasks, text."""
+    t = page.evaluate("window.__trace")
+    if not t:
+        return "no page trace"
+    click = next((c for c in t["clicks"] if c >= since_ms), since_ms)
+    frames = [(a - click, d) for a, d in t["frames"] if a >= click]
+    long = [(a - click, d) for a, d in t["long"] if a >= click]
+    text = [a - click for a, _ in t["text"] if a >= click]
+    done = text[-1] if text else float("nan")
+    frames_before = [f for f in frames if f[0] <= done]
+    return (f"page: text changed at {done:.0f} ms after the click | {len(frames_before)} rAF frames before it, "
+            f"{sum(d for _, d in frames_before):.0f} ms of rAF work (max {max((d for _, d in frames_before), default=0):.0f} ms); "
+            f"{len(frames)} frames, {sum(d for _, d in frames):.0f} ms in all | long tasks {len(long)}, "
+            f"{sum(d for _, d in long):.0f} ms (max {max((d for _, d in long), default=0):.0f} ms)")
+
 
 def rss_mb(pid: int) -> float:
     import psutil
@@ -119,6 +238,8 @@ def main() -> int:
     ap.add_argument("--ablation-timeout", type=float, default=1200.0)
     ap.add_argument("--screenshots", default=None, help="also save browser screenshots (viewer, A/B compare, gates) here")
     ap.add_argument("--screenshots-only", action="store_true", help="save the screenshots and skip the measurements")
+    ap.add_argument("--trace", action="store_true",
+                    help="per toggle: the messages sent by type and size, and the page's websocket, rAF and long-task timeline")
     args = ap.parse_args()
 
     import torch
@@ -132,6 +253,7 @@ def main() -> int:
     from commands.args import resolve_dataset
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    trace = MessageTrace() if args.trace else None
     zoo = ModelRunner(args.preset)
     source = open_dataset(*resolve_dataset(args.dataroot, args.version, APP_DATASET), zoo.input_config)
     app = InspectionApp(source, zoo, port=0, live_ablation=False)
@@ -150,6 +272,9 @@ def main() -> int:
         ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path=CHROMIUM, args=FLAGS,
                                                    headless=True, viewport={"width": 1280, "height": 800})
         page = ctx.new_page()
+        if trace is not None:
+            page.add_init_script(TRACE_JS)
+            timeline = TimelineTrace(ctx.new_cdp_session(page))
         t0 = time.monotonic()
         page.goto(url)
         page.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
@@ -173,6 +298,11 @@ def main() -> int:
         def toggle_radar(label: str, computed: bool) -> None:
             nonlocal radar_on
             radar_on = not radar_on
+            if trace is not None:
+                page.wait_for_timeout(1000)  # the page idle: the trace holds this toggle only
+                since = page.evaluate("performance.now()")
+                trace.start()
+                timeline.start()
             t0, p0 = time.monotonic(), time.perf_counter()
             page.get_by_label("radar", exact=True).click()
             # The metrics panel changes in the same step that draws the new boxes.
@@ -188,6 +318,11 @@ def main() -> int:
                   f"{browser_s:.2f} s click -> new boxes in the browser (click reached the server after {click_s:.2f} s; "
                   f"server side request -> drawn {server_s:.2f} s"
                   + (f", model run {shown.wall_ms / 1e3:.2f} s)" if computed else ")"))
+            if trace is not None:
+                page.wait_for_timeout(1500)  # what follows the text (late frames, panel updates) counts too
+                print(f"  server: {trace.report()}")
+                print(f"  chromium timeline: {timeline.stop(page)}")
+                print(f"  {page_trace(page, since)}")
 
         for i in range(args.toggles):
             toggle_radar(str(i + 1), computed=i == 0)  # radar on was computed for the first page load

@@ -69,12 +69,24 @@ def test_scene_nodes_match_the_frame(session, server):
     assert node(server, scene_draw.NODE_EGO) is not None
     gt = node(server, "/boxes/gt")
     assert gt.points.shape == (scene_draw.SEGMENTS_PER_BOX * len(f.gt), 2, 3)
-    assert len(label_nodes(server, "gt")) == len(f.gt)
     pred = session.controller.shown(Slot.A)
     n = len(pred.boxes)
     assert n > 0
     assert node(server, "/boxes/pred").points.shape == (scene_draw.SEGMENTS_PER_BOX * n, 2, 3)
+    # Predicted velocity arrows: shaft and two barbs for each box predicted to move.
+    speed = np.hypot(*np.nan_to_num(pred.boxes.velocity).T)
+    moving = int((speed >= scene_draw.RADAR_ARROW_MIN_SPEED_MPS).sum())
+    vel = node(server, f"{scene_draw.NODE_VELOCITY}/pred")
+    assert (vel.points.shape if vel is not None else (0, 2, 3)) == (3 * moving, 2, 3)
+    assert session.counts[Slot.A.value].arrows == moving
+    # Labels only when asked, and then the nearest MAX_LABELS of each kind.
+    assert not label_nodes(server, "gt") and not label_nodes(server, "pred")
+    session.panels.model.show_labels.value = True
+    assert len(label_nodes(server, "gt")) == min(len(f.gt), scene_draw.MAX_LABELS)
     assert len(label_nodes(server, "pred")) == min(n, scene_draw.MAX_LABELS)
+    first = node(server, f"{scene_draw.NODE_LABELS}/pred/0").position
+    nearest = pred.boxes.center[np.argmin(np.hypot(pred.boxes.center[:, 0], pred.boxes.center[:, 1])), :2]
+    assert np.hypot(*first[:2]) <= np.hypot(*nearest) + 0.1
 
 
 def test_display_toggles_redraw_without_inference(session, server, ctx):
