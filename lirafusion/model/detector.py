@@ -151,6 +151,7 @@ class LiRaFusionDetector(nn.Module):
         self.head = head
         self.precision = Precision.FP32
         self._channels_last = False
+        self.nchw_maps = False  # True: the dense part on NCHW maps (the reference layout; see forward)
         self._dense_fn: Callable | None = None  # torch.compile'd `_dense`, when asked for
 
     @property
@@ -160,7 +161,8 @@ class LiRaFusionDetector(nn.Module):
     # --- runtime options ----------------------------------------------------------------------
 
     def set_precision(self, precision: Precision | str, channels_last: bool = False) -> "LiRaFusionDetector":
-        """Inference arithmetic (`Precision`) and the dense part's memory format."""
+        """Inference arithmetic (`Precision`) and the memory format of the dense part's weights (its maps
+        are channels-last either way: `forward`)."""
         self.precision = Precision(precision)
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         for part in (self.lidar_backbone, self.radar_stream, self.fusion, self.neck, self.head):
@@ -317,9 +319,13 @@ class LiRaFusionDetector(nn.Module):
         if self.radar_stream is not None:
             with timer("radar_pillars"):
                 canvas = self.radar_canvas(self.voxelize_radar(batch.radar), bsz, bev)
-        if self._channels_last and not self.training:
-            bev = bev.contiguous(memory_format=torch.channels_last)
-            canvas = None if canvas is None else canvas.contiguous(memory_format=torch.channels_last)
+        # The dense part reads channels-last maps, in training and inference: to_bev and scatter_to_bev
+        # write them so at no copy, and every conv of lite ran as fast or faster on them here
+        # (docs/design.md §5, "Channels-last maps"). `nchw_maps` is the previous layout, the reference the
+        # tests compare against (tests/test_train_step.py). Only the arithmetic's order differs.
+        fmt = torch.contiguous_format if self.nchw_maps else torch.channels_last
+        bev = bev.contiguous(memory_format=fmt)
+        canvas = None if canvas is None else canvas.contiguous(memory_format=fmt)
         radar = self.head_radar(batch)
         with self._autocast():
             if self._dense_fn is not None and not self.training:

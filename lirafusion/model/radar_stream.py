@@ -87,11 +87,14 @@ class PillarFeatureNet(nn.Module):
 
 
 def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int, height: int, width: int) -> torch.Tensor:
-    """(V, C) pillar features at (V, 4) batch z y x cells -> (B, C, H, W), zeros where no pillar."""
+    """(V, C) pillar features at (V, 4) batch z y x cells -> (B, C, H, W), zeros where no pillar.
+
+    Channels-last, as the scatter writes it (no copy to NCHW): the radar backbone's stride-4 first conv
+    runs ~1.5x faster on it here, forward + backward (docs/design.md §5, "Channels-last maps")."""
     canvas = features.new_zeros((batch_size, height, width, features.shape[1]))
     if len(features):
         canvas[coords[:, 0], coords[:, 2], coords[:, 3]] = features
-    return canvas.permute(0, 3, 1, 2).contiguous()
+    return canvas.permute(0, 3, 1, 2)
 
 
 class RadarStream(nn.Module):

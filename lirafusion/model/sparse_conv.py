@@ -390,10 +390,16 @@ class SparseVoxels:
 
 
 def to_bev(x: SparseVoxels) -> torch.Tensor:
-    """Stack z into channels: (B, C*D, H, W) with BEV channel c*D + d (mmdet3d SparseEncoder's view)."""
-    dense = x.dense()
-    b, c, d, h, w = dense.shape
-    return dense.view(b, c * d, h, w)
+    """Stack z into channels: (B, C*D, H, W) with BEV channel c*D + d (mmdet3d SparseEncoder's view).
+
+    The map comes out channels-last (its memory is (B, H, W, C, D)), scattered there directly: the 2D
+    convs after it run faster on channels-last maps here (docs/design.md §5, "Channels-last maps"), and
+    the same values in NCHW would cost a copy first. Values and shape are those of `dense()` viewed."""
+    c, (d, h, w) = x.features.shape[1], x.spatial_shape
+    out = x.features.new_zeros((x.batch_size, h, w, c, d))
+    b, z, y, x_ = x.coords.unbind(1)
+    out[b, y, x_, :, z] = x.features  # advanced indices around a slice: rows land as (N, C)
+    return out.view(x.batch_size, h, w, c * d).permute(0, 3, 1, 2)
 
 
 # --------------------------------------------------------------------------------------------
