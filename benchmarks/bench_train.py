@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from lirafusion.config import TrainConfig, preset  # noqa: E402
 from lirafusion.model.detector import build_detector  # noqa: E402
 from lirafusion.model.predict import EVAL_BATCH_SIZE  # noqa: E402
-from lirafusion.sim.datasets import data_home, ensure_dataset  # noqa: E402
+from lirafusion.sim.datasets import ensure_dataset  # noqa: E402
 from lirafusion.train import (  # noqa: E402
     DistInfo,
     collate,
@@ -305,7 +305,7 @@ def main() -> int:
     base = dataclasses.replace(base, train_split=split[0], val_split=split[1], workers=0)
     det0 = preset(args.preset, VARIANTS[0].fusion, VARIANTS[0].gate)
     t0 = time.perf_counter()
-    data = load_train_data(base, det0, root, version, data_home() / "bench_train" / f"{args.dataset}-{args.preset}")
+    data = load_train_data(base, det0, root, version)  # the GT database: the dataset's cache (lirafusion.train.gt_cache_root)
     print(f"dataset {args.dataset} ({root}): {len(data.train_tokens)} training frames, {len(data.val_tokens)} "
           f"validation frames; data set-up (GT database on first use) {time.perf_counter() - t0:.1f} s")
 

@@ -23,6 +23,7 @@ import logging
 import os
 import pickle
 import platform
+import shutil
 import time
 import warnings
 from collections.abc import Callable
@@ -40,6 +41,7 @@ from lirafusion.config import (
     DEFAULT_SCHEDULE,
     ONE_CYCLE_LR,
     DetectorConfig,
+    config_differences,
     HeadKind,
     InputConfig,
     LrSchedule,
@@ -57,18 +59,22 @@ from lirafusion.data.augment import (
 from lirafusion.data.frame import Frame
 from lirafusion.data.gt_database import INDEX_FILE, GTDatabase, GTPaste, GTPasteConfig, build_gt_database
 from lirafusion.data.nuscenes_frames import NuScenesFrames
+from lirafusion.data.sensors import LIDAR_CHANNEL, RADAR_CHANNELS
 from lirafusion.data.stamp import read_stamp
-from lirafusion.errors import DatasetError, RunFolderError
+from lirafusion.errors import DataFileError, DatasetError, LiraFusionError, RunFolderError
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import evaluate
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
-from lirafusion.files import atomic_write_bytes, atomic_write_json
+from lirafusion.files import atomic_write_bytes, atomic_write_json, read_json
 from lirafusion.model.checkpoint import save_checkpoint
 from lirafusion.model.checkpoint_files import FOLDER_STEM, folder_checkpoint
 from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import Batch, frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
+from lirafusion.warm_start import WarmStart, warm_start
+from lirafusion.zoo.store import ZOO_DIR
+from lirafusion.zoo.variants import variant_of
 
 log = logging.getLogger(__name__)
 
@@ -201,8 +207,26 @@ def gt_database_for(frames: NuScenesFrames, tokens: list[str], split: str, cache
         return build_gt_database((frames.frame(t) for t in tokens), root, total=len(tokens), overwrite=True)
 
 
-def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list[str], run_dir: Path,
-                          classes: tuple[str, ...]):
+# The GT-paste database cache (docs/design.md §1 "Training recipe and augmentation"): $LIRAFUSION_GT_CACHE,
+# else beside the dataset it is cut from (`<dataroot>/lirafusion_gt_database/`, as mmdet3d keeps its
+# `nuscenes_gt_database/` in the data root), else, for a dataset folder that cannot be written, the user cache.
+# Never beside --out: a run writes only into its own folder.
+GT_CACHE_ENV = "LIRAFUSION_GT_CACHE"
+GT_CACHE_DIRNAME = "lirafusion_gt_database"
+USER_GT_CACHE = Path("~/.cache/lirafusion/gt_database")
+
+
+def gt_cache_root(dataroot: Path) -> Path:
+    """Where the GT databases of a dataset are cached (`GT_CACHE_ENV`, the dataset folder, the user cache)."""
+    if os.environ.get(GT_CACHE_ENV):
+        return Path(os.environ[GT_CACHE_ENV]).expanduser()
+    beside = Path(dataroot) / GT_CACHE_DIRNAME
+    if os.access(beside if beside.exists() else Path(dataroot), os.W_OK | os.X_OK):
+        return beside
+    return USER_GT_CACHE.expanduser()
+
+
+def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list[str], classes: tuple[str, ...]):
     """epoch -> the augmentation callable of that epoch (or None). GT paste draws objects of the model's
     `classes` only (the database holds every class; it is shared by runs of either class set)."""
     if not cfg.augment and not cfg.gt_paste:
@@ -211,7 +235,7 @@ def augmentation_schedule(cfg: TrainConfig, frames: NuScenesFrames, tokens: list
     plain = GlobalAugment(dataclasses.replace(base, gt_paste=False))
     if not cfg.gt_paste:
         return lambda epoch: plain
-    db = gt_database_for(frames, tokens, cfg.train_split, run_dir.parent / "gt_database")
+    db = gt_database_for(frames, tokens, cfg.train_split, gt_cache_root(frames.dataroot))
     paste = GTPaste(db, GTPasteConfig.for_classes(classes, paste_radar=cfg.paste_radar))
     pasting = GlobalAugment(dataclasses.replace(base, gt_paste=True), paste)
     paste_until = gt_paste_epochs(cfg.epochs) if cfg.paste_epochs is None else cfg.paste_epochs
@@ -248,12 +272,42 @@ def load_state(path: Path) -> dict:
 
 
 def check_run_folder(run_dir: Path, overwrite: bool) -> None:
-    """Refuse to train over a finished checkpoint (a zoo copy, another run's result) that has no state to resume."""
+    """Refuse a folder inside the committed zoo (publish is the only way in), a file, and a finished
+    checkpoint (another run's result) that has no state to resume."""
+    here, zoo = run_dir.resolve(), ZOO_DIR.resolve()
+    if here == zoo or zoo in here.parents:
+        raise RunFolderError(f"--out {run_dir}: inside the committed zoo ({zoo}); train into runs/ and publish the "
+                             f"finished run (lirafusion.zoo.store.publish)")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderError(f"--out {run_dir}: is a file; name a folder")
     if overwrite or (run_dir / STATE_FILE).exists():
         return
     if folder_checkpoint(run_dir) is not None:
         raise RunFolderError(f"{run_dir}: holds a checkpoint (model.safetensors + model.json) and no {STATE_FILE} "
                              f"to resume; training would replace it. Choose another --out, or pass --overwrite")
+
+
+def check_resume(run_dir: Path, detector_config: DetectorConfig) -> dict:
+    """The run config of a folder about to be resumed; refused in one line when it was trained as another
+    model than `detector_config` (its weights would not load), naming both and the flag that starts afresh."""
+    path = run_dir / RUN_CONFIG
+    if not path.is_file():
+        return {}
+    doc = read_json(path, "run config")
+    try:
+        trained = DetectorConfig.from_dict(doc["detector"])
+    except (KeyError, TypeError, ValueError, LiraFusionError) as e:
+        raise DataFileError(path, f"no usable detector config to resume against ({e}); pass --overwrite to start "
+                                  f"afresh") from None
+    if trained.to_dict() == detector_config.to_dict():
+        return doc
+    was, asked = variant_of(trained).describe(), variant_of(detector_config).describe()
+    if was == asked:  # the same variant, other numbers (the preset changed since): name the first field
+        diff = config_differences(trained, detector_config)
+        more = f" and {len(diff) - 1} more" if len(diff) > 1 else ""
+        was, asked = f"{was} with {diff[0].replace(' != ', ' (this run: ')}){more}", "the current numbers"
+    raise RunFolderError(f"{run_dir}: trained as {was}; this run asks for {asked}. Resume it with its own flags, "
+                         f"or pass --overwrite to start afresh there (or choose another --out)")
 
 
 def _file_logger(run_dir: Path) -> logging.Handler:
@@ -288,12 +342,40 @@ def split_tokens(frames: NuScenesFrames, split: str, dataroot, version: str) -> 
     return tokens
 
 
-def load_train_data(cfg: TrainConfig, detector_config: DetectorConfig, dataroot, version: str, run_dir: Path) -> TrainData:
+def sample_files(frames: NuScenesFrames, token: str) -> list[Path]:
+    """The point files a frame is read from: the LiDAR keyframe and its sweeps, each radar's keyframe and
+    sweeps, as many as the loader's sweep counts take (fewer at a scene's start)."""
+    nusc, sample = frames.nusc, frames.nusc.get("sample", token)
+    out = []
+    for channel, before in ((LIDAR_CHANNEL, frames.lidar_sweeps), *((c, frames.radar_sweeps) for c in RADAR_CHANNELS)):
+        if channel not in sample["data"]:
+            continue
+        sd = nusc.get("sample_data", sample["data"][channel])
+        out.append(frames.dataroot / sd["filename"])
+        for _ in range(before):
+            if not sd["prev"]:
+                break
+            sd = nusc.get("sample_data", sd["prev"])
+            out.append(frames.dataroot / sd["filename"])
+    return out
+
+
+def check_split_files(frames: NuScenesFrames, tokens: list[str], split: str) -> None:
+    """Refuse a split whose frames miss point files, naming the first and the count: checked before the first
+    epoch, so a missing validation file does not end a run after an epoch of training."""
+    missing = [f for t in tokens for f in sample_files(frames, t) if not f.is_file()]
+    if missing:
+        raise DatasetError(f"{frames.dataroot}: {len(missing)} point file(s) of the {split!r} split are missing or "
+                           f"not regular files, e.g. {missing[0]}")
+
+
+def load_train_data(cfg: TrainConfig, detector_config: DetectorConfig, dataroot, version: str) -> TrainData:
     frames = NuScenesFrames.for_inputs(dataroot, version, detector_config.input)
     train_tokens = split_tokens(frames, cfg.train_split, dataroot, version)
     val_tokens = split_tokens(frames, cfg.val_split, dataroot, version) if cfg.val_split else []
+    check_split_files(frames, val_tokens, cfg.val_split)  # the first validation comes after an epoch
     classes = detector_config.classes
-    dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, run_dir, classes),
+    dataset = TrainFrames(frames, train_tokens, augmentation_schedule(cfg, frames, train_tokens, classes),
                           cfg.seed, cfg.radar_dropout)
     balanced = None
     if cfg.class_balanced:
@@ -469,21 +551,39 @@ def train(
 ) -> ValidationResult | None:
     """Train (or resume) a detector; returns the last validation result (None without a validation split).
 
-    A folder holding a checkpoint but no resumable state is refused unless `overwrite`.
+    Refused before any work: an `run_dir` inside the committed zoo, a folder holding a checkpoint but no
+    resumable state (unless `overwrite`), and a resume of a folder trained as another model. `overwrite`
+    starts afresh in a folder that holds a run. A fresh run with `cfg.init_from` starts from that run's or
+    checkpoint's weights (`lirafusion.warm_start`). A start that fails before the first step removes the
+    run folder it created.
     """
     run_dir = Path(run_dir)
     detector_config.check_fusion_head()  # before any data is read or a GT database built
     cfg = resolve_schedule(cfg, detector_config)
     check_run_folder(run_dir, overwrite)
+    state_path = run_dir / STATE_FILE
+    resuming = state_path.exists() and not overwrite
+    previous = check_resume(run_dir, detector_config) if resuming else {}
+    if cfg.init_from is not None and not resuming and not Path(cfg.init_from).exists():
+        raise RunFolderError(f"--init-from {cfg.init_from}: no such run folder or checkpoint")
     info = init_distributed()
     device = device_for(info)
+    created = not run_dir.exists()
+    started = False
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = _file_logger(run_dir) if info.is_main else None
     retain_freed_memory()
     torch.manual_seed(cfg.seed)
     try:
-        data = load_train_data(cfg, detector_config, dataroot, version, run_dir)
+        data = load_train_data(cfg, detector_config, dataroot, version)
         model = build_detector(detector_config).to(device)
+        # A resumed run's weights come from its state; its warm start is the one its first start recorded.
+        warm: dict | None = previous.get("init_from")
+        if cfg.init_from is not None and not resuming:
+            start: WarmStart = warm_start(model, detector_config, cfg.init_from)
+            warm = start.to_json()
+        elif cfg.init_from is not None and info.is_main:
+            log.info("resuming %s: --init-from %s is not applied (the state holds the weights)", run_dir, cfg.init_from)
         steps_per_epoch = len(epoch_order(len(data.dataset), 0, cfg.seed, info, data.balanced)) // cfg.batch_size
         if steps_per_epoch == 0:
             raise ValueError(f"{len(data.train_tokens)} training frames over {info.world_size} processes give no "
@@ -499,8 +599,13 @@ def train(
             if late:
                 log.warning("step schedule: decay epochs %s are not reached in %d epochs (lr never drops there)",
                             late, cfg.epochs)
-        state_path = run_dir / STATE_FILE
-        start_epoch, step = resume(state_path, model, optimizer, scheduler, total_steps, cfg.schedule)
+        if resuming:
+            start_epoch, step = resume(state_path, model, optimizer, scheduler, total_steps, cfg.schedule)
+        else:
+            start_epoch, step = 0, 0
+            if info.is_main:  # --overwrite: the folder's old run goes now that this one can start
+                state_path.unlink(missing_ok=True)
+                (run_dir / HISTORY_FILE).unlink(missing_ok=True)
         ddp = model
         if info.world_size > 1:
             ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[info.local_rank] if device.type == "cuda" else None)
@@ -508,7 +613,8 @@ def train(
             atomic_write_json(run_dir / RUN_CONFIG,
                 {"train": asdict(cfg), "detector": detector_config.to_dict(), "dataroot": str(dataroot),
                  "version": version, "world_size": info.world_size, "device": str(device),
-                 "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens)}, indent=2)
+                 "train_frames": len(data.train_tokens), "val_frames": len(data.val_tokens), "init_from": warm},
+                indent=2)
             log.info("training %s/%s/%s on %d frames (%d val), %d steps of %d x %d, %s schedule (lr %.3g), device %s, "
                      "%d torch threads", detector_config.preset, detector_config.fusion.mode.value,
                      detector_config.head_kind.value, len(data.train_tokens), len(data.val_tokens), total_steps,
@@ -531,6 +637,7 @@ def train(
             log.info("epoch %d was not validated (interrupted): validating it now", start_epoch)
             validate_epoch(start_epoch)
         collate_fn = partial(collate, inputs=detector_config.input)
+        started = True
         for epoch in range(start_epoch, cfg.epochs):
             if step >= total_steps:
                 break
@@ -554,12 +661,14 @@ def train(
             save_checkpoint(run_dir / FOLDER_STEM, model, detector_config,
                             {"train": asdict(cfg), "steps": step, "val": final.to_json() if final else {},
                              "dataroot": str(dataroot), "version": version, "world_size": info.world_size,
-                             "device": str(device)})
+                             "device": str(device), "init_from": warm})
         return final
     finally:
         if handler is not None:
             logging.getLogger("lirafusion").removeHandler(handler)
             handler.close()
+        if created and not started and info.is_main:  # a failed start leaves nothing behind
+            shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def validate(model, frames: NuScenesFrames, tokens: list[str], config: DetectorConfig,

@@ -181,7 +181,7 @@ def test_cbgs_balances_the_models_classes_only(dataset, tmp_path):
     root, version = dataset
     cfg = TrainConfig(epochs=1, batch_size=2, workers=0, gt_paste=False, augment=False, class_balanced=True, **MINI)
     det = preset("tiny", "full", seven_classes=True)
-    data = load_train_data(cfg, det, root, version, tmp_path / "run")
+    data = load_train_data(cfg, det, root, version)
     train_labels = [data.frames.frame(t).gt.boxes.labels for t in data.train_tokens]
     assert any((lab == barrier).any() for lab in train_labels)
     assert data.balanced == class_balanced_indices(train_labels, np.random.default_rng(cfg.seed), CLASSES_7)
@@ -197,7 +197,7 @@ def test_gt_paste_never_pastes_a_class_the_model_does_not_predict(dataset, tmp_p
     cfg = TrainConfig(epochs=1, batch_size=2, workers=0, gt_paste=True, augment=False, **MINI)
 
     def pasted_labels(classes) -> set[str]:
-        paste = augmentation_schedule(cfg, frames, tokens, tmp_path / "run", classes)(0).paste
+        paste = augmentation_schedule(cfg, frames, tokens, classes)(0).paste
         assert set(paste.config.sample_groups) == set(classes)
         seen = set()
         for seed in range(10):

@@ -16,7 +16,7 @@ from lirafusion.config import preset
 from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import frames_to_batch
-from lirafusion.train import TrainConfig, load_state, train
+from lirafusion.train import GT_CACHE_DIRNAME, TrainConfig, load_state, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -127,7 +127,9 @@ def test_training_with_gt_paste_and_augmentation(dataset, tmp_path):
     train(cfg, preset("tiny", "full"), root, version, tmp_path / "run")
     losses = _losses(tmp_path / "run")
     assert len(losses) == 6 and all(math.isfinite(x) for x in losses)
-    dbs = [p for p in (tmp_path / "gt_database").iterdir() if p.is_dir()]  # beside them: their lock files
+    # The database is cached beside the dataset (docs/design.md §1), never beside --out.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    dbs = [p for p in (Path(root) / GT_CACHE_DIRNAME).iterdir() if p.is_dir()]  # beside them: their lock files
     assert len(dbs) == 1 and (dbs[0] / "gt_database.json").exists()
     # A second run reuses the cached database instead of rebuilding it.
     mtime = (dbs[0] / "gt_database.json").stat().st_mtime
