@@ -3,15 +3,16 @@ device, over its cap, not UTF-8 or truncated is refused naming that table's file
 `open` + `json.load` would hang, read for ever, or raise an error that names no file).
 
 `check_tables` makes the cheap half of those checks (every table there, each a regular file within
-its cap) without importing the devkit, so a command can run it before any heavy import.
+its cap) before the devkit parses anything.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
-from functools import cache
 from pathlib import Path
+
+from nuscenes.nuscenes import NuScenes
 
 from lirafusion.errors import DataFileError, DatasetError
 from lirafusion.files import TABLE_CAP, check_input, read_json
@@ -37,16 +38,10 @@ def check_tables(dataroot: str | Path, version: str) -> Path:
     return folder
 
 
-@cache
-def _checked_nuscenes() -> type:
-    from nuscenes.nuscenes import NuScenes  # the devkit's import costs ~1 s and ~150 MB: only when loading
-
-    class CheckedNuScenes(NuScenes):
-        # The devkit loads every table through this method (nuscenes/nuscenes.py); the name is not mangled.
-        def __load_table__(self, table_name: str):
-            return read_json(Path(self.table_root) / f"{table_name}.json", "nuScenes table", cap=TABLE_CAP)
-
-    return CheckedNuScenes
+class _CheckedNuScenes(NuScenes):
+    # The devkit loads every table through this method (nuscenes/nuscenes.py); the name is not mangled.
+    def __load_table__(self, table_name: str):
+        return read_json(Path(self.table_root) / f"{table_name}.json", "nuScenes table", cap=TABLE_CAP)
 
 
 def load_nuscenes(dataroot: str | Path, version: str):
@@ -55,7 +50,7 @@ def load_nuscenes(dataroot: str | Path, version: str):
     folder = check_tables(dataroot, version)
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            return _checked_nuscenes()(version=version, dataroot=str(dataroot), verbose=False)
+            return _CheckedNuScenes(version=version, dataroot=str(dataroot), verbose=False)
     except DataFileError:
         raise
     except Exception as e:  # the devkit asserts or raises KeyError on broken tables
