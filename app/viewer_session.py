@@ -496,7 +496,10 @@ class ViewerSession:
         st = self.state
         if self.frame is not None and st.show_gt:
             gt = scene_draw.filter_boxes(self.frame.gt.boxes, None, st.classes)
-            self.counts["gt"] = scene_draw.draw_boxes(self.scene, "gt", gt, colormap.GT_COLOR, st.show_labels)
+            counts = scene_draw.draw_boxes(self.scene, "gt", gt, colormap.GT_COLOR, st.show_labels)
+            # The annotated motion beside the predicted: a car predicted still shows at a glance.
+            counts.arrows = scene_draw.draw_velocities(self.scene, "gt", gt, colormap.GT_COLOR)
+            self.counts["gt"] = counts
         else:
             scene_draw.clear_boxes(self.scene, "gt")
             self.counts["gt"] = scene_draw.DrawCounts()

@@ -66,11 +66,23 @@ def test_toggle_radar_in_the_browser(app, browser_context, tmp_path):
 
     session = next(iter(app.sessions.values()))
     assert session.controller.shown(Slot.A).radar_points_in > 0
+    session.panels.model.threshold.value = 0.0  # random weights score ~0.1: draw every box
     t0 = time.monotonic()
     page.get_by_label("radar", exact=True).click()
     page.get_by_text("radar off (0 pts)", exact=False).first.wait_for(timeout=TIMEOUT_MS)
     latency = time.monotonic() - t0
     assert session.state.model.radar is False and session.controller.shown(Slot.A).radar_points_in == 0
+    # The status line tells what changed, how many boxes are drawn, and this request's time.
+    shown = session.controller.shown(Slot.A)
+    drawn = len(session.visible_boxes(Slot.A))
+    page.get_by_text(f"{drawn} boxes drawn", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    status = session.status.content
+    assert "radar OFF" in status and f"{drawn} boxes drawn" in status and " ms" in status, status
+    assert ("(cached)" in status) == session.controller.was_cached(Slot.A)
+    page.get_by_text("radar OFF", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    # Heading ticks and predicted velocity arrows are in the page's scene: one segment set per kind, a heading
+    # line and a front-face X on every box (scene_draw.SEGMENTS_PER_BOX), an arrow per box predicted to move.
+    _check_boxes_and_arrows(app, session, shown)
     page.wait_for_timeout(500)  # let WebGL draw the new boxes
     png = page.screenshot(path=str(tmp_path / "viewer.png"))
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
@@ -96,3 +108,26 @@ def test_toggle_radar_in_the_browser(app, browser_context, tmp_path):
     results = json.loads(Path(dl.value.path()).read_text())
     assert set(results) == {"meta", "results"} and results["meta"]["use_radar"] is False
     page.close()
+
+
+def _check_boxes_and_arrows(app, session, shown) -> None:
+    from app import scene_draw
+    from app.controller import Slot
+
+    scene = app.server.get_clients()[session.client_id].scene
+    boxes = session.visible_boxes(Slot.A)
+    pred = scene.get_handle_by_name(f"{scene_draw.NODE_BOXES}/{Slot.A.value}")
+    assert pred is not None and pred.points.shape == (scene_draw.SEGMENTS_PER_BOX * len(boxes), 2, 3)
+    seg = pred.points.reshape(len(boxes), scene_draw.SEGMENTS_PER_BOX, 2, 3)
+    heading = seg[:, 12]  # top-face centre -> the front edge: along the box's yaw
+    direction = np.arctan2(*(heading[:, 1, :2] - heading[:, 0, :2]).T[::-1])
+    np.testing.assert_allclose(np.cos(direction - boxes.yaw), 1.0, atol=1e-3)
+    gt = scene.get_handle_by_name(f"{scene_draw.NODE_BOXES}/gt")
+    assert gt is not None and gt.points.shape[0] % scene_draw.SEGMENTS_PER_BOX == 0
+    for kind, b in ((Slot.A.value, boxes), ("gt", session.frame.gt.boxes)):
+        speed = np.hypot(*np.nan_to_num(b.velocity).T)
+        moving = int((speed >= scene_draw.RADAR_ARROW_MIN_SPEED_MPS).sum())
+        arrows = scene.get_handle_by_name(f"{scene_draw.NODE_VELOCITY}/{kind}")
+        assert (arrows.points.shape if arrows is not None else (0, 2, 3)) == (3 * moving, 2, 3), kind
+        assert session.counts[kind].arrows == moving
+    assert session.counts["gt"].arrows > 0, "the tiny drive's agents move: their annotated velocity is drawn"
