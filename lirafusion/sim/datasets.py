@@ -19,8 +19,9 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import zlib
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
@@ -28,7 +29,6 @@ from typing import Iterator
 
 import cv2
 import numpy as np
-from nuscenes.utils.splits import create_splits_scenes
 from threadpoolctl import threadpool_limits  # with scikit-learn, which the devkit needs
 from tqdm import tqdm
 
@@ -50,6 +50,7 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 # clutter cast by Embree with a rolling shutter, a quarter of bench val rainy (issue 14).
 SIM_VERSION = 2
 CACHE_DIR_NAME = ".sim_cache"
+MAP_CACHE_NAME = "map.u8"  # a cached scene's map mask, raw uint8 rows (its shape in scene.json)
 DATA_ENV = "LIRAFUSION_DATA"
 DEFAULT_DATA_HOME = Path("~/.cache/lirafusion")
 SCENE_SECONDS = 20.0  # nuScenes scenes are ~20 s
@@ -110,6 +111,10 @@ def preset_config(preset: Preset | str, n_scenes: int | None = None, seed: int =
         if n_scenes is not None:
             entries = entries[: max(int(n_scenes), 1)]
         return SimConfig(preset.value, "v1.0-mini", tuple(entries), DEMO_SCENE_SECONDS)
+    # Imported here: the devkit package pulls scikit-learn in (~3 s of CPU per process), and the demo
+    # preset and the simulation workers need none of it.
+    from nuscenes.utils.splits import create_splits_scenes
+
     splits = create_splits_scenes()
     n_train, n_val = BENCH_TRAIN_SCENES, BENCH_VAL_SCENES
     if n_scenes is not None:
@@ -178,10 +183,11 @@ def simulate_to_cache(entry: SceneEntry, seed: int, duration_s: float, folder: P
         "simulation": {"rain_rate_mm_h": sim.spec.weather.rain_rate_mm_h, "layout": sim.spec.layout.value,
                        "seed": list(scene_seed(seed, entry.name)), "split": entry.split},
     }
-    ok, png = cv2.imencode(".png", sim.map_mask())
-    if not ok:
-        raise DatasetError(f"{folder}: could not encode the scene's map mask as PNG")
-    (folder / "map.png").write_bytes(png.tobytes())
+    # The mask as raw bytes (the writer encodes the dataset's PNG): a PNG round trip through the cache
+    # cost ~0.2 s of CPU a scene.
+    mask = np.ascontiguousarray(sim.map_mask(), np.uint8)
+    meta["map_shape"] = [int(v) for v in mask.shape]
+    (folder / MAP_CACHE_NAME).write_bytes(mask.tobytes())
     (folder / "scene.json").write_text(json.dumps(meta))
     (folder / "DONE").write_text("ok\n")
 
@@ -200,7 +206,7 @@ def load_cached_scene(folder: Path) -> Scene:
     for channel, ts, t, q, key, off, n in meta["sweeps"]:
         pts = lidar[off: off + n] if channel == LIDAR_CHANNEL else radar[off: off + n]
         sweeps.append(Sweep(channel, ts, Pose(t, q), pts, None if key < 0 else key))
-    mask = cv2.imdecode(np.frombuffer((folder / "map.png").read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+    mask = _read_map(folder, meta)
     mounts = standard_mounts()
     return Scene(
         name=meta["name"], description=meta["description"], location=meta["location"],
@@ -210,6 +216,21 @@ def load_cached_scene(folder: Path) -> Scene:
         annotations=[[_ann_from_json(a) for a in kf] for kf in meta["annotations"]],
         map_mask=mask, logfile=meta["logfile"],
     )
+
+
+def _read_map(folder: Path, meta: dict) -> np.ndarray:
+    path = folder / MAP_CACHE_NAME
+    shape = meta.get("map_shape")
+    if shape is None or not path.exists():  # a scene cached by an older simulator: a PNG
+        png = folder / "map.png"
+        mask = cv2.imdecode(np.frombuffer(png.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED) if png.exists() else None
+        if mask is None:
+            raise DatasetError(f"{folder}: scene cache has no readable map mask; regenerate it")
+        return mask
+    raw = np.fromfile(path, np.uint8)
+    if len(shape) != 2 or raw.size != int(shape[0]) * int(shape[1]):
+        raise DatasetError(f"{path}: {raw.size} bytes do not make the {shape} map mask scene.json records; regenerate it")
+    return raw.reshape(int(shape[0]), int(shape[1]))
 
 
 def _memmap(path: Path, dtype: np.dtype, width: int | None) -> np.ndarray:
@@ -312,22 +333,61 @@ def _die_with_parent() -> None:
 
 def _simulate_parallel(todo: list[SceneEntry], seed: int, duration_s: float, cache: Path, jobs: int, bar,
                        per_scene: int) -> None:
-    """Scenes in `jobs` worker processes; the bar advances a scene at a time. A failing scene stops the run
-    (the others already cached stay cached for the next, resumed, run)."""
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_die_with_parent) as pool:
-        futures = {pool.submit(_simulate_scene_job, e, seed, duration_s, str(cache / e.name)): e for e in todo}
-        pending = set(futures)
+    """Scenes on `jobs` cores, one thread each: `jobs - 1` worker processes and this process, which has
+    the simulator imported already (a spawned worker spends ~1 s importing before its first scene).
+    Each takes the next scene from one queue as it finishes one. A failing scene stops the run: no
+    further scene starts (the ones already cached stay cached for the next, resumed, run)."""
+    queue = list(todo)
+    lock = threading.Lock()
+    free = threading.Semaphore(jobs - 1)  # idle worker processes
+    errors: list[BaseException] = []
+    futures: dict = {}
+
+    def take() -> SceneEntry | None:
+        with lock:
+            return queue.pop(0) if queue and not errors else None
+
+    def finished(f) -> None:  # on the pool's thread
+        if not f.cancelled():
+            err = f.exception()
+            if err is not None:
+                with lock:
+                    errors.append(err)
+            else:
+                bar.update(per_scene)
+                bar.set_postfix_str(f"{futures[f].name} done")
+        free.release()
+
+    def feed(pool: ProcessPoolExecutor) -> None:  # on a thread of its own: a scene to each idle worker
+        while True:
+            free.acquire()
+            e = take()
+            if e is None:
+                free.release()
+                return
+            f = pool.submit(_simulate_scene_job, e, seed, duration_s, str(cache / e.name))
+            with lock:
+                futures[f] = e
+            f.add_done_callback(finished)
+
+    with ProcessPoolExecutor(jobs - 1, mp_context=mp.get_context("spawn"), initializer=_die_with_parent) as pool:
+        feeder = threading.Thread(target=feed, args=(pool,), name="simulate-feeder", daemon=True)
+        feeder.start()
         try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in done:
-                    f.result()  # re-raises a worker's error; the scenes finished so far stay cached
-                    bar.update(per_scene)
-                    bar.set_postfix_str(f"{futures[f].name} done")
-        except BaseException:
-            for f in pending:  # do not start the queued scenes after a failure or Ctrl-C
-                f.cancel()
+            with _single_threaded():
+                while (e := take()) is not None:
+                    bar.set_postfix_str(f"{e.name}{' (rain)' if e.rain else ''}")
+                    simulate_to_cache(e, seed, duration_s, cache / e.name, bar)
+        except BaseException as err:
+            with lock:
+                errors.append(err)
+                queue.clear()
             raise
+        finally:
+            feeder.join()
+            wait(list(futures))
+        if errors:
+            raise errors[0]  # a worker's error; the scenes finished so far stay cached
 
 
 def _lidar_sweeps_per_scene(duration_s: float) -> int:

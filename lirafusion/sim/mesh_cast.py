@@ -45,10 +45,12 @@ class SurfaceHits:
     owner: np.ndarray  # (R,) int32 agent index, raycast.STATIC_OWNER, OWNER_GROUND or OWNER_NONE
 
 
-def _scene(mesh: TriMesh) -> o3d.t.geometry.RaycastingScene | None:
+def _scene(mesh: TriMesh, threads: int = EMBREE_THREADS) -> o3d.t.geometry.RaycastingScene | None:
     if not len(mesh):
         return None
-    scene = o3d.t.geometry.RaycastingScene()
+    # `threads` builds the BVH too (Open3D's default, all cores, spun both cores of a two-job run for the
+    # agents' scene built every sweep); Embree's builders give the same hierarchy for any thread count.
+    scene = o3d.t.geometry.RaycastingScene(nthreads=threads)
     scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
     return scene
 
@@ -63,7 +65,7 @@ class MeshCaster:
         self.ground_z = float(ground_z)
         self.threads = int(threads)
         self.ground_height = ground_height
-        self._static_scene = _scene(static)
+        self._static_scene = _scene(static, self.threads)
 
     def _cast_one(self, scene, rays: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
                   from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
@@ -96,7 +98,7 @@ class MeshCaster:
         from_static = np.zeros(n, bool)
         self._cast_one(self._static_scene, rays, t_best, tri, normal, from_static, True)
         if dynamic_rays is None or len(dynamic_rays):
-            self._cast_one(_scene(dynamic), rays, t_best, tri, normal, from_static, False, dynamic_rays)
+            self._cast_one(_scene(dynamic, self.threads), rays, t_best, tri, normal, from_static, False, dynamic_rays)
 
         material = np.zeros(n, np.int16)
         refl = np.zeros(n, np.float32)
