@@ -232,6 +232,8 @@ def read_json(path: str | Path, what: str, missing_hint: str = "", cap: ReadCap 
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise DataFileError(path, f"{what} is not valid JSON: {e}") from None
+    except ValueError as e:  # an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        raise DataFileError(path, f"{what} cannot be read as JSON: {e}") from None
     except RecursionError:
         raise DataFileError(path, f"{what} is nested too deeply to read") from None
 

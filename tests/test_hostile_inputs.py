@@ -154,7 +154,7 @@ def test_serve_says_which_port_and_warns_off_loopback(world, monkeypatch, caplog
 
     served = []
     monkeypatch.setattr(app.server, "serve_forever", served.append)
-    monkeypatch.setattr(app.server, "InspectionApp", lambda source, zoo, host, port: (host, port))
+    monkeypatch.setattr(app.server, "InspectionApp", lambda source, zoo, host, port, **_: (host, port))
     with socket.socket() as busy:
         busy.bind(("0.0.0.0", 0))
         busy.listen()
@@ -506,6 +506,13 @@ def test_detect_poses_and_results_with_a_repeated_key_are_refused(world, tmp_pat
         read_results(results)
     fails_cleanly(["eval", "--results", results, "--dataroot", world["root"]], caplog, capsys,
                   "has the key 'tok' twice", code=1)
+
+
+def test_detect_poses_with_a_5000_digit_number_name_the_file(world, tmp_path, caplog, capsys):
+    poses = tmp_path / "poses.json"
+    poses.write_text('{"lidar.pcd.bin": {"translation": [' + "9" * 5000 + ', 0, 0], "rotation": [1, 0, 0, 0]}}')
+    fails_cleanly(["detect", "--lidar", world["lidar"], "--poses", poses, "--checkpoint", world["ckpt"]],
+                  caplog, capsys, f"{poses}: poses file cannot be read as JSON: Exceeds the limit")
 
 
 @pytest.mark.parametrize("rec, names", [
