@@ -163,3 +163,33 @@ def test_an_unknown_gt_velocity_trains_toward_zero_at_the_normal_weight():
     trans = build_detector(preset("tiny", "lo", head="trans")).head
     tt = trans.targets(gt, torch.device("cpu"))
     assert (tt.codes[0, 8:] == 0).all() and torch.equal(tt.weights[0], trans.code_weights)
+
+
+def test_the_budgeted_protocol_runs_every_fine_tune_after_its_source():
+    runs = schedule.protocol_runs()
+    finetunes = [(r.variant.name, r.seed) for r in runs if r.stage is schedule.Stage.FINETUNE]
+    assert finetunes == list(schedule.PROTOCOL_ORDER)
+    assert [r.seed for r in runs if r.stage is schedule.Stage.PRETRAIN] == [0, 1, 2]
+    seen = set()
+    parser = build_parser()
+    for r in runs:
+        args = parser.parse_args(shlex.split(r.command())[2:])
+        assert args.out == f"runs/{r.name}" and args.epochs == r.epochs and args.seed == r.seed
+        assert args.decay_epochs == [r.epochs - schedule.FINAL_EPOCHS]  # ends annealed
+        if r.stage is schedule.Stage.PRETRAIN:
+            assert r.variant.name == "lo" and args.init_from is None
+        else:
+            assert r.source.name in seen and args.init_from == f"runs/{r.source.name}"
+            assert r.source.seed == r.seed  # the same seed: the same data order as its source and the control
+            want = "trans_lo" if r.variant.name == "futr3d_lr" else schedule.PRETRAIN_NAME
+            assert r.source.name == (want if r.seed == 0 else f"{want}-seed{r.seed}")
+        seen.add(r.name)
+    # The control: lo continued from its pretrain exactly as every other variant is fine-tuned.
+    lo0, early0 = (next(r for r in runs if (r.variant.name, r.seed, r.stage) == (n, 0, schedule.Stage.FINETUNE))
+                   for n in ("lo", "early"))
+    assert lo0.command().replace("--fusion lo", "--fusion early").replace("--out runs/lo", "--out runs/early") == (
+        early0.command())
+
+
+def test_the_committed_queue_is_the_protocols():
+    assert schedule.QUEUE_FILE.read_text() == schedule.protocol_queue_text()

@@ -411,3 +411,109 @@ def recipe_table() -> list[str]:
         paper = "; ".join(f"{d.item} {d.ours}" for d in _paper_departures(v)) or "none"
         lines.append(f"| {v.name} | {official} | {PAPER_PRESET[v.head].value}: {paper} | {_lite_zoo_summary(v)} |")
     return lines
+
+
+# ----- the budgeted protocol: LiDAR first, then fine-tune (docs/design.md §1 "Budgeted protocol") -----
+# lo is pretrained per seed for a fixed budget ending annealed; every other variant starts from its seed's
+# lo state (`train --init-from`, lirafusion/warm_start.py) and trains FINETUNE_EPOCHS, ending annealed; lo
+# itself is continued for the same FINETUNE_EPOCHS from the same state (the control), so every variant of a
+# table has the same steps, data order and seed. FUTR3D-LR starts from trans_lo's fine-tuned run.
+#
+# Both numbers are placeholders the pilot settles (issue 23 §2: short lo / full_cs runs on the study's
+# states), with the annealing's form: here the zoo schedule's decayed last epoch. Change them only with the
+# pilot's numbers, written beside them.
+PRETRAIN_EPOCHS = 8  # the lo pretrain's budget (pilot: the study's lo was still rising at epoch 7)
+FINETUNE_EPOCHS = 3  # K (pilot: 2-4)
+PRETRAIN_NAME = "lo-pretrain"
+
+
+class Stage(str, Enum):
+    PRETRAIN = "pretrain"  # lo from scratch, PRETRAIN_EPOCHS
+    FINETUNE = "finetune"  # a variant (lo included: the control) from a source run, FINETUNE_EPOCHS
+
+
+@dataclass(frozen=True)
+class ProtocolRun:
+    """One run of the budgeted protocol: its variant, seed and stage, and the run it starts from."""
+
+    variant: Variant
+    seed: int
+    stage: Stage
+    source: "ProtocolRun | None" = None  # FINETUNE: the run whose weights it starts from
+
+    @property
+    def name(self) -> str:
+        """Its folder under runs/: `lo-pretrain[-seed<k>]`, or the variant's zoo run name."""
+        if self.stage is Stage.PRETRAIN:
+            return PRETRAIN_NAME if self.seed == 0 else f"{PRETRAIN_NAME}-{SEED_PREFIX}{self.seed}"
+        return run_name(self.variant, self.seed)
+
+    @property
+    def epochs(self) -> int:
+        return PRETRAIN_EPOCHS if self.stage is Stage.PRETRAIN else FINETUNE_EPOCHS
+
+    def command(self, preset: str = ZOO_PRESET) -> str:
+        """Its `main.py train`: the zoo's step schedule over its epochs, the last decayed and without paste."""
+        body = self.epochs - FINAL_EPOCHS
+        flags = zoo_schedule(self.variant.head, body, self.seed)
+        if self.source is not None:
+            flags += f" --init-from runs/{self.source.name}"
+        return variant_command(self.variant, preset, flags, self.name)
+
+
+# The fine-tunes' order (issue 23 §3): seed 0 of the six CenterHead variants the app toggles, the TransHead
+# pair, the three baselines, seeds 1 and 2 of the six, seed 1 of the TransHead pair.
+_SIX = ("lo", "early", "middle_cs", "middle_cc", "full_cs", "full_cc")
+_TRANS_PAIR = ("trans_lo", "trans_full_cs")
+PROTOCOL_ORDER: tuple[tuple[str, int], ...] = (
+    *((v, 0) for v in _SIX), *((v, 0) for v in _TRANS_PAIR), ("futr3d_lr", 0), ("ezfusion_lr", 0),
+    ("centerpoint_7", 0), *((v, s) for s in (1, 2) for v in _SIX), *((v, 1) for v in _TRANS_PAIR),
+)
+# FUTR3D-LR reads radar through the TransHead's queries: it starts from trans_lo (issue 23 §2), not from lo.
+FINETUNE_SOURCE = {"futr3d_lr": "trans_lo"}
+
+
+def protocol_runs(order: tuple[tuple[str, int], ...] = PROTOCOL_ORDER) -> list[ProtocolRun]:
+    """Every run of the protocol in training order: each seed's lo pretrain just before its first fine-tune,
+    every fine-tune after the run it starts from."""
+    by_name = {v.name: v for v in KNOWN_VARIANTS}
+    runs: list[ProtocolRun] = []
+    done: dict[tuple[str, int], ProtocolRun] = {}
+    for name, seed in order:
+        source_name = FINETUNE_SOURCE.get(name)
+        if source_name is None:
+            source = done.get((PRETRAIN_NAME, seed))
+            if source is None:
+                source = done[(PRETRAIN_NAME, seed)] = ProtocolRun(by_name["lo"], seed, Stage.PRETRAIN)
+                runs.append(source)
+        else:
+            if (source_name, seed) not in done:
+                raise ValueError(f"protocol order: {name} seed {seed} starts from {source_name} seed {seed}, "
+                                 f"which must come before it")
+            source = done[(source_name, seed)]
+        run = done[(name, seed)] = ProtocolRun(by_name[name], seed, Stage.FINETUNE, source)
+        runs.append(run)
+    return runs
+
+
+def protocol_queue_text(runs: list[ProtocolRun] | None = None) -> str:
+    """assets/zoo_queue.txt for the protocol: `pretrain lo <seed>` and `<variant> <seed>` (a fine-tune from
+    the run `protocol_runs` names), in training order."""
+    runs = protocol_runs() if runs is None else runs
+    lines = [
+        "# The zoo's training queue under the budgeted protocol (docs/design.md §1 \"Budgeted protocol\";",
+        "# lirafusion/zoo/schedule.py `protocol_runs`, which writes this file): `python main.py queue --commit`.",
+        "#",
+        f"#   pretrain lo <seed>   lo from scratch, {PRETRAIN_EPOCHS} epochs ending annealed (PRETRAIN_EPOCHS)",
+        f"#   <variant> <seed>     {FINETUNE_EPOCHS} epochs (FINETUNE_EPOCHS) from the seed's lo pretrain "
+        "(FUTR3D-LR: from trans_lo),",
+        "#                        ending annealed; `lo <seed>` is the control (lo continued as long)",
+        "# Both lengths are the pilot's to settle (issue 23 §2).",
+    ]
+    groups = {0: "Seed 0: the six CenterHead variants the app toggles, the TransHead pair, the baselines",
+              1: "Seeds 1 and 2 of the six, seed 1 of the TransHead pair"}
+    for run in runs:
+        if run.stage is Stage.PRETRAIN and run.seed in groups:
+            lines += ["", f"# {groups[run.seed]}"]
+        lines.append(f"pretrain lo {run.seed}" if run.stage is Stage.PRETRAIN else f"{run.variant.name} {run.seed}")
+    return "\n".join(lines) + "\n"
