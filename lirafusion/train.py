@@ -72,7 +72,7 @@ from lirafusion.model.detector import build_detector
 from lirafusion.model.inputs import Batch, frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
-from lirafusion.warm_start import WarmStart, warm_start
+from lirafusion.warm_start import WarmStart, check_source, warm_start
 from lirafusion.zoo.store import ZOO_DIR
 from lirafusion.zoo.variants import variant_of
 
@@ -564,8 +564,10 @@ def train(
     state_path = run_dir / STATE_FILE
     resuming = state_path.exists() and not overwrite
     previous = check_resume(run_dir, detector_config) if resuming else {}
-    if cfg.init_from is not None and not resuming and not Path(cfg.init_from).exists():
-        raise RunFolderError(f"--init-from {cfg.init_from}: no such run folder or checkpoint")
+    if cfg.init_from is not None and not resuming:
+        if not Path(cfg.init_from).exists():
+            raise RunFolderError(f"--init-from {cfg.init_from}: no such run folder or checkpoint")
+        check_source(cfg.init_from, detector_config)  # its preset, from its config: before any work
     info = init_distributed()
     device = device_for(info)
     created = not run_dir.exists()

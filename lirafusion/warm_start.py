@@ -71,6 +71,39 @@ def _state_weights(path: Path) -> dict[str, torch.Tensor]:
     return model
 
 
+def check_source(path: str | Path, config: DetectorConfig) -> None:
+    """Refuse, from its config alone (no tensor read), a source that cannot warm-start `config`: missing,
+    unreadable, or of another preset (`train` calls it before any work)."""
+    _check_preset(path, source_config(path), config)
+
+
+def _check_preset(path: str | Path, source: DetectorConfig, config: DetectorConfig) -> None:
+    if source.preset != config.preset:
+        raise CheckpointError(f"--init-from {path}: trained at preset {source.preset}, this run is "
+                              f"{config.preset}; the grids and channel widths differ")
+
+
+def source_config(path: str | Path) -> DetectorConfig:
+    """The detector config of a checkpoint, a run folder's checkpoint, or a run folder's `train_config.json`."""
+    path = Path(path)
+    stem = folder_checkpoint(path) if path.is_dir() else path
+    if stem is not None:
+        return read_checkpoint_config(stem)
+    return _run_config(path)
+
+
+def _run_config(path: Path) -> DetectorConfig:
+    state, run_config = path / STATE_FILE, path / RUN_CONFIG
+    if not state.is_file() or not run_config.is_file():
+        raise RunFolderError(f"--init-from {path}: a run folder holds model.safetensors + model.json, or "
+                             f"{STATE_FILE} + {RUN_CONFIG}; this one has neither")
+    doc = read_json(run_config, "run config")
+    try:
+        return DetectorConfig.from_dict(doc["detector"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataFileError(run_config, f"--init-from: no usable detector config: {e}") from None
+
+
 def source_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], DetectorConfig, Path]:
     """(tensors, config, the file they came from) of a checkpoint, a run folder's checkpoint, or, for a
     run folder without one yet, its latest `state.pt` and the config in its `train_config.json`."""
@@ -87,16 +120,8 @@ def source_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], DetectorC
         except (SafetensorError, OSError, ValueError) as e:
             raise DataFileError(weights, f"--init-from: not a readable safetensors file: {e}") from None
         return tensors, config, weights
-    state, run_config = path / STATE_FILE, path / RUN_CONFIG
-    if not state.is_file() or not run_config.is_file():
-        raise RunFolderError(f"--init-from {path}: a run folder holds model.safetensors + model.json, or "
-                             f"{STATE_FILE} + {RUN_CONFIG}; this one has neither")
-    doc = read_json(run_config, "run config")
-    try:
-        config = DetectorConfig.from_dict(doc["detector"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise DataFileError(run_config, f"--init-from: no usable detector config: {e}") from None
-    return _state_weights(state), config, state
+    config = _run_config(path)
+    return _state_weights(path / STATE_FILE), config, path / STATE_FILE
 
 
 def _padded_into(own: torch.Tensor, src: torch.Tensor) -> bool:
@@ -110,10 +135,8 @@ def _padded_into(own: torch.Tensor, src: torch.Tensor) -> bool:
 @torch.no_grad()
 def warm_start(model: nn.Module, config: DetectorConfig, source: str | Path) -> WarmStart:
     """Copy the source's matching tensors into `model` (in place); see the module docstring."""
-    tensors, source_config, origin = source_weights(source)
-    if source_config.preset != config.preset:
-        raise CheckpointError(f"--init-from {source}: trained at preset {source_config.preset}, this run is "
-                              f"{config.preset}; the grids and channel widths differ")
+    tensors, trained, origin = source_weights(source)
+    _check_preset(source, trained, config)
     bad = nonfinite_tensors(tensors)
     if bad:
         raise CheckpointError(f"--init-from {origin}: weights hold NaN/Inf values: {', '.join(bad[:6])}")
@@ -131,7 +154,7 @@ def warm_start(model: nn.Module, config: DetectorConfig, source: str | Path) -> 
         else:
             new.append(name if src is None else f"{name} {tuple(src.shape)} -> {tuple(tensor.shape)}")
     unused = tuple(sorted(set(tensors) - set(own)))
-    result = WarmStart(origin, source_config.preset, tuple(copied), tuple(padded), tuple(new), unused)
+    result = WarmStart(origin, trained.preset, tuple(copied), tuple(padded), tuple(new), unused)
     for line in result.log_lines():
         log.info("%s", line)
     return result

@@ -14,7 +14,7 @@ import torch
 from drive_factory import write_tiny_dataset
 
 from lirafusion.config import preset
-from lirafusion.errors import DatasetError, RunFolderError
+from lirafusion.errors import CheckpointError, DatasetError, RunFolderError
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.run_files import RUN_CONFIG, RUN_LOG, STATE_FILE
 from lirafusion.train import TrainConfig, load_state, train
@@ -143,9 +143,19 @@ def test_init_from_starts_a_fresh_run_from_the_sources_weights_and_records_it(da
     assert json.loads((run / RUN_CONFIG).read_text())["init_from"] == recorded
 
 
-def test_init_from_a_missing_source_is_refused_before_any_work(dataset, tmp_path):
+def test_init_from_a_missing_or_other_preset_source_is_refused_before_any_work(dataset, lo_run, tmp_path,
+                                                                                monkeypatch):
+    import lirafusion.train as train_module
+
+    def no_work(*a, **kw):
+        raise AssertionError("data was read before the source was checked")
+
+    monkeypatch.setattr(train_module, "load_train_data", no_work)
     root, version = dataset
     cfg = TrainConfig(**{**FAST, "init_from": str(tmp_path / "nothing")})
     with pytest.raises(RunFolderError, match="--init-from .*nothing: no such run folder"):
         train(cfg, preset("tiny", "early"), root, version, tmp_path / "run")
+    cfg = TrainConfig(**{**FAST, "init_from": str(lo_run)})
+    with pytest.raises(CheckpointError, match="trained at preset tiny, this run is lite"):
+        train(cfg, preset("lite", "early"), root, version, tmp_path / "run")
     assert not (tmp_path / "run").exists()

@@ -42,7 +42,7 @@ def test_early_fusion_from_lo_copies_pads_and_detects_as_lo_without_radar(lo_che
     fresh = {k: v.clone() for k, v in model.state_dict().items()}
     ws = warm_start(model, cfg, folder)
     state, lo_state = model.state_dict(), lo.state_dict()
-    assert ws.padded and not ws.new[:0]
+    assert ws.padded and ws.new
     for name in ws.copied:
         assert torch.equal(state[name], lo_state[name]), name
     # The first sparse conv gains the radar columns (last): LiDAR columns copied, radar columns zero.
