@@ -12,6 +12,8 @@ import socket
 import threading
 import time
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import viser
 
@@ -123,12 +125,35 @@ def quiet_client_errors() -> None:
     warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
 
 
+@dataclass
+class Loading:
+    """What a tab shows while the app's data is prepared (the first run generates the demo): a line, a fraction."""
+
+    text: str
+    fraction: float
+
+
+LOADING_REFRESH_S = 0.5
+
+
 class InspectionApp:
-    def __init__(self, source: FrameSource, zoo: ModelRunner, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 warmup: bool = True, live_ablation: bool = True):
+    def __init__(self, source: FrameSource | None, zoo: ModelRunner, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 warmup: bool = True, live_ablation: bool = True,
+                 load: Callable[[], FrameSource] | None = None, loading: Callable[[], Loading] | None = None):
         """`warmup`: build and run every zoo model once at start (background); `live_ablation`: whether a
-        new tab's ablation panel starts evaluating the scene's variants at once."""
-        self.ctx = AppContext.create(source, zoo, live_ablation=live_ablation)
+        new tab's ablation panel starts evaluating the scene's variants at once.
+
+        `source` None: `load()` opens it in the background once the server is up (the first run's demo
+        generation), and until then every tab shows `loading()`; a failure there ends `serve_forever`."""
+        self.ctx: AppContext | None = None
+        self._zoo, self._live_ablation, self._load, self._loading = zoo, live_ablation, load, loading
+        if source is not None:
+            self.ctx = AppContext.create(source, zoo, live_ablation=live_ablation)
+        elif load is None:
+            raise ValueError("InspectionApp needs a source or a load()")
+        self.ready = threading.Event()
+        self.load_error: BaseException | None = None
+        self._waiting: dict[int, tuple] = {}  # tabs connected before the data was ready: client, its loading widgets
         self.warmup = warmup
         self.host, self.port = host, port
         self.server = None
@@ -152,9 +177,55 @@ class InspectionApp:
         self.server.on_client_disconnect(self._on_disconnect)
         if self.port and self.server.get_port() != self.port:
             log.warning("port %d could not be bound: the app is on port %d", self.port, self.server.get_port())
+        if self.ctx is not None:
+            self._ready()
+        else:
+            threading.Thread(target=self._load_in_background, name="app-load", daemon=True).start()
+        return self.url
+
+    def _ready(self) -> None:
         if self.warmup:
             self.ctx.start_warmup()
-        return self.url
+        with self._lock:
+            self.ready.set()
+            waiting, self._waiting = list(self._waiting.values()), {}
+        for client, widgets in waiting:  # the tabs that watched the progress get their viewer now
+            for w in widgets:
+                try:
+                    w.remove()
+                except Exception:  # noqa: BLE001 - the tab closed meanwhile: its disconnect is handled
+                    pass
+            self._on_connect(client)
+
+    def _load_in_background(self) -> None:
+        t0 = time.monotonic()
+        ticker = threading.Thread(target=self._show_loading, name="app-loading", daemon=True)
+        ticker.start()
+        try:
+            source = self._load()
+            self.ctx = AppContext.create(source, self._zoo, live_ablation=self._live_ablation)
+        except BaseException as e:  # noqa: BLE001 - handed to serve_forever, which ends the command with it
+            log.error("the app's data could not be opened: %s", e)
+            self.load_error = e
+            self._show_loading(Loading(f"⚠ the app's data could not be opened: {e}", 0.0))
+            return
+        log.info("data ready after %.1f s", time.monotonic() - t0)
+        self._ready()
+
+    def _show_loading(self, final: Loading | None = None) -> None:
+        """Refresh the waiting tabs' progress until the data is ready (or once, with `final`)."""
+        while True:
+            state = final or (self._loading() if self._loading is not None else Loading("preparing the data …", 0.0))
+            with self._lock:
+                widgets = [w for _, w in self._waiting.values()]
+            for md, bar in widgets:
+                try:
+                    md.content = state.text
+                    bar.value = float(min(max(state.fraction, 0.0), 1.0) * 100.0)
+                except RuntimeError:  # removed: the tab got its viewer meanwhile
+                    pass
+            if final is not None or self.ready.wait(LOADING_REFRESH_S) or self.load_error is not None:
+                return
 
     def _on_connect(self, client) -> None:
         """Build the tab's session. viser runs this and `_on_disconnect` on its thread pool, so a tab closed
@@ -164,6 +235,13 @@ class InspectionApp:
             if cid in self._gone or self._stopped:
                 self._gone.discard(cid)
                 return  # closed before its session was started: nothing to build
+            if not self.ready.is_set():
+                # The data is being prepared: the tab shows the progress, and gets its viewer when ready.
+                state = self._loading() if self._loading is not None else Loading("preparing the data …", 0.0)
+                md = client.gui.add_markdown(state.text)
+                bar = client.gui.add_progress_bar(state.fraction * 100.0, animated=False)
+                self._waiting[cid] = (client, (md, bar))
+                return
             self._building.add(cid)
         try:
             session = ViewerSession(client, self.ctx, client_id=cid)
@@ -191,6 +269,8 @@ class InspectionApp:
         cid = client.client_id
         with self._lock:
             session = self.sessions.pop(cid, None)
+            if self._waiting.pop(cid, None) is not None:
+                return  # it only watched the progress
             if session is None:
                 # Its connect callback has not registered it yet (building, or not started): that callback
                 # closes it (viser submits a client's connect before its disconnect).
@@ -214,7 +294,8 @@ class InspectionApp:
             s.close()
         if self.server is not None:
             self.server.stop()
-        self.ctx.close()
+        if self.ctx is not None:
+            self.ctx.close()
 
 
 def serve_forever(app: InspectionApp) -> None:
@@ -222,8 +303,9 @@ def serve_forever(app: InspectionApp) -> None:
     url = app.start()
     print(f"lirafusion inspector: open {url}", flush=True)  # the user's one line on the console
     try:
-        while True:
-            time.sleep(3600)
+        while app.load_error is None:
+            time.sleep(0.5)
+        raise app.load_error
     except KeyboardInterrupt:
         log.info("stopping")
     finally:

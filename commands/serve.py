@@ -6,7 +6,7 @@ import argparse
 import logging
 
 from app.defaults import DEFAULT_HOST, DEFAULT_PORT
-from commands.app_args import add_app_args, open_app
+from commands.app_args import add_app_args, open_app_deferred
 from commands.args import port_number
 
 log = logging.getLogger(__name__)
@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
     if not is_loopback(args.host):
         log.warning("--host %s is reachable from other machines, and the app has no authentication: "
                     "anyone who can reach port %d can use it", args.host, port)
-    source, zoo = open_app(args)
-    serve_forever(InspectionApp(source, zoo, host=args.host, port=port))
+    # The page answers at once; the data (on the first run, the demo's generation) is opened behind it.
+    zoo, load, loading = open_app_deferred(args)
+    serve_forever(InspectionApp(None, zoo, host=args.host, port=port, load=load, loading=loading))
     return 0
