@@ -102,7 +102,6 @@ def _check_device(name: str) -> None:
 def _run(args: argparse.Namespace) -> int:
     # Every input is checked before torch and the devkit are imported (~400 MB, seconds): a bad file
     # is refused at once (lirafusion/data/user_sweeps.py).
-    from lirafusion.data.nuscenes_tables import load_nuscenes
     from lirafusion.data.user_sweeps import (
         LIDAR_SUFFIX, UsageError, channel_files, check_files, expand_files, order_sweeps, radar_files, read_poses,
     )
@@ -124,6 +123,8 @@ def _run(args: argparse.Namespace) -> int:
             _check_device(args.device)  # before resolve_dataset generates the demo data
         dataroot, version = resolve_dataset(args.dataroot, args.version, SAMPLE_DATASET)
         # The tables before torch and the model: a bad one is refused without them (~300 MB).
+        from lirafusion.data.nuscenes_tables import load_nuscenes
+
         nusc = load_nuscenes(dataroot, version)
         with_radar = True
     else:
