@@ -205,7 +205,6 @@ class InspectionApp:
             source = self._load()
             self.ctx = AppContext.create(source, self._zoo, live_ablation=self._live_ablation)
         except BaseException as e:  # noqa: BLE001 - handed to serve_forever, which ends the command with it
-            log.error("the app's data could not be opened: %s", e)
             self.load_error = e
             self._show_loading(Loading(f"⚠ the app's data could not be opened: {e}", 0.0))
             return

@@ -50,6 +50,9 @@ def open_app_deferred(args: argparse.Namespace):
     zoo = ModelRunner(args.preset, checkpoint=args.checkpoint, precision=args.precision, random_init=args.random_init)
     t0 = time.monotonic()
     demo = None
+    named = None
+    if args.dataroot is not None or args.version is not None:
+        named = resolve_dataset(args.dataroot, args.version, APP_DATASET)  # a wrong folder is refused at once
     if args.dataroot is None and args.version is None:
         from lirafusion.data.stamp import read_stamp
         from lirafusion.sim.datasets import CACHE_DIR_NAME, data_home, preset_config
@@ -66,7 +69,7 @@ def open_app_deferred(args: argparse.Namespace):
 
             cfg, root, _ = demo
             generate(cfg, root, 0, progress=False, jobs=min(len(cfg.scenes), os.cpu_count() or 1))
-        dataroot, version = resolve_dataset(args.dataroot, args.version, APP_DATASET)
+        dataroot, version = named or resolve_dataset(args.dataroot, args.version, APP_DATASET)
         return open_dataset(dataroot, version, zoo.input_config)
 
     def loading() -> Loading:
