@@ -58,11 +58,14 @@ MODES = {
     # name: (precision, channels_last, compile)
     "fp32": (Precision.FP32, False, False),
     "fp32_cl": (Precision.FP32, True, False),
+    "fp32_nchw": (Precision.FP32, False, False),  # the dense part on NCHW maps (the layout before channels-last maps)
     "bf16": (Precision.BF16, False, False),
     "bf16_cl": (Precision.BF16, True, False),
     "compile": (Precision.FP32, False, True),
     "bf16_cl_compile": (Precision.BF16, True, True),
 }
+# Modes that run the reference NCHW maps (LiRaFusionDetector.nchw_maps): the before of the channels-last maps.
+NCHW_MODES = ("fp32_nchw",)
 # Synthetic frames, when the simulator is unavailable: about one nuScenes sweep of LiDAR returns per
 # LiDAR sweep (HDL-32E: ~34k points per sweep) and ~100 radar returns per radar sweep per sensor.
 SYNTH_LIDAR_POINTS_PER_SWEEP = 34_000
@@ -118,9 +121,9 @@ def _dense_outputs(model: LiRaFusionDetector, frame: Frame):
         vox = model.voxelize_lidar(model.lidar_points(batch))  # paint: the painted points
         bev = model.sparse_encoder(model.lidar_features(vox), vox.coords, 1)
         canvas = model.radar_canvas(model.voxelize_radar(batch.radar), 1, bev) if model.radar_stream is not None else None
-        if model._channels_last:
-            bev = bev.contiguous(memory_format=torch.channels_last)
-            canvas = None if canvas is None else canvas.contiguous(memory_format=torch.channels_last)
+        fmt = torch.contiguous_format if model.nchw_maps else torch.channels_last  # as the forward does
+        bev = bev.contiguous(memory_format=fmt)
+        canvas = None if canvas is None else canvas.contiguous(memory_format=fmt)
         with model._autocast():
             fn = model._dense_fn or model._dense
             preds, _ = fn(bev, canvas, model.head_radar(batch))
@@ -206,6 +209,7 @@ def main() -> int:
                 model = build_detector(cfg).eval()
                 model.load_state_dict(state)
                 model.set_precision(precision, channels_last=channels_last)
+                model.nchw_maps = mode in NCHW_MODES
                 compile_s[mode] = 0.0
                 if compiled:
                     model.compile_dense()

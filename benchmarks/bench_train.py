@@ -3,7 +3,10 @@ thread count, on real simulator frames through the trainer's own data path and s
 
     .venv/bin/python benchmarks/bench_train.py [--preset lite|tiny] [--variants lo early middle_cs ...]
         [--modes fp32 bf16] [--threads 1 2] [--steps 3] [--batch-size 4] [--dataset bench|demo]
-        [--malloc retain|default]
+        [--malloc retain|default] [--lite-shapes today slim ...]
+
+`--lite-shapes`: lite's cheaper dense-part shapes (lirafusion/model/lite_shapes.py) as further runs
+beside each variant, labelled variant/shape (`today` is lite itself).
 
 Frames: the zoo's training set (`bench`, generated on first use) through `load_train_data` -- the
 augmentation and GT paste of the zoo's first epoch, PointShuffle, `collate` -- built before the timed
@@ -43,7 +46,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from lirafusion.config import TrainConfig, preset  # noqa: E402
-from lirafusion.model.detector import build_detector  # noqa: E402
+from lirafusion.model.detector import build_detector, count_parameters  # noqa: E402
+from lirafusion.model.lite_shapes import SHAPE_NAMES, LiteShape, lite_shape  # noqa: E402
 from lirafusion.model.predict import EVAL_BATCH_SIZE  # noqa: E402
 from lirafusion.sim.datasets import ensure_dataset  # noqa: E402
 from lirafusion.train import (  # noqa: E402
@@ -214,7 +218,7 @@ class PartTimer:
 
 @dataclass
 class Run:
-    variant: str
+    variant: str  # the row label: the variant, /shape for a lite shape other than today's
     mode: str
     model: torch.nn.Module
     optimizer: object
@@ -244,15 +248,21 @@ class Run:
             self.cpu_ms.append(cpu)
 
 
-def build_run(variant, mode: str, args, base: TrainConfig, total_steps: int) -> Run:
+def run_label(variant, shape: str) -> str:
+    return variant.name if shape == LiteShape.TODAY.value else f"{variant.name}/{shape}"
+
+
+def build_run(variant, mode: str, args, base: TrainConfig, total_steps: int, shape: str = LiteShape.TODAY.value) -> Run:
     det = preset(args.preset, variant.fusion, variant.gate)
+    if args.preset == "lite":
+        det = lite_shape(det, shape)
     cfg = dataclasses.replace(base, bf16=mode == "bf16", batch_size=args.batch_size)
     torch.manual_seed(cfg.seed)
     model = build_detector(det)
     optimizer, scheduler = optimisation(model, cfg, total_steps)
     rec = StageRecorder()
     instrument(model, rec)
-    return Run(variant.name, mode, model, optimizer, scheduler, cfg, rec)
+    return Run(run_label(variant, shape), mode, model, optimizer, scheduler, cfg, rec)
 
 
 def median_dict(ds: list[dict]) -> dict[str, float]:
@@ -292,6 +302,8 @@ def main() -> int:
     ap.add_argument("--malloc", choices=["retain", "default"], default="retain",
                     help="retain: the trainer's retain_freed_memory(); default: glibc's own thresholds")
     ap.add_argument("--no-validation", action="store_true", help="skip timing validation for the projection")
+    ap.add_argument("--lite-shapes", nargs="+", choices=SHAPE_NAMES, default=[LiteShape.TODAY.value],
+                    help="lite's dense-part shapes to time beside each variant (lirafusion/model/lite_shapes.py)")
     args = ap.parse_args()
     base = schedule()
     retained = retain_freed_memory() if args.malloc == "retain" else False
@@ -332,7 +344,9 @@ def main() -> int:
     steps_per_epoch = len(data.train_tokens) // args.batch_size
     for threads in args.threads:
         torch.set_num_threads(threads)
-        runs = [build_run(v, m, args, base, steps_per_epoch * base.epochs) for v in variants for m in args.modes]
+        runs = [build_run(v, m, args, base, steps_per_epoch * base.epochs, shape)
+                for v in variants for shape in args.lite_shapes for m in args.modes]
+        params = {r.variant: count_parameters(r.model) for r in runs}
         for s, batch in enumerate(batches):
             for r in runs:
                 r.run(batch, profile=s >= WARMUP_STEPS + args.steps)
@@ -343,7 +357,7 @@ def main() -> int:
         print(f"\n== {args.preset}, {threads} thread(s), batch {args.batch_size}, load average {load:.1f}; "
               f"ms per step (medians; step = wall, cpu = process CPU time), forward stages | backward by stage | clip, optimizer")
         cols = [c for c in FORWARD if any(c in p[0] for r in runs for p in r.profiles)]
-        head = f"{'variant':<10}{'mode':<5}{'fr/s':>6}{'step':>7}{'cpu':>7} |" + "".join(f"{SHORT[c]:>7}" for c in cols) \
+        head = f"{'variant':<16}{'mode':<5}{'fr/s':>6}{'step':>7}{'cpu':>7} |" + "".join(f"{SHORT[c]:>7}" for c in cols) \
             + " |" + "".join(f"{SHORT[c]:>7}" for c in cols + ["other"]) + " |" + f"{'clip':>6}{'opt':>6}"
         print(head)
         for r in runs:
@@ -355,7 +369,7 @@ def main() -> int:
             bwd["other"] = max(parts.get("backward", 0.0) - sum(bwd.values()), 0.0)
             fps = args.batch_size / step * 1e3
             results[(threads, r.variant, r.mode)] = (fps, step, fwd, bwd, parts)
-            print(f"{r.variant:<10}{r.mode:<5}{fps:>6.2f}{step:>7.0f}{statistics.median(r.cpu_ms):>7.0f} |"
+            print(f"{r.variant:<16}{r.mode:<5}{fps:>6.2f}{step:>7.0f}{statistics.median(r.cpu_ms):>7.0f} |"
                   + "".join(f"{fwd.get(c, 0.0):>7.0f}" for c in cols) + " |"
                   + "".join(f"{bwd.get(c, 0.0):>7.0f}" for c in cols + ["other"]) + " |"
                   + f"{parts.get('clip', 0.0):>6.0f}{parts.get('optimizer', 0.0):>6.0f}")
@@ -364,9 +378,10 @@ def main() -> int:
               f"no node: the autograd engine, zero_grad)")
         del runs
     print(f"\n== frames/s (wall; batch {args.batch_size}, {args.preset})")
-    print(f"{'variant':<10}" + "".join(f"{m + ' ' + str(t) + 't':>12}" for t in args.threads for m in args.modes))
-    for v in variants:
-        print(f"{v.name:<10}" + "".join(f"{results[(t, v.name, m)][0]:>12.2f}" for t in args.threads for m in args.modes))
+    print(f"{'variant':<16}{'params':>10}" + "".join(f"{m + ' ' + str(t) + 't':>12}" for t in args.threads for m in args.modes))
+    for label in [run_label(v, shape) for v in variants for shape in args.lite_shapes]:
+        print(f"{label:<16}{params[label]:>10,}"
+              + "".join(f"{results[(t, label, m)][0]:>12.2f}" for t in args.threads for m in args.modes))
     print(f"\npeak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
     # The zoo's schedule for full_cs: its arithmetic (bf16 per ZOO_SCHEDULE), at each thread count measured.
