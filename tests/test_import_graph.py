@@ -16,6 +16,11 @@ PACKAGES = ("lirafusion", "app", "commands")
 # Who may import whom: a package may never import one listed for it.
 FORBIDDEN = {"lirafusion": ("app", "commands"), "app": ("commands",)}
 LAZY_IMPORTS_ALLOWED = ("commands",)
+# (importing module, imported module): the one measured exception in the library. Importing
+# `nuscenes.utils.splits` runs the devkit package's __init__ (matplotlib, scikit-learn): 3.0 s here
+# (`python -X importtime -c "import nuscenes.utils.splits"`), paid by every simulation worker, while
+# only the bench preset's scene list needs it.
+LAZY_IMPORT_EXCEPTIONS = {("lirafusion.sim.datasets", "nuscenes.utils.splits")}
 
 
 @dataclass(frozen=True)
@@ -149,7 +154,8 @@ def test_no_import_circles():
 
 def test_only_the_commands_import_inside_functions():
     bad = [_where(i) for i in all_imports()
-           if i.in_function and not i.type_checking and i.source.split(".")[0] not in LAZY_IMPORTS_ALLOWED]
+           if i.in_function and not i.type_checking and i.source.split(".")[0] not in LAZY_IMPORTS_ALLOWED
+           and (i.source, i.target) not in LAZY_IMPORT_EXCEPTIONS]
     assert not bad, "lazy imports outside commands/ (import at the module's top):\n" + "\n".join(bad)
 
 
