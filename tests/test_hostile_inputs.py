@@ -296,13 +296,15 @@ def test_interrupted_write_keeps_the_old_output(world, tmp_path, monkeypatch, ca
 # Run in a child process under a memory cap and a per-case alarm, so a regression (reading /dev/zero
 # to the end, blocking on a FIFO) fails this test instead of taking down the machine or CI. Every
 # case runs `main(argv)` (or a library reader) in that one process: the imports are paid once.
-WATCHDOG_AS_BYTES = 3 << 30  # address space: torch's import maps ~1 GB; /dev/zero read whole would pass it
+# RLIMIT_DATA (heap and private writable mappings: what reading /dev/zero whole would take), not
+# RLIMIT_AS: torch's CUDA builds reserve large address ranges they never touch.
+WATCHDOG_DATA_BYTES = 3 << 30
 WATCHDOG_CASE_S = 30  # a per-case alarm: a hang, not a timing
 MAX_RSS_MB = 500  # issue 26's bound for a refusal
 
 _DRIVER = r"""
 import contextlib, importlib, io, json, logging, resource, signal, sys, time
-resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[1]), int(sys.argv[1])))
+resource.setrlimit(resource.RLIMIT_DATA, (int(sys.argv[1]), int(sys.argv[1])))
 cases, case_s = json.loads(sys.stdin.read()), int(sys.argv[2])
 from commands import main
 
@@ -314,8 +316,11 @@ class Grab(logging.Handler):
         self.lines.append(record.getMessage())
         self.exc = self.exc or record.exc_info is not None
 
+class Hung(BaseException):  # not an OSError: no handler may take a hang for a refusal
+    pass
+
 def alarm(*_):
-    raise TimeoutError("case hung")
+    raise Hung("case hung")
 
 def peak_mb(reset=False):
     # VmHWM: this process's peak RSS (ru_maxrss would start at the forking pytest's); writing 5 to
@@ -365,7 +370,7 @@ print(json.dumps(out))
 
 
 def run_watched(cases: dict[str, dict]) -> dict:
-    r = subprocess.run([sys.executable, "-c", _DRIVER, str(WATCHDOG_AS_BYTES), str(WATCHDOG_CASE_S)], cwd=REPO,
+    r = subprocess.run([sys.executable, "-c", _DRIVER, str(WATCHDOG_DATA_BYTES), str(WATCHDOG_CASE_S)], cwd=REPO,
                        env={**os.environ, "PYTHONPATH": str(REPO)}, input=json.dumps(cases), capture_output=True,
                        text=True, timeout=WATCHDOG_CASE_S * 2 + 120)
     assert r.returncode == 0, r.stderr[-3000:]

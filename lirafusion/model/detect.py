@@ -12,7 +12,8 @@ global -> ego(t_key) -> LiDAR, as in training; without them the ego is taken to 
 radar file (nuScenes radar PCD) is filtered with the devkit's default states plus pdh0
 (`RadarFilter()`); sensors are placed by nuScenes' standard mounting of their channel (the real
 calibrated_sensor table) unless a calibrated_sensor JSON gives that sensor's (or LIDAR_TOP's)
-record. Each sensor keeps the newest sweeps up to the model's count (`config.input`).
+record. Each sensor keeps the newest sweeps up to the model's count (`config.input`). Which files,
+their times and poses, and every check made before the model loads: `lirafusion/data/user_sweeps.py`.
 
 A sample. `--sample TOKEN` loads the frame with `NuScenesFrames.for_inputs`, exactly as validation.
 """
