@@ -14,7 +14,7 @@ from pathlib import Path
 from lirafusion.config import DetectorConfig, FusionMode, HeadKind, LrSchedule, Preset, StepSchedule, TrainConfig
 from lirafusion.data.augment import gt_paste_epochs
 from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR, ZOO_PRESET
-from lirafusion.zoo.variants import CENTER, TRANS, KNOWN_VARIANTS, Variant
+from lirafusion.zoo.variants import CENTER, TRANS, KNOWN_VARIANTS, Variant, variant_of
 
 log = logging.getLogger(__name__)
 
@@ -248,16 +248,17 @@ def official_config(config: DetectorConfig) -> OfficialConfig:
     return OfficialConfig.FUTR3D_LO if config.fusion.mode is FusionMode.LO else OfficialConfig.LIRAFUSION
 
 
+# The model each official config trains, at its paper preset: the zoo identity (`variant_of`) it must have.
+OWN_VARIANT = {OfficialConfig.CENTERPOINT_7: ("centerpoint_7", Preset.NUSCENES_CENTER),
+               OfficialConfig.FUTR3D_LO: ("trans_lo", Preset.NUSCENES),
+               OfficialConfig.LIRAFUSION: ("trans_full_cs", Preset.NUSCENES)}
+
+
 def is_own_config(config: DetectorConfig) -> bool:
     """Whether `official_config(config)` is this very model's config rather than the nearest one."""
-    official, mode = official_config(config), config.fusion.mode
-    seven = len(config.classes) == 7
-    if official is OfficialConfig.CENTERPOINT_7:
-        return mode is FusionMode.LO and seven and config.preset == Preset.NUSCENES_CENTER.value
-    if official is OfficialConfig.FUTR3D_LO:
-        return not seven and config.preset == Preset.NUSCENES.value
-    return (mode is FusionMode.FULL and config.fusion.gate.value == "channel_specific" and not seven
-            and config.preset == Preset.NUSCENES.value)
+    name, paper_preset = OWN_VARIANT[official_config(config)]
+    own = next(v for v in KNOWN_VARIANTS if v.name == name)
+    return variant_of(config) == variant_of(own.config(paper_preset.value))
 
 
 def official_train_fields(config: DetectorConfig) -> dict:
