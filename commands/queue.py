@@ -5,9 +5,10 @@
     python main.py queue --pause      stop the runs training now (SIGSTOP to each run's process group) ...
     python main.py queue --resume     ... and let them go on (SIGCONT): no epoch is lost
 
-The convergence study first (`study <variant>` lines: lo and full_cs, epoch by epoch until flat), then
-every `<variant> <seed>` line at the schedule the study picked (lirafusion/zoo/queue.py). Start it again
-after an interruption: every run resumes from its last finished epoch, published runs are skipped.
+The budgeted protocol (lirafusion/zoo/queue.py): `pretrain lo <seed>` lines, `<variant> <seed>` fine-tunes
+(each after the run it starts from), and `pilot <name> <variant|lo-pretrain> <seed> [train flags]` lines
+(runs/pilot/<name>, recorded in assets/pilot/<name>, never published). Start it again after an
+interruption: every run resumes from its last finished epoch, committed runs are skipped.
 """
 
 from __future__ import annotations
@@ -20,14 +21,14 @@ from lirafusion.zoo.schedule import QUEUE_FILE
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
-    p = subparsers.add_parser("queue", parents=[common], help="train the zoo's run list (convergence study, seeds)",
+    p = subparsers.add_parser("queue", parents=[common], help="train the zoo's run list (the budgeted protocol)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--file", type=Path, default=QUEUE_FILE, help="the run list (default: %(default)s)")
     p.add_argument("--parallel", type=PARALLEL, default=2, help="runs side by side (default 2: one a core here)")
     p.add_argument("--threads", type=THREADS, default=1, help="torch threads of each run (default 1)")
     p.add_argument("--workers", type=WORKERS, default=1, help="data-loading workers of each run (default 1)")
     p.add_argument("--commit", action="store_true",
-                   help="git-commit each published run and each study epoch's curves, path by path")
+                   help="git-commit each run as it lands (zoo, lo pretrain, pilot record), path by path")
     p.add_argument("--runs", type=Path, help="run folders' parent (default: runs/ in the repository)")
     p.add_argument("--train-args", default="", help="appended to every `main.py train`, e.g. \"--dataroot DIR\"")
     what = p.add_mutually_exclusive_group()
@@ -41,7 +42,6 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lirafusion.zoo.queue import RUNS_DIR, load_queue, signal_runs
-    from lirafusion.zoo.schedule import STUDY_FILE
 
     if args.pause or args.resume:
         names = signal_runs(args.runs or RUNS_DIR, pause=args.pause)
@@ -49,8 +49,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{verb} {len(names)} run(s)" + (f": {', '.join(names)}" if names else " (none is training)"))
         return 0
     queue = load_queue(args.file, parallel=args.parallel, threads=args.threads, workers=args.workers,
-                       commit=args.commit, curves_png=STUDY_FILE.parent / "curves.png",
-                       runs_dir=args.runs or RUNS_DIR, extra_args=args.train_args)
+                       commit=args.commit, runs_dir=args.runs or RUNS_DIR, extra_args=args.train_args)
     if args.status:
         for line in queue.status():
             print(line)

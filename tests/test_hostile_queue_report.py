@@ -9,7 +9,6 @@ with the running runs' process groups, found through the pid files beside their 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import resource
@@ -89,11 +88,6 @@ def test_bad_queue_files_name_the_file_and_the_problem(tmp_path, caplog):
         main(["queue", "--file", str(f), "--workers", "-1"])
 
 
-def _history(path: Path, nds: list[float]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps([{"epoch": e, "mAP": 0.1, "NDS": v, "metrics": {}} for e, v in enumerate(nds, 1)]))
-
-
 # A training log as lirafusion/train.py writes it: 2 epochs of 10 steps (40 frames, batch 4), 2 threads.
 LOG = """\
 2026-01-01 10:00:00,000 INFO training lite/early/center on 40 frames (8 val), 20 steps of 4 x 1, step schedule (lr 0.0005), device cpu (Test CPU(R) @ 2GHz, 2 cores), 2 torch threads
@@ -127,52 +121,58 @@ def test_a_training_log_is_measured_in_core_minutes_without_its_pauses(tmp_path)
     assert got[0] == (10, 30) and got[1][0] == 50 and got[1][1] >= time.time() - 5
 
 
-def test_status_measures_and_estimates_each_run_and_says_from_what(tmp_path):
-    runs, study_file = tmp_path / "runs", tmp_path / "convergence" / "study.json"
-    study_file.parent.mkdir(parents=True)
-    study_file.write_text(json.dumps({"body_epochs": 3}))  # the zoo's runs: 3 + 1 epochs, validated once
+def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_budget(tmp_path, monkeypatch):
+    from lirafusion.zoo import schedule
+
+    monkeypatch.setattr(schedule, "PRETRAIN_EPOCHS", 2)
+    monkeypatch.setattr(schedule, "FINETUNE_EPOCHS", 4)  # the fine-tunes: 3 + 1 epochs, validated once
+    runs = tmp_path / "runs"
     (runs / "early-seed1").mkdir(parents=True)
     (runs / "early-seed1" / "train.log").write_text(LOG)
     qf = tmp_path / "queue.txt"
-    qf.write_text("early 1\nmiddle_cc 1\n")
-    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", study_file=study_file, preset="tiny")
-    early, middle = (queue.run_status(r) for r in queue.runs)
+    qf.write_text("pretrain lo 1\nearly 1\nmiddle_cc 1\n")
+    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                       convergence_dir=tmp_path / "convergence", preset="tiny")
+    pre, early, middle = (queue.run_status(r) for r in queue.runs)
     # early-seed1: 2 of 4 epochs done; left: 2 epochs of 10 steps at its own 20 core-s a step, 1 validation (40 s).
-    assert early.where == "2 of 4 epochs" and early.left == pytest.approx((2 * 10 * 20 + 40) / 60)
+    assert early.where == "2 of 4 epochs, after lo-pretrain-seed1"
+    assert early.left == pytest.approx((2 * 10 * 20 + 40) / 60)
     assert early.figure.borrowed_from is None and early.figure.source == runs / "early-seed1" / "train.log"
-    # middle_cc has no run anywhere: the nearest measured variant's figure (same head, with radar), said so.
-    assert middle.where == "not started" and middle.measured is None
+    # middle_cc and lo have no run anywhere: the nearest measured variant's figure, said so.
+    assert middle.where == "not started, after lo-pretrain-seed1" and middle.measured is None
     assert middle.figure.borrowed_from == "early" and middle.left == pytest.approx((4 * 10 * 20 + 40) / 60)
+    assert pre.where == "not started" and pre.left == pytest.approx((2 * 10 * 20 + 40) / 60)
     lines = queue.status()
-    assert lines[0].startswith("early-seed1") and "measured 8 core-min; est. 7 core-min left" in lines[0]
-    assert "est. 14 core-min left" in lines[1]
-    assert lines[2] == "total left: est. 21 core-min (0.4 core-hours) over 2 runs"
-    assert any(line.startswith("  estimated for middle_cc: early's 20.00 core-s/step x 10 steps/epoch") and
+    assert lines[1].startswith("early-seed1") and "measured 8 core-min; est. 7 core-min left" in lines[1]
+    assert "est. 14 core-min left" in lines[2]
+    assert lines[3] == "total left: est. 29 core-min (0.5 core-hours) over 3 runs"
+    assert lines[4] == "budget 20 core-hours: fits: 19.5 core-hours to spare"
+    assert any(line.startswith("  estimated for lo, middle_cc: early's 20.00 core-s/step x 10 steps/epoch") and
                "(cpu (Test CPU(R) @ 2GHz, 2 cores))" in line for line in lines)
 
 
 def test_status_lists_every_run_on_a_fresh_clone_and_past_a_bad_run(tmp_path, caplog):
-    runs, study_file = tmp_path / "runs", tmp_path / "convergence" / "study.json"
-    _history(study_file.parent / "lo" / "metrics.json", [0.1, 0.2, 0.25])  # the committed study curve only
-    (study_file.parent / "lo" / "train.log").write_text(LOG)
+    runs, convergence = tmp_path / "runs", tmp_path / "convergence"
+    (convergence / "lo").mkdir(parents=True)
+    (convergence / "lo" / "train.log").write_text(LOG)  # the committed study's log: the figure for lo
     qf = tmp_path / "queue.txt"
-    qf.write_text("study lo\nstudy full_cs\nearly 0\nmiddle_cc 1\n")
-    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", study_file=study_file, preset="tiny")
+    qf.write_text("pretrain lo 0\nlo 0\nearly 0\npretrain lo 1\n")
+    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                       convergence_dir=convergence, preset="tiny")
     with caplog.at_level(logging.WARNING):
         lines = queue.status()
     assert not runs.exists()  # --status writes nothing
-    assert [line.split()[0] for line in lines[:4]] == ["study-lo", "study-full_cs", "early", "middle_cc-seed1"]
-    assert "study: 3 epochs committed, 0 here: restore " in lines[0] and "runs/study-lo to go on" in lines[0]
-    assert "measured 8 core-min" in lines[0]  # the committed study log's
-    assert "study: 0 epochs" in lines[1] and "waits for the convergence study" in lines[2]
-    assert lines[4].startswith("total left: est. ≤ ") and "not estimated: study-lo" in lines[4]
-    # A run folder whose files are damaged is that run's line; the others are still told.
-    _history(runs / "study-lo" / "metrics.json", [0.1, 0.2, 0.25])
-    (runs / "study-full_cs").mkdir(parents=True)
-    (runs / "study-full_cs" / "metrics.json").write_text("{ damaged")
-    lines = queue.status()
-    assert "study: 3 epochs" in lines[0] and "cannot tell: " in lines[1] and "metrics.json" in lines[1]
-    assert "waits for the convergence study" in lines[2] and "waits for the convergence study" in lines[3]
+    assert [line.split()[0] for line in lines[:4]] == ["lo-pretrain", "lo", "early", "lo-pretrain-seed1"]
+    assert all("not started" in line and "core-min left" in line for line in lines[:4])
+    # A damaged source is its dependants' line ("cannot tell", naming the file); the others are still told.
+    (runs / "lo-pretrain").mkdir(parents=True)
+    (runs / "lo-pretrain" / "model.safetensors").write_bytes(b"")
+    (runs / "lo-pretrain" / "model.json").write_text("{ damaged")
+    with caplog.at_level(logging.WARNING):
+        lines = queue.status()
+    assert "cannot tell: " in lines[1] and "model.json" in lines[1] and "cannot tell: " in lines[2]
+    assert "not started" in lines[0] and "not started" in lines[3]
+    assert "not estimated: lo, early" in lines[4]
 
 
 def _state(pid: int) -> str:

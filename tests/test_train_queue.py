@@ -1,5 +1,6 @@
-"""The zoo's training queue: the run list, the convergence rule, and a tiny study + zoo run end to end
-(real `main.py train` processes on a tiny dataset: study epoch by epoch, fork, final epoch, publish)."""
+"""The zoo's training queue under the budgeted protocol: the run list, each run's command, and a tiny protocol end
+to end (real `main.py train` processes on a tiny dataset: pretrain, a fine-tune from it, a pilot; landing; a new
+machine fine-tuning from the committed pretrain; a failed source failing only its dependants)."""
 
 from __future__ import annotations
 
@@ -10,28 +11,32 @@ import shutil
 import pytest
 from drive_factory import write_tiny_dataset
 
-from lirafusion.zoo import schedule, store, variants
-from lirafusion.errors import DataFileError, RunFolderError
+from lirafusion.errors import DataFileError
 from lirafusion.eval.validation import read_history
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
-from lirafusion.zoo.queue import (
-    EPOCH_STATE,
-    StudyRule,
-    load_queue,
-    read_queue,
-    run_lock,
-)
+from lirafusion.zoo import schedule, store, variants
+from lirafusion.zoo.queue import _flag, load_queue, read_queue, run_lock, set_flags
+from lirafusion.zoo.schedule import Stage
 
 
-def test_run_list_is_read_in_order_and_bad_lines_name_the_line(tmp_path):
+def test_run_list_is_read_in_order_with_each_fine_tunes_source_and_bad_lines_name_the_line(tmp_path):
     f = tmp_path / "queue.txt"
-    f.write_text("# the study\nstudy lo\n\nearly 0  # seed 0\nlo 1\ntrans_full_cs 2\n")
+    f.write_text("# seed 1\npretrain lo 1\n\nearly 1  # from seed 1's pretrain\nfutr3d_lr 0\n"
+                 "pilot vel lo-pretrain 0 --epochs 2\npilot cb full_cs 1 --class-balanced --max-steps 5\n")
     runs = read_queue(f)
-    assert [(r.name, r.variant.name, r.seed, r.study) for r in runs] == [
-        ("study-lo", "lo", 0, True), ("early", "early", 0, False), ("lo-seed1", "lo", 1, False),
-        ("trans_full_cs-seed2", "trans_full_cs", 2, False)]
+    assert [(r.name, r.folder, r.variant.name, r.seed, r.stage) for r in runs] == [
+        ("lo-pretrain-seed1", "lo-pretrain-seed1", "lo", 1, Stage.PRETRAIN),
+        ("early-seed1", "early-seed1", "early", 1, Stage.FINETUNE),
+        ("futr3d_lr", "futr3d_lr", "futr3d_lr", 0, Stage.FINETUNE),
+        ("pilot-vel", "pilot/vel", "lo", 0, Stage.PRETRAIN), ("pilot-cb", "pilot/cb", "full_cs", 1, Stage.FINETUNE)]
+    assert runs[1].source == runs[0].protocol and runs[0].source is None
+    assert runs[2].source.name == "trans_lo" and runs[2].source.source.name == "lo-pretrain"  # FUTR3D-LR: trans_lo's
+    assert runs[4].pilot.flags == ("--class-balanced", "--max-steps", "5") and runs[4].source.name == "lo-pretrain-seed1"
     for text, why in (("lo\n", "line 1"), ("nonsense 1\n", "unknown zoo variant"), ("lo x\n", "not a non-negative"),
-                      ("lo 1\nlo 1\n", "listed twice"), ("study lo\nlo 0\n", "its study run's")):
+                      ("lo 1\nlo 1\n", "listed twice"), ("study lo\n", "convergence study is over"),
+                      ("pretrain early 0\n", "only lo is pretrained"), ("pilot ../x lo 0\n", "pilot name"),
+                      ("pilot p lo 0 --out elsewhere\n", "--out is not its"), ("pilot p lo 0 2\n", "start with a --flag"),
+                      ("pilot p lo 0\npilot p early 0\n", "listed twice")):
         f.write_text(text)
         with pytest.raises(DataFileError, match=why) as e:
             read_queue(f)
@@ -40,99 +45,92 @@ def test_run_list_is_read_in_order_and_bad_lines_name_the_line(tmp_path):
         read_queue(tmp_path / "missing.txt")
 
 
-def test_a_run_is_flat_where_its_mean_gain_over_the_window_drops_under_the_threshold():
-    rule = StudyRule(min_gain=0.003, window=2, min_epochs=4, max_epochs=16)
-    rising = [0.10, 0.15, 0.19, 0.22, 0.24, 0.25, 0.254, 0.256, 0.257]
-    # epoch 8: (0.256 - 0.25) / 2 = 0.003 is not under 0.003; epoch 9: (0.257 - 0.254) / 2 < 0.003
-    assert rule.flat_epoch(rising) == 9
-    assert rule.flat_epoch(rising[:8]) is None
-    # one noisy dip alone does not stop the study: the window averages it out
-    assert rule.flat_epoch([0.1, 0.15, 0.2, 0.25, 0.249, 0.27, 0.29]) is None
-    # never before min_epochs, even if flat from the start
-    assert rule.flat_epoch([0.2, 0.2, 0.2, 0.2]) == 4
-    assert rule.flat_epoch([0.2, 0.2, 0.2]) is None
+def test_each_run_is_its_protocol_runs_command_from_its_source_and_a_pilot_overrides_flags(tmp_path):
+    f = tmp_path / "queue.txt"
+    f.write_text("pretrain lo 0\npretrain lo 2\nmiddle_cs 2\npilot k4 middle_cs 2 --epochs 4 --class-balanced\n")
+    queue = load_queue(f, runs_dir=tmp_path / "runs", zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                       preset="tiny", workers=0)
+    pre0, pre2, ft, pilot = (queue.command(r) for r in queue.runs)
+    total = schedule.PRETRAIN_EPOCHS
+    assert _flag(pre0, "--epochs") == str(total) and _flag(pre0, "--val-every") == "1"  # seed 0: every epoch
+    assert _flag(pre2, "--val-every") == str(total) and "--init-from" not in pre2  # the others: at the end
+    assert _flag(ft, "--epochs") == str(schedule.FINETUNE_EPOCHS) and _flag(ft, "--seed") == "2"
+    assert _flag(ft, "--init-from") == f"{tmp_path / 'runs'}/lo-pretrain-seed2"
+    assert _flag(ft, "--out") == f"{tmp_path / 'runs'}/middle_cs-seed2"
+    assert _flag(pilot, "--epochs") == "4" and "--class-balanced" in pilot
+    assert _flag(pilot, "--out") == f"{tmp_path / 'runs'}/pilot/k4" and pilot.count("--workers") == 1
+    assert set_flags("python main.py train --epochs 3 --bf16 --out runs/x", ("--epochs", "5", "--lr", "1e-4", "--bf16")) \
+        == "python main.py train --epochs 5 --bf16 --lr 1e-4 --out runs/x"
 
 
-def test_tiny_study_picks_its_length_forks_seed_0_and_the_zoo_runs_follow(tmp_path):
+def test_tiny_protocol_pretrains_fine_tunes_from_it_lands_each_run_and_a_new_machine_starts_from_the_commit(
+        tmp_path, monkeypatch):
+    monkeypatch.setattr(schedule, "PRETRAIN_EPOCHS", 2)  # 1 + the decayed last epoch
+    monkeypatch.setattr(schedule, "FINETUNE_EPOCHS", 2)
     root, drive = write_tiny_dataset(tmp_path / "data", n_scenes=2, n_keyframes=4,
                                      scene_names=["scene-0061", "scene-0103"])
     queue_file = tmp_path / "queue.txt"
-    queue_file.write_text("study lo\nmiddle_cc 1\n")
-    zoo_dir, study_file = tmp_path / "zoo", tmp_path / "convergence" / "study.json"
-    # Flat by rule at the first epoch allowed (min_gain 1 NDS a epoch): the study is 2 epochs + the final one.
-    rule = StudyRule(min_gain=1.0, window=1, min_epochs=2, max_epochs=3)
+    queue_file.write_text("pretrain lo 0\nmiddle_cc 0\npilot short middle_cc 0 --epochs 1\n")
+    runs, zoo, pilots = tmp_path / "runs", tmp_path / "zoo", tmp_path / "pilot"
     extra = (f"--dataroot {root} --version {drive.version} --batch-size 2 --no-gt-paste --no-augment "
              "--train-split mini_train --val-split mini_val")
-    queue = load_queue(queue_file, runs_dir=tmp_path / "runs", zoo_dir=zoo_dir, study_file=study_file, rule=rule,
-                       preset="tiny", parallel=2, workers=0, extra_args=extra)
-    assert queue.run_status(queue.runs[1]).where == "waits for the convergence study"
+    kw = dict(runs_dir=runs, zoo_dir=zoo, pilot_dir=pilots, convergence_dir=tmp_path / "convergence", preset="tiny",
+              parallel=2, workers=0, extra_args=extra)
+    queue = load_queue(queue_file, **kw)
+    assert queue.run_status(queue.runs[1]).where == "not started, after lo-pretrain"
     assert queue.run() == 0
 
-    study = json.loads(study_file.read_text())
-    assert study["body_epochs"] == 2 and study["runs"]["lo"]["epochs"] == [1, 2]
-    assert study["zoo_schedule"] == schedule.zoo_schedule(variants.CENTER, 2)
-    runs = tmp_path / "runs"
-    assert (runs / "study-lo" / EPOCH_STATE.format(2)).exists()
-    # Seed 0 of lo is the study run forked after epoch 2, finished with the decayed epoch 3.
-    history = read_history(runs / "lo" / "metrics.json")
-    assert [h.epoch for h in history] == [1, 2, 3]  # the study's two, then the zoo run's last
-    assert [h.epoch for h in read_history(runs / "middle_cc-seed1" / "metrics.json")] == [3]  # validated once
-    assert history[:2] == read_history(runs / "study-lo" / "metrics.json")[:2]
-    assert "forked from" in (runs / "lo" / "train.log").read_text()
-    for name, seed in (("lo", 0), ("middle_cc", 1)):
-        d = store.checkpoint_dir(variants.variant_named(name), zoo_dir, seed)
-        assert d is not None
-        train = read_checkpoint_meta(d / "model.json").extra["train"]
-        assert (train["epochs"], train["seed"], train["paste_epochs"]) == (3, seed, 2)
-        assert train["step"]["decay_epochs"] == [2] and train["lr"] == 5e-4
-    assert store.seed_dirs(variants.variant_named("middle_cc"), zoo_dir).keys() == {1}
-    # Started again, it finds everything done and trains nothing.
-    assert queue.run() == 0 and all(queue.run_status(r).where == "published" for r in queue.runs)
-    lines = queue.status()  # each published run's cost measured from its log, nothing left
-    assert all(" published " in line and "measured " in line and "left" not in line for line in lines[:2])
-    assert lines[2].startswith("total left: est. 0 core-min")
-    # On another machine (no runs/ folders), what is published is not trained again, the study included.
+    # The pretrain: seed 0 validated every epoch, committed beside the zoo's variants (not one of them).
+    assert [h.epoch for h in read_history(runs / "lo-pretrain" / "metrics.json")] == [1, 2]
+    pre = read_checkpoint_meta(zoo / "lo-pretrain" / "model.json").extra["train"]
+    assert (pre["epochs"], pre["seed"], pre["init_from"]) == (2, 0, None)
+    assert store.checkpoint_dir(variants.variant_named("lo"), zoo) is None
+    # The fine-tune: from the pretrain's run folder, validated once, published as the variant's seed 0.
+    d = store.checkpoint_dir(variants.variant_named("middle_cc"), zoo)
+    train = read_checkpoint_meta(d / "model.json").extra["train"]
+    assert train["init_from"] == f"{runs}/lo-pretrain" and train["epochs"] == 2
+    assert [h.epoch for h in read_history(runs / "middle_cc" / "metrics.json")] == [2]
+    assert "init-from" in (d / "train.log").read_text()
+    # The pilot: its own folder, its record committed, never published.
+    assert json.loads((pilots / "short" / "pilot.json").read_text())["flags"] == ["--epochs", "1"]
+    assert {p.name for p in (pilots / "short").iterdir()} == {
+        "pilot.json", "train_config.json", "val_metrics.json", "metrics.json", "train.log"}
+    assert json.loads((pilots / "short" / "train_config.json").read_text())["train"]["epochs"] == 1
+    assert store.seed_dirs(variants.variant_named("middle_cc"), zoo).keys() == {0}
+    # Started again, it finds everything landed and trains nothing.
+    assert queue.run() == 0
+    lines = queue.status()
+    assert [line.split()[1] for line in lines[:3]] == ["committed", "published", "committed"]
+    assert lines[3].startswith("total left: est. 0 core-min") and "fits" in lines[4]
+    # A new machine (no runs/): nothing landed is trained again, and a fine-tune starts from the committed pretrain.
     shutil.rmtree(runs)
-    assert all(queue.next_command(r) is None for r in queue.runs)
+    queue_file.write_text(queue_file.read_text() + "early 0\n")
+    queue = load_queue(queue_file, **kw)
+    assert [queue.next_command(r) is None for r in queue.runs] == [True, True, True, False]
+    assert _flag(queue.next_command(queue.runs[3]), "--init-from") == str(zoo / "lo-pretrain")
+    assert queue.waits_on(queue.runs[3]) == (None, None)
+
+
+def test_a_failed_or_missing_source_fails_only_its_dependants_saying_why(tmp_path):
+    f = tmp_path / "queue.txt"
+    f.write_text("pretrain lo 1\nearly 1\nfutr3d_lr 1\n")
+    queue = load_queue(f, runs_dir=tmp_path / "runs", zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                       preset="tiny", workers=0, extra_args=f"--dataroot {tmp_path / 'no-data'}")
+    assert "cannot start: its source trans_lo-seed1 is not in this queue" in queue.run_status(queue.runs[2]).where
+    # The pretrain's `main.py train` exits 2 on the missing dataset: it fails, early-seed1 with it, said so.
+    assert queue.run() == 1
+    assert queue.failed["lo-pretrain-seed1"].startswith("exit 2")
+    assert queue.failed["early-seed1"].startswith("its source lo-pretrain-seed1 failed (exit 2")
+    assert "not in this queue" in queue.failed["futr3d_lr-seed1"]
 
 
 def test_a_run_locked_elsewhere_is_not_started_twice(tmp_path):
-    first = run_lock(tmp_path, "study-lo")
-    assert first is not None and run_lock(tmp_path, "study-lo") is None  # a second queue skips it
+    first = run_lock(tmp_path, "lo-pretrain")
+    assert first is not None and run_lock(tmp_path, "lo-pretrain") is None  # a second queue skips it
     other = run_lock(tmp_path, "lo-seed1")
     assert other is not None
     os.close(first)
     os.close(other)
-    again = run_lock(tmp_path, "study-lo")
+    again = run_lock(tmp_path, "lo-pretrain")
     assert again is not None
     os.close(again)
-
-
-def _history(path, nds: list[float]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps([{"epoch": e, "mAP": 0.1, "NDS": v, "metrics": {}} for e, v in enumerate(nds, 1)]))
-
-
-def test_a_queue_refuses_folders_that_would_mix_runs(tmp_path):
-    queue_file = tmp_path / "queue.txt"
-    queue_file.write_text("study lo\nearly 1\n")
-    runs, study_file = tmp_path / "runs", tmp_path / "convergence" / "study.json"
-    queue = load_queue(queue_file, runs_dir=runs, zoo_dir=tmp_path / "zoo", study_file=study_file, preset="tiny",
-                       extra_args=f"--dataroot {tmp_path / 'no-data'}")
-    study, early = queue.runs
-    # The committed curve is longer than the local study run (a fresh clone without runs/): never restart it.
-    _history(study_file.parent / "lo" / "metrics.json", [0.1, 0.2, 0.25])
-    _history(runs / "study-lo" / "metrics.json", [0.1])
-    with pytest.raises(RunFolderError, match="the committed study .* has 3"):
-        queue.next_command(study)
-    assert queue.next_command(early) is None  # waits for the study
-    # Decided: a folder in the fork's place that is not the fork is refused, not resumed.
-    _history(runs / "study-lo" / "metrics.json", [0.1, 0.2, 0.25])
-    study_file.write_text(json.dumps({"body_epochs": 3}))
-    (runs / "lo").mkdir()
-    with pytest.raises(RunFolderError, match="not the convergence study's fork"):
-        queue.next_command(study)
-    assert "--epochs 4 --decay-epochs 3 --paste-epochs 3" in queue.next_command(early)
-    # The queue fails that run, says why, and goes on with the others (here the zoo run, whose `main.py
-    # train` exits 2 on the missing dataset: failed too, and the queue ends).
-    assert queue.run() == 1 and queue.failed == {"study-lo", "early-seed1"}

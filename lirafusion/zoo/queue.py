@@ -1,36 +1,44 @@
-"""The zoo's training queue (`main.py queue`): a run list in a file, run a few at a time, resumable.
+"""The zoo's training queue (`main.py queue`): the budgeted protocol's run list, a few runs at a time, resumable.
 
-The run list (assets/zoo_queue.txt) has one run a line, `#` comments:
+The run list (assets/zoo_queue.txt, written by `schedule.protocol_queue_text`) has one run a line, `#` comments:
 
-    study lo            the convergence study's run of a variant (seed 0), see below
-    lo 1                a zoo run: variant, seed
+    pretrain lo 1              seed 1's lo pretrain (schedule.Stage.PRETRAIN)
+    early 1                    a fine-tune from its source (seed 1's lo pretrain; FUTR3D-LR: trans_lo's run);
+                               `lo 1` is the control, lo continued as long
+    pilot vel02 full_cs 0 --epochs 2 --class-balanced
+                               a pilot: that variant's protocol run (`lo-pretrain` for the pretrain stage) with
+                               extra or overriding train flags, into runs/pilot/<name>, never published
 
-Every run is a `main.py train` process of its own, one torch thread each (`--parallel` of them side by
-side: the two cores here), logging to runs/logs/<run>.out. Nothing is kept in memory between runs: what
-is done is read back from the folders, so stopping the queue (or losing the machine) and starting it
-again resumes every run from its last finished epoch, and skips what is already published.
+Each run's command is `schedule.ProtocolRun.command` (docs/design.md §1 "Budgeted protocol"); seed 0's
+pretrain validates every epoch (its curve is the pilot's evidence for PRETRAIN_EPOCHS), every other run once
+at its end. A fine-tune waits until its source has finished, and starts `--init-from` the source's run folder,
+or, where runs/ lacks it (a new machine), from the source's committed checkpoint. A source that failed, or that
+is neither in the list nor finished nor committed, fails only the runs that start from it, saying why.
 
-The convergence study (docs/design.md §1 "Zoo schedule"): each study run trains at the zoo's constant lr
-with GT paste (`zoo.schedule.zoo_schedule(head, None)`), one epoch per step of the queue, validated every epoch,
-its state kept per epoch. A run is flat at the first epoch e where its NDS gained less than
-`StudyRule.min_gain` a epoch over the last `window` epochs. Once every study run is flat (or reached
-`max_epochs`), the study's length N is the largest flat epoch: the queue writes it into the study file
-(zoo.schedule.STUDY_FILE), and that is the zoo's schedule from then on (zoo.schedule.ZOO_SCHEDULE). Each study run is then
-forked at its epoch-N state into the zoo's seed-0 run folder, which finishes the schedule (FINAL_EPOCHS at
-lr / 10 without paste): the study's runs are the zoo's seed-0 lo and full_cs. Zoo runs wait for the study.
+Every run is a `main.py train` process of its own, one torch thread each (`--parallel` of them side by side:
+the two cores here), logging to runs/logs/<run>.out. Nothing is kept in memory between runs: what is done is
+read back from the folders, so stopping the queue (or losing the machine) and starting it again resumes every
+run from its last finished epoch, and skips what is already committed.
 
-A finished zoo run is published (`zoo.store.publish`) and, with `--commit`, committed with git, path by path.
+When a run ends, it lands (with `--commit`, committed with git, path by path, at once): a fine-tune is
+published into the zoo (`zoo.store.publish`: seed 0 the variant's folder, seed k its seed<k>/); a pretrain
+into assets/zoo/lo-pretrain[/seed<k>] (the app never toggles it; the fine-tunes of a new machine start from
+it); a pilot's train_config.json, metrics and train.log (gzipped when large) into assets/pilot/<name>/.
+
+The convergence study that came before the protocol is over: its curves stay in assets/convergence/ (read by
+the report and benchmarks/training_curves.py), and its logs are one of the figures `--status` estimates from.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import fcntl
+import gzip
 import json
 import logging
 import os
+import re
 import shlex
-import shutil
 import signal
 import subprocess
 import sys
@@ -41,58 +49,122 @@ from pathlib import Path
 
 import torch
 
-from lirafusion.errors import DataFileError, LiraFusionError, RunFolderError
-from lirafusion.eval.validation import ValidationResult, read_history, write_history
-from lirafusion.files import TEXT_CAP, atomic_write_json, atomic_write_text, read_json, read_text
-from lirafusion.model.checkpoint_files import checkpoint_paths, read_checkpoint_meta
-from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, STATE_FILE
-from lirafusion.train import device_name, load_state
+from lirafusion.errors import DataFileError, LiraFusionError
+from lirafusion.eval.validation import ValidationResult, read_history
+from lirafusion.files import TEXT_CAP, atomic_write_bytes, atomic_write_json, atomic_write_text, read_json, read_text
+from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoint, read_checkpoint_meta
+from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, VAL_METRICS_FILE
+from lirafusion.train import device_name
 from lirafusion.zoo import costs, schedule, store, variants
+from lirafusion.zoo.schedule import ProtocolRun, Stage
+from lirafusion.zoo.variants import MAX_SEED
 
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parent.parent.parent
 QUEUE_FILE = schedule.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
-STUDY_PREFIX = "study-"
-EPOCH_STATE = "state-epoch{}.pt"  # a study run's state after each epoch (the fork point is picked late)
-FORK_MARKER = "forked_from.json"  # in a zoo run folder started from a study run's state
+PILOT_DIR = REPO / "assets" / "pilot"  # each pilot's record, committed (runs/pilot/<name> is not)
+CONVERGENCE_DIR = schedule.STUDY_FILE.parent  # the study's committed curves and logs, one folder a variant
+PILOT_RECORD = "pilot.json"  # in a pilot's committed folder: its line (variant, seed, flags)
+PILOT_PREFIX = "pilot-"  # a pilot's lock and log name: pilot-<name>
+LOG_GZIP_BYTES = 1 << 20  # a pilot's train.log over this is committed gzipped (one line a step)
+BUDGET_CORE_HOURS = 20.0  # the whole campaign's budget (docs/design.md §1 "Budgeted protocol")
 POLL_S = 5.0
+_PILOT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+_LINES = ("`pretrain lo <seed>`, `<variant> <seed>` or `pilot <name> <variant|lo-pretrain> <seed> [train flags]`")
 
 
 @dataclass(frozen=True)
-class StudyRule:
-    """When a study run counts as converged: over the last `window` epochs its NDS rose by less than
-    `min_gain` a epoch (0.003 = the issue's 0.3 NDS points). One epoch alone is too noisy at a constant lr:
-    the window averages two."""
+class Pilot:
+    """A pilot line: its name (runs/pilot/<name>, assets/pilot/<name>) and the train flags it adds or overrides."""
 
-    min_gain: float = 0.003
-    window: int = 2
-    min_epochs: int = 4  # never shorter than this (the first zoo's 3 epochs had every loss still falling)
-    max_epochs: int = 16  # a run not flat by then counts as flat here (the study file says which)
+    name: str
+    flags: tuple[str, ...]
 
-    def flat_epoch(self, nds: list[float]) -> int | None:
-        """The first epoch (1-based) at which `nds` (one value an epoch, from epoch 1) is flat, else None."""
-        for e in range(max(self.window + 1, self.min_epochs), len(nds) + 1):
-            if (nds[e - 1] - nds[e - 1 - self.window]) / self.window < self.min_gain:
-                return e
-        return None
+    def record(self, run: ProtocolRun) -> dict:
+        return {"name": self.name, "variant": run.variant.name, "stage": run.stage.value, "seed": run.seed,
+                "flags": list(self.flags)}
 
 
 @dataclass(frozen=True)
 class QueuedRun:
-    variant: variants.Variant
-    seed: int
-    study: bool
+    protocol: ProtocolRun
     line: int  # in the queue file, for messages
+    pilot: Pilot | None = None
+
+    @property
+    def variant(self) -> variants.Variant:
+        return self.protocol.variant
+
+    @property
+    def seed(self) -> int:
+        return self.protocol.seed
+
+    @property
+    def stage(self) -> Stage:
+        return self.protocol.stage
+
+    @property
+    def source(self) -> ProtocolRun | None:
+        return self.protocol.source
 
     @property
     def name(self) -> str:
-        return f"{STUDY_PREFIX}{self.variant.name}" if self.study else schedule.run_name(self.variant, self.seed)
+        """Its lock and log name (unique in a queue): the protocol run's folder name, `pilot-<name>` for a pilot."""
+        return f"{PILOT_PREFIX}{self.pilot.name}" if self.pilot else self.protocol.name
+
+    @property
+    def folder(self) -> str:
+        """Its folder under the runs folder."""
+        return f"pilot/{self.pilot.name}" if self.pilot else self.protocol.name
 
 
-# The seeds `main.py train --seed` takes (numpy, torch and the data order all take them).
-MAX_SEED = 2**31 - 1
+def protocol_run(variant: variants.Variant, seed: int, stage: Stage) -> ProtocolRun:
+    """The protocol's run of a variant, seed and stage, with the source chain `schedule.protocol_runs` gives it."""
+    if stage is Stage.PRETRAIN:
+        if variant.name != "lo":
+            raise ValueError(f"only lo is pretrained, not {variant.name}")
+        return ProtocolRun(variant, seed, Stage.PRETRAIN)
+    source_name = schedule.FINETUNE_SOURCE.get(variant.name)
+    source = (protocol_run(variants.variant_named("lo"), seed, Stage.PRETRAIN) if source_name is None
+              else protocol_run(variants.variant_named(source_name), seed, Stage.FINETUNE))
+    return ProtocolRun(variant, seed, Stage.FINETUNE, source)
+
+
+def _seed(word: str) -> int:
+    if not (word.isascii() and word.isdigit()):
+        raise ValueError(f"seed {word!r} is not a non-negative integer")
+    if int(word) > MAX_SEED:
+        raise ValueError(f"seed {word} is out of range (0 .. {MAX_SEED})")
+    return int(word)
+
+
+def _parse_line(words: list[str], n: int) -> QueuedRun:
+    if words[0] == "study":
+        raise ValueError("the convergence study is over (its curves are in assets/convergence/); the queue runs the "
+                         f"budgeted protocol: {_LINES}")
+    if words[0] == "pretrain":
+        if len(words) != 3:
+            raise ValueError("expected `pretrain lo <seed>`")
+        return QueuedRun(protocol_run(variants.variant_named(words[1]), _seed(words[2]), Stage.PRETRAIN), n)
+    if words[0] == "pilot":
+        if len(words) < 4:
+            raise ValueError("expected `pilot <name> <variant|lo-pretrain> <seed> [train flags]`")
+        name, which, seed, flags = words[1], words[2], _seed(words[3]), tuple(words[4:])
+        if not _PILOT_NAME.fullmatch(name):
+            raise ValueError(f"pilot name {name!r}: letters, digits, '_', '.', '-' (64 at most), not starting "
+                             "with a '.' or '-'")
+        if flags and not flags[0].startswith("--"):
+            raise ValueError(f"pilot flags start with a --flag, not {flags[0]!r}")
+        if "--out" in flags:
+            raise ValueError(f"a pilot trains into runs/pilot/{name}; --out is not its to set")
+        stage = Stage.PRETRAIN if which == schedule.PRETRAIN_NAME else Stage.FINETUNE
+        variant = variants.variant_named("lo" if stage is Stage.PRETRAIN else which)
+        return QueuedRun(protocol_run(variant, seed, stage), n, Pilot(name, flags))
+    if len(words) != 2:
+        raise ValueError(f"expected {_LINES}")
+    return QueuedRun(protocol_run(variants.variant_named(words[0]), _seed(words[1]), Stage.FINETUNE), n)
 
 
 def read_queue(path: Path) -> list[QueuedRun]:
@@ -106,27 +178,14 @@ def read_queue(path: Path) -> list[QueuedRun]:
         if not words:
             continue
         try:
-            if len(words) != 2:
-                raise ValueError("expected `study <variant>` or `<variant> <seed>`")
-            if words[0] == "study":
-                run = QueuedRun(variants.variant_named(words[1]), 0, True, n)
-                if run.variant.train_args or run.variant.seven_classes:
-                    raise ValueError("a study run is one of the plain 10-class variants (no extra training flags)")
-            else:
-                if not (words[1].isascii() and words[1].isdigit()):
-                    raise ValueError(f"seed {words[1]!r} is not a non-negative integer")
-                if int(words[1]) > MAX_SEED:
-                    raise ValueError(f"seed {words[1]} is out of range (0 .. {MAX_SEED})")
-                run = QueuedRun(variants.variant_named(words[0]), int(words[1]), False, n)
+            run = _parse_line(words, n)
         except ValueError as e:
             raise DataFileError(Path(path), f"line {n}: {raw.strip()!r}: {e}") from None
         if any(r.name == run.name for r in runs):
             raise DataFileError(Path(path), f"line {n}: {run.name} is listed twice")
-        if not run.study and run.seed == 0 and any(r.study and r.variant == run.variant for r in runs):
-            raise DataFileError(Path(path), f"line {n}: seed 0 of {run.variant.name} is its study run's")
         runs.append(run)
     if not runs:
-        raise DataFileError(Path(path), "queue file lists no runs (one `<variant> <seed>` or `study <variant>` a line)")
+        raise DataFileError(Path(path), f"queue file lists no runs (one a line: {_LINES})")
     return runs
 
 
@@ -139,7 +198,7 @@ def history_of(run_dir: Path) -> list[ValidationResult]:
 
 
 def trained_epochs(run_dir: Path) -> int:
-    """Epochs a run folder has finished and validated (the study validates every epoch)."""
+    """Epochs a run folder has finished and validated."""
     return len(history_of(run_dir))
 
 
@@ -153,17 +212,18 @@ def finished_run(run_dir: Path, command: str) -> bool:
     return extra.get("val", {}).get("epoch") == epochs and extra.get("train", {}).get("epochs") == epochs
 
 
-def published(run: QueuedRun, command: str, zoo_dir: Path) -> bool:
-    """Whether the zoo holds this run, trained with `command`'s schedule (not an older zoo model)."""
-    d = store.checkpoint_dir(run.variant, zoo_dir, run.seed)
-    if d is None:
+def committed_as(folder: Path, command: str, seed: int, warm: bool) -> bool:
+    """Whether `folder` holds a checkpoint trained with `command`'s schedule and seed, started `--init-from` a
+    source when `warm` (a fine-tune) and from scratch otherwise: not an older zoo model of the same variant."""
+    if folder_checkpoint(folder) is None:
         return False
     try:
-        train = read_checkpoint_meta(d / "model.json").extra.get("train", {})
-    except (OSError, ValueError):
+        train = read_checkpoint_meta(folder / "model.json").extra.get("train", {})
+    except (LiraFusionError, OSError, ValueError):
         return False
-    return (train.get("epochs") == int(_flag(command, "--epochs")) and train.get("seed") == run.seed
-            and train.get("schedule") == "step" and train.get("paste_epochs") == int(_flag(command, "--paste-epochs")))
+    return (train.get("epochs") == int(_flag(command, "--epochs")) and train.get("seed") == seed
+            and train.get("schedule") == "step" and train.get("paste_epochs") == int(_flag(command, "--paste-epochs"))
+            and (train.get("init_from") is not None) == warm)
 
 
 def _flag(command: str, flag: str) -> str:
@@ -171,113 +231,26 @@ def _flag(command: str, flag: str) -> str:
     return words[words.index(flag) + 1]
 
 
-# ----- the study ----------------------------------------------------------------------------------
-
-
-@dataclass
-class Study:
-    """The convergence study's state, read from its run folders and written to `study_file`."""
-
-    runs: list[QueuedRun]
-    runs_dir: Path
-    study_file: Path
-    rule: StudyRule
-
-    def curves(self) -> dict[str, list[ValidationResult]]:
-        return {r.variant.name: history_of(self.runs_dir / r.name) for r in self.runs}
-
-    @staticmethod
-    def nds(history: list[ValidationResult]) -> list[float]:
-        """A run's val NDS per epoch (an undefined one counts as 0)."""
-        return [h.nd_score or 0.0 for h in history]
-
-    def decided(self) -> int | None:
-        return schedule.study_body_epochs(self.study_file)
-
-    def decide(self) -> int | None:
-        """The study's length once every run is flat (or at the cap), else None."""
-        flats = []
-        for hist in self.curves().values():
-            nds = self.nds(hist)
-            flat = self.rule.flat_epoch(nds)
-            if flat is None and len(nds) >= self.rule.max_epochs:
-                flat = self.rule.max_epochs
-            if flat is None:
-                return None
-            flats.append(flat)
-        return max(flats) if flats else None
-
-    def write(self, body_epochs: int | None) -> None:
-        """The study file: every run's curve, its flat epoch and (once decided) the length picked."""
-        runs = {}
-        for name, hist in self.curves().items():
-            nds = self.nds(hist)
-            runs[name] = {"epochs": [h.epoch for h in hist], "NDS": nds, "mAP": [h.mean_ap or 0.0 for h in hist],
-                          "flat_epoch": self.rule.flat_epoch(nds), "threads": sorted({h.threads for h in hist if h.threads})}
-        out = {"rule": dataclasses.asdict(self.rule), "final_epochs": schedule.FINAL_EPOCHS,
-               "schedule": schedule.zoo_schedule(variants.CENTER, None), "runs": runs, "body_epochs": body_epochs,
-               "written": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}"}
-        if body_epochs is not None:
-            out["zoo_schedule"] = schedule.zoo_schedule(variants.CENTER, body_epochs)
-        atomic_write_json(self.study_file, out, indent=2)
-
-    def kept_dir(self, run: QueuedRun) -> Path:
-        return self.study_file.parent / run.variant.name
-
-    def committed_epochs(self, run: QueuedRun) -> int:
-        """Epochs of a study run's curve kept beside the study file (committed), 0 without one."""
-        path = self.kept_dir(run) / HISTORY_FILE
-        return len(read_history(path)) if path.exists() else 0
-
-    def keep(self, run: QueuedRun) -> list[Path]:
-        """Copy a study run's curve and log beside the study file (committed; the run folder is not); the
-        paths written."""
-        src, dst = self.runs_dir / run.name, self.kept_dir(run)
-        dst.mkdir(parents=True, exist_ok=True)
-        written = []
-        for f in (HISTORY_FILE, RUN_LOG, RUN_CONFIG):
-            if (src / f).exists():
-                shutil.copyfile(src / f, dst / f)
-                written.append(dst / f)
-        return written
-
-
-def snapshot(study_dir: Path) -> int:
-    """Keep a study run's state after its last validated epoch (EPOCH_STATE), once; that epoch."""
-    epochs = trained_epochs(study_dir)
-    kept = study_dir / EPOCH_STATE.format(epochs)
-    if epochs and not kept.exists():
-        state = study_dir / STATE_FILE
-        saved = int(load_state(state)["epoch"])
-        if saved != epochs:  # killed while validating: its resume validates first, the next call keeps it
-            log.info("queue: %s is of epoch %d, validated %d; not kept yet", state, saved, epochs)
-            return epochs
-        tmp = kept.with_suffix(".tmp")
-        shutil.copyfile(state, tmp)
-        tmp.rename(kept)
-    return epochs
-
-
-def fork(study_dir: Path, run_dir: Path, epoch: int) -> None:
-    """Start a zoo run folder from a study run's state after `epoch`: its state, its history and log up to
-    that epoch. The zoo run then resumes there with the zoo's schedule."""
-    state = study_dir / EPOCH_STATE.format(epoch)
-    if not state.exists():
-        raise FileNotFoundError(f"{state}: the study run's state after epoch {epoch} is missing; cannot fork")
-    tmp = run_dir.with_name(run_dir.name + ".fork")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    shutil.copyfile(state, tmp / STATE_FILE)
-    write_history(tmp / HISTORY_FILE, [h for h in history_of(study_dir) if h.epoch is not None and h.epoch <= epoch])
-    lines, marker = [], f"validation epoch {epoch}:"
-    for line in (study_dir / RUN_LOG).read_text().splitlines(keepends=True):
-        lines.append(line)
-        if marker in line:
-            break
-    atomic_write_json(tmp / FORK_MARKER, {"study_run": str(study_dir), "epoch": epoch})
-    (tmp / RUN_LOG).write_text("".join(lines) + f"{datetime.now(UTC):%Y-%m-%d %H:%M:%S} forked from "
-                               f"{study_dir} after epoch {epoch} (the convergence study's length)\n")
-    tmp.rename(run_dir)
+def set_flags(command: str, flags: tuple[str, ...] | list[str]) -> str:
+    """`command` with each `--flag [value]` of `flags` set: a flag it has gets the new value (or, given none,
+    stays as it is), one it lacks is added before --out."""
+    words = shlex.split(command)
+    out_at = words.index("--out") if "--out" in words else len(words)
+    head, tail = words[:out_at], words[out_at:]
+    i = 0
+    while i < len(flags):
+        flag = flags[i]
+        value = flags[i + 1] if i + 1 < len(flags) and not flags[i + 1].startswith("--") else None
+        i += 2 if value is not None else 1
+        if flag in head:
+            at = head.index(flag)
+            if value is not None and at + 1 < len(head) and not head[at + 1].startswith("--"):
+                head[at + 1] = value
+            elif value is not None:
+                head.insert(at + 1, value)
+        else:
+            head += [flag] if value is None else [flag, value]
+    return shlex.join(head + tail)
 
 
 # ----- running ------------------------------------------------------------------------------------
@@ -417,64 +390,100 @@ class Queue:
     runs: list[QueuedRun]
     runs_dir: Path = RUNS_DIR
     zoo_dir: Path = store.ZOO_DIR
-    study_file: Path = schedule.STUDY_FILE
-    rule: StudyRule = StudyRule()
+    pilot_dir: Path = PILOT_DIR
+    convergence_dir: Path = CONVERGENCE_DIR
     preset: str = store.ZOO_PRESET
     parallel: int = 2
     threads: int = 1
     workers: int = 1
     commit: bool = False
-    curves_png: Path | None = None
     extra_args: str = ""  # appended to every `main.py train` (another --dataroot, splits, batch size)
 
     def __post_init__(self) -> None:
-        self.study = Study([r for r in self.runs if r.study], self.runs_dir, self.study_file, self.rule)
-        self.failed: set[str] = set()
+        self.failed: dict[str, str] = {}  # run name -> why
         self._figures: dict[variants.Variant, costs.StepCost | None] = {}  # `_figure`, once per queue
         self._own_figures: dict[variants.Variant, costs.StepCost | None] = {}
 
-    # What each run does next: a command, or None (done, or waiting).
+    # ----- where a protocol run lives -----
+
+    def committed_dir(self, run: ProtocolRun) -> Path:
+        """Where a protocol run lands: the zoo's seed folder of a fine-tune, lo-pretrain[/seed<k>] of a pretrain."""
+        if run.stage is Stage.PRETRAIN:
+            d = Path(self.zoo_dir) / schedule.PRETRAIN_NAME
+            return d if run.seed == 0 else d / f"{store.SEED_PREFIX}{run.seed}"
+        return store.seed_folder(run.variant, self.zoo_dir, run.seed)
+
+    def protocol_command(self, run: ProtocolRun) -> str:
+        """A protocol run's `main.py train` as this queue runs it, `--init-from` its source's run folder."""
+        cmd = run.command(self.preset)
+        if run.stage is Stage.PRETRAIN and run.seed == 0:  # the pilot's evidence for PRETRAIN_EPOCHS: every epoch
+            cmd = set_flags(cmd, ("--val-every", "1"))
+        if run.source is not None:
+            cmd = set_flags(cmd, ("--init-from", f"{self._runs_arg}/{run.source.name}"))
+        return self._here(cmd, run.name)
+
+    def landed(self, run: QueuedRun) -> bool:
+        """Whether the run is committed (published, for a fine-tune) with the protocol's schedule."""
+        if run.pilot is not None:
+            record = Path(self.pilot_dir) / run.pilot.name / PILOT_RECORD
+            try:
+                return record.exists() and read_json(record, "pilot record") == run.pilot.record(run.protocol)
+            except LiraFusionError:
+                return False
+        return self._protocol_landed(run.protocol)
+
+    def _protocol_landed(self, run: ProtocolRun) -> bool:
+        return committed_as(self.committed_dir(run), self.protocol_command(run), run.seed, run.source is not None)
+
+    def source_weights(self, source: ProtocolRun) -> str | None:
+        """What a run starting from `source` passes to --init-from: the source's finished run folder, else its
+        committed checkpoint (a new machine); None while it has neither."""
+        cmd = self.protocol_command(source)
+        if finished_run(self._out_dir(cmd), cmd):
+            return _flag(cmd, "--out")
+        if self._protocol_landed(source):
+            return self._repo_arg(self.committed_dir(source))
+        return None
+
+    # What each run does next: a command, or None (landed).
     def next_command(self, run: QueuedRun) -> str | None:
-        body = self.study.decided()
-        target = None
-        if body is not None:
-            target = self._here(schedule.train_command(run.variant, self.preset, run.seed, body_epochs=body))
-            if published(run, target, self.zoo_dir):
-                return None  # also a study run whose folders are gone (another machine): nothing to redo
-        if run.study:
-            study_dir = self.runs_dir / run.name
-            done = trained_epochs(study_dir)
-            committed = self.study.committed_epochs(run)
-            if done < committed:
-                raise RunFolderError(f"{study_dir}: {done} epochs, but the committed study "
-                                     f"({self.study.kept_dir(run)}) has {committed}; restore the run folder, or "
-                                     f"remove {self.study.kept_dir(run)} and {self.study_file} to study afresh")
-            forked = self._forked(run)
-            if body is None and done < self.rule.max_epochs or body is not None and done < body and not forked:
-                return self.study_command(run, done + 1)  # one more epoch of the study
-            if body is None:
-                return None  # at the cap: waits for the other study runs
-        return target  # None: zoo runs wait for the study's length
+        if self.landed(run):
+            return None
+        return self.command(run)
 
-    def _forked(self, run: QueuedRun) -> bool:
-        """Whether a study run's zoo folder exists as its fork; another folder in that place is an error."""
-        d = self.runs_dir / schedule.run_name(run.variant, 0)
-        if not d.exists():
-            return False
-        if not (d / FORK_MARKER).exists():
-            raise RunFolderError(f"{d}: a run folder that is not the convergence study's fork sits where the study "
-                                 f"forks {run.variant.name}'s seed 0; move it away")
-        return True
+    def command(self, run: QueuedRun) -> str:
+        """The run's `main.py train`: its protocol run's, with a pilot's flags; `--init-from` where the source's
+        weights are now (its run folder until it has finished)."""
+        cmd = self.protocol_command(run.protocol)
+        if run.source is not None:
+            where = self.source_weights(run.source)
+            if where is not None:
+                cmd = set_flags(cmd, ("--init-from", where))
+        if run.pilot is not None:
+            cmd = set_flags(cmd, run.pilot.flags)
+            cmd = self._here(cmd.rpartition(" --out ")[0] + " --out x", run.folder, workers=False)
+        return cmd
 
-    def study_command(self, run: QueuedRun, epochs: int) -> str:
-        """A study run trained to `epochs`: the zoo's open-ended schedule (constant lr, paste throughout)."""
-        flags = f"{schedule.zoo_schedule(run.variant.head, None, 0)} --epochs {epochs}"
-        return self._here(schedule.variant_command(run.variant, self.preset, flags, run.name))
+    def waits_on(self, run: QueuedRun) -> tuple[str | None, str | None]:
+        """(the source it waits for, why it cannot start at all): (None, None) when it can start now."""
+        src = run.source
+        if src is None or (run.pilot is not None and "--init-from" in run.pilot.flags):
+            return None, None
+        if self.source_weights(src) is not None:
+            return None, None
+        if src.name in self.failed:
+            return src.name, f"its source {src.name} failed ({self.failed[src.name]})"
+        if not any(r.pilot is None and r.protocol == src for r in self.runs):
+            return src.name, (f"its source {src.name} is not in this queue and has neither a finished run folder "
+                              f"({store.display_path(self._out_dir(self.protocol_command(src)))}) nor a committed "
+                              f"checkpoint ({store.display_path(self.committed_dir(src))})")
+        return src.name, None
 
-    def _here(self, command: str) -> str:
+    def _here(self, command: str, folder: str, workers: bool = True) -> str:
         """A zoo command as this queue runs it: its workers and extra flags, into its runs folder."""
-        head, _, out = command.rpartition(" --out ")
-        return f"{head} --workers {self.workers}{self._extra} --out {self._runs_arg}/{Path(out).name}"
+        head, _, _ = command.rpartition(" --out ")
+        more = f" --workers {self.workers}{self._extra}" if workers else ""
+        return f"{head}{more} --out {self._runs_arg}/{folder}"
 
     @property
     def _extra(self) -> str:
@@ -482,105 +491,98 @@ class Queue:
 
     @property
     def _runs_arg(self) -> str:
-        """runs_dir as the commands spell it: relative to the repository when inside it."""
+        return self._repo_arg(self.runs_dir)
+
+    @staticmethod
+    def _repo_arg(path: Path) -> str:
+        """A path as the commands spell it: relative to the repository when inside it."""
         try:
-            return str(Path(self.runs_dir).resolve().relative_to(REPO))
+            return str(Path(path).resolve().relative_to(REPO))
         except ValueError:
-            return str(Path(self.runs_dir).resolve())
+            return str(Path(path).resolve())
 
     def _out_dir(self, command: str) -> Path:
-        return self.runs_dir / Path(_flag(command, "--out")).name
+        out = Path(_flag(command, "--out"))
+        return out if out.is_absolute() else REPO / out
+
+    # ----- landing a finished run -----
 
     def finish(self, job: Job) -> None:
-        """After a run's process ended: keep a study epoch, decide the study, or publish a zoo run."""
+        """After a run's process ended: land it, or fail it saying why."""
         run, code = job.run, job.process.returncode
         if code != 0:
-            log.error("queue: %s failed (exit %d); see %s. It is skipped until the queue is started again",
-                      run.name, code, job.out)
-            self.failed.add(run.name)
+            self._fail(run, f"exit {code}; see {store.display_path(job.out)}")
             return
-        out_dir = self._out_dir(job.command)
-        if run.study and out_dir.name == run.name:
-            epochs = snapshot(out_dir)
-            if epochs < int(_flag(job.command, "--epochs")):  # ended well without its epoch: never loop on it
-                log.error("queue: %s exited 0 at %d validated epochs, short of %s; see %s. Skipped until the "
-                          "queue is started again", run.name, epochs, _flag(job.command, "--epochs"), job.out)
-                self.failed.add(run.name)
+        self.land(run, job.command)
+
+    def land(self, run: QueuedRun, command: str) -> None:
+        """Commit a finished run's files where they belong (module docstring); a run that is not finished fails."""
+        out_dir = self._out_dir(command)
+        if run.pilot is not None:
+            history = history_of(out_dir)
+            if not history:
+                self._fail(run, f"exited 0 without a validation in {store.display_path(out_dir)}")
                 return
-            kept = self.study.keep(run)
-            body = self.study.decided() or self.study.decide()  # once picked, the length stays
-            self.study.write(body)
-            written = [*kept, self.study_file]
-            if self.curves_png is not None:
-                written += self._plot()
-            log.info("queue: study %s at epoch %d (NDS %s)%s", run.variant.name, epochs,
-                     history_of(out_dir)[-1].nd_score,
-                     f"; the study picked {body} epochs" if body else "")
-            if self.commit:
-                git_commit(written, f"convergence study: {run.variant.name} epoch {epochs}"
-                           + (f"; the zoo schedule is {body} + {schedule.FINAL_EPOCHS} epochs" if body else ""))
-            return
-        if finished_run(out_dir, job.command):
-            dst = store.publish(out_dir, run.variant.name, self.zoo_dir, run.seed)
-            log.info("queue: %s published to %s", run.name, dst)
-            if self.commit:
-                val = history_of(out_dir)[-1]
-                git_commit([dst], f"zoo: {run.variant.name} seed {run.seed} trained ({self.study.decided()}"
-                           f" + {schedule.FINAL_EPOCHS} epochs): val NDS {val.nd_score} mAP {val.mean_ap}")
+            written = self._land_pilot(run, out_dir, history)
+            val = history[-1]
+            message = f"pilot {run.pilot.name}: {run.variant.name} seed {run.seed} {' '.join(run.pilot.flags)}".rstrip()
+        elif finished_run(out_dir, command):
+            p = run.protocol
+            dst = store.publish(out_dir, p.variant.name, self.zoo_dir, p.seed,
+                                folder=self.committed_dir(p) if p.stage is Stage.PRETRAIN else None)
+            written, val = [dst], history_of(out_dir)[-1]
+            what = (f"lo pretrain seed {p.seed} ({p.epochs} epochs)" if p.stage is Stage.PRETRAIN else
+                    f"{p.variant.name} seed {p.seed} fine-tuned from {p.source.name} ({p.epochs} epochs)")
+            message = f"zoo: {what}"
         else:
-            log.error("queue: %s exited 0 without a finished checkpoint of its schedule in %s; see %s. Skipped "
-                      "until the queue is started again", run.name, out_dir, job.out)
-            self.failed.add(run.name)
+            self._fail(run, f"exited 0 without a finished checkpoint of its schedule in {store.display_path(out_dir)}")
+            return
+        log.info("queue: %s landed in %s", run.name, ", ".join(store.display_path(p) for p in written))
+        if self.commit:
+            git_commit(written, f"{message}: val NDS {val.nd_score} mAP {val.mean_ap}")
 
-    def _plot(self) -> list[Path]:
-        dirs = [str(self.runs_dir / r.name) for r in self.study.runs if (self.runs_dir / r.name / RUN_LOG).exists()]
-        script = REPO / "benchmarks" / "training_curves.py"
-        done = subprocess.run([sys.executable, str(script), *dirs, "--study", str(self.study_file),
-                               "--png", str(self.curves_png)], cwd=REPO,
-                              capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            log.warning("queue: the curves were not drawn: %s", done.stderr.strip()[-500:])
-            return []
-        return [self.curves_png]
+    def _land_pilot(self, run: QueuedRun, out_dir: Path, history: list[ValidationResult]) -> list[Path]:
+        dst = Path(self.pilot_dir) / run.pilot.name
+        dst.mkdir(parents=True, exist_ok=True)
+        written = []
+        if (out_dir / RUN_CONFIG).exists():
+            atomic_write_bytes(dst / RUN_CONFIG, (out_dir / RUN_CONFIG).read_bytes())
+            written.append(dst / RUN_CONFIG)
+        history[-1].write(dst / VAL_METRICS_FILE)
+        atomic_write_bytes(dst / HISTORY_FILE, (out_dir / HISTORY_FILE).read_bytes())
+        written += [dst / VAL_METRICS_FILE, dst / HISTORY_FILE]
+        if (out_dir / RUN_LOG).exists():
+            data = (out_dir / RUN_LOG).read_bytes()
+            big = len(data) > LOG_GZIP_BYTES
+            name = RUN_LOG + ".gz" if big else RUN_LOG
+            atomic_write_bytes(dst / name, gzip.compress(data, mtime=0) if big else data)
+            (dst / (RUN_LOG if big else RUN_LOG + ".gz")).unlink(missing_ok=True)
+            written.append(dst / name)
+        atomic_write_json(dst / PILOT_RECORD, run.pilot.record(run.protocol), indent=2)
+        return [*written, dst / PILOT_RECORD]
 
-    def prepare(self, run: QueuedRun) -> None:
-        """Before a study run's next step: keep its last epoch's state (a run trained by another queue, or
-        by hand, has none yet), and once the study picked its length, fork the zoo run from it."""
-        if run.study and (self.runs_dir / run.name / STATE_FILE).exists():
-            snapshot(self.runs_dir / run.name)
-        body = self.study.decided()
-        if run.study and body is not None:
-            run_dir = self.runs_dir / schedule.run_name(run.variant, 0)
-            if not run_dir.exists() and trained_epochs(self.runs_dir / run.name) >= body:
-                fork(self.runs_dir / run.name, run_dir, body)
+    # ----- running -----
 
     def run(self) -> int:
-        """Run until every run is done or waits on a failed one; 0 when everything finished, 1 otherwise.
+        """Run until every run has landed or failed; 0 when everything landed, 1 otherwise.
 
-        One run's trouble (a bad folder, a failed publish) fails that run, logged, and the queue goes on."""
+        One run's trouble (a bad folder, a failed publish, a failed source) fails that run and its dependants,
+        logged, and the queue goes on with the others."""
         jobs: list[Job] = []
         try:
             while True:
-                if not any(j.run.study for j in jobs):
-                    self._decide()  # also after study epochs no queue saw end (a queue stopped before its runs)
                 busy = {j.run.name for j in jobs}
                 for run in self.runs:
                     if len(jobs) >= self.parallel:
                         break
                     if run.name in busy or run.name in self.failed:
                         continue
+                    cmd = self._startable(run)
+                    if cmd is None:
+                        continue
                     lock = run_lock(self.runs_dir, run.name)
                     if lock is None:
                         continue  # trained elsewhere right now
-                    cmd = None
-                    try:
-                        self.prepare(run)
-                        cmd = self.next_command(run)
-                    except Exception as e:  # noqa: BLE001 - one run's trouble must not stop the others
-                        self._fail(run, e)
-                    if cmd is None:
-                        os.close(lock)
-                        continue
                     jobs.append(_spawn(run, cmd, self.runs_dir, self.threads, lock))
                     busy.add(run.name)
                 if not jobs and not self._held_elsewhere():
@@ -594,7 +596,7 @@ class Queue:
                     try:
                         self.finish(job)
                     except Exception as e:  # noqa: BLE001 - e.g. a publish refused: that run fails, logged
-                        self._fail(job.run, e)
+                        self._fail(job.run, f"{type(e).__name__}: {e}")
                     finally:
                         os.close(job.lock)
         except KeyboardInterrupt:
@@ -614,36 +616,45 @@ class Queue:
             log.warning("queue: stopped with %d failed (%s) and %d waiting (%s)", len(self.failed),
                         ", ".join(sorted(self.failed)), len(waiting), ", ".join(waiting[:6]))
             return 1
-        log.info("queue: every run is done")
+        log.info("queue: every run has landed")
         return 0
 
-    def _fail(self, run: QueuedRun, error: Exception) -> None:
-        log.error("queue: %s: %s: %s. It is skipped until the queue is started again", run.name,
-                  type(error).__name__, error)
-        self.failed.add(run.name)
+    def _startable(self, run: QueuedRun) -> str | None:
+        """The command to start `run` with now; None when it has landed, waits on its source, or failed (then
+        recorded). A run already finished in its folder (a queue stopped before landing it) lands here."""
+        try:
+            if self.landed(run):
+                return None
+            source, why = self.waits_on(run)
+            if why is not None:
+                self._fail(run, why)
+                return None
+            if source is not None:
+                return None
+            cmd = self.command(run)
+            if run.pilot is None and finished_run(self._out_dir(cmd), cmd):
+                self.land(run, cmd)
+                return None
+            return cmd
+        except Exception as e:  # noqa: BLE001 - one run's trouble must not stop the others
+            self._fail(run, f"{type(e).__name__}: {e}")
+            return None
 
-    def _decide(self) -> None:
-        """Write the study's length once its runs' curves are flat (no-op while undecided or decided)."""
-        if self.study.runs and self.study.decided() is None:
-            body = self.study.decide()
-            if body is not None:
-                self.study.write(body)
-                log.info("queue: the convergence study picked %d epochs", body)
-                if self.commit:
-                    git_commit([self.study_file], f"convergence study: the zoo schedule is {body} + "
-                               f"{schedule.FINAL_EPOCHS} epochs")
+    def _fail(self, run: QueuedRun, why: str) -> None:
+        why = (why.splitlines() or ["failed"])[0]
+        log.error("queue: %s failed: %s. It is skipped until the queue is started again", run.name, why)
+        self.failed[run.name] = why
 
     def _done(self, run: QueuedRun) -> bool:
-        """Published at the study's schedule (a run waiting for an undecided study is not done)."""
         try:
-            return self.study.decided() is not None and self.next_command(run) is None
+            return self.landed(run)
         except (LiraFusionError, OSError, ValueError):
             return False
 
     def _held_elsewhere(self) -> bool:
         """Whether a run this queue could still do is locked by another process (then wait for it)."""
         for run in self.runs:
-            if run.name in self.failed:
+            if run.name in self.failed or self._done(run):
                 continue
             lock = run_lock(self.runs_dir, run.name)
             if lock is None:
@@ -660,55 +671,40 @@ class Queue:
             return self._run_status(run)
         except (LiraFusionError, OSError, ValueError) as e:
             problem = (str(e).splitlines() or [type(e).__name__])[0]
-            try:
-                measured = self._measured(run, None)
-                committed = self.study.committed_epochs(run) if run.study else 0
-                done = trained_epochs(self.runs_dir / run.name) if committed else 0
-            except (LiraFusionError, OSError, ValueError):
-                measured, committed, done = None, 0, 0
-            if isinstance(e, RunFolderError) and committed > done:  # a fresh clone: the study's folder is elsewhere
-                return RunStatus(run.name, f"study: {committed} epochs committed, {done} here", measured, None,
-                                 problem=f"restore {store.display_path(self.runs_dir / run.name)} to go on (the queue "
-                                         "never restarts a committed study)")
             log.warning("queue: %s: %s", run.name, problem)
-            return RunStatus(run.name, "cannot tell", measured, None, problem=problem)
+            return RunStatus(run.name, "cannot tell", None, None, problem=problem)
 
     def _run_status(self, run: QueuedRun) -> RunStatus:
-        body = self.study.decided()
-        cmd = self.next_command(run)
-        measured = self._measured(run, cmd)
+        cmd = self.command(run)
+        landed = self.landed(run)
+        measured = self._measured(run, cmd, landed)
+        if landed:
+            return RunStatus(run.name, "committed" if run.pilot or run.stage is Stage.PRETRAIN else "published",
+                             measured, 0.0)
         figure = self._figure(run.variant)
-
-        def left(epochs: int, validations: int, bound: bool = False, where: str = "") -> RunStatus:
-            est = figure.core_minutes(epochs, validations) if figure is not None else None
-            return RunStatus(run.name, where, measured, est, bound, figure)
-
-        if run.study and (body is None or cmd is not None and self._out_dir(cmd).name == run.name):
-            hist = history_of(self.runs_dir / run.name)
-            where = f"study: {len(hist)} epochs" + (f", NDS {hist[-1].nd_score:.4f}" if hist else "")
-            if body is None:  # open-ended: to the cap at most, then the zoo run's last epoch
-                rest = self.rule.max_epochs - len(hist)
-                return left(rest + schedule.FINAL_EPOCHS, rest + 1, bound=True, where=where)
-            return left(body - len(hist) + schedule.FINAL_EPOCHS, body - len(hist) + 1, where=where)
-        if cmd is None and body is None:  # its length is the study's: at most the cap, validated once
-            return left(self.rule.max_epochs + schedule.FINAL_EPOCHS, 1, bound=True,
-                        where="waits for the convergence study")
-        if cmd is None:
-            return RunStatus(run.name, "published", measured, 0.0)
         total, every = int(_flag(cmd, "--epochs")), int(_flag(cmd, "--val-every"))
         done = measured.epochs_done if measured is not None and self._out_dir(cmd).exists() else 0
+        done = min(done, total)
         vals = sum(1 for e in range(done + 1, total + 1) if e % every == 0 or e == total)
-        return left(total - done, vals, where=f"{done} of {total} epochs" if done else "not started")
+        where = f"{done} of {total} epochs" if done else "not started"
+        source, why = self.waits_on(run)
+        if why is not None:
+            where = f"cannot start: {why}"
+        elif source is not None:
+            where += f", after {source}"
+        est = None
+        if figure is not None:
+            est = figure.core_minutes(total - done, vals)
+            if "--max-steps" in cmd:  # a pilot cut short: at most that many steps, one validation
+                steps = int(_flag(cmd, "--max-steps"))
+                est = min(est, (steps * figure.core_s_per_step + figure.core_s_per_validation) / 60)
+        return RunStatus(run.name, where, measured, est, figure=figure)
 
-    def _measured(self, run: QueuedRun, cmd: str | None) -> costs.MeasuredLog | None:
-        """The run's own training log: its run folder's, else (published, or a fresh clone) the committed one."""
-        folders = [self._out_dir(cmd)] if cmd is not None else []
-        folders += [self.runs_dir / run.name]
-        if run.study:
-            folders.append(self.study.kept_dir(run))
-        committed = store.checkpoint_dir(run.variant, self.zoo_dir, run.seed)
-        if committed is not None and cmd is None and self.study.decided() is not None:  # published by this queue
-            folders.append(committed)
+    def _measured(self, run: QueuedRun, cmd: str, landed: bool) -> costs.MeasuredLog | None:
+        """The run's own training log: its run folder's, else (landed, or a fresh clone) the committed one."""
+        folders = [self._out_dir(cmd)]
+        if landed:
+            folders.append(Path(self.pilot_dir) / run.pilot.name if run.pilot else self.committed_dir(run.protocol))
         for d in folders:
             if (d / RUN_LOG).exists():
                 return costs.measure_run(d, _locks(self.runs_dir))
@@ -733,13 +729,19 @@ class Queue:
     def _own_figure(self, variant: variants.Variant) -> costs.StepCost | None:
         if variant in self._own_figures:
             return self._own_figures[variant]
+        names = {variant.name, f"study-{variant.name}"}  # the convergence study's run folders were study-<v>
+        prefixes = (f"{variant.name}-{store.SEED_PREFIX}",)
+        if variant.name == "lo":
+            names.add(schedule.PRETRAIN_NAME)
+            prefixes += (f"{schedule.PRETRAIN_NAME}-{store.SEED_PREFIX}",)
         folders = []
         if Path(self.runs_dir).is_dir():
-            folders += sorted(d for d in Path(self.runs_dir).iterdir() if d.is_dir() and (
-                d.name in (variant.name, f"{STUDY_PREFIX}{variant.name}")
-                or d.name.startswith(f"{variant.name}-{store.SEED_PREFIX}")))
-        folders.append(self.study_file.parent / variant.name)
+            folders += sorted(d for d in Path(self.runs_dir).iterdir()
+                              if d.is_dir() and (d.name in names or d.name.startswith(prefixes)))
+        folders.append(Path(self.convergence_dir) / variant.name)
         folders += list(store.seed_dirs(variant, self.zoo_dir).values())
+        if variant.name == "lo":
+            folders.append(Path(self.zoo_dir) / schedule.PRETRAIN_NAME)
         # A log that does not name its device (the first zoo's: another machine, bf16) is no figure for here.
         found = [c for d in folders if (d / RUN_LOG).exists()
                  and (m := costs.measure_run(d, _locks(self.runs_dir))) is not None and (c := costs.step_cost(m))
@@ -749,26 +751,26 @@ class Queue:
         return self._own_figures[variant]
 
     def status(self) -> list[str]:
-        """One line a run: where it stands and its core-minutes, measured and estimated; then the total left
-        and where each estimate's figure comes from (for `main.py queue --status`)."""
-        lines, total, bound, unknown, figures = [], 0.0, False, [], {}
+        """One line a run: where it stands and its core-minutes, measured and estimated; then the total left,
+        whether it fits the campaign's budget, and where each estimate's figure comes from (`queue --status`)."""
+        lines, total, unknown, figures = [], 0.0, [], {}
         for run in self.runs:
             st = self.run_status(run)
             lines.append(st.line())
-            if st.left is None and st.where != "published":
+            if st.left is None:
                 unknown.append(run.name)
             elif st.left:
                 total += st.left
-                bound |= st.upper_bound
             if st.figure is not None and st.left:
                 figures[run.variant.name] = st.figure
-        le = "≤ " if bound else ""
-        lines.append(f"total left: est. {le}{total:.0f} core-min ({le}{total / 60:.1f} core-hours) over "
+        lines.append(f"total left: est. {total:.0f} core-min ({total / 60:.1f} core-hours) over "
                      f"{len(self.runs) - len(unknown)} runs" + (
                          f"; not estimated: {', '.join(unknown)}" if unknown else ""))
-        if bound:
-            lines.append(f"  (≤: runs waiting for the convergence study are estimated at its cap, "
-                         f"{self.rule.max_epochs} + {schedule.FINAL_EPOCHS} epochs)")
+        hours = total / 60
+        verdict = (f"fits: {BUDGET_CORE_HOURS - hours:.1f} core-hours to spare" if hours <= BUDGET_CORE_HOURS
+                   else f"does not fit: {hours - BUDGET_CORE_HOURS:.1f} core-hours over")
+        lines.append(f"budget {BUDGET_CORE_HOURS:g} core-hours: {verdict}"
+                     + (" (without the runs not estimated)" if unknown else ""))
         by_figure: dict[str, list[str]] = {}
         for name, f in figures.items():
             by_figure.setdefault(f.describe(), []).append(name)
@@ -788,7 +790,6 @@ class RunStatus:
     where: str
     measured: costs.MeasuredLog | None  # its own training log, measured
     left: float | None  # estimated core-minutes still to spend; None: not estimated
-    upper_bound: bool = False  # estimated to the convergence study's cap (its length is not picked yet)
     figure: costs.StepCost | None = None  # what the estimate is made of
     problem: str | None = None  # why where it stands cannot be told
 
@@ -798,11 +799,10 @@ class RunStatus:
         if self.left is None:
             cost.append("est. - left" + (" (no measured run to go by)" if self.problem is None else ""))
         elif self.left:
-            cost.append(f"est. {'≤ ' if self.upper_bound else ''}{self.left:.0f} core-min left")
+            cost.append(f"est. {self.left:.0f} core-min left")
         where = self.where if self.problem is None else f"{self.where}: {self.problem}"
         return f"{self.name:<28} {where:<36} {'; '.join(cost)}"
 
 
 def load_queue(path: Path = QUEUE_FILE, **kwargs) -> Queue:
     return Queue(read_queue(path), **kwargs)
-

@@ -222,10 +222,11 @@ def default_checkpoint(zoo: Path = ZOO_DIR, with_radar: bool = True) -> Path:
 # ----- publishing a run -----
 
 
-def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR, seed: int = 0) -> Path:
+def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR, seed: int = 0, folder: Path | None = None) -> Path:
     """Copy a finished run's checkpoint, log, config and final validation metrics into the zoo: the variant's
-    folder for seed 0, its `seed<k>/` subfolder for another seed (`checkpoint_dir`). Refused: a run that is not
-    the variant (`variant_of`), or not of the zoo's preset (`zoo_preset`)."""
+    folder for seed 0, its `seed<k>/` subfolder for another seed (`checkpoint_dir`), or `folder` (the queue's
+    lo pretrain: a run the app never toggles, kept so a new machine can fine-tune from it). Refused: a run that
+    is not the variant (`variant_of`), or not of the zoo's preset (`zoo_preset`)."""
     run_dir = Path(run_dir)
     variant = variant_named(name)  # a known name, else a clear error
     weights, meta = checkpoint_paths(run_dir)
@@ -252,7 +253,7 @@ def publish(run_dir: str | Path, name: str, zoo: Path = ZOO_DIR, seed: int = 0) 
     trained_seed = checkpoint_meta.extra.get("train", {}).get("seed")
     if trained_seed is not None and trained_seed != seed:
         raise ValueError(f"{meta}: the run was trained with seed {trained_seed}, not {seed}")
-    out = seed_folder(variant, zoo, seed)
+    out = seed_folder(variant, zoo, seed) if folder is None else Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     for p in (weights, meta, run_dir / RUN_LOG, run_dir / RUN_CONFIG):
         if p.exists():  # atomic copies: an interrupted publish leaves the old variant readable

@@ -22,6 +22,8 @@ from lirafusion.classes import CLASSES, CLASSES_7
 from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind, preset
 
 CS, CC = GateMode.CHANNEL_SPECIFIC, GateMode.CHANNEL_CONSTANT
+# The largest training seed (`main.py train --seed`, the queue's lines): numpy, torch and the data order all take it.
+MAX_SEED = 2**31 - 1
 CENTER, TRANS = HeadKind.CENTER, HeadKind.TRANS
 
 
