@@ -57,8 +57,14 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.results is not None and not args.results.is_file():
-        raise BadInput(f"--results {args.results}: {'a folder, not' if args.results.is_dir() else 'no such'} file")
+    if args.results is not None:  # a regular file within its cap (a FIFO or /dev/zero is refused unread)
+        from lirafusion.errors import DataFileError
+        from lirafusion.files import RESULTS_CAP, check_input
+
+        try:
+            check_input(args.results, "--results file", RESULTS_CAP)
+        except DataFileError as e:
+            raise BadInput(str(e)) from None
     if args.output:  # before the (long) evaluation
         check_output_file(args.output, "--output", tuple(p for p in (args.results, args.checkpoint) if p))
     try:

@@ -65,7 +65,7 @@ from lirafusion.errors import DataFileError, DatasetError, LiraFusionError, RunF
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import evaluate
 from lirafusion.eval.validation import ValidationResult, read_history, write_history
-from lirafusion.files import atomic_write_bytes, atomic_write_json, read_json
+from lirafusion.files import STATE_CAP, atomic_write_bytes, atomic_write_json, check_input, read_json
 from lirafusion.model.checkpoint import save_checkpoint
 from lirafusion.model.checkpoint_files import FOLDER_STEM, folder_checkpoint
 from lirafusion.model.detector import build_detector
@@ -261,6 +261,7 @@ def save_state(path: Path, model, optimizer, epoch: int, step: int, scheduler=No
 def load_state(path: Path) -> dict:
     # weights_only: never unpickle arbitrary objects, even from our own run folders. torch's own message
     # for a refused file suggests weights_only=False, i.e. running the file's code: not ours to pass on.
+    check_input(path, "training state", STATE_CAP)  # a regular file within its cap, before torch reads it
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as e:

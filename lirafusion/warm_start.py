@@ -25,7 +25,7 @@ from torch import nn
 
 from lirafusion.config import DetectorConfig
 from lirafusion.errors import CheckpointError, DataFileError, RunFolderError
-from lirafusion.files import read_json
+from lirafusion.files import STATE_CAP, WEIGHTS_CAP, check_input, read_json
 from lirafusion.model.checkpoint import nonfinite_tensors
 from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoint, read_checkpoint_config
 from lirafusion.run_files import RUN_CONFIG, STATE_FILE
@@ -61,6 +61,7 @@ class WarmStart:
 
 
 def _state_weights(path: Path) -> dict[str, torch.Tensor]:
+    check_input(path, "--init-from training state", STATE_CAP)  # a regular file within its cap, before torch reads it
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, OSError) as e:
@@ -115,6 +116,7 @@ def source_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], DetectorC
             raise DataFileError(weights, "--init-from: no checkpoint weights here (a checkpoint is "
                                          "<stem>.safetensors + <stem>.json, or a run folder)")
         config = read_checkpoint_config(stem)
+        check_input(weights, "--init-from checkpoint weights", WEIGHTS_CAP)  # a regular file within its cap
         try:
             tensors = load_file(str(weights))
         except (SafetensorError, OSError, ValueError) as e:

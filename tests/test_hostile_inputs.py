@@ -202,7 +202,11 @@ def test_eval_bad_paths(world, tmp_path, caplog, capsys):
     results.write_text('{"meta": {}, "results": {}}')
     before = snapshot(tmp_path)
     base = ["eval", "--dataroot", world["root"]]
-    fails_cleanly([*base, "--results", tmp_path], caplog, capsys, "a folder, not")
+    fails_cleanly([*base, "--results", tmp_path], caplog, capsys, "is a directory, not a regular file")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    fails_cleanly([*base, "--results", fifo], caplog, capsys, "is a FIFO (named pipe), not a regular file")
+    fifo.unlink()
     fails_cleanly([*base, "--results", results, "--output", results], caplog, capsys, "is an input")
     fails_cleanly([*base, "--results", results, "--output", tmp_path], caplog, capsys, "is a folder")
     fails_cleanly([*base, "--results", results, "--output", results / "m.json"], caplog, capsys, "is not a folder")

@@ -5,7 +5,6 @@ variant's recipe beside the official config it is measured against (docs/design.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from enum import Enum
@@ -13,6 +12,8 @@ from pathlib import Path
 
 from lirafusion.config import DetectorConfig, FusionMode, HeadKind, LrSchedule, Preset, StepSchedule, TrainConfig
 from lirafusion.data.augment import gt_paste_epochs
+from lirafusion.errors import DataFileError
+from lirafusion.files import read_json
 from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR, ZOO_PRESET
 from lirafusion.zoo.variants import CENTER, TRANS, KNOWN_VARIANTS, Variant, variant_of
 
@@ -56,12 +57,12 @@ LEGACY_TRANS_SCHEDULE = "--schedule step"
 
 def study_body_epochs(study_file: Path = STUDY_FILE) -> int | None:
     """The convergence study's constant-lr length, None while it has not picked one (or no study was run)."""
-    try:
-        data = json.loads(Path(study_file).read_text())
-    except FileNotFoundError:
+    if not Path(study_file).exists():
         return None
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{study_file}: unreadable convergence study ({e})") from None
+    try:
+        data = read_json(study_file, "convergence study")
+    except DataFileError as e:
+        raise ValueError(f"unreadable convergence study: {e}") from None
     body = data.get("body_epochs") if isinstance(data, dict) else None
     if body is not None and (not isinstance(body, int) or isinstance(body, bool) or body < 1):
         raise ValueError(f"{study_file}: body_epochs must be a positive integer, got {body!r}")
