@@ -2,12 +2,12 @@
 
     python benchmarks/training_curves.py runs/lo_sim2 runs/trans_lo_probe --png assets/curves.png
     python benchmarks/training_curves.py runs/study-lo runs/study-full_cs --study assets/convergence/study.json \
-        --png assets/convergence/curves.png      (what `main.py queue` draws after every study epoch)
+        --png assets/convergence/curves.png      (what the convergence study drew after every epoch)
 
 Reads each run folder's `train.log` (lirafusion/run_files.py RUN_LOG: every loss component per step)
 and `metrics.json` (HISTORY_FILE: one validation per validated epoch); prints the final values and
 writes one PNG: per run the total loss and its components, and the validation points; below, every
-run's val NDS and mAP on one axis. With `--study` (the convergence study's file, lirafusion/train_queue.py)
+run's val NDS and mAP on one axis. With `--study` (the convergence study's file, assets/convergence/study.json)
 each run's flat epoch is marked and the length the study picked is drawn.
 """
 

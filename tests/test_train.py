@@ -219,7 +219,7 @@ def test_training_frames_drop_invalid_boxes_and_shuffle_lidar_deterministically(
 
 
 def test_a_step_run_resumed_with_a_new_decay_trains_its_next_step_at_the_new_lr(tmp_path):
-    # The zoo's convergence study decides where the lr drops only after the fact (lirafusion/train_queue.py).
+    # The zoo's convergence study decided where the lr drops only after the fact (its curves: assets/convergence/).
     from lirafusion.config import LrSchedule, StepSchedule
     from lirafusion.train import optimisation, resume, save_state
 
