@@ -4,6 +4,7 @@ machine fine-tuning from the committed pretrain; a failed source failing only it
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import shutil
@@ -14,6 +15,7 @@ from drive_factory import write_tiny_dataset
 from lirafusion.errors import DataFileError
 from lirafusion.eval.validation import read_history
 from lirafusion.model.checkpoint_files import read_checkpoint_meta
+from lirafusion.zoo import queue as zoo_queue
 from lirafusion.zoo import schedule, store, variants
 from lirafusion.zoo.queue import _flag, load_queue, read_queue, run_lock, set_flags
 from lirafusion.zoo.schedule import Stage
@@ -67,10 +69,11 @@ def test_tiny_protocol_pretrains_fine_tunes_from_it_lands_each_run_and_a_new_mac
         tmp_path, monkeypatch):
     monkeypatch.setattr(schedule, "PRETRAIN_EPOCHS", 2)  # 1 + the decayed last epoch
     monkeypatch.setattr(schedule, "FINETUNE_EPOCHS", 2)
+    monkeypatch.setattr(zoo_queue, "LOG_GZIP_BYTES", 100)  # the pilot's log counts as big: committed gzipped
     root, drive = write_tiny_dataset(tmp_path / "data", n_scenes=2, n_keyframes=4,
                                      scene_names=["scene-0061", "scene-0103"])
     queue_file = tmp_path / "queue.txt"
-    queue_file.write_text("pretrain lo 0\nmiddle_cc 0\npilot short middle_cc 0 --epochs 1\n")
+    queue_file.write_text("pretrain lo 0\nmiddle_cc 0\npilot short middle_cc 0 --epochs 1 --max-steps 1\n")
     runs, zoo, pilots = tmp_path / "runs", tmp_path / "zoo", tmp_path / "pilot"
     extra = (f"--dataroot {root} --version {drive.version} --batch-size 2 --no-gt-paste --no-augment "
              "--train-split mini_train --val-split mini_val")
@@ -92,10 +95,11 @@ def test_tiny_protocol_pretrains_fine_tunes_from_it_lands_each_run_and_a_new_mac
     assert [h.epoch for h in read_history(runs / "middle_cc" / "metrics.json")] == [2]
     assert "init-from" in (d / "train.log").read_text()
     # The pilot: its own folder, its record committed, never published.
-    assert json.loads((pilots / "short" / "pilot.json").read_text())["flags"] == ["--epochs", "1"]
+    assert json.loads((pilots / "short" / "pilot.json").read_text())["flags"] == ["--epochs", "1", "--max-steps", "1"]
     assert {p.name for p in (pilots / "short").iterdir()} == {
-        "pilot.json", "train_config.json", "val_metrics.json", "metrics.json", "train.log"}
-    assert json.loads((pilots / "short" / "train_config.json").read_text())["train"]["epochs"] == 1
+        "pilot.json", "train_config.json", "val_metrics.json", "metrics.json", "train.log.gz"}
+    assert b"validation epoch 1" in gzip.decompress((pilots / "short" / "train.log.gz").read_bytes())
+    assert json.loads((pilots / "short" / "train_config.json").read_text())["train"]["max_steps"] == 1
     assert store.seed_dirs(variants.variant_named("middle_cc"), zoo).keys() == {0}
     # Started again, it finds everything landed and trains nothing.
     assert queue.run() == 0
@@ -113,10 +117,11 @@ def test_tiny_protocol_pretrains_fine_tunes_from_it_lands_each_run_and_a_new_mac
 
 def test_a_failed_or_missing_source_fails_only_its_dependants_saying_why(tmp_path):
     f = tmp_path / "queue.txt"
-    f.write_text("pretrain lo 1\nearly 1\nfutr3d_lr 1\n")
+    f.write_text("early 1\npretrain lo 1\nfutr3d_lr 1\n")  # early listed before its source: it waits for it
     queue = load_queue(f, runs_dir=tmp_path / "runs", zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
                        preset="tiny", workers=0, extra_args=f"--dataroot {tmp_path / 'no-data'}")
     assert "cannot start: its source trans_lo-seed1 is not in this queue" in queue.run_status(queue.runs[2]).where
+    assert queue.run_status(queue.runs[0]).where == "not started, after lo-pretrain-seed1"
     # The pretrain's `main.py train` exits 2 on the missing dataset: it fails, early-seed1 with it, said so.
     assert queue.run() == 1
     assert queue.failed["lo-pretrain-seed1"].startswith("exit 2")

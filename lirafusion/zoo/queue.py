@@ -571,6 +571,7 @@ class Queue:
         jobs: list[Job] = []
         try:
             while True:
+                failed_before = len(self.failed)
                 busy = {j.run.name for j in jobs}
                 for run in self.runs:
                     if len(jobs) >= self.parallel:
@@ -585,6 +586,8 @@ class Queue:
                         continue  # trained elsewhere right now
                     jobs.append(_spawn(run, cmd, self.runs_dir, self.threads, lock))
                     busy.add(run.name)
+                if not jobs and len(self.failed) > failed_before:
+                    continue  # a run listed before its source that just failed: fail it too, saying why
                 if not jobs and not self._held_elsewhere():
                     break
                 time.sleep(POLL_S)
