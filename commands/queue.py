@@ -2,6 +2,7 @@
 
     python main.py queue [--file assets/zoo_queue.txt] [--parallel 2] [--threads 1] [--commit]
     python main.py queue --status     where each run stands, its measured and estimated core-minutes, the total left
+                                      and whether it fits the campaign's 20 core-hours
     python main.py queue --pause      stop the runs training now (SIGSTOP to each run's process group) ...
     python main.py queue --resume     ... and let them go on (SIGCONT): no epoch is lost
 
@@ -33,7 +34,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--train-args", default="", help="appended to every `main.py train`, e.g. \"--dataroot DIR\"")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--status", action="store_true",
-                      help="print where each run stands, its measured and estimated core-minutes, and exit")
+                      help="print where each run stands, its measured and estimated core-minutes, the total left "
+                           "against the 20 core-hour budget, and exit")
     what.add_argument("--pause", action="store_true",
                       help="stop every run training now (by the queue's pid files beside its locks) and exit")
     what.add_argument("--resume", action="store_true", help="let the paused runs go on, and exit")
