@@ -134,8 +134,8 @@ def orientation_errors(errors: Sequence[BoxError]) -> tuple[dict[str, float], fl
 
 def velocity_errors(errors: Sequence[BoxError]) -> tuple[dict[str, float], float]:
     """AVE (m/s) per class and over the matched boxes, without the ones the devkit leaves out (cones,
-    barriers, unknown GT velocity). `per_frame`'s AVE counts barriers (a parked barrier's 0 m/s pulls
-    the frame's mean down), so the panel and the JSON take this one."""
+    barriers, unknown GT velocity), from the boxes the panel and the exported JSON list, in the LiDAR frame
+    (`per_frame`'s is in global xy as the devkit's: the two differ by the ego's tilt, ~1e-3 m/s)."""
     return _per_class_mean(errors, lambda e: e.velocity_err_mps)
 
 

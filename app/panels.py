@@ -10,6 +10,7 @@ line under them (`inert_controls`); their value is kept for when they apply agai
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -30,6 +31,8 @@ from lirafusion.zoo.variants import BASELINES, heads_for
 NO_GATES_IMAGE_PX = 64
 BLANK_GATES = np.full((NO_GATES_IMAGE_PX, NO_GATES_IMAGE_PX, 3), 255, np.uint8)
 
+log = logging.getLogger(__name__)
+
 Changes = Callable[..., None]  # called with keyword changes, e.g. on_model(radar=False)
 
 
@@ -43,7 +46,10 @@ def on_value(handle, lock: AbstractContextManager, fn: Callable[[], None]) -> No
 
     def callback(_) -> None:
         with lock:
-            fn()
+            try:
+                fn()
+            except ValueError as e:  # a value no widget offers (a malformed client message): one line, no traceback
+                log.warning("refused widget value %r: %s", getattr(handle, "value", None), e)
 
     handle.on_update(callback)
 

@@ -667,10 +667,10 @@ class ViewerSession:
             f"B = {pb.settings.label}: {len(b)} boxes, **{len(only_b)} only in B** ({colormap.COLOR_NAMES[colormap.ONLY_B_COLOR]})")
         if self.frame is not None:
             gt = BoxLayer(self.frame.gt.boxes, colormap.GT_COLOR, 1)
-            img_a = render_bev(self.frame, [gt, BoxLayer(a, colormap.PRED_COLOR), BoxLayer(only_a, colormap.ONLY_A_COLOR, 3)],
-                               COMPARE_BEV, title="A")
-            img_b = render_bev(self.frame, [gt, BoxLayer(b, colormap.PRED_B_COLOR), BoxLayer(only_b, colormap.ONLY_B_COLOR, 3)],
-                               COMPARE_BEV, title="B")
+            img_a = render_bev(self.frame, [gt, BoxLayer(a, colormap.PRED_COLOR, velocity=True),
+                                            BoxLayer(only_a, colormap.ONLY_A_COLOR, 3)], COMPARE_BEV, title="A")
+            img_b = render_bev(self.frame, [gt, BoxLayer(b, colormap.PRED_B_COLOR, velocity=True),
+                                            BoxLayer(only_b, colormap.ONLY_B_COLOR, 3)], COMPARE_BEV, title="B")
             sep = np.zeros((COMPARE_BEV.size_px, 4, 3), np.uint8)
             panel.show_image(np.concatenate([img_a, sep, img_b], axis=1))
 

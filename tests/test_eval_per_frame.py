@@ -94,3 +94,17 @@ def test_racks_and_empty_inputs():
     none = per_frame_metrics(_frame(Boxes.empty(), []), Boxes.empty())
     assert (none.tp, none.fp, none.fn) == (0, 0, 0) and np.isnan(none.mean_ap) and none.classes == {}
     json.dumps(none.to_dict(), allow_nan=False)
+
+
+def test_barriers_and_cones_have_no_velocity_error():
+    # As the devkit: a matched barrier or cone counts in ATE, never in AVE (its GT velocity is meaningless).
+    gt = _boxes([("barrier", 5, 0), ("traffic_cone", 0, 6), ("car", 12, 0)])
+    gt.velocity[:] = [[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]]
+    pred = _boxes([("barrier", 5.2, 0), ("traffic_cone", 0, 6.1), ("car", 12, 0)], [0.9, 0.9, 0.9])
+    pred.velocity[:] = [[4.0, 0.0], [0.0, 5.0], [1.0, 0.0]]
+    m = per_frame_metrics(_frame(gt, [5, 5, 5]), pred)
+    assert m.tp == 3
+    assert np.isnan(m.classes["barrier"].ave) and np.isnan(m.classes["traffic_cone"].ave)
+    assert m.classes["barrier"].ate == pytest.approx(0.2)
+    assert m.classes["car"].ave == pytest.approx(2.0)
+    assert m.ave == pytest.approx(2.0)  # the car's alone

@@ -15,9 +15,12 @@ import numpy as np
 from lirafusion.classes import CLASS_INDEX
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.eval.bike_racks import RackBoxes
-from lirafusion.eval.config import DetectionConfig, EmptyClassPolicy
+from lirafusion.eval.config import UNDEFINED_TP, DetectionConfig, EmptyClassPolicy
 from lirafusion.eval.detection_metrics import accumulate, calc_ap_all, match, match_errors
 from lirafusion.eval.eval_set import EvalSet, GroundTruthSet, PredictionSet
+
+# Labels without a velocity error (the devkit's barriers and cones): their matches count in ATE, not AVE.
+_NO_VELOCITY = np.array(["vel_err" in UNDEFINED_TP.get(c, ()) for c in sorted(CLASS_INDEX, key=CLASS_INDEX.get)])
 
 # Row indices in FrameMetrics.pred_match: unmatched, and not evaluated (outside the class range,
 # or a class outside the config).
@@ -36,7 +39,8 @@ class ClassFrameMetrics:
     fn: int
     ap: float  # mean over the thresholds; NaN when the frame has no GT of the class
     ate: float  # m, mean centre error of the matches; NaN without matches
-    ave: float  # m/s, mean velocity error of the matches with known GT velocity; NaN without
+    ave: float  # m/s, mean velocity error of the matches with known GT velocity; NaN without (always for
+    # barriers and cones, which have no velocity error in the devkit)
 
     def to_dict(self) -> dict:
         return {"tp": self.tp, "fp": self.fp, "fn": self.fn, "ap": _nan_to_none(self.ap),
@@ -107,8 +111,8 @@ def per_frame_metrics(
     above = es.pred.score >= score_threshold
     hit = (m >= 0) & above
     errors = match_errors(es.gt, es.pred, m[hit], np.flatnonzero(hit))
-    trans_err, vel_err = errors[0], errors[3]
     hit_label = es.pred.label[hit]
+    trans_err, vel_err = errors[0], np.where(_NO_VELOCITY[hit_label], np.nan, errors[3])
 
     n_labels = len(CLASS_INDEX)
     gt_count = np.bincount(es.gt.label, minlength=n_labels)
