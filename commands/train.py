@@ -31,6 +31,7 @@ from lirafusion.config import (
     preset,
     step_recipe,
 )
+from lirafusion.model.lite_shapes import SHAPE_NAMES, lite_shape
 
 TRAIN_DATASET = "bench"
 BETA = FloatRange(0.0, 0.9999)  # AdamW's beta1
@@ -47,6 +48,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--head", choices=[k.value for k in HeadKind], default=HeadKind.CENTER.value,
                    help="center: SECONDFPN + CenterHead; trans: FPN + TransHead (FUTR3D's decoder)")
     p.add_argument("--seven-classes", action="store_true", help="the paper's 7-class CenterHead setting")
+    p.add_argument("--lite-shape", choices=SHAPE_NAMES, default="today",
+                   help="a cheaper dense part for the lite CenterHead preset, for the shape pilot "
+                        "(lirafusion/model/lite_shapes.py; default today: lite as it is)")
     add_dataset_args(p, TRAIN_DATASET)
     p.add_argument("--out", help="run folder (resumed if it holds a run); required unless --print-recipe")
     p.add_argument("--overwrite", action="store_true",
@@ -170,6 +174,10 @@ def run(args: argparse.Namespace) -> int:
     from lirafusion.zoo.schedule import recipe_report
 
     det = preset(args.preset, args.fusion, args.gate, seven_classes=args.seven_classes, head=args.head)
+    try:
+        det = lite_shape(det, args.lite_shape)
+    except ValueError as e:
+        raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
     det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data
     cfg = train_config(args, det)
     if args.print_recipe:

@@ -37,3 +37,14 @@ def test_paper_presets_and_the_trans_head_are_refused():
         lite_shape(preset("lite", "lo", head="trans"), "lean")
     with pytest.raises(ValueError, match="unknown lite shape 'wide'; choose one of today"):
         lite_shape(preset("lite", "lo"), "wide")
+
+
+def test_train_takes_a_lite_shape_and_refuses_it_at_a_paper_preset(tmp_path, caplog):
+    # `train --lite-shape` is how the shape pilot trains one (assets/zoo_queue.txt's pilot lines).
+    from commands import main
+
+    assert main(["train", "--preset", "lite", "--fusion", "lo", "--lite-shape", "lean64", "--print-recipe"]) == 0
+    assert main(["train", "--preset", "nuscenes_center", "--fusion", "lo", "--lite-shape", "lean64",
+                 "--out", str(tmp_path / "run")]) != 0
+    assert "--lite-shape lean64" in caplog.text and "lite CenterHead preset" in caplog.text
+    assert not (tmp_path / "run").exists()

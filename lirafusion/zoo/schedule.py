@@ -498,13 +498,28 @@ def protocol_runs(order: tuple[tuple[str, int], ...] = PROTOCOL_ORDER) -> list[P
     return runs
 
 
+# The pilot (issue 23 §2): short runs that settle the open choices, queued beside and right after seed 0's
+# lo pretrain (whose every-epoch validation is the pretrain budget's own evidence), before the fine-tunes.
+# Each line: (name, variant or `lo-pretrain`, seed, train flags). Not yet piloted here: the velocity code
+# weight (needs a flag) and CBGS (its resampled epoch is ~3x longer, so it needs its own step budget).
+PILOT_RUNS: tuple[tuple[str, str, int, str], ...] = (
+    # The cheapest lite shape that reaches 1.6x (lo 784 -> 507 ms a step, 1 thread, docs/design.md §5)
+    # against the pretrain at equal core-minutes: 8 x 784 / 507 = 12.4 epochs.
+    ("shape_lean64", PRETRAIN_NAME, 0,
+     "--lite-shape lean64 --epochs 12 --decay-epochs 11 --paste-epochs 11 --val-every 1"),
+    # K: full_cs fine-tuned 2 and 4 epochs, beside the zoo's own K = FINETUNE_EPOCHS run of full_cs seed 0.
+    ("k2_full_cs", "full_cs", 0, "--epochs 2 --decay-epochs 1 --paste-epochs 1"),
+    ("k4_full_cs", "full_cs", 0, "--epochs 4 --decay-epochs 3 --paste-epochs 3"),
+)
+
+
 def protocol_queue_text(runs: list[ProtocolRun] | None = None) -> str:
     """assets/zoo_queue.txt for the protocol: `pretrain lo <seed>` and `<variant> <seed>` (a fine-tune from
     the run `protocol_runs` names), in training order."""
     runs = protocol_runs() if runs is None else runs
     lines = [
         "# The zoo's training queue under the budgeted protocol (docs/design.md §1 \"Budgeted protocol\";",
-        "# lirafusion/zoo/schedule.py `protocol_runs`, which writes this file): `python main.py queue --commit`.",
+        "# written by lirafusion/zoo/schedule.py `protocol_queue_text`): `python main.py queue --commit`.",
         "#",
         f"#   pretrain lo <seed>   lo from scratch, {PRETRAIN_EPOCHS} epochs ending annealed (PRETRAIN_EPOCHS)",
         f"#   <variant> <seed>     {FINETUNE_EPOCHS} epochs (FINETUNE_EPOCHS) from the seed's lo pretrain "
@@ -518,4 +533,8 @@ def protocol_queue_text(runs: list[ProtocolRun] | None = None) -> str:
         if run.stage is Stage.PRETRAIN and run.seed in groups:
             lines += ["", f"# {groups[run.seed]}"]
         lines.append(f"pretrain lo {run.seed}" if run.stage is Stage.PRETRAIN else f"{run.variant.name} {run.seed}")
+        if run.stage is Stage.PRETRAIN and run.seed == 0 and PILOT_RUNS:
+            lines += ["", "# The pilot (PILOT_RUNS): settles the lite shape and K before the fine-tunes' numbers are read"]
+            lines += [f"pilot {name} {variant} {seed} {flags}" for name, variant, seed, flags in PILOT_RUNS]
+            lines.append("")
     return "\n".join(lines) + "\n"
