@@ -275,6 +275,7 @@ class GroundHeight:
     resolution: float = GROUND_HEIGHT_RESOLUTION_M
     origin: tuple[float, float] = (0.0, 0.0)
     _flat: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _range: tuple[np.ndarray, tuple[float, float]] | None = field(default=None, init=False, repr=False, compare=False)
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         """Bilinear height at world xy (..., 2); clamped at the grid's border."""
@@ -313,8 +314,12 @@ class GroundHeight:
 
     @property
     def z_range(self) -> tuple[float, float]:
-        """The lowest and highest node (the bilinear height never leaves this range)."""
-        return float(self.z.min()), float(self.z.max())
+        """The lowest and highest node (the bilinear height never leaves this range); kept per z array (the
+        ray caster asks every sweep, a min and max over the grid cost ~0.4 ms)."""
+        cached = self._range
+        if cached is None or cached[0] is not self.z:
+            cached = self._range = (self.z, (float(self.z.min()), float(self.z.max())))
+        return cached[1]
 
     def node_xy(self) -> tuple[np.ndarray, np.ndarray]:
         """World x (nx,) and y (ny,) of the grid nodes."""

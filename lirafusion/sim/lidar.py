@@ -374,7 +374,6 @@ class Lidar:
             np.clip(100.0 * echo[keep], 0.0, 100.0),
         ) + INTENSITY_NOISE * noise[1, keep]
         measured = rng_true + spec.range_noise_m * noise[0, keep]
-        moved = None if motion is None else motion[ray]
 
         # Rain: spurious returns from drops near the window replace the ray's return (or fill an empty ray).
         n_spur = 0
@@ -388,7 +387,9 @@ class Lidar:
             rain_ray, d, u_glint = rain_ray[near_drop], d[near_drop], u_glint[near_drop]
             if len(rain_ray):
                 n_spur = len(rain_ray)
-                keep_mask = ~np.isin(ray, rain_ray)
+                replaced = np.zeros(n, bool)
+                replaced[rain_ray] = True
+                keep_mask = ~replaced[ray]
                 ray = np.concatenate([ray[keep_mask], rain_ray])
                 rng_true = np.concatenate([rng_true[keep_mask], d])
                 measured = np.concatenate([measured[keep_mask], d])
@@ -396,8 +397,6 @@ class Lidar:
                 material = np.concatenate([material[keep_mask], np.full(len(rain_ray), -1, np.int16)])
                 # A drop's glint is weak: a few reflectivity counts.
                 intensity = np.concatenate([intensity[keep_mask], 1.0 + 4.0 * u_glint])
-                if moved is not None:
-                    moved = np.concatenate([moved[keep_mask], np.zeros((len(rain_ray), 3), np.float32)])
 
         # Points come in ray order, column by column in azimuth (the sensor writes them column by column;
         # its rotation starts behind the car, `column_times`): rays are indexed that way, so only the
@@ -406,14 +405,18 @@ class Lidar:
             order = np.argsort(ray, kind="stable")
             ray, rng_true, measured, source, intensity, material = (
                 a[order] for a in (ray, rng_true, measured, source, intensity, material))
-            if moved is not None:
-                moved = moved[order]
-        pts = np.empty((len(ray), len(LIDAR_FILE)), np.float32)
-        pts[:, 0:3] = measured[:, None] * dirs[ray]
+        # xyz in a contiguous float32 buffer, the same operations in the same order as into the point
+        # rows (strided writes and three row gathers cost ~3 ms a sweep); a rain return does not move.
+        xyz = (measured[:, None] * dirs.take(ray, axis=0)).astype(np.float32, copy=False)
         if origins is not None:
-            pts[:, 0:3] += origins[ray]
-        if moved is not None:
-            pts[:, 0:3] += moved
+            xyz += origins.take(ray, axis=0)
+        if motion is not None:
+            moved = motion.take(ray, axis=0)
+            if n_spur:
+                moved[source == SOURCE_RAIN] = 0.0
+            xyz += moved
+        pts = np.empty((len(ray), len(LIDAR_FILE)), np.float32)
+        pts[:, 0:3] = xyz
         pts[:, LIDAR_FILE.index("intensity")] = np.clip(np.round(intensity), 0.0, 255.0)
         pts[:, LIDAR_FILE.index("ring")] = self.ring[ray]
         return LidarSweep(pts, source, rng_true.astype(np.float32), n_rays=n, info={"spurious": n_spur}, material=material,
