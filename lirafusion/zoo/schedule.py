@@ -501,7 +501,7 @@ def protocol_runs(order: tuple[tuple[str, int], ...] = PROTOCOL_ORDER) -> list[P
 # The pilot (issue 23 §2): short runs that settle the open choices, queued beside and right after seed 0's
 # lo pretrain (whose every-epoch validation is the pretrain budget's own evidence), before the fine-tunes.
 # Each line: (name, variant or `lo-pretrain`, seed, train flags). Not yet piloted here: the velocity code
-# weight (needs a flag) and CBGS (its resampled epoch is ~3x longer, so it needs its own step budget).
+# weight (needs a flag) and CBGS (its resampled epoch holds more frames, so it needs its own step budget).
 PILOT_RUNS: tuple[tuple[str, str, int, str], ...] = (
     # The cheapest lite shape that reaches 1.6x (lo 784 -> 507 ms a step, 1 thread, docs/design.md §5)
     # against the pretrain at equal core-minutes: 8 x 784 / 507 = 12.4 epochs.
