@@ -61,7 +61,7 @@ from lirafusion.eval.seed_stats import (
 )
 from lirafusion.errors import DataFileError, LiraFusionError
 from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
-from lirafusion.files import atomic_write_bytes
+from lirafusion.files import JSON_CAP, WEIGHTS_CAP, atomic_write_bytes, read_input
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.checkpoint_files import folder_checkpoint, read_checkpoint_config
 from lirafusion.model.detector import apply_precision
@@ -167,8 +167,8 @@ def latency_ms(model, config, frames, tokens: list[str], n: int = 20) -> dict[st
 def fingerprint(stem: Path, dataroot: Path, split: str) -> str:
     """What a variant's accuracy numbers depend on: the checkpoint's bytes, the dataset's stamp, the split."""
     h = hashlib.sha256()
-    for suffix in (".safetensors", ".json"):
-        h.update(stem.with_suffix(suffix).read_bytes())
+    for suffix, cap in ((".safetensors", WEIGHTS_CAP), (".json", JSON_CAP)):
+        h.update(read_input(stem.with_suffix(suffix), f"checkpoint {suffix[1:]} half", cap))
     stamp = read_stamp(dataroot)
     # A dataset the simulator did not write has no stamp: its table folder's modification times stand in.
     h.update(json.dumps(stamp, sort_keys=True).encode() if stamp is not None else
