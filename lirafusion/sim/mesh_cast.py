@@ -67,9 +67,11 @@ class MeshCaster:
         self.ground_height = ground_height
         self._static_scene = _scene(static, self.threads)
 
-    def _cast_one(self, scene, rays: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray, normal: np.ndarray,
+    def _cast_one(self, scene, rays: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray, cos: np.ndarray,
                   from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
-        """Cast `rays` (R, 6), or only rays[subset], into `scene`; keep the nearer hits."""
+        """Cast `rays` (R, 6), or only rays[subset], into `scene`; keep the nearer hits and their |cos| of
+        incidence (the same row-wise product over the same contiguous (k, 3) rows as over all hits at the
+        end, so the same bits, without gathering every hit's normal twice)."""
         if scene is None:
             return
         # Each ray is traced on its own (rtcIntersect1): which other rays share the call changes nothing.
@@ -80,7 +82,7 @@ class MeshCaster:
         at = closer if subset is None else subset[closer]
         t_best[at] = t[closer]
         tri_best[at] = out["primitive_ids"].numpy()[closer]
-        normal[at] = out["primitive_normals"].numpy()[closer]
+        cos[at] = np.abs(np.einsum("ij,ij->i", out["primitive_normals"].numpy()[closer], rays[at, 3:]))
         from_static[at] = is_static
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
@@ -94,15 +96,14 @@ class MeshCaster:
         rays = np.concatenate([origins, dirs], axis=1)
         t_best = np.full(n, np.inf, np.float32)
         tri = np.zeros(n, np.uint32)
-        normal = np.zeros((n, 3), np.float32)
+        cos = np.zeros(n, np.float32)
         from_static = np.zeros(n, bool)
-        self._cast_one(self._static_scene, rays, t_best, tri, normal, from_static, True)
+        self._cast_one(self._static_scene, rays, t_best, tri, cos, from_static, True)
         if dynamic_rays is None or len(dynamic_rays):
-            self._cast_one(_scene(dynamic, self.threads), rays, t_best, tri, normal, from_static, False, dynamic_rays)
+            self._cast_one(_scene(dynamic, self.threads), rays, t_best, tri, cos, from_static, False, dynamic_rays)
 
         material = np.zeros(n, np.int16)
         refl = np.zeros(n, np.float32)
-        cos = np.zeros(n, np.float32)
         owner = np.full(n, OWNER_NONE, np.int32)
         hit = np.isfinite(t_best)
         for mesh, sel in ((self.static, np.flatnonzero(hit & from_static)), (dynamic, np.flatnonzero(hit & ~from_static))):
@@ -112,8 +113,6 @@ class MeshCaster:
             material[sel] = mesh.material[k]
             refl[sel] = mesh.reflectance[k]
             owner[sel] = mesh.owner[k]
-        h = np.flatnonzero(hit)
-        cos[h] = np.abs(np.einsum("ij,ij->i", normal[h], dirs[h]))
 
         # Ground plane: nearer than any triangle and within range.
         dz = dirs[:, 2]
@@ -160,14 +159,25 @@ class MeshCaster:
             idx = idx[useful]
         if not len(idx):
             return out
-        o, d, t = origins[idx].astype(np.float64), dirs[idx].astype(np.float64), tg[idx].astype(np.float64)
-        ox, oy, oz = o[:, 0], o[:, 1], o[:, 2]
-        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-        for _ in range(GROUND_ITERATIONS):
-            if height_xy is not None:
-                h = height_xy(ox + t * dx, oy + t * dy)
-            else:
-                h = gh(o[:, :2] + t[:, None] * d[:, :2])
-            t = (self.ground_z + h - oz) / dz
+        t = tg[idx].astype(np.float64)
+        if height_xy is None:
+            o, d = origins[idx].astype(np.float64), dirs[idx].astype(np.float64)
+            for _ in range(GROUND_ITERATIONS):
+                t = (self.ground_z + gh(o[:, :2] + t[:, None] * d[:, :2]) - o[:, 2]) / d[:, 2]
+        else:
+            # Coordinates apart and contiguous (the same values and operations as through (k, 3) rows).
+            ox, oy, oz = (origins[idx, a].astype(np.float64) for a in range(3))
+            dx, dy, dz = (dirs[idx, a].astype(np.float64) for a in range(3))
+            g0 = self.ground_z
+            for _ in range(GROUND_ITERATIONS):
+                x = t * dx
+                x += ox
+                y = t * dy
+                y += oy
+                h = height_xy(x, y)
+                h = g0 + h
+                h -= oz
+                h /= dz
+                t = h
         out[idx] = np.where(t > 0, t, np.inf).astype(np.float32)
         return out
