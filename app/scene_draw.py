@@ -46,7 +46,10 @@ RADAR_POINT_SIZE_FACTOR = 4.0  # radar points are sparse: draw them larger than 
 # Labels are one scene node each, and a far pedestrian's label covers the near cars': each kind labels its
 # MAX_LABELS boxes nearest the sensor (its score breaks ties), the rest are boxes only.
 MAX_LABELS = 12
-BOX_LINE_THICKNESS_M = 0.04  # world units: visible from the default 30 m camera distance
+# Screen pixels, not metres: viser draws world-unit lines twice (an alpha-blended antialiasing skirt), a
+# quarter of a frame's software-WebGL time with the demo's boxes (docs/design.md §4, "where a toggle's time
+# goes"); 2 px also reads better from the default 30 m camera than 4 cm did (about 1 px there).
+BOX_LINE_WIDTH_PX = 2.0
 LABEL_HEIGHT_OFFSET_M = 0.3
 # The nuScenes ego vehicle is a Renault Zoe: 4.084 x 1.730 x 1.562 m (manufacturer's data), its ego frame
 # origin the rear axle on the ground; the rear overhang (~0.66 m) puts the body centre 1.38 m ahead.
@@ -258,7 +261,8 @@ def draw_points(scene, frame: Frame, mode: ColorMode, point_size: float, show_ra
         scene.remove_by_name(NODE_RADAR)
     arrows = radar_arrow_segments(frame) if show_radar and show_arrows else np.zeros((0, 2, 3), np.float32)
     if len(arrows):
-        scene.add_line_segments(NODE_RADAR_VELOCITY, arrows, colormap.RADAR_COLOR, thickness=BOX_LINE_THICKNESS_M)
+        scene.add_line_segments(NODE_RADAR_VELOCITY, arrows, colormap.RADAR_COLOR, thickness=BOX_LINE_WIDTH_PX,
+                                thickness_units="screen")
     else:
         scene.remove_by_name(NODE_RADAR_VELOCITY)
 
@@ -272,7 +276,7 @@ def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labe
         scene.remove_by_name(node)
         return DrawCounts()
     seg = box_segments(boxes)
-    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_THICKNESS_M)
+    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen")
     n_labels = 0
     if labels:
         order = label_order(boxes)[:MAX_LABELS]
@@ -301,7 +305,7 @@ def draw_velocities(scene, kind: str, boxes: Boxes, color: tuple[int, int, int])
     if not len(seg):
         scene.remove_by_name(node)
         return 0
-    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_THICKNESS_M)
+    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen")
     return len(seg) // 3
 
 
