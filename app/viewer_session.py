@@ -72,6 +72,9 @@ PREFETCH_FRAMES = 3  # keyframes ahead whose detections are computed while playi
 PLAY_WAIT_S = 120.0  # playback waits this long at most for a frame's detections before moving on
 SCREENSHOT_PX = (720, 1280)  # (height, width) asked of the browser's renderer
 SCREENSHOT_TIMEOUT_S = 15.0
+# A model change whose result is not cached keeps the tab's old boxes and panels this long at most: a result
+# in time replaces them in one batch, a later one finds them gone and "computing" shown (docs/design.md §4).
+STALE_GRACE_S = 0.4
 ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress changes every model run
 SEEDS_REFRESH_S = 0.5  # the Seeds block's: its progress changes every model run too
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
@@ -108,6 +111,9 @@ class ViewerSession:
         self.frame: Frame | None = None
         self.counts: dict[str, scene_draw.DrawCounts] = {}
         self._lock = threading.RLock()
+        self._grace_timer: threading.Timer | None = None  # a model change's panels wait for its result
+        # Only a tab renders (the tests' server handle draws at once; tests switch it on to check the grace).
+        self.defer_model_panels = self.client is not None
         self.controller = DetectionController(ctx.worker, self._on_detections, lock=self._lock)
         self.controller.set_settings(Slot.A, self._slot_settings(self.state.model))
         self._loading_frame = False  # show_frame draws the detections once, after the controller's calls
@@ -306,6 +312,37 @@ class ViewerSession:
             self.controller.set_settings(Slot.A, self._slot_settings(model))
         finally:
             self._loading_frame = False
+        if self.controller.pending() == [Slot.A] and self.defer_model_panels:
+            # Every batch the page gets opens a window of software-WebGL frames that compete with the model
+            # for the cores (docs/design.md §4): a result within STALE_GRACE_S comes as the only batch; a later
+            # one finds the old boxes gone and "computing" shown when the grace ends.
+            self._defer_model_panels()
+            return
+        self._model_panels()
+
+    def _defer_model_panels(self) -> None:
+        if self._grace_timer is not None:
+            self._grace_timer.cancel()
+        self._grace_timer = threading.Timer(STALE_GRACE_S, self._grace_ended)
+        self._grace_timer.daemon = True
+        self._grace_timer.start()
+
+    def _grace_ended(self) -> None:
+        with self._lock:
+            if self._grace_timer is not threading.current_thread() or self._closed:  # replaced or answered
+                return
+            self._grace_timer = None
+            try:
+                with self._atomic():
+                    self._model_panels()
+            except Exception:
+                log.exception("tab %s: drawing a pending model change failed", self.client_id)
+
+    def _model_panels(self) -> None:
+        """(Under the lock.) Slot A's boxes and every panel that follows the model setting."""
+        if self._grace_timer is not None:
+            self._grace_timer.cancel()
+            self._grace_timer = None
         self._draw_detections(Slot.A)
         if self.controller.shown(Slot.A) is not None:
             self.last_draw_latency_s = time.perf_counter() - self.controller.requested_at
@@ -372,6 +409,10 @@ class ViewerSession:
             self.status.content = f"⚠ inference failed ({label}): {type(change.error).__name__}: {change.error}"
             return
         if self._loading_frame:
+            return
+        if self._grace_timer is not None and change.slot is Slot.A:
+            with self._atomic():  # the model change's one batch
+                self._model_panels()
             return
         with self._atomic():  # boxes, panels and status in one batch
             self._draw_detections(change.slot)
@@ -752,6 +793,8 @@ class ViewerSession:
         with self._lock:
             self._closed = True
             self._set_state(playing=False)
+            if self._grace_timer is not None:
+                self._grace_timer.cancel()
         if self.ctx.warmup is not None:
             self.ctx.warmup.unsubscribe(self._on_warmup)
         self._ablation_refresh.close()

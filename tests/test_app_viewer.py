@@ -11,7 +11,7 @@ import pytest
 from app_fixtures import ctx, server, tiny_zoo  # noqa: F401 (pytest fixtures)
 from drive_factory import write_tiny_dataset
 
-from app import scene_draw
+from app import scene_draw, viewer_session
 from app.compare import compare
 from app.controller import Slot
 from app.export import results_dict
@@ -296,6 +296,26 @@ def test_new_setting_never_shows_stale_boxes(session, server, ctx):
     session.panels.model.fusion.value = "full"
     assert session.controller.shown(Slot.A).settings == ModelSettings(True, FusionMode.FULL).canonical()
     assert ctx.worker.runs == runs
+
+
+def test_a_model_change_answered_within_the_grace_is_one_batch(session, server, ctx):
+    """A tab keeps its old boxes and status until the new result or STALE_GRACE_S (each batch costs the page
+    a window of software-WebGL frames); after either, nothing stale is up."""
+    session.defer_model_panels = True  # what a browser tab does
+    assert session.controller.wait_for_predictions(WAIT_S)
+    session.panels.frames.frame.value = 2  # a frame whose radar-off result no other test computed
+    assert session.controller.wait_for_predictions(WAIT_S)
+    status0 = session.status.content
+    session.panels.model.radar.value = False
+    if session.controller.pending():
+        assert node(server, "/boxes/pred") is not None and session.status.content == status0
+    assert session.controller.wait_for_predictions(WAIT_S)
+    time.sleep(viewer_session.STALE_GRACE_S + 0.2)
+    shown = session.controller.shown(Slot.A)
+    assert shown.settings == session.state.model.canonical() and shown.radar_points_in == 0
+    n = len(session.visible_boxes(Slot.A))
+    assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
+    assert "radar OFF" in session.status.content and "computing" not in session.status.content
 
 
 def test_frame_browser(session, server, ctx):
