@@ -151,6 +151,29 @@ def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_bud
                "(cpu (Test CPU(R) @ 2GHz, 2 cores))" in line for line in lines)
 
 
+def test_status_says_which_runs_are_training_now(tmp_path):
+    # A run in its first epoch has no finished epoch in its log yet: "training", never "not started".
+    runs = tmp_path / "runs"
+    (runs / "early-seed1").mkdir(parents=True)
+    (runs / "early-seed1" / "train.log").write_text(LOG)
+    qf = tmp_path / "queue.txt"
+    qf.write_text("pretrain lo 1\nearly 1\n")
+    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                       convergence_dir=tmp_path / "convergence", preset="tiny")
+    lock = run_lock(runs, "lo-pretrain-seed1")
+    argv = [sys.executable, "-c", "import time\nwhile True: time.sleep(0.01)"]
+    child = subprocess.Popen(argv, pass_fds=(lock,), start_new_session=True)
+    try:
+        write_pid_file(runs, "lo-pretrain-seed1", child.pid, argv)
+        pre, early = (queue.run_status(r) for r in queue.runs)
+        assert pre.where.startswith("training epoch 1 of ")
+        assert early.where.startswith("2 of ")  # its lock is free: not training now
+    finally:
+        child.kill()
+        child.wait()
+        os.close(lock)
+
+
 def test_status_lists_every_run_on_a_fresh_clone_and_past_a_bad_run(tmp_path, caplog):
     runs, convergence = tmp_path / "runs", tmp_path / "convergence"
     (convergence / "lo").mkdir(parents=True)

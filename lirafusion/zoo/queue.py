@@ -689,7 +689,10 @@ class Queue:
         done = measured.epochs_done if measured is not None and self._out_dir(cmd).exists() else 0
         done = min(done, total)
         vals = sum(1 for e in range(done + 1, total + 1) if e % every == 0 or e == total)
-        where = f"{done} of {total} epochs" if done else "not started"
+        if any(r.name == run.name for r in running_runs(self.runs_dir)):  # its lock held by its own process
+            where = f"training epoch {done + 1} of {total}"
+        else:
+            where = f"{done} of {total} epochs" if done else "not started"
         source, why = self.waits_on(run)
         if why is not None:
             where = f"cannot start: {why}"
