@@ -23,6 +23,7 @@ CHROMIUM_FLAGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]
 TIMEOUT_MS = 180_000  # tiny models on a shared 2-core machine, software WebGL
+VIEWPORT = {"width": 1280, "height": 800}
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def browser_context(tmp_path_factory):
     with sync_api.sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
             str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, args=CHROMIUM_FLAGS,
-            headless=True, viewport={"width": 1280, "height": 800},
+            headless=True, viewport=VIEWPORT,
         )
         yield ctx
         ctx.close()

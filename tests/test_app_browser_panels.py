@@ -8,46 +8,22 @@ Needs `/usr/bin/chromium` and the `playwright` package (see tests/test_app_brows
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
-from drive_factory import write_tiny_dataset
-from test_app_browser import CHROMIUM, CHROMIUM_FLAGS, TIMEOUT_MS
 
-VIEWPORT = {"width": 1280, "height": 800}
+# The same tiny app and 1280 x 800 Chromium context as the first browser test (its module-scoped fixtures).
+from test_app_browser import TIMEOUT_MS, VIEWPORT, app, browser_context  # noqa: F401
+
 SLACK_PX = 1.0  # sub-pixel rounding of the layout
 
 
 @pytest.fixture(scope="module")
-def app(tmp_path_factory):
-    from app.frame_source import open_dataset
-    from app_fixtures import tiny_zoo
-
-    from app.server import InspectionApp
-
-    root, drive = write_tiny_dataset(tmp_path_factory.mktemp("browser-panels"), n_scenes=1, n_keyframes=2)
-    zoo = tiny_zoo(root)
-    a = InspectionApp(open_dataset(root, drive.version, zoo.input_config), zoo, port=0)
-    a.start()
-    yield a
-    a.stop()
-
-
-@pytest.fixture(scope="module")
-def page(app, tmp_path_factory):
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
-    if not shutil.which(CHROMIUM) and not __import__("os").path.exists(CHROMIUM):
-        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, args=CHROMIUM_FLAGS,
-            headless=True, viewport=VIEWPORT,
-        )
-        pg = ctx.new_page()
-        pg.goto(app.url)
-        pg.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
-        yield pg
-        ctx.close()
+def page(app, browser_context):
+    pg = browser_context.new_page()
+    pg.goto(app.url)
+    pg.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    yield pg
+    pg.close()
 
 
 def _choose(page, label: str, option: str) -> None:
