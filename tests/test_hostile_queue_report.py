@@ -121,18 +121,24 @@ def test_a_training_log_is_measured_in_core_minutes_without_its_pauses(tmp_path)
     assert got[0] == (10, 30) and got[1][0] == 50 and got[1][1] >= time.time() - 5
 
 
+def _queue_with_early_seed1_at_epoch_2(tmp_path: Path, lines: str):
+    """A tiny queue of `lines` whose runs/early-seed1 holds LOG (2 epochs done)."""
+    runs = tmp_path / "runs"
+    (runs / "early-seed1").mkdir(parents=True)
+    (runs / "early-seed1" / "train.log").write_text(LOG)
+    qf = tmp_path / "queue.txt"
+    qf.write_text(lines)
+    return load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
+                      convergence_dir=tmp_path / "convergence", preset="tiny")
+
+
 def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_budget(tmp_path, monkeypatch):
     from lirafusion.zoo import schedule
 
     monkeypatch.setattr(schedule, "PRETRAIN_EPOCHS", 2)
     monkeypatch.setattr(schedule, "FINETUNE_EPOCHS", 4)  # the fine-tunes: 3 + 1 epochs, validated once
     runs = tmp_path / "runs"
-    (runs / "early-seed1").mkdir(parents=True)
-    (runs / "early-seed1" / "train.log").write_text(LOG)
-    qf = tmp_path / "queue.txt"
-    qf.write_text("pretrain lo 1\nearly 1\nmiddle_cc 1\n")
-    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
-                       convergence_dir=tmp_path / "convergence", preset="tiny")
+    queue = _queue_with_early_seed1_at_epoch_2(tmp_path, "pretrain lo 1\nearly 1\nmiddle_cc 1\n")
     pre, early, middle = (queue.run_status(r) for r in queue.runs)
     # early-seed1: 2 of 4 epochs done; left: 2 epochs of 10 steps at its own 20 core-s a step, 1 validation (40 s).
     assert early.where == "2 of 4 epochs, after lo-pretrain-seed1"
@@ -154,12 +160,7 @@ def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_bud
 def test_status_says_which_runs_are_training_now(tmp_path):
     # A run in its first epoch has no finished epoch in its log yet: "training", never "not started".
     runs = tmp_path / "runs"
-    (runs / "early-seed1").mkdir(parents=True)
-    (runs / "early-seed1" / "train.log").write_text(LOG)
-    qf = tmp_path / "queue.txt"
-    qf.write_text("pretrain lo 1\nearly 1\n")
-    queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
-                       convergence_dir=tmp_path / "convergence", preset="tiny")
+    queue = _queue_with_early_seed1_at_epoch_2(tmp_path, "pretrain lo 1\nearly 1\n")
     lock = run_lock(runs, "lo-pretrain-seed1")
     argv = [sys.executable, "-c", "import time\nwhile True: time.sleep(0.01)"]
     child = subprocess.Popen(argv, pass_fds=(lock,), start_new_session=True)
