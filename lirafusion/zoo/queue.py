@@ -667,17 +667,21 @@ class Queue:
 
     # ----- where each run stands, and what it costs (`main.py queue --status`) -----
 
-    def run_status(self, run: QueuedRun) -> RunStatus:
+    def training_now(self) -> frozenset[str]:
+        """The runs whose process is training now (`running_runs`: lock held, pid file matching)."""
+        return frozenset(r.name for r in running_runs(self.runs_dir))
+
+    def run_status(self, run: QueuedRun, training: frozenset[str] | None = None) -> RunStatus:
         """Where one run stands, its measured and estimated core-minutes (`costs`). Never raises: a run whose
         folders cannot be read is a status saying why (a warning), and the others are still told."""
         try:
-            return self._run_status(run)
+            return self._run_status(run, training)
         except (LiraFusionError, OSError, ValueError) as e:
             problem = (str(e).splitlines() or [type(e).__name__])[0]
             log.warning("queue: %s: %s", run.name, problem)
             return RunStatus(run.name, "cannot tell", None, None, problem=problem)
 
-    def _run_status(self, run: QueuedRun) -> RunStatus:
+    def _run_status(self, run: QueuedRun, training: frozenset[str] | None) -> RunStatus:
         cmd = self.command(run)
         landed = self.landed(run)
         measured = self._measured(run, cmd, landed)
@@ -689,7 +693,9 @@ class Queue:
         done = measured.epochs_done if measured is not None and self._out_dir(cmd).exists() else 0
         done = min(done, total)
         vals = sum(1 for e in range(done + 1, total + 1) if e % every == 0 or e == total)
-        if any(r.name == run.name for r in running_runs(self.runs_dir)):  # its lock held by its own process
+        if training is None:
+            training = self.training_now()
+        if run.name in training:  # its lock held by its own process
             where = f"training epoch {done + 1} of {total}"
         else:
             where = f"{done} of {total} epochs" if done else "not started"
@@ -760,8 +766,9 @@ class Queue:
         """One line a run: where it stands and its core-minutes, measured and estimated; then the total left,
         whether it fits the campaign's budget, and where each estimate's figure comes from (`queue --status`)."""
         lines, total, unknown, figures = [], 0.0, [], {}
+        training = self.training_now()  # read once for every run's line
         for run in self.runs:
-            st = self.run_status(run)
+            st = self.run_status(run, training)
             lines.append(st.line())
             if st.left is None:
                 unknown.append(run.name)
