@@ -35,6 +35,7 @@ from lirafusion.model.lite_shapes import SHAPE_NAMES, lite_shape
 
 TRAIN_DATASET = "bench"
 BETA = FloatRange(0.0, 0.9999)  # AdamW's beta1
+VELOCITY_WEIGHT = FloatRange(0.0, 10.0)  # 0 trains no velocity; past 10 it outweighs the box's position
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
@@ -52,6 +53,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                    help="a cheaper dense part for the lite CenterHead preset, for the shape pilot "
                         "(lirafusion/model/lite_shapes.py; default today: lite as it is)")
     add_dataset_args(p, TRAIN_DATASET)
+    p.add_argument("--velocity-weight", type=VELOCITY_WEIGHT, metavar="W",
+                   help="the box loss's weight of vx and vy (default: the paper's 0.2)")
     p.add_argument("--out", help="run folder (resumed if it holds a run); required unless --print-recipe")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in a folder that holds a run: its training state and checkpoint are replaced")
@@ -105,7 +108,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 # The flag behind each recipe item (`lirafusion.zoo.schedule.Recipe.items`): a departure it asked for names it.
 ITEM_FLAGS = {"schedule": "schedule", "epochs": "epochs", "lr": "lr", "warm-up": "warmup_iters",
               "decay epochs": "decay_epochs", "beta1": "beta1", "GT paste": ("paste_epochs", "no_gt_paste"),
-              "CBGS": "class_balanced", "batch per process": "batch_size"}
+              "CBGS": "class_balanced", "batch per process": "batch_size", "velocity weight": "velocity_weight"}
 
 
 def flag_reasons(args: argparse.Namespace) -> dict[str, str]:
@@ -178,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
         det = lite_shape(det, args.lite_shape)
     except ValueError as e:
         raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
+    if args.velocity_weight is not None:
+        det = det.with_velocity_weight(args.velocity_weight)
     det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data
     cfg = train_config(args, det)
     if args.print_recipe:

@@ -448,6 +448,21 @@ class DetectorConfig:
     def replace(self, **changes: Any) -> "DetectorConfig":
         return dataclasses.replace(self, **changes)
 
+    @property
+    def velocity_weight(self) -> float:
+        """The box code's velocity weight (vx and vy share it): the paper's configs use 0.2."""
+        head = self.trans_head if self.trans_head is not None else self.head
+        assert head is not None
+        return head.code_weights[8]
+
+    def with_velocity_weight(self, weight: float) -> "DetectorConfig":
+        """This config with vx and vy weighted `weight` in the box loss, either head (`train --velocity-weight`;
+        docs/design.md §1 "Budgeted protocol" says why a pilot tried another weight than the paper's 0.2)."""
+        head = self.trans_head if self.trans_head is not None else self.head
+        assert head is not None
+        weighted = dataclasses.replace(head, code_weights=(*head.code_weights[:8], weight, weight))
+        return self.replace(**{"trans_head" if self.trans_head is not None else "head": weighted})
+
 
 # --- Paper numbers (docs/design.md §1; LiRaFusion `lidar_radar_lirafusion_futr3d.py`, `centerpoint_7.py`) ---
 NUSCENES_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)

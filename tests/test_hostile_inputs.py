@@ -582,6 +582,7 @@ def test_a_frame_over_2_24_points_is_refused_from_the_file_sizes(tmp_path):
     (["train", "--out", "x", "--warmup-iters", "1e3"], "argument --warmup-iters: expected a whole number, got '1e3'"),
     (["train", "--out", "x", "--max-steps", "0"], "argument --max-steps: must be a whole number in 1 .. 1000000000"),
     (["train", "--out", "x", "--radar-dropout", "1.5"], "argument --radar-dropout: must be a number in [0, 1], got 1.5"),
+    (["train", "--out", "x", "--velocity-weight", "-1"], "argument --velocity-weight: must be a number in [0, 10], got -1"),
     (["simulate", "--out", "x", "--seed", "-1"], "argument --seed: must be a whole number in 0 .. 2147483647, got -1"),
     (["simulate", "--out", "x", "--jobs", "0"], "argument --jobs: must be a whole number in 1 .. 64, got 0"),
     (["queue", "--workers", "-1"], "argument --workers: must be a whole number in 0 .. 64, got -1"),

@@ -136,6 +136,19 @@ def test_print_recipe_names_each_departure_and_exits(capsys):
     assert "CBGS: no (official yes): the lite preset" in out and "paste radar: yes (official no): a pasted object" in out
 
 
+@pytest.mark.parametrize("head", ["center", "trans"])
+def test_velocity_weight_reaches_the_box_loss_and_the_recipe(head, capsys):
+    base = preset("lite", "full", head=head)
+    config = base.with_velocity_weight(1.0)
+    def weights(c):
+        return (c.trans_head if head == "trans" else c.head).code_weights
+    assert base.velocity_weight == 0.2 and config.velocity_weight == 1.0
+    assert weights(config)[8:] == (1.0, 1.0) and weights(config)[:8] == weights(base)[:8]
+    assert main(["train", "--preset", "lite", "--head", head, "--fusion", "full", "--velocity-weight", "1",
+                 "--print-recipe"]) == 0
+    assert "velocity weight: 1 (official 0.2): set by --velocity-weight" in capsys.readouterr().out
+
+
 def test_train_without_out_is_one_line(caplog):
     assert main(["train", "--preset", "tiny"]) == 2
     assert "--out is required" in caplog.text

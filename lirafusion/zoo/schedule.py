@@ -10,7 +10,16 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
-from lirafusion.config import DetectorConfig, FusionMode, HeadKind, LrSchedule, Preset, StepSchedule, TrainConfig
+from lirafusion.config import (
+    CODE_WEIGHTS,
+    DetectorConfig,
+    FusionMode,
+    HeadKind,
+    LrSchedule,
+    Preset,
+    StepSchedule,
+    TrainConfig,
+)
 from lirafusion.data.augment import gt_paste_epochs
 from lirafusion.errors import DataFileError
 from lirafusion.files import read_json
@@ -182,6 +191,7 @@ class Recipe:
     class_balanced: bool  # CBGS
     max_points_per_voxel: int
     cross_attention: str | None  # the TransHead's LiDAR cross-attention (None: a CenterHead)
+    velocity_weight: float  # the box code's vx / vy weight (CODE_WEIGHTS: 0.2 in every official config)
     batch_per_process: int
     weight_decay: float
     grad_clip: float
@@ -206,6 +216,7 @@ class Recipe:
                  ("points per voxel", str(self.max_points_per_voxel))]
         if self.cross_attention is not None:
             rows.append(("cross-attention", self.cross_attention))
+        rows.append(("velocity weight", f"{self.velocity_weight:g}"))
         rows += [("batch per process", str(self.batch_per_process)), ("weight decay", f"{self.weight_decay:g}"),
                  ("grad clip", f"{self.grad_clip:g}")]
         return tuple(rows)
@@ -219,7 +230,7 @@ def _step_recipe(epochs: int, decay: tuple[int, ...], paste_off: int, points: in
     # The FUTR3D / LiRaFusion TransHead configs: AdamW 2e-4, wd 0.01, clip 35, mmcv `step` with 500 linear
     # warm-up iterations from lr / 3, CBGS, FadeOjectSampleHook(num_last_epochs), FUTR3DCrossAtten num_points=1.
     return Recipe(LrSchedule.STEP, epochs, 2e-4, None, None, None, (ADAMW_BETA1, ADAMW_BETA1), 500, 1.0 / 3.0, decay,
-                  paste_off, False, True, points, "reference_point", batch, 0.01, 35.0)
+                  paste_off, False, True, points, "reference_point", CODE_WEIGHTS[8], batch, 0.01, 35.0)
 
 
 # The numbers of each official config, as its file states them (docs/design.md §1 "Recipes"). Their GT paste
@@ -228,7 +239,7 @@ OFFICIAL_RECIPES: dict[OfficialConfig, Recipe] = {
     # lr=1e-4 with the cyclic policy's target_ratio (10, 1e-4): 1e-4 -> 1e-3 over 40 % -> 1e-8; 20 epochs;
     # no fade hook (paste every epoch); CBGSDataset; max_num_points 10; 4 samples per GPU.
     OfficialConfig.CENTERPOINT_7: Recipe(LrSchedule.ONE_CYCLE, 20, 1e-3, 10.0, 1e4, 0.4, CENTERPOINT_7_BETA1, None,
-                                         None, None, 0, False, True, 10, None, 4, 0.01, 35.0),
+                                         None, None, 0, False, True, 10, None, CODE_WEIGHTS[8], 4, 0.01, 35.0),
     # 38 epochs, step=[38] (the lr never drops inside the run), fade the last 2, max_num_points 10, 2 per GPU.
     OfficialConfig.FUTR3D_LO: _step_recipe(38, (38,), 2, 10, 2),
     # 40 epochs, step=[37] (the last 3 at lr / 10), fade the last 7, max_num_points 15, 8 per GPU.
@@ -293,7 +304,8 @@ def recipe_of(cfg: TrainConfig, config: DetectorConfig) -> Recipe:
                   None if one else step.warmup_iters, None if one else step.warmup_ratio,
                   None if one else tuple(step.decay_epochs), paste_off,
                   cfg.paste_radar and config.fusion.mode.uses_radar and paste_off < cfg.epochs,
-                  cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, cfg.batch_size,
+                  cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, config.velocity_weight,
+                  cfg.batch_size,
                   cfg.weight_decay, cfg.grad_clip)
 
 
