@@ -98,6 +98,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                         "the paper presets, torch's 0.85 0.95 else)")
     p.add_argument("--radar-dropout", type=probability, default=d.radar_dropout,
                    help="probability that a training frame has no radar (robustness to radar failure; default 0)")
+    p.add_argument("--epoch-frames", type=STEPS, metavar="N",
+                   help="samples per epoch, drawn from the shuffled (CBGS: resampled) list; default all")
     p.add_argument("--max-steps", type=STEPS)
     p.add_argument("--val-every", type=EPOCHS, default=d.val_every, help="validate every N epochs (and after the last)")
     p.add_argument("--train-split", default=d.train_split)
@@ -108,7 +110,8 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 # The flag behind each recipe item (`lirafusion.zoo.schedule.Recipe.items`): a departure it asked for names it.
 ITEM_FLAGS = {"schedule": "schedule", "epochs": "epochs", "lr": "lr", "warm-up": "warmup_iters",
               "decay epochs": "decay_epochs", "beta1": "beta1", "GT paste": ("paste_epochs", "no_gt_paste"),
-              "CBGS": "class_balanced", "batch per process": "batch_size", "velocity weight": "velocity_weight"}
+              "CBGS": "class_balanced", "batch per process": "batch_size", "velocity weight": "velocity_weight",
+              "samples per epoch": "epoch_frames"}
 
 
 def flag_reasons(args: argparse.Namespace) -> dict[str, str]:
@@ -167,8 +170,8 @@ def train_config(args: argparse.Namespace, det) -> TrainConfig:
     return TrainConfig(
         epochs=epochs, lr=lr, schedule=schedule, step=step, workers=args.workers, seed=args.seed, bf16=args.bf16,
         gt_paste=not args.no_gt_paste, paste_radar=not args.paste_lidar_only, augment=not args.no_augment,
-        radar_dropout=args.radar_dropout, max_steps=args.max_steps, val_every=args.val_every,
-        train_split=args.train_split, val_split=args.val_split, init_from=args.init_from, **fields,
+        radar_dropout=args.radar_dropout, epoch_frames=args.epoch_frames, max_steps=args.max_steps,
+        val_every=args.val_every, train_split=args.train_split, val_split=args.val_split, init_from=args.init_from, **fields,
     )
 
 

@@ -941,6 +941,10 @@ class TrainConfig:
     paste_radar: bool = True  # paste each object's radar returns with its LiDAR points (the paper: LiDAR only)
     augment: bool = True
     class_balanced: bool = False
+    # Samples per epoch, drawn from the epoch's shuffled order (CBGS's resampled list, or the frames): None takes
+    # them all. A CBGS epoch holds several plain epochs' samples; capped at the frame count it costs what a plain
+    # epoch does, so a pilot compares the two at equal steps and the same schedule (docs/design.md §1).
+    epoch_frames: int | None = None
     # Probability that a training frame comes without radar (sensor failure); 0 in the zoo, so its
     # fusion models show what radar-always training gives when the radar fails (assets/RESULTS.md).
     radar_dropout: float = 0.0

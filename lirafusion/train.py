@@ -172,10 +172,12 @@ def collate(frames: list[Frame], inputs: InputConfig) -> Batch:
     return frames_to_batch(frames, inputs, with_targets=True)
 
 
-def epoch_order(n: int, epoch: int, seed: int, info: DistInfo, balanced: list[int] | None = None) -> list[int]:
-    """This process's sample indices for an epoch: a seeded permutation, split by rank, equal lengths."""
+def epoch_order(n: int, epoch: int, seed: int, info: DistInfo, balanced: list[int] | None = None,
+                limit: int | None = None) -> list[int]:
+    """This process's sample indices for an epoch: a seeded permutation (its first `limit`), split by rank,
+    equal lengths."""
     base = np.asarray(balanced if balanced is not None else np.arange(n))
-    order = base[np.random.default_rng([seed, epoch, 7919]).permutation(len(base))]
+    order = base[np.random.default_rng([seed, epoch, 7919]).permutation(len(base))][:limit]
     per = len(order) // info.world_size
     return order[info.rank * per : (info.rank + 1) * per].tolist()
 
@@ -587,7 +589,8 @@ def train(
             warm = start.to_json()
         elif cfg.init_from is not None and info.is_main:
             log.info("resuming %s: --init-from %s is not applied (the state holds the weights)", run_dir, cfg.init_from)
-        steps_per_epoch = len(epoch_order(len(data.dataset), 0, cfg.seed, info, data.balanced)) // cfg.batch_size
+        first = epoch_order(len(data.dataset), 0, cfg.seed, info, data.balanced, cfg.epoch_frames)
+        steps_per_epoch = len(first) // cfg.batch_size
         if steps_per_epoch == 0:
             raise ValueError(f"{len(data.train_tokens)} training frames over {info.world_size} processes give no "
                              f"full batch of {cfg.batch_size}")
@@ -645,7 +648,7 @@ def train(
             if step >= total_steps:
                 break
             data.dataset.epoch = epoch
-            order = epoch_order(len(data.dataset), epoch, cfg.seed, info, data.balanced)
+            order = epoch_order(len(data.dataset), epoch, cfg.seed, info, data.balanced, cfg.epoch_frames)
             loader = DataLoader(torch.utils.data.Subset(data.dataset, order), batch_size=cfg.batch_size, shuffle=False,
                                 num_workers=cfg.workers, collate_fn=collate_fn, drop_last=True,
                                 persistent_workers=False)

@@ -253,6 +253,21 @@ def test_cbgs_raises_the_share_of_rare_classes():
         class_balanced_indices([np.array([0]), np.array([len(CLASSES)])], rng)
 
 
+def test_a_capped_cbgs_epoch_costs_a_plain_epoch_and_keeps_the_balance():
+    from lirafusion.train import DistInfo, epoch_order
+
+    car, bike = CLASS_INDEX["car"], CLASS_INDEX["bicycle"]
+    labels = [np.array([car, car])] * 95 + [np.array([bike])] * 5 + [np.array([car, bike])] * 20
+    pool = class_balanced_indices(labels, np.random.default_rng(0), ("car", "bicycle"))  # 140 pairs: 70 each
+    one = DistInfo()
+    full = epoch_order(len(labels), 3, 0, one, pool)
+    capped = epoch_order(len(labels), 3, 0, one, pool, limit=len(labels))
+    assert len(full) == len(pool) == 140 and len(capped) == len(labels) and capped == full[:len(labels)]
+    assert epoch_order(len(labels), 4, 0, one, pool, limit=len(labels)) != capped  # a new draw each epoch
+    assert np.mean([bike in labels[i] for i in capped]) > 0.4  # plain: 25 of 120
+    assert epoch_order(len(labels), 3, 0, one, None, limit=1000) == epoch_order(len(labels), 3, 0, one)
+
+
 # --- the paper's training protocol: valid_flag and PointShuffle (issue 11) ------------------------
 
 from lirafusion.data.augment import drop_invalid_boxes, shuffle_lidar  # noqa: E402

@@ -195,6 +195,7 @@ class Recipe:
     batch_per_process: int
     weight_decay: float
     grad_clip: float
+    epoch_frames: int | None = None  # samples an epoch draws from its (CBGS: resampled) order; None: all
 
     def items(self) -> tuple[tuple[str, str], ...]:
         """(item, value) in the order `--print-recipe` and the design table show them; n/a items left out."""
@@ -213,6 +214,7 @@ class Recipe:
                   "every epoch" if self.paste_off_epochs == 0 else f"off for the last {self.paste_off_epochs}"),
                  ("paste radar", "yes" if self.paste_radar else "no"),
                  ("CBGS", "yes" if self.class_balanced else "no"),
+                 *((("samples per epoch", str(self.epoch_frames)),) if self.epoch_frames is not None else ()),
                  ("points per voxel", str(self.max_points_per_voxel))]
         if self.cross_attention is not None:
             rows.append(("cross-attention", self.cross_attention))
@@ -305,8 +307,7 @@ def recipe_of(cfg: TrainConfig, config: DetectorConfig) -> Recipe:
                   None if one else tuple(step.decay_epochs), paste_off,
                   cfg.paste_radar and config.fusion.mode.uses_radar and paste_off < cfg.epochs,
                   cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, config.velocity_weight,
-                  cfg.batch_size,
-                  cfg.weight_decay, cfg.grad_clip)
+                  cfg.batch_size, cfg.weight_decay, cfg.grad_clip, cfg.epoch_frames)
 
 
 @dataclass(frozen=True)
