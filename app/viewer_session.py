@@ -246,15 +246,17 @@ class ViewerSession:
             self._set_state(fps=min(max(fps, MIN_FPS), MAX_FPS))  # the widget's range: a tab may send any number
 
     def _play_loop(self) -> None:
-        """Every keyframe in turn, none skipped: each is shown (with its boxes) for at least 1/fps. A frame
-        whose boxes take longer is held until they are drawn, and the next follows at once."""
+        """Every keyframe in turn, none skipped: each is shown with its boxes for at least 1/fps. A frame
+        whose boxes take longer is held until they are drawn, and they then stay up a full 1/fps: stepping on
+        at once would send the boxes and the next frame together, and the page would draw only the latter."""
         while self.state.playing and not self._closed:
             t0 = time.monotonic()
             self.step(+1, wrap=True)
             self.played.append(self.state.frame_index)
-            if self.state.show_pred:
+            if self.state.show_pred and self.controller.pending():
                 # Playback shows every frame with its boxes: wait for them (a failure returns at once).
                 self.controller.wait_for_predictions(PLAY_WAIT_S)
+                t0 = time.monotonic()
             time.sleep(max(0.0, t0 + 1.0 / self.state.fps - time.monotonic()))
 
     # ----- callbacks: model and display -----

@@ -350,6 +350,69 @@ def test_playback_advances_with_detections(session, ctx):
     assert seen == {0, 1, 2}, "playback wraps through the scene's keyframes"
 
 
+def test_playback_shows_every_frame_with_its_boxes_at_the_chosen_fps(dataset, server, monkeypatch):
+    """A model slower than the frame period: every keyframe is still stepped to in order, none skipped, and
+    each frame's boxes stay up a full 1/fps before the next frame replaces them (a frame whose boxes came
+    and went at once would be skipped on screen: the page draws both batches in one render)."""
+    from app.context import AppContext
+
+    root, drive = dataset
+    zoo = tiny_zoo(root)
+    model_s, fps = 0.3, 4.0  # the model takes longer than a frame's 0.25 s
+    predict = zoo.predict
+
+    def slow_predict(*a, **kw):
+        time.sleep(model_s)
+        return predict(*a, **kw)
+
+    monkeypatch.setattr(zoo, "predict", slow_predict)
+    ctx = AppContext.create(open_dataset(root, drive.version, zoo.input_config), zoo)
+    s = ViewerSession(server, ctx)
+    try:
+        assert s.controller.wait_for_predictions(WAIT_S)
+        events: list[tuple[str, str, float]] = []  # (what, sample token, when)
+        step, draw = s.step, s._draw_predictions
+
+        def logged_step(*a, **kw):
+            events.append(("begin", "", time.monotonic()))
+            step(*a, **kw)  # the next frame replaces the boxes when its batch goes out, at the step's end
+            events.append(("step", s.current_token(), time.monotonic()))
+
+        def logged_draw(slots=tuple(Slot)):
+            draw(slots)
+            p = s.controller.shown(Slot.A)
+            if Slot.A in slots and p is not None:
+                events.append(("boxes", p.sample_token, time.monotonic()))
+
+        s.step, s._draw_predictions = logged_step, logged_draw
+        s.panels.frames.fps.value = fps
+        s.panels.frames.play.value = True
+        n_steps = 7  # more than two laps of the scene's three keyframes
+        t_end = time.monotonic() + WAIT_S
+        while len(s.played) < n_steps and time.monotonic() < t_end:
+            time.sleep(0.02)
+        s.panels.frames.play.value = False
+        s._player.join(WAIT_S)
+        played = list(s.played)
+        assert played[:n_steps] == [(1 + i) % 3 for i in range(n_steps)], "every keyframe in order, wrapping"
+        tokens = ctx.source.scenes[0].sample_tokens
+        # Each step's boxes are the frame stepped to (never another's), drawn in the step (cached) or after it,
+        # and up for 1/fps (less a frame's draw-time jitter) until the next step's batch replaces them at its end.
+        begins = [i for i, e in enumerate(events) if e[0] == "begin"]
+        ends = [i for i, e in enumerate(events) if e[0] == "step"]
+        for k in range(len(ends) - 1):
+            assert events[ends[k]][1] == tokens[played[k]]
+            boxes = [e for e in events[begins[k]:begins[k + 1]] if e[0] == "boxes"]
+            assert boxes and {e[1] for e in boxes} == {tokens[played[k]]}, f"frame {played[k]} shown with its boxes"
+            up_s = events[ends[k + 1]][2] - boxes[-1][2]
+            assert up_s >= 1.0 / fps - 0.02, f"frame {played[k]}'s boxes stayed up {up_s:.3f} s"
+    finally:
+        s.close()
+        ctx.close()
+        server.gui.reset()
+        server.scene.reset()
+
+
 def test_compare_highlights_one_sided_detections(session, server):
     session.panels.compare.compare.value = True
     assert session.state.compare and session.state.compare_model.radar is False
