@@ -396,16 +396,17 @@ def test_playback_shows_every_frame_with_its_boxes_at_the_chosen_fps(dataset, se
         played = list(s.played)
         assert played[:n_steps] == [(1 + i) % 3 for i in range(n_steps)], "every keyframe in order, wrapping"
         tokens = ctx.source.scenes[0].sample_tokens
-        # Each step's boxes are the frame stepped to (never another's), drawn in the step (cached) or after it,
-        # and up for 1/fps (less a frame's draw-time jitter) until the next step's batch replaces them at its end.
+        # Each step's boxes are the frame stepped to (never another's), drawn in the step (cached: its batch
+        # goes out with the frame) or after it, and the next step begins 1/fps after the later of the two.
         begins = [i for i, e in enumerate(events) if e[0] == "begin"]
         ends = [i for i, e in enumerate(events) if e[0] == "step"]
         for k in range(len(ends) - 1):
             assert events[ends[k]][1] == tokens[played[k]]
-            boxes = [e for e in events[begins[k]:begins[k + 1]] if e[0] == "boxes"]
-            assert boxes and {e[1] for e in boxes} == {tokens[played[k]]}, f"frame {played[k]} shown with its boxes"
-            up_s = events[ends[k + 1]][2] - boxes[-1][2]
-            assert up_s >= 1.0 / fps - 0.02, f"frame {played[k]}'s boxes stayed up {up_s:.3f} s"
+            boxes = [i for i in range(begins[k], begins[k + 1]) if events[i][0] == "boxes"]
+            assert boxes and {events[i][1] for i in boxes} == {tokens[played[k]]}, f"frame {played[k]}'s boxes"
+            shown_at = events[begins[k] if boxes[-1] < ends[k] else boxes[-1]][2]
+            up_s = events[begins[k + 1]][2] - shown_at
+            assert up_s >= 1.0 / fps - 0.005, f"frame {played[k]}'s boxes stayed up {up_s:.3f} s"
     finally:
         s.close()
         ctx.close()
