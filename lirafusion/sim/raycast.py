@@ -252,6 +252,11 @@ def _cast_boxes(origin, rot, grid, dx, dy, dz, solids, near, first_row, t_best, 
     cos_best[ray] = np.abs(np.take_along_axis(dl, face[:, None], axis=1)[:, 0])
 
 
+# Solids.corners' signs of the four lower corners (the footprint).
+_FOOT_SX = np.array([1.0, 1.0, -1.0, -1.0])
+_FOOT_SY = np.array([1.0, -1.0, -1.0, 1.0])
+
+
 def segments_blocked(
     origin: np.ndarray, end: np.ndarray, solids: Solids, skip_owner: np.ndarray, shrink: float = 0.05
 ) -> np.ndarray:
@@ -280,25 +285,68 @@ def segments_blocked(
     if not len(keep):
         return out
     solids = solids.select(keep)
-    corners = solids.corners()[:, :4, :2] - origin[:2]
-    az_c = np.arctan2(solids.center[:, 1] - origin[1], solids.center[:, 0] - origin[0])
-    daz = (np.arctan2(corners[..., 1], corners[..., 0]) - az_c[:, None] + np.pi) % (2 * np.pi) - np.pi
+    half, center = solids.half, solids.center
+    # The footprint's corners relative to the origin and the origin in each box's frame: the expressions
+    # of Solids.corners (its four lower corners, x and y) and _to_local, with one cos and sin per box.
+    c, s = np.cos(solids.yaw)[:, None], np.sin(solids.yaw)[:, None]
+    lx = _FOOT_SX * half[:, :1]
+    ly = _FOOT_SY * half[:, 1:2]
+    cx = lx * c - ly * s + center[:, :1] - origin[0]
+    cy = lx * s + ly * c + center[:, 1:2] - origin[1]
+    az_c = np.arctan2(center[:, 1] - origin[1], center[:, 0] - origin[0])
+    daz = (np.arctan2(cy, cx) - az_c[:, None] + np.pi) % (2 * np.pi) - np.pi
     lo, hi = daz.min(axis=1) - 1e-3, daz.max(axis=1) + 1e-3
-    q = _to_local(np.broadcast_to(origin, (len(solids), 3)).copy(), solids, np.arange(len(solids)))
-    d_min = np.hypot(np.maximum(np.abs(q[:, 0]) - solids.half[:, 0], 0.0), np.maximum(np.abs(q[:, 1]) - solids.half[:, 1], 0.0))
+    d = origin - center
+    c, s = c[:, 0], s[:, 0]
+    q = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+    d_min = np.hypot(np.maximum(np.abs(q[:, 0]) - half[:, 0], 0.0), np.maximum(np.abs(q[:, 1]) - half[:, 1], 0.0))
     around = d_min < 1e-6  # the origin is over the footprint: any azimuth
-    rel = (seg_az[:, None] - az_c[None, :] + np.pi) % (2 * np.pi) - np.pi  # (S, B)
-    cand = ((rel >= lo[None]) & (rel <= hi[None])) | around[None]
-    cand &= d_min[None] < seg_r[:, None]
-    cand &= solids.owner[None, :] != skip_owner[:, None]
-    si, bi = np.nonzero(cand)
+    si, bi = _azimuth_pairs(seg_az, az_c, lo, hi, around)
+    # The candidate test itself, per pair, the same expressions as over the dense (segment, solid) table.
+    rel = (seg_az[si] - az_c[bi] + np.pi) % (2 * np.pi) - np.pi
+    cand = ((rel >= lo[bi]) & (rel <= hi[bi])) | around[bi]
+    cand &= d_min[bi] < seg_r[si]
+    cand &= solids.owner[bi] != skip_owner[si]
+    si, bi = si[cand], bi[cand]
     if not len(si):
         return out
     o_loc = q[bi]
-    c, s = np.cos(solids.yaw[bi]), np.sin(solids.yaw[bi])
+    c, s = c[bi], s[bi]
     u = unit[si]
     d_loc = np.stack([c * u[:, 0] + s * u[:, 1], -s * u[:, 0] + c * u[:, 1], u[:, 2]], axis=1)
-    t_near, t_far, _ = _slab(o_loc, d_loc, solids.half[bi])
+    # _slab's interval without its entry axis: t_near is the row maximum (the value at the argmax). The
+    # guarded divisor keeps |1 / d| <= 1e12, so float64 neither divides by zero nor overflows here.
+    h = solids.half[bi]
+    inv = 1.0 / np.where(np.abs(d_loc) < 1e-12, np.float32(1e-12), d_loc)
+    t1 = (-h - o_loc) * inv
+    t2 = (h - o_loc) * inv
+    t_near = np.minimum(t1, t2).max(axis=1)
+    t_far = np.maximum(t1, t2).min(axis=1)
     hit = (t_near <= t_far) & (t_far > 0) & (t_near < t_stop[si])
-    out[si[hit]] = keep[bi[hit]]
+    # A segment through several solids reports the last one (the highest index), as the table's row order did.
+    np.maximum.at(out, si[hit], keep[bi[hit]].astype(np.int32))
     return out
+
+
+# Margin (rad) of the azimuth pre-selection in _azimuth_pairs over the exact per-pair test: far above the
+# ~1e-15 rad by which (a - b + pi) % 2pi - pi and a - b + 2 pi k can differ in float64.
+_PAIR_MARGIN_RAD = 1e-6
+
+
+def _azimuth_pairs(seg_az: np.ndarray, az_c: np.ndarray, lo: np.ndarray, hi: np.ndarray, around: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(segment, solid) index pairs whose segment azimuth can fall in the solid's interval az_c + [lo, hi]
+    (mod 2 pi), every segment for solids `around` the origin: a superset of the pairs the exact test keeps,
+    found by binary search over the sorted azimuths instead of a dense (segments x solids) table."""
+    order = np.argsort(seg_az, kind="stable")
+    sorted_az = seg_az[order]
+    shift = 2 * np.pi * np.arange(-1, 2)
+    start = np.searchsorted(sorted_az, (az_c + lo - _PAIR_MARGIN_RAD)[:, None] + shift, side="left")
+    stop = np.searchsorted(sorted_az, (az_c + hi + _PAIR_MARGIN_RAD)[:, None] + shift, side="right")
+    start[around], stop[around] = 0, 0
+    start[around, 0], stop[around, 0] = 0, len(seg_az)
+    count = np.maximum(stop - start, 0).reshape(-1)
+    total = int(count.sum())
+    solid = np.repeat(np.repeat(np.arange(len(az_c)), len(shift)), count)
+    pos = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + np.repeat(start.reshape(-1), count)
+    return order[pos], solid
