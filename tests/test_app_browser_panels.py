@@ -1,6 +1,7 @@
 """Issue 24 in the real browser (headless Debian Chromium, Playwright, as tests/test_app_browser.py): a control
-with no effect in the current setting is disabled and says why, and the live ablation's tables show every
-column inside the control panel at 1280 px, with their footnotes.
+with no effect in the current setting is disabled and says why, the live ablation's tables show every
+column inside the control panel at 1280 px, with their footnotes, and the top-down button puts the page's
+camera above the ego looking down.
 
 Needs `/usr/bin/chromium` and the `playwright` package (see tests/test_app_browser.py).
 """
@@ -99,3 +100,35 @@ def test_the_ablation_tables_show_every_column_at_1280_px(app, page):
     live.click()
     page.get_by_text("live updating off", exact=False).first.wait_for(timeout=TIMEOUT_MS)
     assert page.get_by_text("paper NDS", exact=True).first.is_visible()
+
+
+def test_the_top_down_button_puts_the_camera_above_the_ego_looking_down(app, page):
+    """The camera the page reports back (viser's camera messages: the browser's own, after it applied the
+    button's view) is straight above the ego, looks down, and has the ego's forward up the screen."""
+    import threading
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from app import scene_draw
+
+    session = next(iter(app.sessions.values()))
+    camera = app.server.get_clients()[session.client_id].camera
+    eye, target, forward = scene_draw.top_view(session.frame)
+    reported = threading.Event()
+
+    def on_camera(cam) -> None:
+        if np.allclose(cam.position, eye, atol=0.5):
+            reported.set()
+
+    camera.on_update(on_camera)
+    page.get_by_role("button", name="top-down", exact=True).click()
+    assert reported.wait(TIMEOUT_MS / 1000), f"the page never reported the top-down camera {eye}: {camera.position}"
+    w, x, y, z = camera.wxyz
+    r = Rotation.from_quat([x, y, z, w]).as_matrix()  # camera -> world; the camera looks along +z, y is down
+    np.testing.assert_allclose(r[:, 2], (0.0, 0.0, -1.0), atol=1e-3)  # looking straight down
+    np.testing.assert_allclose(-r[:, 1], forward, atol=1e-3)  # the ego's forward is up the screen
+    np.testing.assert_allclose(camera.position[:2], target[:2], atol=0.5)  # above the spot just ahead of the ego
+    assert camera.position[2] - scene_draw.ground_z(session.frame) > 0.9 * scene_draw.TOP_HEIGHT_M
+    assert np.linalg.norm(target[:2]) <= scene_draw.TOP_AHEAD_M + 1e-6  # and the ego (the origin) in view
+    page.get_by_role("button", name="chase", exact=True).click()  # back to the default view for later tests
