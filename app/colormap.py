@@ -13,15 +13,16 @@ LUT_SIZE = 256
 # Fixed colours of the drawing (RGB uint8), shared by the web viewer, the PNGs and the desktop window.
 # Boxes take the Okabe-Ito palette (Okabe & Ito 2008, "Color Universal Design"), whose eight colours stay
 # apart under protan, deutan and tritan colour blindness: A is the warm pair (orange, and vermillion for
-# what only A found), B the cool pair (blue, and sky blue for what only B found), GT bluish green.
+# what only A found), B the cool pair (blue, and sky blue for what only B found), GT bluish green, and the
+# radar reddish purple (a red would sit beside vermillion for protan and deutan eyes).
 GT_COLOR = (0, 158, 115)  # ground truth: Okabe-Ito bluish green
 PRED_COLOR = (230, 159, 0)  # predictions (A): Okabe-Ito orange
 PRED_B_COLOR = (0, 114, 178)  # the compare (B) setting's predictions: Okabe-Ito blue
 ONLY_A_COLOR = (213, 94, 0)  # found only under setting A: Okabe-Ito vermillion (drawn thicker)
 ONLY_B_COLOR = (86, 180, 233)  # found only under setting B: Okabe-Ito sky blue (drawn thicker)
+RADAR_COLOR = (204, 121, 167)  # radar points and their velocity arrows: Okabe-Ito reddish purple
 COLOR_NAMES = {GT_COLOR: "bluish green", PRED_COLOR: "orange", PRED_B_COLOR: "blue", ONLY_A_COLOR: "vermillion",
-               ONLY_B_COLOR: "sky blue"}  # what the panels' text calls them
-RADAR_COLOR = (230, 30, 30)  # radar points and velocity arrows: red
+               ONLY_B_COLOR: "sky blue", RADAR_COLOR: "reddish purple"}  # what the panels' text calls them
 LIDAR_SENSOR_COLOR = (170, 170, 170)  # LiDAR points in "sensor" colouring
 EGO_COLOR = (90, 90, 110)
 BACKGROUND_RGB = (255, 255, 255)

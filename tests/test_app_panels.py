@@ -133,6 +133,30 @@ def test_bev_boxes_carry_heading_ticks_and_velocity_arrows(frame):
     assert not _has(plain, tip, colormap.PRED_COLOR)
 
 
+def test_radar_is_drawn_in_one_okabe_ito_colour_apart_from_the_boxes(frame):
+    """The BEV PNG's radar dots, the 3D view's radar points and arrows, and the legend take one colour from the
+    colour table, away from every box colour (a red would sit beside vermillion for protan eyes)."""
+    from app import scene_draw
+    from app.client_state import ColorMode
+    from lirafusion.data.schema import RADAR
+
+    box_colors = (colormap.GT_COLOR, colormap.PRED_COLOR, colormap.PRED_B_COLOR, colormap.ONLY_A_COLOR,
+                  colormap.ONLY_B_COLOR)
+    assert colormap.COLOR_NAMES[colormap.RADAR_COLOR] == "reddish purple"
+    assert all(np.abs(np.subtract(colormap.RADAR_COLOR, c)).sum() > 2 * TOL for c in box_colors)
+    view = BevView(extent_m=30.0, size_px=600)
+    xy = RADAR.cols(frame.radar, "x", "y")
+    inside = np.abs(xy).max(axis=1) < view.extent_m - 2
+    assert inside.sum() > 5, "the tiny drive's radar sees something near the ego"
+    img = render_bev(frame, [], view)
+    bare = render_bev(frame, [], view, show_radar=False)
+    px = view.to_pixels(xy[inside])
+    assert np.mean([_has(img, p, colormap.RADAR_COLOR, radius=0) for p in px]) > 0.9
+    assert not any(_has(bare, p, colormap.RADAR_COLOR, radius=0) for p in px)
+    assert (scene_draw.radar_colors(frame, ColorMode.HEIGHT) == colormap.RADAR_COLOR).all()
+    assert f"rgb{colormap.RADAR_COLOR}" in scene_draw.legend_html()
+
+
 def test_bev_has_the_ego_its_forward_arrow_and_metres(frame):
     view = BevView(extent_m=30.0, size_px=600)
     img = render_bev(frame, [], view, show_radar=False)
