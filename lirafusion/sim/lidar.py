@@ -218,6 +218,8 @@ class Lidar:
         dyn_rays = self._rays_reaching(column_poses, dirs_w.reshape(n_cols, n_rows - r0, 3), dynamic)
         hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup, dyn_rays)
         n = len(self.dirs)
+        o = hits_live.owner  # the caster's codes as LidarSweep.source codes (rows below r0 stay OWNER_NONE)
+        hits_live.owner = np.where(o == OWNER_GROUND, SOURCE_GROUND, np.where(o == STATIC_OWNER, SOURCE_STATIC, o))
         surf = SurfaceHits(np.full((n_cols, n_rows), np.inf, np.float32), np.zeros((n_cols, n_rows), np.int16),
                            np.zeros((n_cols, n_rows), np.float32), np.zeros((n_cols, n_rows), np.float32),
                            np.full((n_cols, n_rows), OWNER_NONE, np.int32))
@@ -225,11 +227,9 @@ class Lidar:
             a = getattr(surf, f)
             a[:, r0:] = getattr(hits_live, f).reshape(n_cols, n_rows - r0)
             setattr(surf, f, a.reshape(-1))
-        o = surf.owner.copy()
-        surf.owner[o == OWNER_GROUND] = SOURCE_GROUND
-        surf.owner[o == STATIC_OWNER] = SOURCE_STATIC
+        # Boolean masks over every ray become index arrays once: the same elements, several times faster.
         if self.self_hits is not None:  # the sensor's own car, fixed in the sensor frame
-            own = self.self_hits.t < surf.t
+            own = np.flatnonzero(self.self_hits.t < surf.t)
             surf.t[own] = self.self_hits.t[own]
             surf.cos_incidence[own] = self.self_hits.cos_incidence[own]
             surf.material[own] = Material.VEHICLE_PAINT
@@ -242,8 +242,8 @@ class Lidar:
         orig_out = np.repeat(rel[:, :3, 3].astype(np.float32), n_rows, axis=0)
         ray_time = np.repeat(column_time.astype(np.float32), n_rows)
         motion = None
-        on_agent = surf.owner >= 0
-        if on_agent.any():
+        on_agent = np.flatnonzero(surf.owner >= 0)
+        if len(on_agent):
             k = surf.owner[on_agent]
             v_out = agent_velocity[k] @ end_inv[:3, :3].T
             motion = np.zeros((n, 3), np.float32)
@@ -304,8 +304,8 @@ class Lidar:
         k = slope[c]
         ok = (k >= k_min[:, None] - REACH_MARGIN_SLOPE) & (k <= k_max[:, None] + REACH_MARGIN_SLOPE)
         hit = np.zeros(n_cols * n_live, bool)
-        p, j = np.nonzero(ok)
-        hit[c[p] * n_live + j] = True
+        flat = np.flatnonzero(ok)  # ok is C-ordered (pairs, rows): pair flat // n_live, row flat % n_live
+        hit[c[flat // n_live] * n_live + flat % n_live] = True
         return np.flatnonzero(hit)
 
     def _column_geometry(self, column_poses: np.ndarray, dirs_w: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, float]:
@@ -353,27 +353,31 @@ class Lidar:
         retro = mat == Material.RETROREFLECTOR
         cos_term = np.maximum(surf.cos_incidence[idx], 1e-3) ** BACKSCATTER_COS_EXPONENT
         alpha = lidar_extinction_per_m(weather.rain_rate_mm_h) if weather.is_rain else 0.0
-        trans = np.exp(-2.0 * alpha * t) if alpha > 0 else np.ones_like(t)
-        echo = refl * cos_term * trans  # apparent reflectance
+        echo = refl * cos_term  # apparent reflectance (times 1 without rain: the same bits)
+        if alpha > 0:
+            echo = echo * np.exp(-2.0 * alpha * t)
         snr_db = 10.0 * np.log10(np.maximum(echo / np.maximum(t, 1e-3) ** 2, 1e-30) / self.p_threshold)
         keep = (snr_db + DETECTION_SPREAD_DB * u_detect > 0) & (u_drop >= spec.dropout)
         keep &= (t >= spec.min_range_m) & (t <= spec.max_range_m)
+        # Masks become index arrays once: the same elements as boolean indexing, several times faster.
+        keep = np.flatnonzero(keep)
 
         # Foliage boxes: returns from inside the crown (porous vegetation meshes need no such depth).
-        leaf = mat == Material.VEGETATION
-        if leaf.any():
+        leaf = np.flatnonzero(mat == Material.VEGETATION)
+        if len(leaf):
             t = t.copy()
-            t[leaf] += np.minimum(rng.exponential(FOLIAGE_MEAN_DEPTH_M, int(leaf.sum())), FOLIAGE_MAX_DEPTH_M).astype(np.float32)
+            t[leaf] += np.minimum(rng.exponential(FOLIAGE_MEAN_DEPTH_M, len(leaf)), FOLIAGE_MAX_DEPTH_M).astype(np.float32)
         ray = idx[keep]
         rng_true = t[keep]
-        source = surf.owner[idx][keep].astype(np.int32)
+        source = surf.owner[ray].astype(np.int32)
         material = mat[keep].astype(np.int16)
+        echo_kept = echo[keep]
         intensity = np.where(
             retro[keep],
-            np.clip(RETRO_INTENSITY_MIN + 77.0 * echo[keep], RETRO_INTENSITY_MIN, 255.0),
-            np.clip(100.0 * echo[keep], 0.0, 100.0),
-        ) + INTENSITY_NOISE * noise[1, keep]
-        measured = rng_true + spec.range_noise_m * noise[0, keep]
+            np.clip(RETRO_INTENSITY_MIN + 77.0 * echo_kept, RETRO_INTENSITY_MIN, 255.0),
+            np.clip(100.0 * echo_kept, 0.0, 100.0),
+        ) + INTENSITY_NOISE * noise[1][keep]
+        measured = rng_true + spec.range_noise_m * noise[0][keep]
 
         # Rain: spurious returns from drops near the window replace the ray's return (or fill an empty ray).
         n_spur = 0
@@ -389,14 +393,14 @@ class Lidar:
                 n_spur = len(rain_ray)
                 replaced = np.zeros(n, bool)
                 replaced[rain_ray] = True
-                keep_mask = ~replaced[ray]
-                ray = np.concatenate([ray[keep_mask], rain_ray])
-                rng_true = np.concatenate([rng_true[keep_mask], d])
-                measured = np.concatenate([measured[keep_mask], d])
-                source = np.concatenate([source[keep_mask], np.full(len(rain_ray), SOURCE_RAIN, np.int32)])
-                material = np.concatenate([material[keep_mask], np.full(len(rain_ray), -1, np.int16)])
+                kept = np.flatnonzero(~replaced[ray])
+                ray = np.concatenate([ray[kept], rain_ray])
+                rng_true = np.concatenate([rng_true[kept], d])
+                measured = np.concatenate([measured[kept], d])
+                source = np.concatenate([source[kept], np.full(len(rain_ray), SOURCE_RAIN, np.int32)])
+                material = np.concatenate([material[kept], np.full(len(rain_ray), -1, np.int16)])
                 # A drop's glint is weak: a few reflectivity counts.
-                intensity = np.concatenate([intensity[keep_mask], 1.0 + 4.0 * u_glint])
+                intensity = np.concatenate([intensity[kept], 1.0 + 4.0 * u_glint])
 
         # Points come in ray order, column by column in azimuth (the sensor writes them column by column;
         # its rotation starts behind the car, `column_times`): rays are indexed that way, so only the

@@ -67,22 +67,24 @@ class MeshCaster:
         self.ground_height = ground_height
         self._static_scene = _scene(static, self.threads)
 
-    def _cast_one(self, scene, rays: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray, cos: np.ndarray,
-                  from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
+    def _cast_one(self, scene, rays: np.ndarray, dirs: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray,
+                  cos: np.ndarray, from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
         """Cast `rays` (R, 6), or only rays[subset], into `scene`; keep the nearer hits and their |cos| of
         incidence (the same row-wise product over the same contiguous (k, 3) rows as over all hits at the
-        end, so the same bits, without gathering every hit's normal twice)."""
+        end, so the same bits, without gathering every hit's normal twice). `dirs` is rays[:, 3:], contiguous.
+        Rows are gathered with `take` (the same values as fancy indexing, several times faster here)."""
         if scene is None:
             return
         # Each ray is traced on its own (rtcIntersect1): which other rays share the call changes nothing.
-        out = scene.cast_rays(o3d.core.Tensor(rays if subset is None else rays[subset]), nthreads=self.threads)
+        out = scene.cast_rays(o3d.core.Tensor(rays if subset is None else rays.take(subset, axis=0)), nthreads=self.threads)
         t = out["t_hit"].numpy()
         ref = t_best if subset is None else t_best[subset]
         closer = np.flatnonzero(t < ref)
         at = closer if subset is None else subset[closer]
         t_best[at] = t[closer]
         tri_best[at] = out["primitive_ids"].numpy()[closer]
-        cos[at] = np.abs(np.einsum("ij,ij->i", out["primitive_normals"].numpy()[closer], rays[at, 3:]))
+        normals = out["primitive_normals"].numpy().take(closer, axis=0)
+        cos[at] = np.abs(np.einsum("ij,ij->i", normals, dirs.take(at, axis=0)))
         from_static[at] = is_static
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
@@ -98,9 +100,9 @@ class MeshCaster:
         tri = np.zeros(n, np.uint32)
         cos = np.zeros(n, np.float32)
         from_static = np.zeros(n, bool)
-        self._cast_one(self._static_scene, rays, t_best, tri, cos, from_static, True)
+        self._cast_one(self._static_scene, rays, dirs, t_best, tri, cos, from_static, True)
         if dynamic_rays is None or len(dynamic_rays):
-            self._cast_one(_scene(dynamic, self.threads), rays, t_best, tri, cos, from_static, False, dynamic_rays)
+            self._cast_one(_scene(dynamic, self.threads), rays, dirs, t_best, tri, cos, from_static, False, dynamic_rays)
 
         material = np.zeros(n, np.int16)
         refl = np.zeros(n, np.float32)
@@ -114,24 +116,26 @@ class MeshCaster:
             refl[sel] = mesh.reflectance[k]
             owner[sel] = mesh.owner[k]
 
-        # Ground plane: nearer than any triangle and within range.
-        dz = dirs[:, 2]
+        # Ground plane: nearer than any triangle and within range. Masks become index arrays once (boolean
+        # indexing over every ray costs several times more, for the same elements).
+        dz = np.ascontiguousarray(dirs[:, 2])
         down = dz < -1e-6
         with np.errstate(divide="ignore", invalid="ignore"):
             tg = np.where(down, (self.ground_z - origins[:, 2]) / dz, np.inf).astype(np.float32)
         if self.ground_height is not None:
             tg = self._on_height_field(origins, dirs, down, tg, t_best, max_range)
-        g = down & (tg > 0) & (tg < t_best)
-        t_best[g] = tg[g]
+        g = np.flatnonzero(down & (tg > 0) & (tg < t_best))
+        tg_g = tg[g]
+        t_best[g] = tg_g
         owner[g] = OWNER_GROUND
         cos[g] = -dz[g]
-        if g.any():
-            xy = origins[g, :2] + tg[g, None] * dirs[g, :2]
-            gm = (np.full(int(g.sum()), Material.ASPHALT, np.int16) if ground_material is None
+        if len(g):
+            xy = origins.take(g, axis=0)[:, :2] + tg_g[:, None] * dirs.take(g, axis=0)[:, :2]
+            gm = (np.full(len(g), Material.ASPHALT, np.int16) if ground_material is None
                   else np.asarray(ground_material(xy.astype(np.float64)), np.int16))
             material[g] = gm
             refl[g] = REFLECTANCE_TABLE[gm]
-        far = t_best > max_range
+        far = np.flatnonzero(t_best > max_range)
         t_best[far] = np.inf
         owner[far] = OWNER_NONE
         return SurfaceHits(t_best, material, refl, cos, owner)
@@ -166,8 +170,9 @@ class MeshCaster:
                 t = (self.ground_z + gh(o[:, :2] + t[:, None] * d[:, :2]) - o[:, 2]) / d[:, 2]
         else:
             # Coordinates apart and contiguous (the same values and operations as through (k, 3) rows).
-            ox, oy, oz = (origins[idx, a].astype(np.float64) for a in range(3))
-            dx, dy, dz = (dirs[idx, a].astype(np.float64) for a in range(3))
+            o_rows, d_rows = origins.take(idx, axis=0), dirs.take(idx, axis=0)
+            ox, oy, oz = (o_rows[:, a].astype(np.float64) for a in range(3))
+            dx, dy, dz = (d_rows[:, a].astype(np.float64) for a in range(3))
             g0 = self.ground_z
             for _ in range(GROUND_ITERATIONS):
                 x = t * dx
