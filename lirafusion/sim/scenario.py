@@ -57,6 +57,16 @@ class Scenario:
         vel = float(v) * np.array([np.cos(yaw), np.sin(yaw)])
         return xy[0], yaw, vel, float(self.ego_path.curvature_at(np.array([s]))[0] * v)
 
+    def ego_poses(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`ego_pose` at many times t (N,) in one pass: xy (N, 2), yaw (N,), velocity xy (N, 2), yaw rate
+        (N,). Every step is elementwise (np.interp, cos, sin, products), so each row has the bits of
+        `ego_pose` at that time."""
+        ds, v = self.ego_profile.at(np.asarray(t, np.float64))
+        s = self.ego_s0 + ds
+        xy, yaw = self.ego_path.at(s)
+        vel = v[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        return xy, yaw, vel, self.ego_path.curvature_at(s) * v
+
     def description(self) -> str:
         """nuScenes style: comma-separated notes, "Rain" first when it rains."""
         notes = (["Rain"] if self.spec.weather.is_rain else []) + self.features

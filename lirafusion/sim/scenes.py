@@ -209,9 +209,8 @@ class SceneSimulator:
     def _column_poses(self, t: float) -> np.ndarray:
         """(n_cols, 4, 4) LIDAR_TOP-to-world at each column's firing time of the sweep ending at t."""
         ts = t + np.linspace(-SWEEP_DURATION_S, 0.0, EGO_POSE_SAMPLES_PER_SWEEP)
-        poses = [self.scenario.ego_pose(float(tk)) for tk in ts]
-        xy = np.array([p[0] for p in poses])
-        yaw = np.unwrap(np.array([p[1] for p in poses]))
+        xy, yaw, _, _ = self.scenario.ego_poses(ts)
+        yaw = np.unwrap(yaw)
         z = self._ground_z(xy)
         tc = t + self._column_time
         cx, cy, cyaw = np.interp(tc, ts, xy[:, 0]), np.interp(tc, ts, xy[:, 1]), np.interp(tc, ts, yaw)
@@ -237,10 +236,14 @@ class SceneSimulator:
     def sweeps(self) -> Iterator[Sweep]:
         sc = self.scenario
         agents = sc.agents
-        for ev in self.events:
-            t = self._t(ev.t_us)
-            ego_xy, ego_yaw, ego_v, ego_w = sc.ego_pose(t)
-            ego_z = float(self._ground_z(ego_xy[None])[0])
+        times = [self._t(ev.t_us) for ev in self.events]
+        # Every event's ego pose in one vectorised pass (the same bits as sc.ego_pose(t) one by one).
+        ego_xys, ego_yaws, ego_vs, ego_ws = sc.ego_poses(np.array(times))
+        ego_zs = self._ground_z(ego_xys)  # elementwise too
+        for i, ev in enumerate(self.events):
+            t = times[i]
+            ego_xy, ego_yaw, ego_v, ego_w = ego_xys[i], float(ego_yaws[i]), ego_vs[i], float(ego_ws[i])
+            ego_z = float(ego_zs[i])
             ego_tf = transform_matrix([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
             pose = Pose([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
             s2w = ego_tf @ self.mount_tf[ev.channel]
