@@ -257,6 +257,23 @@ def test_meshes_owners_are_agent_indices_and_inactive_agents_are_left_out() -> N
     assert len(AgentSet([]).meshes(AgentSet([]).states(0.0))) == 0
 
 
+def test_meshes_vertex_blocks_give_the_cylinders_the_triangles_give() -> None:
+    """AgentSet.meshes hands owner_cylinders its vertex blocks (issue 25): every template vertex is used, so
+    the cylinders equal, bit for bit, those derived from the triangles, with agents left out or not."""
+    import dataclasses
+
+    agents = AgentSet(_walkers_and_car())
+    for t, off in ((0.5, ()), (3.0, ()), (0.5, (1, 3))):
+        st = agents.states(t)
+        st.active[list(off)] = False
+        m = agents.meshes(st)
+        assert m.vertex_blocks is not None
+        derived = dataclasses.replace(m, vertex_blocks=None).owner_cylinders()
+        for a, b in zip(m.owner_cylinders(), derived):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert set(m.owner_cylinders()[0]) == set(np.flatnonzero(st.active))
+
+
 def test_meshes_are_deterministic_per_agent() -> None:
     a, b = AgentSet(_walkers_and_car()), AgentSet(_walkers_and_car())
     st_a, st_b = a.states(1.3), b.states(1.3)

@@ -363,7 +363,7 @@ class AgentSet:
         for _, idx, slots, table in self._rigs:
             # Only limb slots change, so the rigid vertices stay as built.
             local[slots] = table.pose(travelled[idx], st.speed[idx] > MOVING_SPEED_MPS)
-        vidx, ag, tris, mat, refl, owner = self._selection(st.active)
+        vidx, ag, tris, mat, refl, owner, blocks = self._selection(st.active)
         loc = local if vidx is None else local.take(vidx, axis=0)  # take: several times faster than [] here
         # One rotation and shift for every vertex: each vertex carries its agent's cos, sin and position.
         cv, sv = np.cos(st.yaw).take(ag), np.sin(st.yaw).take(ag)
@@ -372,16 +372,20 @@ class AgentSet:
         v[:, 0] = cv * x - sv * y + st.xy[:, 0].take(ag)
         v[:, 1] = sv * x + cv * y + st.xy[:, 1].take(ag)
         v[:, 2] = loc[:, 2] + st.z_base.take(ag)
-        return TriMesh(v, tris, mat, refl, owner)
+        return TriMesh(v, tris, mat, refl, owner, vertex_blocks=blocks)
 
     def _selection(self, active: np.ndarray) -> tuple:
         """The active agents' vertex indices (None: all), their vertices' agents, re-indexed triangles,
-        materials, reflectances and owners. The active set changes only when an agent enters or leaves,
+        materials, reflectances, owners and vertex blocks. The active set changes only when an agent enters or leaves,
         so the last few are kept (read-only: meshes share them)."""
         key = np.asarray(active, bool).tobytes()
         hit = self._selections.get(key)
         if hit is not None:
             return hit
+        # The active agents' vertex blocks for TriMesh.vertex_blocks (agents without vertices have none).
+        owners = np.flatnonzero(active & (self._nv > 0))
+        nv = self._nv[owners]
+        blocks = (owners.astype(np.int32), np.cumsum(nv) - nv, np.repeat(np.arange(len(owners)), nv))
         if active.all():
             sel = (None, self._vert_agent, self._tris, self._tri_mat, self._tri_refl, self._tri_agent)
         else:
@@ -393,7 +397,8 @@ class AgentSet:
             vidx = np.flatnonzero(active[self._vert_agent])
             sel = (vidx, self._vert_agent[vidx], self._tris[keep_t] - shift[ta][:, None], self._tri_mat[keep_t],
                    self._tri_refl[keep_t], ta)
-        for a in sel:
+        sel = sel + (blocks,)
+        for a in sel[:-1] + blocks:
             if a is not None:
                 a.flags.writeable = False
         if len(self._selections) >= 8:

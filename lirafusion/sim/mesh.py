@@ -22,6 +22,9 @@ class TriMesh:
     material: np.ndarray  # (T,) int16, a materials.Material
     reflectance: np.ndarray  # (T,) float32 diffuse reflectance at 905 nm (> 1: retroreflector)
     owner: np.ndarray  # (T,) int32: agent index, or raycast.STATIC_OWNER
+    # Optional: the vertices come in one block per owner, given as (owner (K,), block starts (K,), block of
+    # each vertex (V,)) by meshes built that way (AgentSet.meshes), so owner_cylinders need not derive it.
+    vertex_blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, np.float32).reshape(-1, 3)
@@ -71,28 +74,34 @@ class TriMesh:
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
     def owner_cylinders(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per owner, the upright cylinder around its triangles' vertices: owner (K,), centre xy (K, 2)
-        float64, radius (K,), z range (K, 2). Agent meshes list each agent's vertices as one block, in
-        owner order; other meshes are sorted first."""
+        """Per owner, an upright cylinder around its triangles' vertices: owner (K,), centre xy (K, 2)
+        float64, radius (K,), z range (K, 2). With `vertex_blocks` it is around all of the owner's vertices
+        (a vertex no triangle uses can only widen it, which is all a conservative use such as
+        lidar.Lidar._rays_reaching needs); otherwise the blocks are derived from the triangles (vertices
+        no triangle uses are left out, other meshes are sorted first)."""
         if not len(self):
             return np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
-        unused = np.iinfo(np.int64).min
-        v_owner = np.full(len(self.vertices), unused, np.int64)
-        v_owner[self.triangles.reshape(-1)] = np.repeat(self.owner.astype(np.int64), 3)
         v = self.vertices
-        if (v_owner == unused).any():  # vertices no triangle uses cannot be hit
-            used = v_owner != unused
-            v, v_owner = v[used], v_owner[used]
-        if (np.diff(v_owner) < 0).any():
-            order = np.argsort(v_owner, kind="stable")
-            v, v_owner = v[order], v_owner[order]
-        starts = np.flatnonzero(np.r_[True, v_owner[1:] != v_owner[:-1]])
+        if self.vertex_blocks is not None:
+            owners, starts, block = self.vertex_blocks
+        else:
+            unused = np.iinfo(np.int64).min
+            v_owner = np.full(len(self.vertices), unused, np.int64)
+            v_owner[self.triangles.reshape(-1)] = np.repeat(self.owner.astype(np.int64), 3)
+            if (v_owner == unused).any():  # vertices no triangle uses cannot be hit
+                used = v_owner != unused
+                v, v_owner = v[used], v_owner[used]
+            if (np.diff(v_owner) < 0).any():
+                order = np.argsort(v_owner, kind="stable")
+                v, v_owner = v[order], v_owner[order]
+            starts = np.flatnonzero(np.r_[True, v_owner[1:] != v_owner[:-1]])
+            owners = v_owner[starts]
+            block = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(v)]))
         lo = np.minimum.reduceat(v, starts, axis=0).astype(np.float64)
         hi = np.maximum.reduceat(v, starts, axis=0).astype(np.float64)
         center = (lo[:, :2] + hi[:, :2]) / 2
-        block = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(v)]))
         radius = np.maximum.reduceat(np.hypot(v[:, 0] - center[block, 0], v[:, 1] - center[block, 1]), starts)
-        return v_owner[starts].astype(np.int32), center, radius, np.stack([lo[:, 2], hi[:, 2]], axis=1)
+        return owners.astype(np.int32), center, radius, np.stack([lo[:, 2], hi[:, 2]], axis=1)
 
 
 # Unit cube corners and its 12 outward-facing triangles (counter-clockwise seen from outside).
