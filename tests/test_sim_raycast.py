@@ -68,3 +68,56 @@ def test_segments_blocked_sees_walls_and_skips_the_target_itself() -> None:
     ends = np.array([[20.0, 0.0, 1.0], [20.0, 10.0, 1.0], [5.0, 0.0, 1.0], [28.0, 5.0, 1.0], [40.0, 0.0, 12.0]])
     blocked = segments_blocked(origin, ends, wall, skip_owner=np.array([-9, -9, -9, 7, -9], np.int32))
     assert blocked.tolist() == [0, -1, -1, -1, -1]  # behind the wall / beside it / before it / own box / over it
+
+
+def _segments_blocked_dense(origin, end, solids: Solids, skip_owner, shrink: float = 0.05) -> np.ndarray:
+    """segments_blocked as it was before issue 25: every (segment, solid) pair in one dense table."""
+    vec = end - origin
+    length = np.linalg.norm(vec, axis=1)
+    unit = vec / np.maximum(length, 1e-9)[:, None]
+    t_stop = np.maximum(length - shrink, 0.0)
+    seg_az, seg_r = np.arctan2(vec[:, 1], vec[:, 0]), np.hypot(vec[:, 0], vec[:, 1])
+    out = np.full(len(end), -1, np.int32)
+    reach = np.hypot(solids.center[:, 0] - origin[0], solids.center[:, 1] - origin[1]) - np.hypot(solids.half[:, 0], solids.half[:, 1])
+    keep = np.flatnonzero(reach < seg_r.max())
+    solids = solids.select(keep)
+    corners = solids.corners()[:, :4, :2] - origin[:2]
+    az_c = np.arctan2(solids.center[:, 1] - origin[1], solids.center[:, 0] - origin[0])
+    daz = (np.arctan2(corners[..., 1], corners[..., 0]) - az_c[:, None] + np.pi) % (2 * np.pi) - np.pi
+    lo, hi = daz.min(axis=1) - 1e-3, daz.max(axis=1) + 1e-3
+    q = _to_local(np.broadcast_to(origin, (len(solids), 3)).copy(), solids, np.arange(len(solids)))
+    d_min = np.hypot(np.maximum(np.abs(q[:, 0]) - solids.half[:, 0], 0.0), np.maximum(np.abs(q[:, 1]) - solids.half[:, 1], 0.0))
+    rel = (seg_az[:, None] - az_c[None, :] + np.pi) % (2 * np.pi) - np.pi
+    cand = ((rel >= lo[None]) & (rel <= hi[None])) | (d_min < 1e-6)[None]
+    cand &= (d_min[None] < seg_r[:, None]) & (solids.owner[None, :] != skip_owner[:, None])
+    si, bi = np.nonzero(cand)
+    c, s = np.cos(solids.yaw[bi]), np.sin(solids.yaw[bi])
+    u = unit[si]
+    d_loc = np.stack([c * u[:, 0] + s * u[:, 1], -s * u[:, 0] + c * u[:, 1], u[:, 2]], axis=1)
+    t_near, t_far, _ = _slab(q[bi], d_loc, solids.half[bi])
+    hit = (t_near <= t_far) & (t_far > 0) & (t_near < t_stop[si])
+    out[si[hit]] = keep[bi[hit]]
+    return out
+
+
+def test_segments_blocked_equals_the_dense_pair_table() -> None:
+    """The binary-searched candidate pairs give exactly the dense table's answer (issue 25: the radar's
+    occlusion must not change a byte), also with the origin over a footprint, segments wrapping through
+    +-pi and several blockers per segment."""
+    rng = np.random.default_rng(3)
+    for trial in range(30):
+        origin = np.r_[rng.uniform(-50, 50, 2), rng.uniform(0.3, 2.0)]
+        solids = _random_world(rng, 150, origin)
+        if trial % 3 == 0:  # a box right over the origin: every azimuth is a candidate
+            solids = Solids.concat([solids, Solids(np.r_[origin[:2], 1.0][None], np.array([[2.0, 1.0, 1.0]]), np.zeros(1),
+                                                   np.zeros(1, np.float32), np.zeros(1, np.int16), np.array([999], np.int32))])
+        n = 300
+        az = rng.uniform(-np.pi, np.pi, n)
+        az[:20], az[20:40] = np.pi - rng.uniform(0, 1e-3, 20), -np.pi + rng.uniform(0, 1e-3, 20)  # along the cut at +-pi
+        r = rng.uniform(0.5, 120.0, n)
+        ends = np.c_[origin[0] + r * np.cos(az), origin[1] + r * np.sin(az), rng.uniform(0.0, 5.0, n)]
+        skip = rng.choice(np.r_[solids.owner, -9], n).astype(np.int32)
+        got = segments_blocked(origin, ends, solids, skip)
+        ref = _segments_blocked_dense(origin, ends, solids, skip)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref), trial
+        assert (got >= 0).sum() > 20

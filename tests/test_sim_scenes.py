@@ -124,3 +124,16 @@ def test_description_marks_rain_the_nuscenes_way() -> None:
     assert wet.scenario.description().startswith("Rain, ")
     assert "rain" not in dry.scenario.description().lower()
     assert wet.spec.weather.rain_rate_mm_h > 0 and dry.spec.weather.rain_rate_mm_h == 0
+
+
+def test_ego_poses_in_one_pass_have_the_bits_of_ego_pose() -> None:
+    """The simulator evaluates the ego's poses vectorised (issue 25); each row must be `ego_pose` at that time
+    bit for bit, or the frozen output would move."""
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        sc = build_scenario(draw_spec(rng, rain=False), rng)
+        ts = np.r_[np.linspace(-0.05, 20.05, 157), rng.uniform(0.0, 20.0, 40)]
+        xy, yaw, vel, w = sc.ego_poses(ts)
+        for i, t in enumerate(ts):
+            xy_i, yaw_i, vel_i, w_i = sc.ego_pose(float(t))
+            assert np.array_equal(xy[i], xy_i) and yaw[i] == yaw_i and np.array_equal(vel[i], vel_i) and w[i] == w_i
