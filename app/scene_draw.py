@@ -25,6 +25,7 @@ NODE_RADAR = "/points/radar"
 NODE_RADAR_VELOCITY = "/points/radar_velocity"
 NODE_BOXES = "/boxes"  # + "/gt", "/pred", "/pred_b", "/only_a", "/only_b"
 NODE_LABELS = "/labels"  # + "/gt/<i>", "/pred/<i>", ...
+NODE_PICKED = "/picked"  # the clicked box's label (app.box_pick)
 NODE_VELOCITY = "/velocity"  # + "/pred", "/pred_b": predicted velocity arrows
 NODE_EGO = "/ego"
 NODE_GATE_GROUND = "/gates/ground"
@@ -225,13 +226,18 @@ def ground_z(frame: Frame) -> float:
 
 def filter_boxes(boxes: Boxes, score_threshold: float | None, classes: frozenset[str] | None) -> Boxes:
     """Boxes above the score threshold (when they have scores) and of the chosen classes."""
+    return boxes.select(filter_mask(boxes, score_threshold, classes))
+
+
+def filter_mask(boxes: Boxes, score_threshold: float | None, classes: frozenset[str] | None) -> np.ndarray:
+    """(N,) bool: the rows `filter_boxes` keeps."""
     keep = np.ones(len(boxes), bool)
     if score_threshold is not None and boxes.scores is not None:
         keep &= boxes.scores >= score_threshold
     if classes is not None:
         wanted = np.array([c in classes for c in boxes.classes], dtype=bool)
         keep &= wanted[boxes.labels] if len(boxes) else keep
-    return boxes.select(keep)
+    return keep
 
 
 # ----- viser drawing -----

@@ -27,7 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app import colormap, scene_draw
+from app import box_pick, colormap, scene_draw
 from app import gates as gate_images
 from app.ablation import (
     AblationRunner,
@@ -43,7 +43,7 @@ from app.compare import compare
 from app.context import AppContext
 from app.controller import DetectionController, Slot, SlotChange
 from app.export import png_bytes, results_json_bytes
-from app.metrics_panel import frame_summary, scene_metrics_markdown, summary_markdown
+from app.metrics_panel import box_errors, frame_summary, per_frame_metrics, scene_metrics_markdown, summary_markdown
 from app.panels import (
     BLANK_GATES,
     NO_BASELINE,
@@ -79,6 +79,7 @@ ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress ch
 SEEDS_REFRESH_S = 0.5  # the Seeds block's: its progress changes every model run too
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
 VIEW_CHASE, VIEW_TOP = "chase", "top-down"
+PICK_HINT = "*click a box for its label: class, score, speed, heading error vs its GT*"
 BOX_COLORS = {Slot.A: colormap.PRED_COLOR, Slot.B: colormap.PRED_B_COLOR}
 
 
@@ -141,6 +142,11 @@ class ViewerSession:
         self.status = self.gui.add_markdown("loading…")
         self.views = self.gui.add_button_group("view", (VIEW_CHASE, VIEW_TOP))
         self.views.on_click(lambda _: self.on_view(str(self.views.value)))
+        self.picked_line = self.gui.add_markdown(PICK_HINT)
+        self.picked: box_pick.Pick | None = None
+        # viser runs a plain function's click on its thread pool, not its event loop: a pick never blocks
+        # the page's other messages.
+        self._on_click = self.scene.on_click()(lambda e: self.on_pick(e.ray_origin, e.ray_direction))
         self.warm_line = self.gui.add_markdown("", visible=False)
         self.panels = self._build_panels()
         add_legend(self.gui)
@@ -536,6 +542,7 @@ class ViewerSession:
             self._draw_predictions()
 
     def _draw_gt(self) -> None:
+        self._drop_pick("gt")
         st = self.state
         if self.frame is not None and st.show_gt:
             gt = scene_draw.filter_boxes(self.frame.gt.boxes, None, st.classes)
@@ -551,6 +558,7 @@ class ViewerSession:
         """These slots' boxes (each one line-segment node) and the compare view."""
         st = self.state
         for slot in slots:
+            self._drop_pick(slot.value)
             boxes = self.visible_boxes(slot)
             if boxes is None or not st.show_pred:
                 scene_draw.clear_boxes(self.scene, slot.value)
@@ -560,6 +568,53 @@ class ViewerSession:
                 counts.arrows = scene_draw.draw_velocities(self.scene, slot.value, boxes, BOX_COLORS[slot])
                 self.counts[slot.value] = counts
         self._update_compare()
+
+    # ----- a clicked box's label (app.box_pick) -----
+
+    @_guarded
+    def on_pick(self, origin, direction) -> None:
+        """A click's ray (world = LiDAR frame): label the drawn box it picks, whatever the label limit; a click
+        on nothing clears the label. The errors are computed outside the lock, then drawn if still current."""
+        with self._lock:
+            st, frame = self.state, self.frame
+            if frame is None:
+                return
+            shown = {s.value: self.controller.shown(s) for s in Slot}
+            layers = [(s.value, self.visible_boxes(s)) for s in Slot if st.show_pred and shown[s.value] is not None]
+            if st.show_gt:
+                layers.append(("gt", scene_draw.filter_boxes(frame.gt.boxes, None, st.classes)))
+        pick = box_pick.pick_box(origin, direction, layers)
+        text = None
+        if pick is not None:
+            boxes = dict(layers)[pick.kind]
+            error, label = None, ""
+            p = shown.get(pick.kind)
+            if p is not None:  # a prediction: the matched GT's errors, by its row in the unfiltered boxes
+                label = p.settings.label
+                row = int(np.flatnonzero(scene_draw.filter_mask(p.boxes, st.score_threshold, st.classes))[pick.index])
+                matched = per_frame_metrics(frame, p, st.score_threshold).pred_match
+                error = next((e for e in box_errors(frame, p.boxes, matched) if e.pred_index == row), None)
+            text = box_pick.pick_label(pick.kind, boxes, pick.index, error, label)
+        with self._lock:
+            if (self.state is not st or self.frame is not frame
+                    or any(self.controller.shown(s) is not shown[s.value] for s in Slot)):
+                return  # the tab changed meanwhile (its state is replaced on every edit): the pick is stale
+            self.picked = pick
+            if pick is None:
+                self.scene.remove_by_name(scene_draw.NODE_PICKED)
+                self.picked_line.content = PICK_HINT
+                return
+            pos = scene_draw.label_positions(boxes.select(np.arange(len(boxes)) == pick.index), pick.kind)[0]
+            self.scene.add_label(scene_draw.NODE_PICKED, text, position=tuple(float(v) for v in pos),
+                                 anchor=scene_draw.label_anchor(pick.kind), font_screen_scale=0.9)
+            self.picked_line.content = f"**picked:** {text}"
+
+    def _drop_pick(self, kind: str) -> None:
+        """(Under the lock.) A redraw of the picked box's kind takes its label away (the box may be gone)."""
+        if self.picked is not None and self.picked.kind == kind:
+            self.picked = None
+            self.scene.remove_by_name(scene_draw.NODE_PICKED)
+            self.picked_line.content = PICK_HINT
 
     # ----- panels -----
 
@@ -804,6 +859,8 @@ class ViewerSession:
         self._seeds_refresh.close()
         self.seeds.stop()
         self.controller.close()
+        if self.client is None:  # a server's scene outlives this session; a tab's goes with its connection
+            self.scene.remove_click_callback(self._on_click)
 
 
 def describe_change(old: ModelSettings, new: ModelSettings) -> str:

@@ -132,3 +132,39 @@ def test_the_top_down_button_puts_the_camera_above_the_ego_looking_down(app, pag
     assert camera.position[2] - scene_draw.ground_z(session.frame) > 0.9 * scene_draw.TOP_HEIGHT_M
     assert np.linalg.norm(target[:2]) <= scene_draw.TOP_AHEAD_M + 1e-6  # and the ego (the origin) in view
     page.get_by_role("button", name="chase", exact=True).click()  # back to the default view for later tests
+
+
+def test_a_click_on_a_box_in_the_page_shows_its_label(app, page):
+    """viser has no hover for scene nodes: a click is the nearest thing. Seen from the top-down camera, a click
+    on a GT box's centre pixel (projected through the camera the page reports) labels that box."""
+    import threading
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from app import scene_draw
+
+    session = next(iter(app.sessions.values()))
+    camera = app.server.get_clients()[session.client_id].camera
+    eye, _, _ = scene_draw.top_view(session.frame)
+    reported = threading.Event()
+    camera.on_update(lambda cam: reported.set() if np.allclose(cam.position, eye, atol=0.5) else None)
+    page.get_by_role("button", name="top-down", exact=True).click()
+    assert reported.wait(TIMEOUT_MS / 1000)
+    w, x, y, z = camera.wxyz
+    r = Rotation.from_quat([x, y, z, w]).as_matrix()  # camera -> world (OpenCV axes: +z ahead, +y down)
+    gt = session.frame.gt.boxes
+    p_cam = (gt.center - camera.position) @ r  # world -> camera, row vectors
+    f = camera.image_height / 2 / np.tan(camera.fov / 2)  # viser's fov is vertical
+    u = f * p_cam[:, 0] / p_cam[:, 2] + camera.image_width / 2
+    v = f * p_cam[:, 1] / p_cam[:, 2] + camera.image_height / 2
+    on_canvas = page.evaluate("(pts) => pts.map(([x, y]) => document.elementFromPoint(x, y)?.tagName)",
+                              [[float(a), float(b)] for a, b in zip(u, v)])
+    free = [i for i in range(len(gt)) if on_canvas[i] == "CANVAS"]  # not under the control panel
+    assert free, f"no GT box's centre on the open canvas: {list(zip(u, v, on_canvas))}"
+    i = free[0]
+    name = gt.classes[int(gt.labels[i])]
+    page.mouse.click(float(u[i]), float(v[i]))
+    page.get_by_text(f"picked: {name} (", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+    assert session.picked is not None and session.scene.get_handle_by_name(scene_draw.NODE_PICKED) is not None
+    page.get_by_role("button", name="chase", exact=True).click()
