@@ -104,3 +104,32 @@ def test_points_on_a_moving_car_carry_its_motion() -> None:
     assert np.ptp(t) > 1e-3
     local = w_moving[on_moving, 0] - 20.0 * t
     np.testing.assert_array_less(np.abs(local - xy[0, 0]), 2.3 + 0.1)  # on the car's length once motion is removed
+
+
+def test_skipping_the_rays_the_body_stops_changes_no_point() -> None:
+    """sweep_rolling does not cast the rays the car's body stops into the static scene when no static
+    triangle is nearer than the body (issue 25); the points must be those of casting every ray, both in an
+    open street (the skip happens) and with a branch over the bonnet (the check holds it back)."""
+    from lirafusion.sim.scenes import EGO_BODY_REFLECTANCE, _ego_body_solids
+
+    walls = boxes_mesh(np.array([[ORIGIN[0] + 30.0, ORIGIN[1], 5.0], [ORIGIN[0], ORIGIN[1] + 12.0, 5.0]]),
+                       np.array([[0.5, 40.0, 5.0], [40.0, 0.5, 5.0]]), np.zeros(2), Material.FACADE, 0.35)
+    # A branch hanging just over the windscreen: rays that would reach the body there meet it first.
+    branch = boxes_mesh(np.array([[ORIGIN[0] + 2.0, ORIGIN[1], 1.3]]), np.array([[0.3, 0.4, 0.05]]), np.zeros(1),
+                        Material.WOOD, 0.3)
+    car = boxes_mesh(np.array([[ORIGIN[0] + 8.0, ORIGIN[1] - 3.0, 0.8]]), np.array([[2.0, 0.9, 0.8]]), np.zeros(1),
+                     Material.VEHICLE_PAINT, 0.5, owner=0)
+    skipped = []
+    for static in (walls, TriMesh.concat([walls, branch])):
+        caster = MeshCaster(static)
+        lidar = Lidar()
+        lidar.mount_on(_ego_body_solids(np.zeros(2), 0.0), MOUNT_TF, EGO_BODY_REFLECTANCE)
+        poses = _column_poses(lidar, ORIGIN, np.array([10.0, 0.0]))
+        rays, _ = lidar._static_rays(caster, poses)
+        skipped.append(0 if rays is None else len(lidar._self_live_t) - len(rays))
+        args = (np.array([[0.0, 0.0]]), np.array([[ORIGIN[0] + 8.0, ORIGIN[1] - 3.0]]))  # agent 0 parked
+        a, _, _ = _sweep(lidar, caster, car, np.array([10.0, 0.0]), *args)
+        lidar._static_rays = lambda caster, poses: (None, None)  # every ray into the static scene
+        b, _, _ = _sweep(lidar, caster, car, np.array([10.0, 0.0]), *args)
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.source, b.source)
+    assert skipped[0] > 1000 and skipped[1] < skipped[0]

@@ -82,6 +82,10 @@ FOLIAGE_MAX_DEPTH_M = 2.5
 REACH_MARGIN_M = 0.05
 REACH_MARGIN_RAD = 1e-3
 REACH_MARGIN_SLOPE = 1e-3
+# Rays the car's body stops are not cast into the static scene when no static triangle lies within their
+# body distance plus this margin (sweep_rolling): far above float32 rounding of the origins and of Embree's
+# distances at these coordinates (~1e-4 m).
+SELF_CLEAR_MARGIN_M = 1e-3
 INTENSITY_NOISE = 1.5  # reflectivity counts, one sigma; the sensor reports integers
 RETRO_INTENSITY_MIN = 101.0
 
@@ -132,6 +136,8 @@ class Lidar:
         self.self_first_row = 0
         self.self_reflectance = 0.0
         self._tilt: tuple[np.ndarray, np.ndarray, float] | None = None  # Lidar._column_geometry's cache
+        self._self_live_t: np.ndarray | None = None  # the body's distance per cast ray (rows from r0), inf: none
+        self._self_live = np.zeros(0, np.int64)  # the cast rays the body stops
 
     def mount_on(self, body: Solids, sensor_to_vehicle: np.ndarray, reflectance: float) -> None:
         """Fix the sensor on a vehicle whose body (solids in the vehicle frame) some rays always hit.
@@ -147,6 +153,9 @@ class Lidar:
         blocked_rows = hit.reshape(self.grid.n_cols, self.grid.n_rows).all(axis=0)
         self.self_first_row = int(np.argmin(blocked_rows)) if not blocked_rows.all() else self.grid.n_rows
         self.self_reflectance = float(reflectance)
+        live_t = hits.t.reshape(self.grid.n_cols, self.grid.n_rows)[:, self.self_first_row:].reshape(-1)
+        self._self_live_t = np.ascontiguousarray(live_t, np.float32)
+        self._self_live = np.flatnonzero(np.isfinite(self._self_live_t))
 
     def cast(self, sensor_to_world: np.ndarray, solids: Solids) -> RayHits:
         return cast_grid(sensor_to_world[:3, 3], sensor_to_world[:3, :3], self.grid, self.dirs, solids,
@@ -216,7 +225,9 @@ class Lidar:
         dirs_w = np.matmul(dirs_grid[:, r0:], rot.transpose(0, 2, 1)).reshape(-1, 3)
         orig_w = np.repeat(column_poses[:, :3, 3], n_rows - r0, axis=0)
         dyn_rays = self._rays_reaching(column_poses, dirs_w.reshape(n_cols, n_rows - r0, 3), dynamic)
-        hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup, dyn_rays)
+        static_rays, cap = self._static_rays(caster, column_poses)
+        hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup, dyn_rays,
+                                static_rays=static_rays, t_cap=cap)
         n = len(self.dirs)
         o = hits_live.owner  # the caster's codes as LidarSweep.source codes (rows below r0 stay OWNER_NONE)
         hits_live.owner = np.where(o == OWNER_GROUND, SOURCE_GROUND, np.where(o == STATIC_OWNER, SOURCE_STATIC, o))
@@ -250,6 +261,28 @@ class Lidar:
             motion[on_agent] = v_out * (ray_time[on_agent] - agent_time[k])[:, None]
         sw = self.returns(surf, orig_out, dirs_out, weather, rng, motion=motion, ray_time=ray_time)
         return sw
+
+    def _static_rays(self, caster: MeshCaster, column_poses: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The cast rays (rows from r0, column-major) to cast into the static scene (None: all), and the car
+        body's distance per ray (None: no body), which overrides any surface not strictly nearer.
+
+        A ray the body stops at distance b needs no static cast when no static triangle is nearer than b from
+        its origin: its static hit would lie beyond b, so the body is what it returns either way (and with
+        the static hit missing, what the agents' scene or the ground give is overridden by the body as
+        well, or is nearer than b and the same as with it). The check is one closest-point query from the
+        columns' centroid, less their spread (docs/design.md §6 "What the simulator saves")."""
+        if self._self_live_t is None:
+            return None, None
+        cap = self._self_live_t
+        if not len(self._self_live):
+            return None, cap
+        clear = caster.static_clearance(column_poses[:, :3, 3])
+        skip = self._self_live[cap[self._self_live] + SELF_CLEAR_MARGIN_M < clear]
+        if not len(skip):
+            return None, cap
+        cast = np.ones(len(cap), bool)
+        cast[skip] = False
+        return np.flatnonzero(cast), cap
 
     def _rays_reaching(self, column_poses: np.ndarray, dirs_w: np.ndarray, mesh: TriMesh) -> np.ndarray:
         """Indices (column-major over dirs_w (n_cols, rows, 3), world directions) of the rays that can hit

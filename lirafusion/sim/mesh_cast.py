@@ -87,11 +87,25 @@ class MeshCaster:
         cos[at] = np.abs(np.einsum("ij,ij->i", normals, dirs.take(at, axis=0)))
         from_static[at] = is_static
 
+    def static_clearance(self, points: np.ndarray) -> float:
+        """A lower bound of the distance from each of `points` (P, 3) to the static mesh: the distance from
+        their centroid (an Embree closest-point query) less their largest distance from it; inf if empty."""
+        if self._static_scene is None or not len(points):
+            return np.inf
+        c = np.asarray(points, np.float64).mean(axis=0)
+        spread = float(np.sqrt(((points - c) ** 2).sum(axis=1).max()))
+        d = self._static_scene.compute_distance(o3d.core.Tensor(c[None].astype(np.float32)), nthreads=self.threads)
+        return float(d.numpy()[0]) - spread
+
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
-             ground_material=None, dynamic_rays: np.ndarray | None = None) -> SurfaceHits:
+             ground_material=None, dynamic_rays: np.ndarray | None = None, static_rays: np.ndarray | None = None,
+             t_cap: np.ndarray | None = None) -> SurfaceHits:
         """Nearest hit per ray. `origins`, `dirs` (R, 3) world frame, dirs unit. `ground_material(xy)` gives
         the ground's material per hit xy (e.g. world.GroundMap.lookup); default asphalt. `dynamic_rays`:
-        the indices of the only rays that can hit `dynamic` (None: any), the others skip its scene."""
+        the indices of the only rays that can hit `dynamic` (None: any), the others skip its scene;
+        `static_rays` likewise for the static scene (the caller knows the others' static hits cannot
+        matter). `t_cap` (R,): a surface the caller knows at that distance along each ray (inf: none) and
+        takes unless the cast finds one strictly nearer, so the ground is not iterated where it cannot be."""
         origins = np.ascontiguousarray(origins, np.float32).reshape(-1, 3)
         dirs = np.ascontiguousarray(dirs, np.float32).reshape(-1, 3)
         n = len(dirs)
@@ -100,7 +114,7 @@ class MeshCaster:
         tri = np.zeros(n, np.uint32)
         cos = np.zeros(n, np.float32)
         from_static = np.zeros(n, bool)
-        self._cast_one(self._static_scene, rays, dirs, t_best, tri, cos, from_static, True)
+        self._cast_one(self._static_scene, rays, dirs, t_best, tri, cos, from_static, True, static_rays)
         if dynamic_rays is None or len(dynamic_rays):
             self._cast_one(_scene(dynamic, self.threads), rays, dirs, t_best, tri, cos, from_static, False, dynamic_rays)
 
@@ -123,7 +137,7 @@ class MeshCaster:
         with np.errstate(divide="ignore", invalid="ignore"):
             tg = np.where(down, (self.ground_z - origins[:, 2]) / dz, np.inf).astype(np.float32)
         if self.ground_height is not None:
-            tg = self._on_height_field(origins, dirs, down, tg, t_best, max_range)
+            tg = self._on_height_field(origins, dirs, down, tg, t_best, max_range, t_cap)
         g = np.flatnonzero(down & (tg > 0) & (tg < t_best))
         tg_g = tg[g]
         t_best[g] = tg_g
@@ -141,13 +155,15 @@ class MeshCaster:
         return SurfaceHits(t_best, material, refl, cos, owner)
 
     def _on_height_field(self, origins: np.ndarray, dirs: np.ndarray, down: np.ndarray, tg: np.ndarray,
-                         t_best: np.ndarray | None = None, max_range: float = np.inf) -> np.ndarray:
+                         t_best: np.ndarray | None = None, max_range: float = np.inf,
+                         t_cap: np.ndarray | None = None) -> np.ndarray:
         """Ray/ground distances over a height field by fixed-point iteration from the flat plane: the ground
         slopes by a few per cent at most, so at the grazing angles here each step shrinks the error ~10x
         and three steps reach the millimetre. Steps (kerbs) are solids in the static mesh, not ground.
 
         Rays whose ground hit can neither be nearer than their mesh hit `t_best` nor within `max_range`
-        are not iterated (their ground distance is inf: the ground cannot be what they return). Every
+        are not iterated (their ground distance is inf: the ground cannot be what they return), nor those
+        whose ground hit lies beyond `t_cap` (a surface the caller puts in front of it then). Every
         iterate is (ground_z + h - o_z) / d_z with h between the grid's lowest and highest node, and
         rounding is monotonic, so the iterates cannot fall below that bound at the highest node."""
         idx = np.flatnonzero(down & np.isfinite(tg))
@@ -159,6 +175,8 @@ class MeshCaster:
             o_z, d_z = origins[idx, 2].astype(np.float64), dirs[idx, 2].astype(np.float64)
             t_min = ((self.ground_z + (z_range[1] + HEIGHT_BOUND_MARGIN_M) - o_z) / d_z).astype(np.float32)
             useful = (t_min < t_best[idx]) & (t_min <= max_range)
+            if t_cap is not None:
+                useful &= t_min <= t_cap[idx]
             out[idx[~useful]] = np.inf
             idx = idx[useful]
         if not len(idx):
