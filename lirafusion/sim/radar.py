@@ -174,6 +174,9 @@ def rms_index(sigma: np.ndarray) -> np.ndarray:
     return np.clip(i, 0, RMS_TABLE_STEPS).astype(np.int8)
 
 
+_VY_RMS = rms_index(np.array([RMS_TABLE_MIN]))[0]
+
+
 @dataclass
 class RadarTargets:
     """Candidate scatterers of one radar sweep, world frame."""
@@ -301,19 +304,20 @@ def ghost_targets(primary: RadarTargets, refl: Reflectors, radar_xy: np.ndarray)
     if not len(ti) or not len(wi):
         return _empty_targets()
     a, b = refl.p0[wi], refl.p1[wi]
-    t_dir = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)[:, None]
+    seg_len = np.linalg.norm(b - a, axis=1)
+    t_dir = (b - a) / np.maximum(seg_len, 1e-9)[:, None]
     nrm = np.stack([-t_dir[:, 1], t_dir[:, 0]], axis=1)
+    a_n = np.einsum("wk,wk->w", a, nrm)  # the wall line's offset along its normal (used three times)
     qq = q[ti]
-    dq = np.einsum("tk,wk->tw", qq, nrm) - np.einsum("wk,wk->w", a, nrm)[None]  # signed distance target-wall
-    dr = radar_xy @ nrm.T - np.einsum("wk,wk->w", a, nrm)  # signed distance radar-wall (W,)
+    dq = np.einsum("tk,wk->tw", qq, nrm) - a_n[None]  # signed distance target-wall
+    dr = radar_xy @ nrm.T - a_n  # signed distance radar-wall (W,)
     same_side = (np.sign(dq) == np.sign(dr)[None]) & (np.abs(dq) > 0.3)
     image = qq[:, None, :] - 2 * dq[..., None] * nrm[None]  # (T, W, 2)
     # Where radar -> image crosses the wall line, as a fraction along the segment.
-    denom = dr[None] - (np.einsum("twk,wk->tw", image, nrm) - np.einsum("wk,wk->w", a, nrm)[None])
+    denom = dr[None] - (np.einsum("twk,wk->tw", image, nrm) - a_n[None])
     frac = dr[None] / np.where(np.abs(denom) < 1e-9, 1e-9, denom)
     hit = radar_xy[None, None] + frac[..., None] * (image - radar_xy[None, None])
     along = np.einsum("twk,wk->tw", hit - a[None], t_dir)
-    seg_len = np.linalg.norm(b - a, axis=1)
     ok = same_side & (frac > 0) & (frac < 1) & (along >= 0) & (along <= seg_len[None])
     t_sel, w_sel = np.nonzero(ok)
     if not len(t_sel):
@@ -467,7 +471,7 @@ class Radar:
         sy = np.hypot(sig_r * uy, r_m * np.radians(sig_a) * ux)
         sv = np.hypot(sig_v, VREL_RESOLUTION_MPS / np.sqrt(12)) / cos_a
         pts["x_rms"], pts["y_rms"] = rms_index(sx), rms_index(sy)
-        pts["vx_rms"], pts["vy_rms"] = rms_index(sv), rms_index(np.full(len(d), RMS_TABLE_MIN))
+        pts["vx_rms"], pts["vy_rms"] = rms_index(sv), _VY_RMS  # vy is never measured: the table's floor
 
         # Cluster list order: by range, ids 0..n-1.
         order = np.argsort(r_m, kind="stable")
