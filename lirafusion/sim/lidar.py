@@ -223,7 +223,7 @@ class Lidar:
         rot = column_poses[:, :3, :3].astype(np.float32)
         # Per column one rotation: a batched (n_cols, rows, 3) @ (n_cols, 3, 3) product.
         dirs_w = np.matmul(dirs_grid[:, r0:], rot.transpose(0, 2, 1)).reshape(-1, 3)
-        orig_w = np.repeat(column_poses[:, :3, 3], n_rows - r0, axis=0)
+        orig_w = np.repeat(column_poses[:, :3, 3].astype(np.float32), n_rows - r0, axis=0)  # the caster casts float32
         dyn_rays = self._rays_reaching(column_poses, dirs_w.reshape(n_cols, n_rows - r0, 3), dynamic)
         static_rays, cap = self._static_rays(caster, column_poses)
         hits_live = caster.cast(orig_w, dirs_w, dynamic, self.spec.max_range_m, ground.lookup, dyn_rays,
