@@ -214,3 +214,19 @@ def test_detection_falls_with_range_and_rcs() -> None:
     # boresight the far beam's gain still sees it at 60 m.
     ped_near, ped_far, ped_boresight = rate(15.0, -8.0, 30.0), rate(45.0, -8.0, 30.0), rate(60.0, -8.0, 0.0)
     assert ped_near > 0.8 and ped_far < 0.3 and ped_boresight > 0.5
+
+
+def test_radar_helpers_have_the_bits_of_the_numpy_calls_they_replace() -> None:
+    """_norm2 and _first_of_each stand in for np.linalg.norm and np.unique in the radar's hot path (issue 25):
+    they must return exactly what those return, or the frozen output would move."""
+    from lirafusion.sim.radar import _first_of_each, _norm2
+
+    rng = np.random.default_rng(0)
+    for shape in ((1, 2), (7, 2), (500, 2), (150, 8, 2)):
+        v = rng.normal(0.0, 100.0, shape) * rng.choice([1e-3, 1.0, 1e3], shape)
+        assert np.array_equal(_norm2(v), np.linalg.norm(v, axis=-1))
+    for n in (0, 1, 5, 200):
+        keys = rng.integers(0, max(n // 3, 1), n) * 10**4 + rng.integers(0, 3, n)
+        _, first, counts = np.unique(keys, return_index=True, return_counts=True)
+        got_first, got_counts = _first_of_each(keys)
+        assert np.array_equal(got_first, first) and np.array_equal(got_counts, counts)

@@ -168,6 +168,13 @@ def _interp_table(table: tuple[tuple[float, float], ...], x: np.ndarray) -> np.n
     return np.interp(np.abs(x), xs, ys)
 
 
+def _norm2(v: np.ndarray) -> np.ndarray:
+    """Lengths of 2-vectors along the last axis: sqrt(x x + y y), the operations np.linalg.norm(v, axis=-1)
+    performs for two components (the same bits, tests/test_sim_radar.py), without its per-call overhead."""
+    x, y = v[..., 0], v[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def rms_index(sigma: np.ndarray) -> np.ndarray:
     """ARS 408 rms signal index of a standard deviation."""
     i = np.round(RMS_TABLE_STEPS * np.log(np.maximum(sigma, 1e-9) / RMS_TABLE_MIN) / np.log(RMS_TABLE_RATIO))
@@ -220,7 +227,7 @@ SCATTER_HEIGHT_FRAC = 0.4
 
 def object_targets(agents: AgentSet, st: AgentStates, radar_xy: np.ndarray, max_range: float) -> RadarTargets:
     """Scattering centres on the agents' surfaces visible from `radar_xy`."""
-    act = np.flatnonzero(st.active & (np.linalg.norm(st.xy - radar_xy, axis=1) < max_range + 15.0))
+    act = np.flatnonzero(st.active & (_norm2(st.xy - radar_xy) < max_range + 15.0))
     if not len(act):
         return _empty_targets()
     xy, yaw, wlh = st.xy[act], st.yaw[act], st.wlh[act]
@@ -231,7 +238,7 @@ def object_targets(agents: AgentSet, st: AgentStates, radar_xy: np.ndarray, max_
     pts = _PERIM[None] * (2 * half[:, None, :])  # (A, 8, 2) local
     to_radar = rl[:, None, :] - pts
     facing = (np.einsum("apk,pfk->apf", to_radar, _PERIM_N) > 0).any(axis=2)
-    dist = np.linalg.norm(to_radar, axis=2)
+    dist = _norm2(to_radar)
     # The nearest point of the footprint: the dominant, most normal scattering centre.
     near_local = np.clip(rl, -half, half)
     k_max = agents.n_scatterers[act]
@@ -269,7 +276,7 @@ def _empty_targets() -> RadarTargets:
 
 
 def static_targets(scat: StaticScatterers, radar_xy: np.ndarray, max_range: float) -> RadarTargets:
-    near = np.flatnonzero(np.linalg.norm(scat.xyz[:, :2] - radar_xy, axis=1) < max_range)
+    near = np.flatnonzero(_norm2(scat.xyz[:, :2] - radar_xy) < max_range)
     n = len(near)
     return RadarTargets(scat.xyz[near], np.zeros((n, 2)), scat.rcs_dbsm[near], np.full(n, TargetKind.STATIC, np.int8),
                         np.full(n, -1, np.int32), np.zeros(n), np.zeros(n, bool))
@@ -297,14 +304,14 @@ def ghost_targets(primary: RadarTargets, refl: Reflectors, radar_xy: np.ndarray)
     if not len(primary) or not len(refl.p0):
         return _empty_targets()
     q = primary.xyz[:, :2]
-    near_t = np.linalg.norm(q - radar_xy, axis=1) < GHOST_MAX_RANGE_M
+    near_t = _norm2(q - radar_xy) < GHOST_MAX_RANGE_M
     mid = (refl.p0 + refl.p1) / 2
-    near_w = np.linalg.norm(mid - radar_xy, axis=1) < GHOST_MAX_RANGE_M + np.linalg.norm(refl.p1 - refl.p0, axis=1) / 2
+    near_w = _norm2(mid - radar_xy) < GHOST_MAX_RANGE_M + _norm2(refl.p1 - refl.p0) / 2
     ti, wi = np.flatnonzero(near_t), np.flatnonzero(near_w)
     if not len(ti) or not len(wi):
         return _empty_targets()
     a, b = refl.p0[wi], refl.p1[wi]
-    seg_len = np.linalg.norm(b - a, axis=1)
+    seg_len = _norm2(b - a)
     t_dir = (b - a) / np.maximum(seg_len, 1e-9)[:, None]
     nrm = np.stack([-t_dir[:, 1], t_dir[:, 0]], axis=1)
     a_n = np.einsum("wk,wk->w", a, nrm)  # the wall line's offset along its normal (used three times)
@@ -351,15 +358,24 @@ def _state_table(table: dict) -> tuple[np.ndarray, np.ndarray]:
     return cdf, vals
 
 
-def _choose(table: tuple[np.ndarray, np.ndarray], kind: np.ndarray, strong: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Draw a state value per detection from its (kind, strength) row with uniforms u."""
+def _choose(table: tuple[np.ndarray, np.ndarray], row: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Draw a state value per detection from its (kind, strength) row (2 kind + strong) with uniforms u."""
     cdf, vals = table
-    row = 2 * kind.astype(np.int64) + strong.astype(np.int64)
     col = np.minimum((u[:, None] >= cdf[row]).sum(axis=1), vals.shape[1] - 1)
     return vals[row, col]
 
 
 _INVALID_T, _AMBIG_T, _PDH0_T = (_state_table(t) for t in (_INVALID, _AMBIG, _PDH0))
+
+
+def _first_of_each(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each distinct key in ascending order, the index of its first occurrence and its count: what
+    np.unique(keys, return_index=True, return_counts=True) returns after the keys (its stable sort, its
+    run boundaries), without its per-call overhead."""
+    perm = np.argsort(keys, kind="stable")
+    sk = keys[perm]
+    start = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]]) if len(sk) else np.zeros(0, np.int64)
+    return perm[start], np.diff(np.r_[start, len(sk)])
 
 
 class Radar:
@@ -419,7 +435,7 @@ class Radar:
         cell = (far_beam.astype(np.int64) * 10**9 + np.floor(r[d] / res_r).astype(np.int64) * 10**4
                 + np.floor(az[d] / res_a).astype(np.int64) + 5000)
         order = np.argsort(-power, kind="stable")
-        _, first, counts = np.unique(cell[order], return_index=True, return_counts=True)
+        first, counts = _first_of_each(cell[order])
         keep = order[first]
         merged = np.zeros(len(d), bool)
         merged[keep] = counts > 1
@@ -460,9 +476,10 @@ class Radar:
         pts["vx"], pts["vy"] = vx, 0.0
         pts["vx_comp"], pts["vy_comp"] = vr_comp * ux, vr_comp * uy
         pts["is_quality_valid"] = 1
-        pts["invalid_state"] = _choose(_INVALID_T, kind, strong, u[d, 0])
-        pts["ambig_state"] = _choose(_AMBIG_T, kind, strong, u[d, 1])
-        pts["pdh0"] = _choose(_PDH0_T, kind, strong, u[d, 2])
+        row = 2 * kind.astype(np.int64) + strong.astype(np.int64)
+        pts["invalid_state"] = _choose(_INVALID_T, row, u[d, 0])
+        pts["ambig_state"] = _choose(_AMBIG_T, row, u[d, 1])
+        pts["pdh0"] = _choose(_PDH0_T, row, u[d, 2])
         # Merged cells are often flagged as multi-target (0x10) when otherwise valid.
         multi = merged & (pts["invalid_state"] == 0) & (u[d, 3] < 0.3)
         pts["invalid_state"][multi] = 16
@@ -470,8 +487,8 @@ class Radar:
         sx = np.hypot(sig_r * ux, r_m * np.radians(sig_a) * uy)
         sy = np.hypot(sig_r * uy, r_m * np.radians(sig_a) * ux)
         sv = np.hypot(sig_v, VREL_RESOLUTION_MPS / np.sqrt(12)) / cos_a
-        pts["x_rms"], pts["y_rms"] = rms_index(sx), rms_index(sy)
-        pts["vx_rms"], pts["vy_rms"] = rms_index(sv), _VY_RMS  # vy is never measured: the table's floor
+        pts["x_rms"], pts["y_rms"], pts["vx_rms"] = rms_index(np.stack([sx, sy, sv]))  # elementwise: one call
+        pts["vy_rms"] = _VY_RMS  # vy is never measured: the table's floor
 
         # Cluster list order: by range, ids 0..n-1.
         order = np.argsort(r_m, kind="stable")
