@@ -14,13 +14,24 @@ Before/after (the old tree from a worktree, this script run against it):
 
     git worktree add /tmp/sim-before <commit>
     PYTHONPATH=/tmp/sim-before .venv/bin/python benchmarks/bench_simulator.py
+
+This machine's speed drifts by tens of per cent within a minute (both trees move alike), so two runs
+back to back can mislead. `--ab OLD_TREE --rounds N` interleaves the sensor simulation alone in two
+long-lived child processes, one per tree: per round the old tree's, then this tree's (the same
+scenes, one thread, planned outside the timing), after one warm-up round; it prints each round's
+rates and the median of the per-round ratios, which drift mostly cancels out of:
+
+    .venv/bin/python benchmarks/bench_simulator.py --ab /tmp/sim-before --rounds 6
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,10 +44,29 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="scene length (s); 20 LiDAR sweeps per second")
     ap.add_argument("--scenes", type=int, default=2, help="demo scenes to simulate (the second is rainy)")
     ap.add_argument("--jobs", default="1,2", help="comma-separated worker counts for the end-to-end runs")
+    ap.add_argument("--ab", type=Path, metavar="OLD_TREE",
+                    help="interleave the sensor simulation of OLD_TREE (a checkout) and this tree, --rounds times")
+    ap.add_argument("--rounds", type=int, default=6, help="rounds of --ab (each: old, then this tree)")
+    ap.add_argument("--sensor-only", action="store_true", help=argparse.SUPPRESS)  # one --ab child
     args = ap.parse_args()
     jobs = [int(j) for j in args.jobs.split(",") if j.strip()]
     if not jobs or min(jobs) < 1:
         ap.error(f"--jobs: expected positive integers separated by commas, got {args.jobs!r}")
+    if args.ab is not None:
+        if not (args.ab / "lirafusion" / "__init__.py").is_file():
+            ap.error(f"--ab: {args.ab} is not a checkout of this repository (no lirafusion/__init__.py)")
+        if args.rounds < 1:
+            ap.error(f"--rounds: expected a positive integer, got {args.rounds}")
+        _interleave(args.ab, args.rounds, args.seconds, args.scenes)
+        return
+    if args.sensor_only:
+        import lirafusion
+
+        tree = str(Path(lirafusion.__file__).resolve().parent.parent)
+        for _ in sys.stdin:  # one sensor simulation per line from the --ab parent
+            n_lidar, wall, cpu = _sensor_simulation(args.seconds, args.scenes)
+            print(json.dumps({"tree": tree, "lidar_sweeps": n_lidar, "wall_s": wall, "cpu_s": cpu}), flush=True)
+        return
 
     import lirafusion
     from lirafusion.data.sensors import LIDAR_CHANNEL
@@ -123,6 +153,71 @@ def main() -> None:
         print(f"end to end, --jobs {n_jobs} (generate: plan + simulate + cache + nuScenes writer): {n_lidar} LiDAR sweeps in "
               f"{wall:.1f} s = {n_lidar / wall:.1f} LiDAR sweeps/s wall, {n_lidar / cpu:.1f} per CPU second; {size / 1e6:.0f} MB "
               f"written ({size / n_lidar / 1e6:.2f} MB per LiDAR sweep with its radar sweeps); files digest {digest.hexdigest()[:16]}")
+
+
+def _sensor_simulation(seconds: float, scenes: int) -> tuple[int, float, float]:
+    """LiDAR sweeps, wall and CPU seconds of the sensor simulation alone (sweeps and annotations) of the demo
+    scenes, one thread; only APIs that older trees have too (--ab runs it against them)."""
+    import cv2
+    import open3d as o3d
+    from threadpoolctl import threadpool_limits
+
+    from lirafusion.data.sensors import LIDAR_CHANNEL
+    from lirafusion.sim.datasets import preset_config, scene_seed, with_duration
+    from lirafusion.sim.scenes import SceneRequest, SceneSimulator
+
+    cfg = with_duration(preset_config("demo", n_scenes=scenes), seconds)
+    threadpool_limits(1)
+    cv2.setNumThreads(1)
+    n_lidar, wall, cpu = 0, 0.0, 0.0
+    for e in cfg.scenes:
+        sim = SceneSimulator(SceneRequest(e.name, e.rain, scene_seed(0, e.name), cfg.duration_s, e.location))
+        # Embree builds the static scene's hierarchy on its first query: here, outside the timing, as the
+        # cast-only pass before the bench's own sensor-simulation figure does.
+        if sim.caster._static_scene is not None:
+            sim.caster._static_scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)), nthreads=1)
+        t0, c0 = time.perf_counter(), time.process_time()
+        n_lidar += sum(sw.channel == LIDAR_CHANNEL for sw in sim.sweeps())
+        sim.annotations()
+        wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
+    return n_lidar, wall, cpu
+
+
+def _interleave(old_tree: Path, rounds: int, seconds: float, scenes: int) -> None:
+    """Alternate the old tree and this one, each in its own long-lived child process (imports and warm-up
+    paid once), so each round's ratio sees the same drift of the machine's speed."""
+    this_tree = Path(__file__).resolve().parent.parent
+    trees = {"old": old_tree.resolve(), "this": this_tree}
+    print(f"sensor simulation, one thread, {scenes} demo scenes of {seconds:.1f} s; old: {trees['old']}, this: {this_tree}")
+    children = {}
+    for name, tree in trees.items():
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        children[name] = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--sensor-only", "--seconds",
+                                           str(seconds), "--scenes", str(scenes)], env=env, cwd=tree, text=True,
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    rates: dict[str, list[float]] = {"old": [], "this": []}
+    try:
+        for r in range(rounds + 1):  # round 0 warms both up (first imports, caches) and is not counted
+            for name, tree in trees.items():
+                child = children[name]
+                child.stdin.write("run\n")
+                child.stdin.flush()
+                res = json.loads(child.stdout.readline())
+                if Path(res["tree"]) != tree:
+                    raise SystemExit(f"--ab: the child for {tree} imported lirafusion from {res['tree']}")
+                if r:
+                    rates[name].append(res["lidar_sweeps"] / res["wall_s"])
+            if r:
+                print(f"round {r}: old {rates['old'][-1]:.1f}, this {rates['this'][-1]:.1f} LiDAR sweeps/s "
+                      f"(x{rates['this'][-1] / rates['old'][-1]:.3f})")
+    finally:
+        for child in children.values():
+            child.stdin.close()
+            child.wait()
+    ratio = np.median(np.array(rates["this"]) / np.array(rates["old"]))
+    print(f"median: old {np.median(rates['old']):.1f}, this {np.median(rates['this']):.1f} LiDAR sweeps/s; "
+          f"median per-round ratio x{ratio:.3f} ({1e3 / np.median(rates['old']):.1f} -> {1e3 / np.median(rates['this']):.1f} ms a sweep)")
 
 
 def _cpu_seconds() -> float:
