@@ -1,9 +1,10 @@
 """`main.py report`: the paper's tables for every zoo model of both heads (assets/RESULTS.md + .json;
 lirafusion/zoo/report.py): TransHead models in Table I, CenterHead models in Table II, each head's Tables IV-VIII,
-and a row with its training command for every zoo variant not trained yet.
+a row with its training command for every zoo variant not trained yet, and the pilot of issue 23's open
+choices (assets/pilot/, each run beside the zoo run it is read against) with the from-scratch check.
 
     python main.py report [--zoo assets/zoo] [--dataroot DIR --version V] [--out assets/RESULTS.md] [--fresh [VARIANT ...]]
-                          [--threads 1] [--latency-threads 2] [--chart assets/nds_seeds.png]
+                          [--threads 1] [--latency-threads 2] [--chart assets/nds_seeds.png] [--pilot assets/pilot]
 
 Every committed training seed of a variant is evaluated (assets/zoo/<variant>/ is seed 0, seed<k>/ the
 others); the tables give mean ± std over seeds, "What the seeds say" checks the paper's orderings against
@@ -53,6 +54,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
                    help="torch threads for the accuracy runs (default 1: the zoo's validation ran with 1, and the "
                         "last digits of the metrics depend on it)")
     p.add_argument("--latency-threads", type=THREADS, default=2, help="torch threads for the latency table")
+    p.add_argument("--pilot", type=Path, default=None, metavar="DIR",
+                   help="the pilot's committed records (default: assets/pilot, where `main.py queue` lands them), "
+                        "read into the sections \"Pilot\" and \"Fine-tuned against from scratch\"")
     p.add_argument("--chart", type=Path, default=None,
                    help=f"the NDS-over-seeds chart (PNG; default: {CHART_NAME} beside --out), linked from the report")
     p.set_defaults(func=run)
@@ -61,6 +65,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from lirafusion.zoo.queue import PILOT_DIR, RUNS_DIR
     from lirafusion.zoo.report import FRESH_HINT, build_report, check_previous, write_nds_chart
 
     previous_path = args.out.with_suffix(".json")
@@ -87,8 +92,10 @@ def run(args: argparse.Namespace) -> int:
         return Path(os.path.relpath(path.resolve(), args.out.parent.resolve())).as_posix()
 
     convergence = link(CONVERGENCE_FIGURE) if CONVERGENCE_FIGURE.is_file() else None
+    # The pilot's epoch times lose the queue's pauses where this machine's runs/locks still records them.
     text, results = build_report(args.zoo, dataroot, version, previous, tuple(args.fresh or ()), args.latency_threads,
-                                 chart=link(chart), convergence=convergence)
+                                 chart=link(chart), convergence=convergence,
+                                 pilot_dir=PILOT_DIR if args.pilot is None else args.pilot, locks=RUNS_DIR / "locks")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # The JSON first: a crash between the writes leaves the new numbers, from which the next run rewrites the rest.
     atomic_write_json(previous_path, results, indent=2, default=lambda x: None)

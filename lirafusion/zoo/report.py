@@ -24,6 +24,13 @@ fingerprint, folder, difference_to_committed, committed_other_data). Every value
 ± sample std over the seeds (`lirafusion/eval/seed_stats.py`), a gain's ± is the combined spread std + std of
 its base; "What the seeds say" checks the paper's orderings with `seed_stats.separable`, and
 `write_nds_chart` draws NDS per variant with its seeds beside the published NDS.
+
+The pilot (issue 23's open choices: the lite shape, K, the velocity code weight, CBGS) and the from-scratch
+check are read, not evaluated: each pilot's committed record (assets/pilot/<name>/, landed by `main.py queue`)
+beside the committed val_metrics.json of the zoo run it is read against, its Δ against that variant's seed std
+once the zoo holds two or more of its seeds (`pilot_results`, in RESULTS.json's `pilot`; `render_pilot`). A
+pilot not landed is a row with its queue line (`schedule.PILOT_RUNS`); a damaged record stops the report before
+its evaluation, naming the file.
 """
 
 from __future__ import annotations
@@ -34,7 +41,10 @@ import json
 import logging
 import math
 import platform
+import shlex
 import statistics
+import tempfile
+import zlib
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -46,7 +56,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from lirafusion.config import DetectorConfig, FusionMode, GateMode, HeadKind
+from lirafusion.config import CODE_WEIGHTS, DetectorConfig, FusionMode, GateMode, HeadKind
 from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, Weather, band_name, breakdowns
 from lirafusion.eval.config import DetectionConfig
@@ -60,8 +70,8 @@ from lirafusion.eval.seed_stats import (
     format_spread,
 )
 from lirafusion.errors import DataFileError, LiraFusionError
-from lirafusion.eval.validation import ValidationResult, data_difference, max_difference
-from lirafusion.files import JSON_CAP, WEIGHTS_CAP, atomic_write_bytes, read_input
+from lirafusion.eval.validation import ValidationResult, data_difference, max_difference, read_history
+from lirafusion.files import JSON_CAP, WEIGHTS_CAP, atomic_write_bytes, decode_text, read_input, read_json
 from lirafusion.model.checkpoint import load_checkpoint
 from lirafusion.model.checkpoint_files import folder_checkpoint, read_checkpoint_config
 from lirafusion.model.detector import apply_precision
@@ -80,10 +90,11 @@ from lirafusion.paper_tables import (
     PaperRow,
     PaperTable,
 )
-from lirafusion.run_files import VAL_METRICS_FILE
+from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, VAL_HISTORY_FILE, VAL_METRICS_FILE
 from lirafusion.data.stamp import read_stamp
-from lirafusion.zoo.schedule import train_command
-from lirafusion.zoo.store import seed_dirs
+from lirafusion.zoo import costs, queue, schedule
+from lirafusion.zoo.schedule import ProtocolRun, Stage, train_command
+from lirafusion.zoo.store import SEED_PREFIX, seed_dirs
 from lirafusion.zoo.variants import KNOWN_VARIANTS, Variant, variant_for, variant_of
 
 log = logging.getLogger(__name__)
@@ -271,10 +282,14 @@ def _display(d: Path, zoo: Path) -> str:
 
 def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None = None,
                  refresh: tuple[str, ...] = (), latency_threads: int = 2, chart: str | None = None,
-                 convergence: str | None = None) -> tuple[str, dict]:
+                 convergence: str | None = None, pilot_dir: Path | None = None,
+                 locks: Path | None = None) -> tuple[str, dict]:
     """The report's Markdown and numbers; `previous` (an earlier report's JSON) supplies unchanged seeds of
     variants except those named in `refresh`. Accuracy runs with the current torch threads, latency (seed 0
-    only) with `latency_threads`. `chart` / `convergence`: the figures' links for `render`."""
+    only) with `latency_threads`. `chart` / `convergence`: the figures' links for `render`. `pilot_dir`: the
+    pilot's committed records (default: `pilot/` beside the zoo), `locks`: where the queue records their
+    pauses (None: none taken out of their epoch times); read before any evaluation (`pilot_results`)."""
+    pilot = pilot_results(zoo, Path(zoo).parent / "pilot" if pilot_dir is None else pilot_dir, locks)
     known = [(v, seed_dirs(v, zoo)) for v in KNOWN_VARIANTS]
     for v, dirs in known:
         if dirs and 0 not in dirs:  # seed 0 is the app's model and the entry's top level: without it, no row
@@ -287,7 +302,7 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
     results: dict = {"dataroot": str(dataroot), "version": version, "split": split, "latency_threads": latency_threads,
                      "head": None, "variants": {},
                      "not_trained": {v.name: untrained_entry(v) for v, dirs in known if 0 not in dirs},
-                     "skipped": []}
+                     "skipped": [], "pilot": pilot}
     frames_for: dict = {}  # one loader per input config: every seed of a variant reads the same frames
 
     def frames_of(cfg: DetectorConfig) -> NuScenesFrames:
@@ -604,6 +619,8 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
     for g in groups:
         lines += _paper_comparison(g.trained, g.head)
     lines += _seeds_section(groups, chart)
+    if results.get("pilot"):
+        lines += render_pilot(results["pilot"])
     if convergence is not None:
         lines += ["## Convergence study", "",
                   f"![Convergence study of lo and full_cs]({convergence})", "",
@@ -1034,3 +1051,546 @@ def write_nds_chart(results: dict, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return atomic_write_bytes(path, buf.getvalue())
+
+
+# ----- the pilot (issue 23's open choices) and the from-scratch check, from their committed records -----
+# The queue lands each pilot run in assets/pilot/<name>/ (lirafusion/zoo/queue.py, `Queue._land_pilot`): pilot.json
+# (its line), val_metrics.json (the last validation), the validation history, train_config.json and the training
+# log. Each is read beside the committed run it is read against: a zoo folder's val_metrics.json (docs/design.md
+# §1 "Budgeted protocol"). Nothing here is evaluated anew: these are the numbers training's validation wrote.
+
+PILOT_HISTORY_FILES = (VAL_HISTORY_FILE, HISTORY_FILE)  # a zoo folder's name for the history, a run folder's
+
+
+@dataclass(frozen=True)
+class PilotColumn:
+    """A value of a pilot table: its key in the record's `values`, the metrics path it is read from (None: the
+    training log's core-minutes), and how it is shown (scale 100: in points, as the paper's tables)."""
+
+    key: str
+    label: str
+    path: tuple[str, ...] | None
+    scale: float = 1.0
+    digits: int = 3
+
+    def cell(self, x) -> str:
+        return "-" if _missing(x) else f"{self.scale * x:.{self.digits}f}"
+
+    def delta(self, d) -> str:
+        return "" if _missing(d) else f" ({self.scale * d:+.{self.digits}f})"
+
+
+NDS_COLUMN = PilotColumn("nds", "NDS", ("nd_score",), 100.0, 2)
+PILOT_COLUMNS: tuple[PilotColumn, ...] = (
+    NDS_COLUMN, PilotColumn("map", "mAP", ("mean_ap",), 100.0, 2),
+    PilotColumn("maoe", "mAOE", ("tp_errors", "orient_err")), PilotColumn("mave", "mAVE", ("tp_errors", "vel_err")))
+CORE_MINUTES = PilotColumn("core_min", "train core-min", None, 1.0, 1)  # the epochs' training, validations not counted
+CAR_MAVE = PilotColumn("car_mave", "car mAVE", ("label_tp_errors", "car", "vel_err"))
+RARE_CLASSES = ("bicycle", "motorcycle", "bus", "construction_vehicle")  # the ones CBGS is meant to lift
+RARE_AP = tuple(PilotColumn(f"ap_{c}", f"AP {c}", ("mean_dist_aps", c), 100.0, 1) for c in RARE_CLASSES)
+
+
+@dataclass(frozen=True)
+class PilotQuestion:
+    """One of issue 23's open choices: the pilot runs that settle it, the protocol run they are read against
+    (`reference`, a `ProtocolRun.name` of seed 0; None: the first pilot is the others' base), and its own columns."""
+
+    key: str
+    title: str
+    text: str
+    pilots: tuple[str, ...]  # PILOT_RUNS names
+    reference: str | None
+    columns: tuple[PilotColumn, ...]
+    spread_of: str  # the protocol run whose committed seeds give the seed noise
+
+    def all_columns(self) -> tuple[PilotColumn, ...]:
+        return (*PILOT_COLUMNS, *self.columns)
+
+    def noise_columns(self) -> tuple[PilotColumn, ...]:
+        """The columns whose Δ is measured against the seed noise: NDS and the question's own metrics."""
+        return (NDS_COLUMN, *(c for c in self.columns if c.path is not None))
+
+
+PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
+    PilotQuestion("shape", "the lite shape", (
+        "The first zoo's lite shape (`wide`) against `lean64`, each a lo pretrain of seed 0 for about the same "
+        "core-minutes (more epochs for the cheaper step). Δ: lean64 − wide."),
+        ("shape_wide", "shape_lean64"), None, (CORE_MINUTES,), schedule.PRETRAIN_NAME),
+    PilotQuestion("k", "K, the fine-tune's epochs", (
+        f"full_cs fine-tuned from seed 0's lo pretrain for K epochs, beside the zoo's full_cs seed 0 (K = "
+        f"{schedule.FINETUNE_EPOCHS}, `FINETUNE_EPOCHS`). Δ: pilot − zoo."),
+        ("k2_full_cs", "k4_full_cs"), "full_cs", (), "full_cs"),
+    PilotQuestion("velocity", "the velocity code weight", (
+        "full_cs fine-tuned with the box code's velocity weight 1.0, beside the zoo's full_cs seed 0 (the paper's "
+        f"{CODE_WEIGHTS[8]:g}). Δ: pilot − zoo."),
+        ("vel1_full_cs",), "full_cs", (CAR_MAVE,), "full_cs"),
+    PilotQuestion("cbgs", "class-balanced sampling (CBGS)", (
+        "full_cs fine-tuned on CBGS's resampled frame list, cut to a plain epoch's frames, beside the zoo's "
+        "full_cs seed 0 (no CBGS). AP of the rare classes. Δ: pilot − zoo."),
+        ("cbgs_full_cs",), "full_cs", RARE_AP, "full_cs"),
+)
+SCRATCH_PILOT = "scratch_full_cs"
+SCRATCH_COLUMNS = PILOT_COLUMNS[:2]  # NDS, mAP
+ONE_SEED_NOISE = "one seed: not separable from seed noise (no spread yet)"
+
+
+def _number(x, path: Path, where: str):
+    """A metric read from a record: a number or None (undefined); anything else is a damaged record."""
+    if x is None or (isinstance(x, (int, float)) and not isinstance(x, bool)):
+        return x
+    raise DataFileError(path, f"{where} is not a number (got {type(x).__name__}); the record is damaged")
+
+
+def _values(val: ValidationResult, path: Path, columns: tuple[PilotColumn, ...]) -> dict:
+    out = {}
+    for c in columns:
+        if c.path is not None:
+            out[c.key] = _number(_dig(val.metrics, c.path), path, "metrics." + ".".join(c.path))
+    return out
+
+
+def _read_val(folder: Path) -> tuple[Path, ValidationResult]:
+    path = folder / VAL_METRICS_FILE
+    val = ValidationResult.read(path)  # DataFileError naming the file when damaged
+    if not isinstance(val.metrics, dict):
+        raise DataFileError(path, "not a validation result (its metrics are not an object)")
+    return path, val
+
+
+def _train_config(folder: Path) -> dict | None:
+    """A record's train_config.json (None without one); damaged: DataFileError naming it."""
+    path = folder / RUN_CONFIG
+    if not path.exists():
+        return None
+    doc = read_json(path, "training config")
+    if not isinstance(doc, dict) or not isinstance(doc.get("train", {}), dict):
+        raise DataFileError(path, "not a training config (expected an object with a `train` object)")
+    return doc
+
+
+def _epochs(val: ValidationResult, config: dict | None):
+    """The epoch the record's last validation was taken at; else the run's length from its config."""
+    if isinstance(val.epoch, int) and not isinstance(val.epoch, bool):
+        return val.epoch
+    e = ((config or {}).get("train") or {}).get("epochs")
+    return e if isinstance(e, int) and not isinstance(e, bool) else None
+
+
+def _warm_started(config: dict | None) -> bool:
+    """Whether a run's config says it started `--init-from` another run (train.py records the warm start)."""
+    if config is None:
+        return False
+    return bool(config.get("init_from") or (config.get("train") or {}).get("init_from"))
+
+
+def _protocol_runs() -> dict[str, ProtocolRun]:
+    return {r.name: r for r in schedule.protocol_runs()}
+
+
+def protocol_queue_line(run: ProtocolRun) -> str:
+    """The run's line in assets/zoo_queue.txt (`schedule.protocol_queue_text` writes them so)."""
+    return f"pretrain lo {run.seed}" if run.stage is Stage.PRETRAIN else f"{run.variant.name} {run.seed}"
+
+
+def _committed_dir(run: ProtocolRun, zoo: Path) -> Path:
+    return queue.Queue([], zoo_dir=Path(zoo)).committed_dir(run)
+
+
+def _seed_folders(run: ProtocolRun, zoo: Path) -> dict[int, Path]:
+    """seed -> the committed folder of every seed of `run`'s variant and stage that has a val_metrics.json."""
+    root = _committed_dir(run, zoo)
+    found = {0: root} if (root / VAL_METRICS_FILE).is_file() else {}
+    if root.is_dir():
+        for d in sorted(root.iterdir()):
+            tail = d.name[len(SEED_PREFIX):]
+            if d.name.startswith(SEED_PREFIX) and tail.isdigit() and int(tail) > 0 and (d / VAL_METRICS_FILE).is_file():
+                found[int(tail)] = d
+    return dict(sorted(found.items()))
+
+
+def _is_protocol(run: ProtocolRun, config: dict | None) -> bool:
+    """Whether a committed folder holds the protocol's run: a fine-tune started `--init-from` (not a model of the
+    first zoo, trained from scratch); a pretrain's folder only ever holds the protocol's."""
+    return run.stage is Stage.PRETRAIN or _warm_started(config)
+
+
+def _reference_record(run: ProtocolRun, zoo: Path, columns: tuple[PilotColumn, ...]) -> dict:
+    """The committed record of a protocol run of seed 0, as a pilot table's row: its values, or why it has none."""
+    folder = _committed_dir(run, zoo)
+    rec = {"name": run.name, "role": "reference", "folder": _shown(folder), "seed": run.seed,
+           "queue_line": protocol_queue_line(run)}
+    if not (folder / VAL_METRICS_FILE).is_file():
+        return {**rec, "status": "missing"}
+    path, val = _read_val(folder)
+    config = _train_config(folder)
+    if not _is_protocol(run, config):
+        return {**rec, "status": "not_protocol"}
+    return {**rec, "status": "landed", "epochs": _epochs(val, config), "values": _values(val, path, columns),
+            "_metrics": val.metrics}
+
+
+def _spread_record(run: ProtocolRun, zoo: Path, columns: tuple[PilotColumn, ...]) -> dict:
+    """The seed noise of a protocol run's variant: each column's Spread over its committed protocol seeds, as
+    `over_seeds` reads a report entry's seeds."""
+    seeds = {}
+    for seed, folder in _seed_folders(run, zoo).items():
+        path, val = _read_val(folder)
+        if _is_protocol(run, _train_config(folder)):
+            seeds[str(seed)] = {"radar_on": {"overall": _values(val, path, columns)}}
+    entry = {"seeds": seeds}
+    std = {}
+    for c in columns:
+        s = over_seeds(entry, (*ON, c.key)) if seeds else None
+        std[c.key] = None if s is None else s.std
+    return {"of": run.name, "seeds": sorted(int(k) for k in seeds), "std": std}
+
+
+def _shown(path: Path) -> str:
+    """A record's folder as the report names it: relative to the repository when inside it."""
+    try:
+        return Path(path).resolve().relative_to(queue.REPO).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _check_pilot_doc(doc, path: Path) -> dict:
+    if not isinstance(doc, dict):
+        raise DataFileError(path, "not a pilot record (expected an object)")
+    for k, kind in (("name", str), ("variant", str), ("stage", str), ("seed", int), ("flags", list)):
+        if not isinstance(doc.get(k), kind) or isinstance(doc.get(k), bool):
+            raise DataFileError(path, f"not a pilot record: `{k}` is not a {kind.__name__}")
+    if not all(isinstance(f, str) for f in doc["flags"]):
+        raise DataFileError(path, "not a pilot record: `flags` is not a list of strings")
+    return doc
+
+
+def _line_record(line: schedule.PilotLine) -> dict:
+    """What the queue writes into a pilot's pilot.json for `line` (`queue.Pilot.record`)."""
+    pretrain = line.variant == schedule.PRETRAIN_NAME
+    return {"name": line.name, "variant": "lo" if pretrain else line.variant,
+            "stage": (Stage.PRETRAIN if pretrain else Stage.FINETUNE).value, "seed": line.seed,
+            "flags": shlex.split(line.flags)}
+
+
+def read_training_log(folder: Path, locks: Path | None, name: str) -> costs.MeasuredLog | None:
+    """A pilot's committed training log (train.log, or train.log.gz when the queue gzipped it), measured by
+    `costs.measure_log` with the pauses `locks` still records for it (None: none taken out); None without a log.
+    A damaged log is a DataFileError naming it."""
+    pauses = [] if locks is None else costs.read_pauses(costs.pauses_path(locks, f"{queue.PILOT_PREFIX}{name}"))
+    plain, packed = folder / RUN_LOG, folder / (RUN_LOG + ".gz")
+    if plain.exists():
+        return costs.measure_log(plain, pauses)
+    if not packed.exists():
+        return None
+    data = read_input(packed, "gzipped training log", costs.LOG_CAP)
+    # Bounded: a log decompresses to at most the cap a plain log may have.
+    unzip = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
+    try:
+        text = unzip.decompress(data, costs.LOG_CAP.max_bytes + 1)
+    except zlib.error as e:
+        raise DataFileError(packed, f"not a gzipped training log ({e})") from None
+    if len(text) > costs.LOG_CAP.max_bytes or unzip.unconsumed_tail:
+        raise DataFileError(packed, f"decompresses past the cap of {costs.LOG_CAP.max_bytes} bytes for "
+                                    f"{costs.LOG_CAP.why}")
+    if not unzip.eof:
+        raise DataFileError(packed, "a truncated gzip stream")
+    decode_text(packed, text, "gzipped training log")
+    # costs.measure_log reads a file: the log's text goes through a temporary one.
+    with tempfile.TemporaryDirectory() as tmp:
+        atomic_write_bytes(Path(tmp) / RUN_LOG, text)
+        measured = costs.measure_log(Path(tmp) / RUN_LOG, pauses)
+    return costs.MeasuredLog(packed, measured.epochs)
+
+
+def _pilot_record(line: schedule.PilotLine, pilot_dir: Path, columns: tuple[PilotColumn, ...],
+                  locks: Path | None, curve: bool = False) -> dict:
+    """A pilot run's committed record as a table row: its values (and, with `curve`, its NDS and core-seconds by
+    epoch), or, not landed yet, the queue line that trains it."""
+    folder = Path(pilot_dir) / line.name
+    rec = {"name": line.name, "role": "pilot", "folder": _shown(folder), "seed": line.seed, "queue_line": line.line()}
+    record_path = folder / queue.PILOT_RECORD
+    if not record_path.exists():  # written last when a pilot lands: without it, not landed (or landing now)
+        return {**rec, "status": "missing"}
+    doc = _check_pilot_doc(read_json(record_path, "pilot record"), record_path)
+    path, val = _read_val(folder)
+    config = _train_config(folder)
+    rec.update(status="landed", flags=doc["flags"], epochs=_epochs(val, config), values=_values(val, path, columns),
+               _metrics=val.metrics)
+    if doc != _line_record(line):  # the queue retrains it with the line's flags; until then these are the old ones
+        rec["stale"] = f"recorded with `{' '.join(doc['flags'])}`, the queue line now says `{line.flags}`"
+    measured = read_training_log(folder, locks, line.name)
+    if measured is not None and measured.epochs:
+        rec["log"] = _shown(measured.path)
+        rec["values"]["core_min"] = sum(e.train_s * e.threads for e in measured.epochs) / 60
+        rec["pauses_taken_out"] = locks is not None and (costs.pauses_path(locks, f"{queue.PILOT_PREFIX}{line.name}")
+                                                         .exists())
+    if curve:
+        rec["curve"] = _curve(folder, measured)
+    return rec
+
+
+def _curve(folder: Path, measured: costs.MeasuredLog | None) -> list[dict]:
+    """NDS by epoch from the record's validation history, with each epoch's core-seconds from its log."""
+    history_path = next((folder / n for n in PILOT_HISTORY_FILES if (folder / n).exists()), None)
+    if history_path is None:
+        return []
+    history = read_history(history_path)
+    core_s = {}
+    for e in measured.epochs if measured is not None else ():
+        if e.steps:  # a trained epoch (a log line of a validation done on resume has none)
+            core_s[e.epoch] = e.train_s * e.threads
+    out = []
+    for h in history:
+        nds = _number(h.nd_score, history_path, f"NDS of epoch {h.epoch}")
+        out.append({"epoch": h.epoch, "nds": nds, "core_s": core_s.get(h.epoch)})
+    return out
+
+
+def _deltas(rec: dict, base: dict, columns: tuple[PilotColumn, ...]) -> None:
+    """Set rec's `delta` (rec − base, per column both have) unless the two were scored on other data."""
+    if rec.get("status") != "landed" or base.get("status") != "landed":
+        return
+    other = data_difference(rec["_metrics"], base["_metrics"])
+    if other:
+        rec["other_data"] = other
+        return
+    a, b = rec["values"], base["values"]
+    rec["delta"] = {c.key: a[c.key] - b[c.key] for c in columns
+                    if not (_missing(a.get(c.key)) or _missing(b.get(c.key)))}
+
+
+def _exceeds(diff: float, yardstick: float) -> bool:
+    """|diff| > yardstick, a float's last bits aside (a Δ shown equal to the std is not beyond it)."""
+    return abs(diff) - yardstick > 1e-9
+
+
+def _noise(rec: dict, spread: dict, columns: tuple[PilotColumn, ...]) -> None:
+    """Per column, whether |Δ| exceeds the reference variant's seed std (None without two seeds of it)."""
+    if "delta" not in rec:
+        return
+    rec["beyond_seed_std"] = {c.key: (None if spread["std"].get(c.key) is None or c.key not in rec["delta"]
+                                      else _exceeds(rec["delta"][c.key], spread["std"][c.key])) for c in columns}
+
+
+def pilot_results(zoo: Path, pilot_dir: Path, locks: Path | None = None) -> dict:
+    """The pilot's tables and the from-scratch check as numbers (RESULTS.json's `pilot`), read from the committed
+    records: a record not there yet is a row with the queue line that trains it; a damaged one raises
+    DataFileError naming its file (before the report's long evaluation: `build_report` reads this first)."""
+    lines = {p.name: p for p in schedule.PILOT_RUNS}
+    runs = _protocol_runs()
+    questions = []
+    for q in PILOT_QUESTIONS:
+        columns = q.all_columns()
+        pilots = [_pilot_record(lines[n], pilot_dir, columns, locks, curve=q.key == "shape") for n in q.pilots
+                  if n in lines]
+        ref = None if q.reference is None else _reference_record(runs[q.reference], zoo, columns)
+        base = ref if ref is not None else (pilots[0] if pilots else None)
+        spread = _spread_record(runs[q.spread_of], zoo, q.noise_columns())
+        for p in pilots:
+            if p is not base and base is not None:
+                _deltas(p, base, columns)
+                _noise(p, spread, q.noise_columns())
+        questions.append({"key": q.key, "reference": ref, "pilots": pilots, "spread": spread})
+    scratch = None
+    if SCRATCH_PILOT in lines:
+        fine, lo = (_reference_record(runs[n], zoo, SCRATCH_COLUMNS) for n in ("full_cs", "lo"))
+        scratch = {"scratch": _pilot_record(lines[SCRATCH_PILOT], pilot_dir, SCRATCH_COLUMNS, locks),
+                   "finetuned": fine, "lo": lo,
+                   "spread": {"full_cs": _spread_record(runs["full_cs"], zoo, SCRATCH_COLUMNS),
+                              "lo": _spread_record(runs["lo"], zoo, SCRATCH_COLUMNS)}}
+        for key in ("scratch", "finetuned"):
+            _deltas(scratch[key], lo, SCRATCH_COLUMNS)
+        scratch["ranking"] = _ranking(scratch)
+    out = {"pilot_dir": _shown(pilot_dir), "questions": questions, "scratch": scratch}
+    _drop_metrics(out)
+    return out
+
+
+def _ranking(s: dict) -> dict:
+    """Per metric: whether scratch and fine-tuned full_cs fall on the same side of lo, and whether each gap exceeds
+    the seed spread (fine-tuned: std_full_cs + std_lo; scratch, one seed: the same yardstick, full_cs's seeds
+    standing in for its own). None where a side has no value or no spread yet."""
+    out = {}
+    for c in SCRATCH_COLUMNS:
+        ft, sc = (s[k].get("delta", {}).get(c.key) for k in ("finetuned", "scratch"))
+        a, b = s["spread"]["full_cs"]["std"].get(c.key), s["spread"]["lo"]["std"].get(c.key)
+        yard = None if a is None or b is None else a + b
+        same = None if ft is None or sc is None else (ft > 0) == (sc > 0)
+        out[c.key] = {"same_side": same, "yardstick": yard,
+                      "finetuned_beyond": None if yard is None or ft is None else _exceeds(ft, yard),
+                      "scratch_beyond": None if yard is None or sc is None else _exceeds(sc, yard)}
+    return out
+
+
+def _drop_metrics(x) -> None:
+    """The full metrics were for comparing data; RESULTS.json keeps the table's numbers only."""
+    if isinstance(x, dict):
+        x.pop("_metrics", None)
+        for v in x.values():
+            _drop_metrics(v)
+    elif isinstance(x, list):
+        for v in x:
+            _drop_metrics(v)
+
+
+# Rendering, from RESULTS.json's `pilot` alone.
+
+def _record_cells(rec: dict, columns: tuple[PilotColumn, ...], label: str) -> list[str]:
+    status = rec.get("status")
+    if status == "missing":
+        what = "not landed yet" if rec["role"] == "pilot" else "not trained yet"
+        return [label, f"{what}: `{rec['queue_line']}` (assets/zoo_queue.txt) trains it", *([""] * len(columns))]
+    if status == "not_protocol":
+        return [label, (f"`{rec['folder']}` is not the protocol's run yet (its train_config.json records no "
+                        f"--init-from): `{rec['queue_line']}` trains it"), *([""] * len(columns))]
+    values, delta = rec.get("values", {}), rec.get("delta", {})
+    return [label, str(rec.get("epochs") if rec.get("epochs") is not None else "-"),
+            *(c.cell(values.get(c.key)) + c.delta(delta.get(c.key)) for c in columns)]
+
+
+def _row_label(rec: dict) -> str:
+    return f"`{rec['name']}` (pilot, 1 seed)" if rec["role"] == "pilot" else f"`{rec['name']}` (zoo, seed {rec['seed']})"
+
+
+def _spread_phrase(spread: dict) -> str:
+    n = len(spread["seeds"])
+    seeds = ", ".join(map(str, spread["seeds"])) or "none"
+    return f"`{spread['of']}`'s seed std over {n} committed seed{'s' if n != 1 else ''} ({seeds})"
+
+
+def _noise_line(rec: dict, base: dict, spread: dict, columns: tuple[PilotColumn, ...]) -> str | None:
+    """What one pilot's Δ says against the reference variant's seed noise."""
+    name = f"`{rec['name']}`"
+    if rec.get("status") != "landed":
+        return None
+    if base is None or base.get("status") != "landed":
+        return f"- {name}: no Δ (`{base['name'] if base else '?'}` has no comparable record yet)."
+    if rec.get("other_data"):
+        return f"- {name}: not compared: scored on other data than `{base['name']}` ({rec['other_data']})."
+    if len(spread["seeds"]) < 2:
+        return f"- {name}: {ONE_SEED_NOISE}."
+    parts = []
+    for c in columns:
+        d, std = rec.get("delta", {}).get(c.key), spread["std"].get(c.key)
+        if d is None or std is None:
+            parts.append(f"{c.label}: no value")
+            continue
+        beyond = _exceeds(d, std)
+        parts.append(f"{c.label} |Δ| {c.scale * abs(d):.{c.digits}f} {'>' if beyond else '≤'} std "
+                     f"{c.scale * std:.{c.digits}f}: {'beyond' if beyond else 'within'} the seed noise")
+    return f"- {name} (one seed) against {_spread_phrase(spread)}: " + "; ".join(parts) + "."
+
+
+def _stale_lines(recs: list[dict]) -> list[str]:
+    return [f"- `{r['name']}` is stale: {r['stale']}; the queue trains it again." for r in recs if r.get("stale")]
+
+
+def _pilot_question_lines(q: PilotQuestion, d: dict) -> list[str]:
+    columns = q.all_columns()
+    recs = ([d["reference"]] if d["reference"] else []) + d["pilots"]
+    rows = [_record_cells(r, columns, _row_label(r)) for r in recs]
+    base = d["reference"] if d["reference"] else (d["pilots"][0] if d["pilots"] else None)
+    lines = [f"### {q.title[0].upper()}{q.title[1:]}", "", q.text, "",
+             _table(["run", "epochs", *(c.label for c in columns)], rows), ""]
+    notes = [n for r in d["pilots"] if r is not base and (n := _noise_line(r, base, d["spread"], q.noise_columns()))]
+    notes += _stale_lines(d["pilots"])
+    if notes:
+        lines += [*notes, ""]
+    if q.key == "shape":
+        lines += _curve_lines(d["pilots"])
+    return lines
+
+
+def _curve_lines(pilots: list[dict]) -> list[str]:
+    """The shape pilots' NDS by epoch, each epoch's core-seconds and the running core-minutes beside it."""
+    landed = [p for p in pilots if p.get("status") == "landed" and p.get("curve")]
+    if not landed:
+        return []
+    epochs = sorted({pt["epoch"] for p in landed for pt in p["curve"] if pt["epoch"] is not None})
+    head, rows = ["epoch"], []
+    for p in landed:
+        head += [f"`{p['name']}` NDS", "core-s", "core-min so far"]
+    running = {p["name"]: 0.0 for p in landed}
+    by_epoch = {p["name"]: {pt["epoch"]: pt for pt in p["curve"]} for p in landed}
+    known = {p["name"]: True for p in landed}
+    for e in epochs:
+        row = [str(e)]
+        for p in landed:
+            pt = by_epoch[p["name"]].get(e)
+            if pt is None:
+                row += ["", "", ""]
+                continue
+            if pt["core_s"] is None:
+                known[p["name"]] = False
+            else:
+                running[p["name"]] += pt["core_s"]
+            so_far = f"{running[p['name']] / 60:.1f}" if known[p["name"]] else "-"
+            row += [NDS_COLUMN.cell(pt["nds"]), _f(pt["core_s"], 0), so_far]
+        rows.append(row)
+    paused = ["pauses taken out" if p.get("pauses_taken_out") else "no pause record: pauses counted"
+              for p in landed]
+    return [("NDS by epoch (validation history) and the core-seconds of each epoch's training (wall seconds × torch "
+             "threads from the log's \"epoch N done in X s\"; validations left out; "
+             + ", ".join(f"`{p['name']}`: {w}" for p, w in zip(landed, paused))
+             + "; a shared machine's load inflates them):"), "",
+            _table(head, rows), ""]
+
+
+def _scratch_lines(s: dict) -> list[str]:
+    scratch, fine, lo = s["scratch"], s["finetuned"], s["lo"]
+    rows = [_record_cells(r, SCRATCH_COLUMNS, label) for r, label in (
+        (scratch, f"`{scratch['name']}` (from scratch, pilot, 1 seed)"),
+        (fine, f"`{fine['name']}` (fine-tuned from lo's pretrain, zoo seed 0)"),
+        (lo, f"`{lo['name']}` (the control: lo continued as long, zoo seed 0)"))]
+    lines = ["## Fine-tuned against from scratch", "",
+             (f"`full_cs` trained from scratch for the pretrain's and the fine-tune's epochs together "
+              f"({schedule.PRETRAIN_EPOCHS} + {schedule.FINETUNE_EPOCHS}), beside its fine-tuned twin and lo; "
+              "Δ to lo in parentheses; epochs are each run's own (the fine-tuned two start from lo's pretrain). "
+              "The check of issue 23's protocol: do the two rank the same against lo?"), "",
+             _table(["run", "epochs", *(c.label for c in SCRATCH_COLUMNS)], rows), ""]
+    spread = s["spread"]
+    have_spread = len(spread["full_cs"]["seeds"]) >= 2 and len(spread["lo"]["seeds"]) >= 2
+    for c in SCRATCH_COLUMNS:
+        r = s["ranking"][c.key]
+        ft, sc = (x.get("delta", {}).get(c.key) for x in (fine, scratch))
+        if ft is None or sc is None:
+            lines.append(f"- {c.label}: not compared yet (a record is missing, or on other data).")
+            continue
+        same = "rank the same against lo" if r["same_side"] else "rank differently against lo"
+        text = (f"- {c.label}: fine-tuned − lo {c.scale * ft:+.{c.digits}f}, from scratch − lo "
+                f"{c.scale * sc:+.{c.digits}f}: they {same}")
+        if not have_spread or r["yardstick"] is None:
+            text += f"; {ONE_SEED_NOISE}."
+        else:
+            y = f"{c.scale * r['yardstick']:.{c.digits}f}"
+
+            def side(b: bool) -> str:
+                return "beyond" if b else "within"
+            text += (f"; the fine-tuned gap is {side(r['finetuned_beyond'])} the seed spread std_full_cs + std_lo "
+                     f"= {y}, the from-scratch gap {side(r['scratch_beyond'])} it (one seed: full_cs's spread "
+                     "stands in for its own)")
+            if not r["same_side"]:
+                text += (" — **they rank differently beyond the seed spread**." if r["finetuned_beyond"] and
+                         r["scratch_beyond"] else ", so the different ranking is not beyond the seed spread.")
+            else:
+                text += "."
+        lines.append(text)
+    lines += _stale_lines([scratch])
+    return [*lines, ""]
+
+
+def render_pilot(p: dict) -> list[str]:
+    """The report's sections "Pilot (issue 23's open choices)" and "Fine-tuned against from scratch"."""
+    by_key = {q.key: q for q in PILOT_QUESTIONS}
+    lines = ["## Pilot (issue 23's open choices)", "",
+             (f"Short runs that settle the budgeted protocol's open choices (docs/design.md §1 \"Budgeted protocol\"), "
+              f"read from their committed records in `{p['pilot_dir']}/` (the last validation's val_metrics.json), "
+              "beside the committed val_metrics.json of the zoo run each is read against. NDS, mAP and AP in %, "
+              "errors in the devkit's units; Δ to the reference in parentheses. Each pilot is one seed: its Δ "
+              "is read against the reference variant's seed std once the zoo holds two or more of its seeds."), ""]
+    for d in p["questions"]:
+        if d["key"] in by_key:
+            lines += _pilot_question_lines(by_key[d["key"]], d)
+    if p.get("scratch"):
+        lines += _scratch_lines(p["scratch"])
+    return lines
