@@ -195,6 +195,13 @@ def test_shape_pilots_against_each_other_with_curve_and_core_seconds(tmp_path):
     assert "| 4 |  |  |  | 33.00 | 200 | 13.3 |" in text
     assert "`shape_wide`: no pause record: pauses counted" in text and "`shape_lean64`: pauses taken out" in text
     assert ONE_SEED_NOISE in text  # no lo-pretrain seeds committed
+    # NDS at equal core-minutes: lean64's last epoch within wide's 900 core-s, and wide's within lean64's 800.
+    pairs = {(x["budget_of"], x["run"]): x for x in question(p, "shape")["equal_cost"]}
+    assert pairs["shape_wide", "shape_lean64"]["epoch"] == 4 and pairs["shape_lean64", "shape_wide"]["epoch"] == 2
+    assert pairs["shape_lean64", "shape_wide"]["core_min"] == pytest.approx(610 / 60)
+    assert ("- Within `shape_wide`'s 15.0 train core-min, `shape_lean64` trained 4 epochs (13.3): NDS 33.00 against "
+            "`shape_wide`'s 30.00 at its end (+3.00).") in text
+    assert "`shape_wide` trained 2 epochs (10.2): NDS 20.00 against `shape_lean64`'s 33.00 at its end (-13.00)." in text
 
 
 def test_scratch_beside_fine_tuned_and_lo(tmp_path):

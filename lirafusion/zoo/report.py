@@ -1346,6 +1346,32 @@ def _curve(folder: Path, measured: costs.MeasuredLog | None) -> list[dict]:
     return out
 
 
+def _equal_cost(pilots: list[dict]) -> list[dict]:
+    """For each ordered pair of landed curves (a, b): b's last validated epoch whose running training core-seconds
+    stay within a's total, with its NDS beside a's at its end: NDS at equal core-minutes, as the epochs fell."""
+    def running(p: dict) -> list[tuple[int, float, float | None]] | None:
+        out, total = [], 0.0
+        for pt in sorted(p.get("curve") or [], key=lambda pt: pt["epoch"] or 0):
+            if pt["core_s"] is None or pt["epoch"] is None:
+                return None  # an epoch without its time: no running total
+            total += pt["core_s"]
+            out.append((pt["epoch"], total, pt["nds"]))
+        return out or None
+
+    curves = {p["name"]: running(p) for p in pilots if p.get("status") == "landed"}
+    out = []
+    for a, ca in curves.items():
+        for b, cb in curves.items():
+            if a == b or ca is None or cb is None:
+                continue
+            budget, a_nds = ca[-1][1], ca[-1][2]
+            within = [pt for pt in cb if pt[1] <= budget]
+            e, spent, nds = within[-1] if within else (None, None, None)
+            out.append({"budget_of": a, "budget_core_min": budget / 60, "budget_nds": a_nds, "run": b, "epoch": e,
+                        "core_min": None if spent is None else spent / 60, "nds": nds})
+    return out
+
+
 def _deltas(rec: dict, base: dict, columns: tuple[PilotColumn, ...]) -> None:
     """Set rec's `delta` (rec − base, per column both have) unless the two were scored on other data."""
     if rec.get("status") != "landed" or base.get("status") != "landed":
@@ -1390,7 +1416,10 @@ def pilot_results(zoo: Path, pilot_dir: Path, locks: Path | None = None) -> dict
             if p is not base and base is not None:
                 _deltas(p, base, columns)
                 _noise(p, spread, q.noise_columns())
-        questions.append({"key": q.key, "reference": ref, "pilots": pilots, "spread": spread})
+        d = {"key": q.key, "reference": ref, "pilots": pilots, "spread": spread}
+        if q.key == "shape":
+            d["equal_cost"] = _equal_cost(pilots)
+        questions.append(d)
     scratch = None
     if SCRATCH_PILOT in lines:
         fine, lo = (_reference_record(runs[n], zoo, SCRATCH_COLUMNS) for n in ("full_cs", "lo"))
@@ -1498,7 +1527,25 @@ def _pilot_question_lines(q: PilotQuestion, d: dict) -> list[str]:
         lines += [*notes, ""]
     if q.key == "shape":
         lines += _curve_lines(d["pilots"])
+        lines += _equal_cost_lines(d.get("equal_cost") or [])
     return lines
+
+
+def _equal_cost_lines(pairs: list[dict]) -> list[str]:
+    out = []
+    for x in pairs:
+        head = f"- Within `{x['budget_of']}`'s {x['budget_core_min']:.1f} train core-min, `{x['run']}` "
+        if x["epoch"] is None:
+            out.append(head + "had not finished an epoch.")
+            continue
+        gain = "" if _missing(x["nds"]) or _missing(x["budget_nds"]) else f" ({100 * (x['nds'] - x['budget_nds']):+.2f})"
+        out.append(head + (f"trained {x['epoch']} epoch{'s' if x['epoch'] != 1 else ''} ({x['core_min']:.1f}): NDS "
+                           f"{NDS_COLUMN.cell(x['nds'])} against `{x['budget_of']}`'s {NDS_COLUMN.cell(x['budget_nds'])} "
+                           f"at its end{gain}."))
+    if out:  # the reading is biased toward a run read at its end, and says so
+        out.append("- An epoch before a run's last is at the constant lr, not annealed: its NDS understates what "
+                   "that budget gives with its own decayed last epoch.")
+    return [*out, ""] if out else []
 
 
 def _curve_lines(pilots: list[dict]) -> list[str]:
