@@ -1059,7 +1059,8 @@ def write_nds_chart(results: dict, path: Path) -> Path:
 # log. Each is read beside the committed run it is read against: a zoo folder's val_metrics.json (docs/design.md
 # §1 "Budgeted protocol"). Nothing here is evaluated anew: these are the numbers training's validation wrote.
 
-PILOT_HISTORY_FILES = (VAL_HISTORY_FILE, HISTORY_FILE)  # a zoo folder's name for the history, a run folder's
+# A pilot's validation history: the queue copies the run folder's metrics.json; a zoo folder names it val_history.json.
+PILOT_HISTORY_FILES = (VAL_HISTORY_FILE, HISTORY_FILE)
 
 
 @dataclass(frozen=True)
@@ -1102,6 +1103,7 @@ class PilotQuestion:
     reference: str | None
     columns: tuple[PilotColumn, ...]
     spread_of: str  # the protocol run whose committed seeds give the seed noise
+    curve: bool = False  # also the pilots' NDS by epoch with its core-seconds, and NDS at equal core-minutes
 
     def all_columns(self) -> tuple[PilotColumn, ...]:
         return (*PILOT_COLUMNS, *self.columns)
@@ -1115,7 +1117,7 @@ PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
     PilotQuestion("shape", "the lite shape", (
         "The first zoo's lite shape (`wide`) against `lean64`, each a lo pretrain of seed 0 for about the same "
         "core-minutes (more epochs for the cheaper step). Δ: lean64 − wide."),
-        ("shape_wide", "shape_lean64"), None, (CORE_MINUTES,), schedule.PRETRAIN_NAME),
+        ("shape_wide", "shape_lean64"), None, (CORE_MINUTES,), schedule.PRETRAIN_NAME, curve=True),
     PilotQuestion("k", "K, the fine-tune's epochs", (
         f"full_cs fine-tuned from seed 0's lo pretrain for K epochs, beside the zoo's full_cs seed 0 (K = "
         f"{schedule.FINETUNE_EPOCHS}, `FINETUNE_EPOCHS`). Δ: pilot − zoo."),
@@ -1407,8 +1409,7 @@ def pilot_results(zoo: Path, pilot_dir: Path, locks: Path | None = None) -> dict
     questions = []
     for q in PILOT_QUESTIONS:
         columns = q.all_columns()
-        pilots = [_pilot_record(lines[n], pilot_dir, columns, locks, curve=q.key == "shape") for n in q.pilots
-                  if n in lines]
+        pilots = [_pilot_record(lines[n], pilot_dir, columns, locks, curve=q.curve) for n in q.pilots if n in lines]
         ref = None if q.reference is None else _reference_record(runs[q.reference], zoo, columns)
         base = ref if ref is not None else (pilots[0] if pilots else None)
         spread = _spread_record(runs[q.spread_of], zoo, q.noise_columns())
@@ -1417,7 +1418,7 @@ def pilot_results(zoo: Path, pilot_dir: Path, locks: Path | None = None) -> dict
                 _deltas(p, base, columns)
                 _noise(p, spread, q.noise_columns())
         d = {"key": q.key, "reference": ref, "pilots": pilots, "spread": spread}
-        if q.key == "shape":
+        if q.curve:
             d["equal_cost"] = _equal_cost(pilots)
         questions.append(d)
     scratch = None
@@ -1525,7 +1526,7 @@ def _pilot_question_lines(q: PilotQuestion, d: dict) -> list[str]:
     notes += _stale_lines(d["pilots"])
     if notes:
         lines += [*notes, ""]
-    if q.key == "shape":
+    if q.curve:
         lines += _curve_lines(d["pilots"])
         lines += _equal_cost_lines(d.get("equal_cost") or [])
     return lines
