@@ -3,10 +3,10 @@ thread count, on real simulator frames through the trainer's own data path and s
 
     .venv/bin/python benchmarks/bench_train.py [--preset lite|tiny] [--variants lo early middle_cs ...]
         [--modes fp32 bf16] [--threads 1 2] [--steps 3] [--batch-size 4] [--dataset bench|demo]
-        [--malloc retain|default] [--lite-shapes today slim ...]
+        [--malloc retain|default] [--lite-shapes lean64 wide ...]
 
 `--lite-shapes`: lite's cheaper dense-part shapes (lirafusion/model/lite_shapes.py) as further runs
-beside each variant, labelled variant/shape (`today` is lite itself).
+beside each variant, labelled variant/shape (`lean64` is lite itself; `wide` the first zoo's).
 
 Frames: the zoo's training set (`bench`, generated on first use) through `load_train_data` -- the
 augmentation and GT paste of the zoo's first epoch, PointShuffle, `collate` -- built before the timed
@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from lirafusion.config import TrainConfig, preset  # noqa: E402
 from lirafusion.model.detector import build_detector, count_parameters  # noqa: E402
-from lirafusion.model.lite_shapes import SHAPE_NAMES, LiteShape, lite_shape  # noqa: E402
+from lirafusion.model.lite_shapes import LITE_SHAPE, SHAPE_NAMES, lite_shape  # noqa: E402
 from lirafusion.model.predict import EVAL_BATCH_SIZE  # noqa: E402
 from lirafusion.sim.datasets import ensure_dataset  # noqa: E402
 from lirafusion.train import (  # noqa: E402
@@ -218,7 +218,7 @@ class PartTimer:
 
 @dataclass
 class Run:
-    variant: str  # the row label: the variant, /shape for a lite shape other than today's
+    variant: str  # the row label: the variant, /shape for a lite shape other than lite's own
     mode: str
     model: torch.nn.Module
     optimizer: object
@@ -249,10 +249,10 @@ class Run:
 
 
 def run_label(variant, shape: str) -> str:
-    return variant.name if shape == LiteShape.TODAY.value else f"{variant.name}/{shape}"
+    return variant.name if shape == LITE_SHAPE.value else f"{variant.name}/{shape}"
 
 
-def build_run(variant, mode: str, args, base: TrainConfig, total_steps: int, shape: str = LiteShape.TODAY.value) -> Run:
+def build_run(variant, mode: str, args, base: TrainConfig, total_steps: int, shape: str = LITE_SHAPE.value) -> Run:
     det = preset(args.preset, variant.fusion, variant.gate)
     if args.preset == "lite":
         det = lite_shape(det, shape)
@@ -302,7 +302,7 @@ def main() -> int:
     ap.add_argument("--malloc", choices=["retain", "default"], default="retain",
                     help="retain: the trainer's retain_freed_memory(); default: glibc's own thresholds")
     ap.add_argument("--no-validation", action="store_true", help="skip timing validation for the projection")
-    ap.add_argument("--lite-shapes", nargs="+", choices=SHAPE_NAMES, default=[LiteShape.TODAY.value],
+    ap.add_argument("--lite-shapes", nargs="+", choices=SHAPE_NAMES, default=[LITE_SHAPE.value],
                     help="lite's dense-part shapes to time beside each variant (lirafusion/model/lite_shapes.py)")
     args = ap.parse_args()
     base = schedule()

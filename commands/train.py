@@ -49,9 +49,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--head", choices=[k.value for k in HeadKind], default=HeadKind.CENTER.value,
                    help="center: SECONDFPN + CenterHead; trans: FPN + TransHead (FUTR3D's decoder)")
     p.add_argument("--seven-classes", action="store_true", help="the paper's 7-class CenterHead setting")
-    p.add_argument("--lite-shape", choices=SHAPE_NAMES, default="today",
-                   help="a cheaper dense part for the lite CenterHead preset, for the shape pilot "
-                        "(lirafusion/model/lite_shapes.py; default today: lite as it is)")
+    p.add_argument("--lite-shape", choices=SHAPE_NAMES,
+                   help="another dense part for the lite CenterHead preset, e.g. wide: the first zoo's "
+                        "(lirafusion/model/lite_shapes.py; default: lite as it is, lean64)")
     add_dataset_args(p, TRAIN_DATASET)
     p.add_argument("--velocity-weight", type=VELOCITY_WEIGHT, metavar="W",
                    help="the box loss's weight of vx and vy (default: the paper's 0.2)")
@@ -180,10 +180,11 @@ def run(args: argparse.Namespace) -> int:
     from lirafusion.zoo.schedule import recipe_report
 
     det = preset(args.preset, args.fusion, args.gate, seven_classes=args.seven_classes, head=args.head)
-    try:
-        det = lite_shape(det, args.lite_shape)
-    except ValueError as e:
-        raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
+    if args.lite_shape is not None:
+        try:
+            det = lite_shape(det, args.lite_shape)
+        except ValueError as e:
+            raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
     if args.velocity_weight is not None:
         det = det.with_velocity_weight(args.velocity_weight)
     det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data

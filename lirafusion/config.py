@@ -587,24 +587,26 @@ def _lite(tasks: tuple[tuple[str, ...], ...], fusion: FusionConfig) -> DetectorC
     # Chosen by measurement on these 2-core machines (benchmarks/bench_detector.py). The sparse encoder
     # and voxelization dominate: its residual SubM blocks cost 2-3x the rest of the encoder, so lite
     # has none (stem SubM + the strided convs); z cells of 0.25 m (33 layers -> 1 in BEV) cut voxels
-    # further; LITE_LIDAR_SWEEPS says why 5 sweeps. 0.2 m voxels give a 64 x 64 BEV (1.6 m cells); half channels and 3 convs per block make the dense part
-    # 10 GFLOP instead of 214; 16 hidden channels in each of the 36 head branches (-35 % head time);
-    # 0.4 m radar pillars keep the radar maps aligned (256 / 4 = 64).
+    # further; LITE_LIDAR_SWEEPS says why 5 sweeps. 0.2 m voxels give a 64 x 64 BEV (1.6 m cells); 0.4 m
+    # radar pillars keep the radar maps aligned (256 / 4 = 64). The dense part and the sparse middle stages
+    # are lirafusion/model/lite_shapes.py's `lean64` (one 3x3 conv after each block's first, 64-channel
+    # scales, a 64 + 64 neck, 8 channels a head branch): 1.7x cheaper a training step than the first zoo's
+    # (`wide`) and ahead of it at equal core-minutes (docs/design.md §2, issue 23's pilot).
     return DetectorConfig(
         preset=Preset.LITE.value,
         input=InputConfig(NUSCENES_RANGE, LITE_LIDAR_SWEEPS, LITE_RADAR_SWEEPS),
         lidar=LidarStreamConfig(
             voxel=VoxelConfig((0.2, 0.2, 0.25), 10, 60000, 60000),
-            stem_channels=16, stage_channels=(16, 32, 64, 64), sparse_out_channels=64, blocks_per_stage=0,
-            backbone_out=(64, 128), backbone_layers=(3, 3), backbone_strides=(1, 2),
+            stem_channels=16, stage_channels=(16, 32, 32, 64), sparse_out_channels=64, blocks_per_stage=0,
+            backbone_out=(64, 64), backbone_layers=(1, 1), backbone_strides=(1, 2),
         ),
         radar=RadarStreamConfig(
             pillar=VoxelConfig((0.4, 0.4, 8.0), 32, 10000, 10000),
-            pfn_channels=(32, 32), backbone_out=(64, 128), backbone_layers=(2, 2), backbone_strides=(4, 2),
+            pfn_channels=(32, 32), backbone_out=(64, 64), backbone_layers=(1, 1), backbone_strides=(4, 2),
         ),
         fusion=fusion,
-        neck=NeckConfig(out_channels=(128, 128), upsample_strides=(1, 2)),
-        head=dataclasses.replace(_head(tasks, top_k=300), share_channels=32, head_channels=16),
+        neck=NeckConfig(out_channels=(64, 64), upsample_strides=(1, 2)),
+        head=dataclasses.replace(_head(tasks, top_k=300), share_channels=32, head_channels=8),
         **_baseline_radar(fusion, LITE_PAINT, LITE_QUERY_RADAR),
     )
 

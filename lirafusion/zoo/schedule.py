@@ -6,6 +6,7 @@ variant's recipe beside the official config it is measured against (docs/design.
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -434,11 +435,12 @@ def recipe_table() -> list[str]:
 # itself is continued for the same FINETUNE_EPOCHS from the same state (the control), so every variant of a
 # table has the same steps, data order and seed. FUTR3D-LR starts from trans_lo's fine-tuned run.
 #
-# Both numbers are placeholders the pilot settles (issue 23 §2: short lo / full_cs runs on the study's
-# states), with the annealing's form: here the zoo schedule's decayed last epoch. Change them only with the
-# pilot's numbers, written beside them.
-PRETRAIN_EPOCHS = 8  # the lo pretrain's budget (pilot: the study's lo was still rising at epoch 7)
-FINETUNE_EPOCHS = 3  # K (pilot: 2-4)
+# The pilot (PILOT_RUNS, docs/design.md §1 "Budgeted protocol") settles both, with the annealing's form: the
+# zoo schedule's decayed last epoch. Change them only with the pilot's numbers, written beside them.
+# 12: lean64's run for the core-minutes of the first zoo's lite's 8 epochs (1.43x cheaper an epoch side by
+# side); annealed, val NDS 0.399 against 0.388, and its last, decayed epoch added +1.8 NDS (0.381 -> 0.399).
+PRETRAIN_EPOCHS = 12
+FINETUNE_EPOCHS = 3  # K (pilot: k2_full_cs / k4_full_cs against full_cs 0)
 PRETRAIN_NAME = "lo-pretrain"
 
 
@@ -477,11 +479,13 @@ class ProtocolRun:
 
 
 # The fine-tunes' order (issue 23 §3): seed 0 of the six CenterHead variants the app toggles, the TransHead
-# pair, the three baselines, seeds 1 and 2 of the six, seed 1 of the TransHead pair.
+# pair, the three baselines, seeds 1 and 2 of the six, seed 1 of the TransHead pair. Seed 0's full_cs comes
+# first: the K pilot's runs (PILOT_RUNS) are read against it, before the other five train with that K.
 _SIX = ("lo", "early", "middle_cs", "middle_cc", "full_cs", "full_cc")
 _TRANS_PAIR = ("trans_lo", "trans_full_cs")
 PROTOCOL_ORDER: tuple[tuple[str, int], ...] = (
-    *((v, 0) for v in _SIX), *((v, 0) for v in _TRANS_PAIR), ("futr3d_lr", 0), ("ezfusion_lr", 0),
+    ("full_cs", 0), *((v, 0) for v in _SIX if v != "full_cs"), *((v, 0) for v in _TRANS_PAIR), ("futr3d_lr", 0),
+    ("ezfusion_lr", 0),
     ("centerpoint_7", 0), *((v, s) for s in (1, 2) for v in _SIX), *((v, 1) for v in _TRANS_PAIR),
 )
 # FUTR3D-LR reads radar through the TransHead's queries: it starts from trans_lo (issue 23 §2), not from lo.
@@ -511,18 +515,44 @@ def protocol_runs(order: tuple[tuple[str, int], ...] = PROTOCOL_ORDER) -> list[P
     return runs
 
 
-# The pilot (issue 23 §2): short runs that settle the open choices, queued beside and right after seed 0's
-# lo pretrain (whose every-epoch validation is the pretrain budget's own evidence), before the fine-tunes.
-# Each line: (name, variant or `lo-pretrain`, seed, train flags). Not yet piloted here: the velocity code
-# weight (needs a flag) and CBGS (its resampled epoch holds more frames, so it needs its own step budget).
-PILOT_RUNS: tuple[tuple[str, str, int, str], ...] = (
-    # The cheapest lite shape that reaches 1.6x (lo 784 -> 507 ms a step, 1 thread, docs/design.md §5)
-    # against the pretrain at equal core-minutes: 8 x 784 / 507 = 12.4 epochs.
-    ("shape_lean64", PRETRAIN_NAME, 0,
-     "--lite-shape lean64 --epochs 12 --decay-epochs 11 --paste-epochs 11 --val-every 1"),
+@dataclass(frozen=True)
+class PilotLine:
+    """A `pilot` line of the queue: a protocol run trained with other flags into runs/pilot/<name>."""
+
+    name: str
+    variant: str  # a variant, or `lo-pretrain`: seed `seed`'s lo pretrain
+    seed: int
+    flags: str
+    after: str  # the protocol run (`ProtocolRun.name`) it is queued right after
+
+    def line(self) -> str:
+        return f"pilot {self.name} {self.variant} {self.seed} {self.flags}"
+
+
+_SCRATCH_EPOCHS = PRETRAIN_EPOCHS + FINETUNE_EPOCHS
+# The pilot (issue 23 §2): short runs that settle the open choices, each queued right after the run it is
+# read against; docs/design.md §1 "Budgeted protocol" has the readings. Seed 0's pretrain validates every
+# epoch: its curve is the pretrain budget's own evidence.
+PILOT_RUNS: tuple[PilotLine, ...] = (
+    # The shape: the first zoo's lite (`wide`) pretrained 8 epochs against lean64 for the same core-minutes
+    # (8 x 784 / 507 ms a step = 12.4 epochs, docs/design.md §5). lean64 won, so its run is `pretrain lo 0`.
+    PilotLine("shape_wide", PRETRAIN_NAME, 0,
+              "--lite-shape wide --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1", PRETRAIN_NAME),
+    PilotLine("shape_lean64", PRETRAIN_NAME, 0,
+              "--lite-shape lean64 --epochs 12 --decay-epochs 11 --paste-epochs 11 --val-every 1", PRETRAIN_NAME),
     # K: full_cs fine-tuned 2 and 4 epochs, beside the zoo's own K = FINETUNE_EPOCHS run of full_cs seed 0.
-    ("k2_full_cs", "full_cs", 0, "--epochs 2 --decay-epochs 1 --paste-epochs 1"),
-    ("k4_full_cs", "full_cs", 0, "--epochs 4 --decay-epochs 3 --paste-epochs 3"),
+    PilotLine("k2_full_cs", "full_cs", 0, "--epochs 2 --decay-epochs 1 --paste-epochs 1", PRETRAIN_NAME),
+    PilotLine("k4_full_cs", "full_cs", 0, "--epochs 4 --decay-epochs 3 --paste-epochs 3", PRETRAIN_NAME),
+    # The velocity code weight: the paper's 0.2 against 1.0 (velocity is learnable but learned last:
+    # benchmarks/velocity_probe.py), full_cs at the zoo's K.
+    PilotLine("vel1_full_cs", "full_cs", 0, "--velocity-weight 1.0", "full_cs"),
+    # CBGS at a plain epoch's cost: each epoch the first 1120 (bench's training frames) of the resampled list.
+    PilotLine("cbgs_full_cs", "full_cs", 0, "--class-balanced --epoch-frames 1120", "full_cs"),
+    # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
+    # beside its fine-tuned twin in assets/RESULTS.md; after seed 0's last run.
+    PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
+              f"--fusion full --epochs {_SCRATCH_EPOCHS} --decay-epochs {_SCRATCH_EPOCHS - 1} "
+              f"--paste-epochs {_SCRATCH_EPOCHS - 1}", "centerpoint_7"),
 )
 
 
@@ -538,16 +568,21 @@ def protocol_queue_text(runs: list[ProtocolRun] | None = None) -> str:
         f"#   <variant> <seed>     {FINETUNE_EPOCHS} epochs (FINETUNE_EPOCHS) from the seed's lo pretrain "
         "(FUTR3D-LR: from trans_lo),",
         "#                        ending annealed; `lo <seed>` is the control (lo continued as long)",
-        "# Both lengths are the pilot's to settle (issue 23 §2).",
+        "# The pilot lines (PILOT_RUNS) settle the lengths and the open choices (issue 23 §2).",
     ]
+    pilots_after: dict[str, list[PilotLine]] = {}
+    for p in PILOT_RUNS:
+        pilots_after.setdefault(p.after, []).append(p)
+    missing = sorted(set(pilots_after) - {r.name for r in runs})
+    if missing:
+        raise ValueError(f"PILOT_RUNS: queued after {', '.join(missing)}, which the protocol does not run")
     groups = {0: "Seed 0: the six CenterHead variants the app toggles, the TransHead pair, the baselines",
               1: "Seeds 1 and 2 of the six, seed 1 of the TransHead pair"}
     for run in runs:
         if run.stage is Stage.PRETRAIN and run.seed in groups:
             lines += ["", f"# {groups[run.seed]}"]
         lines.append(f"pretrain lo {run.seed}" if run.stage is Stage.PRETRAIN else f"{run.variant.name} {run.seed}")
-        if run.stage is Stage.PRETRAIN and run.seed == 0 and PILOT_RUNS:
-            lines += ["", "# The pilot (PILOT_RUNS): settles the lite shape and K before the fine-tunes' numbers are read"]
-            lines += [f"pilot {name} {variant} {seed} {flags}" for name, variant, seed, flags in PILOT_RUNS]
-            lines.append("")
-    return "\n".join(lines) + "\n"
+        pilots = [p.line() for p in pilots_after.get(run.name, ())]
+        if pilots:
+            lines += ["# pilot lines (PILOT_RUNS; docs/design.md §1 \"Budgeted protocol\")", *pilots, ""]
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(lines)).rstrip("\n") + "\n"
