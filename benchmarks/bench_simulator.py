@@ -218,6 +218,10 @@ def _interleave(old_tree: Path, rounds: int, seconds: float, scenes: int) -> Non
     ratio = np.median(np.array(rates["this"]) / np.array(rates["old"]))
     print(f"median: old {np.median(rates['old']):.1f}, this {np.median(rates['this']):.1f} LiDAR sweeps/s; "
           f"median per-round ratio x{ratio:.3f} ({1e3 / np.median(rates['old']):.1f} -> {1e3 / np.median(rates['this']):.1f} ms a sweep)")
+    # Other work only ever slows a run down, so each tree's best round is its least disturbed one.
+    best_old, best_this = max(rates["old"]), max(rates["this"])
+    print(f"best round: old {best_old:.1f}, this {best_this:.1f} LiDAR sweeps/s (x{best_this / best_old:.3f}; "
+          f"{1e3 / best_old:.1f} -> {1e3 / best_this:.1f} ms a sweep)")
 
 
 def _cpu_seconds() -> float:
