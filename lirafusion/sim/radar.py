@@ -374,8 +374,14 @@ def _first_of_each(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     run boundaries), without its per-call overhead."""
     perm = np.argsort(keys, kind="stable")
     sk = keys[perm]
-    start = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]]) if len(sk) else np.zeros(0, np.int64)
-    return perm[start], np.diff(np.r_[start, len(sk)])
+    new_run = np.empty(len(sk), bool)
+    new_run[:1] = True
+    np.not_equal(sk[1:], sk[:-1], out=new_run[1:])
+    start = np.flatnonzero(new_run)
+    counts = np.empty(len(start), np.int64)
+    np.subtract(start[1:], start[:-1], out=counts[:-1])
+    counts[-1:] = len(sk) - start[-1:]
+    return perm[start], counts
 
 
 class Radar:
