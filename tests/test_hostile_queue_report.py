@@ -9,6 +9,7 @@ with the running runs' process groups, found through the pid files beside their 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import resource
@@ -32,6 +33,7 @@ from lirafusion.zoo.queue import (
     signal_runs,
     write_pid_file,
 )
+from lirafusion.zoo.variants import variant_named
 
 REPO = Path(__file__).resolve().parents[1]
 MEMORY_LIMIT = 3 << 30  # the watchdog: a queue reading /dev/zero to the end would die here, not take the machine
@@ -126,6 +128,13 @@ def _queue_with_early_seed1_at_epoch_2(tmp_path: Path, lines: str):
     runs = tmp_path / "runs"
     (runs / "early-seed1").mkdir(parents=True)
     (runs / "early-seed1" / "train.log").write_text(LOG)
+    early = {"detector": variant_named("early").config("tiny").to_dict()}
+    (runs / "early-seed1" / "train_config.json").write_text(json.dumps(early))
+    # A run of another shape of lo (the first zoo's lite) costs what that model costs: no figure for lo here.
+    (runs / "lo-pretrain").mkdir()
+    (runs / "lo-pretrain" / "train.log").write_text(LOG.replace("100.0 s", "900.0 s"))
+    wide = {"detector": variant_named("lo").config("lite").to_dict()}
+    (runs / "lo-pretrain" / "train_config.json").write_text(json.dumps(wide))
     qf = tmp_path / "queue.txt"
     qf.write_text(lines)
     return load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",
@@ -179,6 +188,8 @@ def test_status_lists_every_run_on_a_fresh_clone_and_past_a_bad_run(tmp_path, ca
     runs, convergence = tmp_path / "runs", tmp_path / "convergence"
     (convergence / "lo").mkdir(parents=True)
     (convergence / "lo" / "train.log").write_text(LOG)  # the committed study's log: the figure for lo
+    lo = {"detector": variant_named("lo").config("tiny").to_dict()}
+    (convergence / "lo" / "train_config.json").write_text(json.dumps(lo))
     qf = tmp_path / "queue.txt"
     qf.write_text("pretrain lo 0\nlo 0\nearly 0\npretrain lo 1\n")
     queue = load_queue(qf, runs_dir=runs, zoo_dir=tmp_path / "zoo", pilot_dir=tmp_path / "pilot",

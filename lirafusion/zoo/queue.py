@@ -49,6 +49,7 @@ from pathlib import Path
 
 import torch
 
+from lirafusion.config import DetectorConfig
 from lirafusion.errors import DataFileError, LiraFusionError
 from lirafusion.eval.validation import ValidationResult, read_history
 from lirafusion.files import TEXT_CAP, atomic_write_bytes, atomic_write_json, atomic_write_text, read_json, read_text
@@ -190,6 +191,15 @@ def read_queue(path: Path) -> list[QueuedRun]:
 
 
 # ----- what the folders say ---------------------------------------------------------------------------
+
+
+def _trains(run_dir: Path, config) -> bool:
+    """Whether a run folder's `train_config.json` trains the model `config` describes (its loss weights aside)."""
+    try:
+        got = DetectorConfig.from_dict(read_json(run_dir / RUN_CONFIG, "run config")["detector"])
+    except (LiraFusionError, OSError, ValueError, KeyError, TypeError):
+        return False
+    return got.with_velocity_weight(config.velocity_weight) == config
 
 
 def history_of(run_dir: Path) -> list[ValidationResult]:
@@ -750,11 +760,18 @@ class Queue:
         if Path(self.runs_dir).is_dir():
             folders += sorted(d for d in Path(self.runs_dir).iterdir()
                               if d.is_dir() and (d.name in names or d.name.startswith(prefixes)))
+        pilots = Path(self.runs_dir) / "pilot"
+        if pilots.is_dir():
+            folders += sorted(d for d in pilots.iterdir() if d.is_dir())
         folders.append(Path(self.convergence_dir) / variant.name)
         folders += list(store.seed_dirs(variant, self.zoo_dir).values())
         if variant.name == "lo":
             folders.append(Path(self.zoo_dir) / schedule.PRETRAIN_NAME)
-        # A log that does not name its device (the first zoo's: another machine, bf16) is no figure for here.
+        # Only a run of the model the queue trains now costs what its runs will: not the first zoo's shape
+        # (`--lite-shape wide`), not another variant's pilot. A log that does not name its device (the first
+        # zoo's: another machine, bf16) is no figure for here.
+        want = variant.config(self.preset)
+        folders = [d for d in folders if _trains(d, want)]
         found = [c for d in folders if (d / RUN_LOG).exists()
                  and (m := costs.measure_run(d, _locks(self.runs_dir))) is not None and (c := costs.step_cost(m))
                  and c.device != "?"]
