@@ -278,8 +278,12 @@ def test_plain_presets_build_the_same_model_as_before_the_dcn_switch():
     strictly: tests/test_zoo_committed.py)."""
     from lirafusion.model.center_head import DCNHeadInput
 
-    for name, count in (("tiny", 249_054), ("lite", 2_462_630), ("nuscenes", 16_253_734)):
-        model = build_detector(preset(name))
+    from lirafusion.model.lite_shapes import lite_shape
+
+    # lite's first zoo shape (`wide`, its checkpoints) and lite as it is now (lean64, issue 23's pilot).
+    for config, count in ((preset("tiny"), 249_054), (lite_shape(preset("lite"), "wide"), 2_462_630),
+                          (preset("lite"), 855_414), (preset("nuscenes"), 16_253_734)):
+        model = build_detector(config)
         assert not any(isinstance(m, DCNHeadInput) for m in model.modules())
         assert not any("adapt_" in k for k in model.state_dict())
         assert count_parameters(model) == count

@@ -364,8 +364,8 @@ def test_trans_config_values_are_checked():
 
 
 def test_committed_zoo_configs_load_as_centerhead_models_unchanged():
-    """The zoo's JSON predates head_kind / trans_head: it loads with CenterHead, and writes back what it
-    said plus the fields added since (with their defaults)."""
+    """The first zoo's JSON predates head_kind / trans_head: it loads with CenterHead, and writes back what it
+    said plus the fields added since (with their defaults). Every committed config round-trips."""
 
     def within(saved, written, where="config"):
         if isinstance(saved, dict):
@@ -376,8 +376,14 @@ def test_committed_zoo_configs_load_as_centerhead_models_unchanged():
 
     docs = sorted(ZOO.glob("*/model.json"))
     assert docs, f"no committed checkpoints under {ZOO}"
+    legacy = [{k: v for k, v in preset("lite", "full").to_dict().items() if k not in ("head_kind", "trans_head")}]
     for path in docs:
         saved = json.loads(path.read_text())["config"]
+        if "head_kind" not in saved:
+            legacy.append(saved)
+        else:
+            assert DetectorConfig.from_dict(saved).to_dict() == saved, path
+    for saved in legacy:
         assert "head_kind" not in saved and "trans_head" not in saved
         cfg = DetectorConfig.from_dict(saved)
         assert cfg.head_kind is HeadKind.CENTER and cfg.trans_head is None
