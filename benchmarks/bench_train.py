@@ -22,7 +22,7 @@ backward is split by stage by timing every autograd node (hooks) and charging it
 that created it (its sequence number), a parameter's gradient accumulation to the part owning it.
 The breakdown comes from `--profile-steps` extra steps with the hooks on (they add a few ms); frames/s
 from the `--steps` steps without them. Then the projected wall time of the zoo's schedule for
-`full_cs` (`lirafusion/zoo/schedule.py` ZOO_SCHEDULE: epochs x frames per epoch / frames/s, plus its
+`full_cs` (a zoo fine-tune, `lirafusion/zoo/schedule.py` FINETUNE_EPOCHS: epochs x frames per epoch / frames/s, plus its
 validation). A benchmark: it prints numbers and asserts nothing.
 """
 
@@ -59,7 +59,7 @@ from lirafusion.train import (  # noqa: E402
     retain_freed_memory,
     train_step,
 )
-from lirafusion.zoo.schedule import ZOO_SCHEDULE  # noqa: E402
+from lirafusion.zoo.schedule import FINETUNE_EPOCHS  # noqa: E402
 from lirafusion.zoo.variants import VARIANTS  # noqa: E402
 
 WARMUP_STEPS = 1
@@ -73,14 +73,9 @@ SHORT = {"voxelize": "vox", "voxel_encoder": "venc", "sparse_encoder": "sparse",
 
 
 def schedule() -> TrainConfig:
-    """The zoo's TrainConfig: ZOO_SCHEDULE's flags over the trainer's defaults (as `main.py train` parses them)."""
-    p = argparse.ArgumentParser()
-    p.add_argument("--epochs", type=int, default=TrainConfig.epochs)
-    p.add_argument("--bf16", action="store_true")
-    p.add_argument("--seed", type=int, default=TrainConfig.seed)
-    p.add_argument("--val-every", type=int, default=TrainConfig.val_every)
-    a, _ = p.parse_known_args(ZOO_SCHEDULE.split())
-    return TrainConfig(epochs=a.epochs, bf16=a.bf16, seed=a.seed, val_every=a.val_every)
+    """A zoo fine-tune's length and arithmetic (the budgeted protocol, lirafusion/zoo/schedule.py): K epochs,
+    fp32, validated once at the end."""
+    return TrainConfig(epochs=FINETUNE_EPOCHS, bf16=False, seed=0, val_every=FINETUNE_EPOCHS)
 
 
 # ----- per-stage timing --------------------------------------------------------------------------
@@ -310,7 +305,7 @@ def main() -> int:
     with open("/proc/cpuinfo") as f:
         cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "?")
     print(f"torch {torch.__version__}, {cpu}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; "
-          f"malloc: {'freed memory retained' if retained else 'glibc defaults'}; zoo schedule: {ZOO_SCHEDULE}")
+          f"malloc: {'freed memory retained' if retained else 'glibc defaults'}; zoo fine-tune: {FINETUNE_EPOCHS} epochs")
 
     root, version = ensure_dataset(args.dataset, progress=False)
     split = {"bench": ("train", "val"), "demo": ("", "")}[args.dataset]
@@ -384,12 +379,12 @@ def main() -> int:
               + "".join(f"{results[(t, label, m)][0]:>12.2f}" for t in args.threads for m in args.modes))
     print(f"\npeak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
-    # The zoo's schedule for full_cs: its arithmetic (bf16 per ZOO_SCHEDULE), at each thread count measured.
+    # A zoo fine-tune of full_cs (the budgeted protocol's K epochs, fp32), at each thread count measured.
     target = next(v for v in VARIANTS if v.name == "full_cs")
     mode = "bf16" if base.bf16 else "fp32"
     val_frames = len(data.val_tokens) if base.val_split else 0
     validations = sum(1 for e in range(1, base.epochs + 1) if e % base.val_every == 0 or e == base.epochs)
-    print(f"\n== projected wall time of the zoo schedule for full_cs ({base.epochs} epochs x "
+    print(f"\n== projected wall time of a zoo fine-tune of full_cs ({base.epochs} epochs x "
           f"{steps_per_epoch * args.batch_size} frames, {mode}; {validations} validation(s) of {val_frames} frames)")
     for threads in args.threads:
         for m in args.modes:
@@ -406,7 +401,7 @@ def main() -> int:
             print(f"{threads} thread(s) {m}{note}: steps {train_s / 60:.1f} min + validation (fp32, {val_ms:.0f} ms per "
                   f"frame on random weights) {val_s / 60:.1f} min "
                   f"= {(train_s + val_s) / 60:.1f} min; with the data loading not overlapped "
-                  f"{(train_s + val_s + data_s) / 60:.1f} min (target <= 12 min on 2 threads)")
+                  f"{(train_s + val_s + data_s) / 60:.1f} min")
     return 0
 
 

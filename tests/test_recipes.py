@@ -113,10 +113,9 @@ def test_lite_and_tiny_keep_their_defaults():
 
 
 @pytest.mark.parametrize("head", ["center", "trans"])
-def test_the_zoo_commands_train_what_zoo_train_config_says(head, monkeypatch):
-    monkeypatch.setattr(schedule, "ZOO_BODY_EPOCHS", 5)
+def test_the_zoo_commands_train_what_zoo_train_config_says(head):
     v = variant_named("full_cs" if head == "center" else "trans_full_cs")
-    args = build_parser().parse_args(shlex.split(schedule.train_command(v, seed=2))[2:])
+    args = build_parser().parse_args(shlex.split(schedule.train_command(v, seed=2, body_epochs=5))[2:])
     cfg = train_config(args, v.config("lite"))
     want = zoo_train_config(v.head, 5, seed=2)
     assert (cfg.schedule, cfg.epochs, cfg.lr, cfg.step, cfg.paste_epochs, cfg.val_every, cfg.seed, cfg.class_balanced) == (

@@ -13,7 +13,7 @@ from drive_factory import write_tiny_dataset
 from commands import build_parser, main
 from lirafusion.config import FusionMode, GateMode, HeadKind, preset
 from lirafusion.train import TrainConfig, train
-from lirafusion.zoo.schedule import LEGACY_SCHEDULE, train_command
+from lirafusion.zoo.schedule import train_command
 from lirafusion.zoo.store import checkpoint_dir, publish
 from lirafusion.zoo.variants import APP_VARIANTS, BASELINES, KNOWN_VARIANTS, VARIANTS, baseline_variant, heads_for, variant_for
 
@@ -209,34 +209,32 @@ def test_backing_and_seed_checkpoints_say_which_checkpoint_backs_a_variant_or_wh
     assert "is middle_cc" in seeds[2].problem and "DataFileError" in seeds[3].problem
 
 
-def test_untrained_variants_say_how_to_train_them(tmp_path, monkeypatch):
+def test_untrained_variants_say_how_to_train_them(tmp_path):
     from lirafusion.zoo import schedule
 
     assert all(checkpoint_dir(v, tmp_path) is None for v in KNOWN_VARIANTS)  # an empty zoo: nothing trained
-    monkeypatch.setattr(schedule, "ZOO_BODY_EPOCHS", None)  # before the convergence study: the first zoo's schedule
+    # The budgeted protocol's fine-tune, from the committed source a fresh clone has.
+    k = schedule.FINETUNE_EPOCHS
+    tail = f"--epochs {k} --decay-epochs {k - 1} --paste-epochs {k - 1} --val-every {k}"
     assert train_command(by_name("full_cs")) == (
-        f"python main.py train --preset lite --fusion full --gate channel_specific {LEGACY_SCHEDULE} --out runs/full_cs")
-    assert train_command(by_name("trans_full_cc")) == (
-        "python main.py train --preset lite --head trans --fusion full --gate channel_constant "
-        f"{LEGACY_SCHEDULE} --schedule step --out runs/trans_full_cc")
-    assert train_command(by_name("centerpoint_7")) == (
-        f"python main.py train --preset lite --fusion lo --gate channel_specific --seven-classes {LEGACY_SCHEDULE} "
-        "--out runs/centerpoint_7")
-    # After it: the study's length N, then a decayed epoch; each head its lr, each seed its folder.
+        "python main.py train --preset lite --fusion full --gate channel_specific --schedule step --lr 0.0005 "
+        f"--warmup-iters 200 {tail} --seed 0 --init-from assets/zoo/lo-pretrain --out runs/full_cs")
+    assert train_command(by_name("futr3d_lr"), seed=1) == (
+        "python main.py train --preset lite --head trans --fusion query --gate channel_specific --schedule step "
+        f"--lr 0.0002 --warmup-iters 200 {tail} --seed 1 --init-from assets/zoo/trans_lo/seed1 --out runs/futr3d_lr-seed1")
+    assert "--init-from runs/lo-pretrain-seed2 " in train_command(by_name("centerpoint_7"), "tiny", seed=2)
+    # The convergence study's form: its length N, then a decayed epoch, from scratch; each head its lr.
     assert train_command(by_name("trans_full_cc"), seed=1, body_epochs=7) == (
         "python main.py train --preset lite --head trans --fusion full --gate channel_constant --schedule step "
         "--lr 0.0002 --warmup-iters 200 --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 8 --seed 1 "
         "--out runs/trans_full_cc-seed1")
     parser = build_parser()
-    for body in (None, 7):
-        monkeypatch.setattr(schedule, "ZOO_BODY_EPOCHS", body)
-        for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
-            for seed in (0, 2):
-                args = parser.parse_args(shlex.split(train_command(v, seed=seed))[2:])
-                assert (args.head, args.fusion, args.gate, args.seven_classes, args.out, args.seed) == (
-                    v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{schedule.run_name(v, seed)}", seed)
-                assert (args.schedule == "step") == (v.head is HeadKind.TRANS or body is not None)
-                assert args.epochs == (3 if body is None else 8)
+    for v in KNOWN_VARIANTS:  # `main.py train` takes every command as it is
+        for seed in (0, 2):
+            args = parser.parse_args(shlex.split(train_command(v, seed=seed))[2:])
+            assert (args.head, args.fusion, args.gate, args.seven_classes, args.out, args.seed) == (
+                v.head.value, v.fusion.value, v.gate.value, v.seven_classes, f"runs/{schedule.run_name(v, seed)}", seed)
+            assert args.schedule == "step" and args.epochs == k and args.init_from.startswith("assets/zoo/")
 
 
 def by_name(name):

@@ -46,12 +46,13 @@ def test_every_variant_is_committed_with_its_training_record(variant):
 
 
 def _trained_on_a_zoo_schedule(train: dict, seed: int) -> bool:
-    """The first zoo's one schedule (3 epochs, bf16, seed 0), or the convergence study's (lirafusion/zoo/schedule.py)."""
+    """The first zoo's one schedule (3 epochs, bf16, seed 0), or the budgeted protocol's fine-tune
+    (lirafusion/zoo/schedule.py: K epochs from a source, the last decayed and without paste)."""
     if (train["epochs"], train["bf16"], train["seed"], seed) == (3, True, 0, 0):
         return True
-    body = schedule.ZOO_BODY_EPOCHS
-    return (body is not None and train["seed"] == seed and train["schedule"] == "step"
-            and (train["epochs"], train["paste_epochs"], train["step"]["decay_epochs"]) == (body + schedule.FINAL_EPOCHS, body, [body]))
+    k = schedule.FINETUNE_EPOCHS
+    return (train["seed"] == seed and train["schedule"] == "step" and train.get("init_from") is not None
+            and (train["epochs"], train["paste_epochs"], train["step"]["decay_epochs"]) == (k, k - 1, [k - 1]))
 
 
 def test_app_loads_the_committed_variant_behind_every_toggle(tmp_path):

@@ -57,7 +57,7 @@ from lirafusion.model.checkpoint_files import checkpoint_paths, folder_checkpoin
 from lirafusion.run_files import HISTORY_FILE, RUN_CONFIG, RUN_LOG, VAL_METRICS_FILE
 from lirafusion.train import device_name
 from lirafusion.zoo import costs, schedule, store, variants
-from lirafusion.zoo.schedule import ProtocolRun, Stage
+from lirafusion.zoo.schedule import ProtocolRun, Stage, protocol_run
 from lirafusion.zoo.variants import MAX_SEED
 
 log = logging.getLogger(__name__)
@@ -66,7 +66,7 @@ REPO = Path(__file__).resolve().parent.parent.parent
 QUEUE_FILE = schedule.QUEUE_FILE
 RUNS_DIR = REPO / "runs"
 PILOT_DIR = REPO / "assets" / "pilot"  # each pilot's record, committed (runs/pilot/<name> is not)
-CONVERGENCE_DIR = schedule.STUDY_FILE.parent  # the study's committed curves and logs, one folder a variant
+CONVERGENCE_DIR = schedule.CONVERGENCE_DIR  # the study's committed curves and logs, one folder a variant
 PILOT_RECORD = "pilot.json"  # in a pilot's committed folder: its line (variant, seed, flags)
 PILOT_PREFIX = "pilot-"  # a pilot's lock and log name: pilot-<name>
 LOG_GZIP_BYTES = 1 << 20  # a pilot's train.log over this is committed gzipped (one line a step)
@@ -119,18 +119,6 @@ class QueuedRun:
     def folder(self) -> str:
         """Its folder under the runs folder."""
         return f"pilot/{self.pilot.name}" if self.pilot else self.protocol.name
-
-
-def protocol_run(variant: variants.Variant, seed: int, stage: Stage) -> ProtocolRun:
-    """The protocol's run of a variant, seed and stage, with the source chain `schedule.protocol_runs` gives it."""
-    if stage is Stage.PRETRAIN:
-        if variant.name != "lo":
-            raise ValueError(f"only lo is pretrained, not {variant.name}")
-        return ProtocolRun(variant, seed, Stage.PRETRAIN)
-    source_name = schedule.FINETUNE_SOURCE.get(variant.name)
-    source = (protocol_run(variants.variant_named("lo"), seed, Stage.PRETRAIN) if source_name is None
-              else protocol_run(variants.variant_named(source_name), seed, Stage.FINETUNE))
-    return ProtocolRun(variant, seed, Stage.FINETUNE, source)
 
 
 def _seed(word: str) -> int:

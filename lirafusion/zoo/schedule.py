@@ -1,15 +1,14 @@
-"""How the zoo's variants are trained: the zoo's schedule (its length the convergence study's), the
-`main.py train` / publish commands of each variant and seed (docs/design.md §1 "Zoo schedule"), and every
-variant's recipe beside the official config it is measured against (docs/design.md §1 "Recipes").
+"""How the zoo's variants are trained: the zoo's step schedule, the budgeted protocol (an lo pretrain per seed,
+every variant fine-tuned from it; its pilot lines), the `main.py train` / publish commands of each variant and
+seed (docs/design.md §1 "Zoo schedule", "Budgeted protocol"), and every variant's recipe beside the official
+config it is measured against (docs/design.md §1 "Recipes").
 """
 
 from __future__ import annotations
 
-import logging
 import re
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
 from lirafusion.config import (
     CODE_WEIGHTS,
@@ -22,21 +21,15 @@ from lirafusion.config import (
     TrainConfig,
 )
 from lirafusion.data.augment import gt_paste_epochs
-from lirafusion.errors import DataFileError
-from lirafusion.files import read_json
-from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR, ZOO_PRESET
+from lirafusion.zoo.store import SEED_PREFIX, ZOO_DIR, ZOO_PRESET, seed_folder
 from lirafusion.zoo.variants import CENTER, TRANS, KNOWN_VARIANTS, Variant, variant_of
 
-log = logging.getLogger(__name__)
-
-# The zoo's schedule (docs/design.md §1 "Zoo schedule"). Every run: AdamW on the step schedule, a short
-# warm-up, then a constant lr with GT paste for `body` epochs, then FINAL_EPOCHS at lr / 10 without paste
-# (the paper's 40-epoch shape: decay and paste fade-out at the end). The length `body` is the convergence
-# study's (`lirafusion/zoo/queue.py`, `StudyRule`): lo and full_cs are trained epoch by epoch at the
-# constant lr, validated every epoch, until their NDS gains under 0.3 points an epoch (mean of the last
-# two, from the 4th epoch on); the queue writes the length it found into STUDY_FILE, and from then on
-# that is the zoo's schedule.
-STUDY_FILE = ZOO_DIR.parent / "convergence" / "study.json"
+# The zoo's schedule (docs/design.md §1 "Zoo schedule" and "Budgeted protocol"). Every run: AdamW on the step
+# schedule, a short warm-up, then a constant lr with GT paste, then FINAL_EPOCHS at lr / 10 without paste
+# (the paper's 40-epoch shape: decay and paste fade-out at the end). The runs' lengths are the budgeted
+# protocol's (PRETRAIN_EPOCHS, FINETUNE_EPOCHS below); the convergence study that came before it (lo and
+# full_cs at a constant lr, epoch by epoch) left its curves and logs in CONVERGENCE_DIR.
+CONVERGENCE_DIR = ZOO_DIR.parent / "convergence"
 QUEUE_FILE = ZOO_DIR.parent / "zoo_queue.txt"  # the run list `main.py queue` trains (lirafusion/zoo/queue.py)
 FINAL_EPOCHS = 1
 
@@ -59,24 +52,6 @@ HEAD_RATE = {CENTER: HeadRate(0.0005, 200), TRANS: HeadRate(0.0002, 200)}
 HEAD_LR = {head: rate.flags() for head, rate in HEAD_RATE.items()}
 # "No decay / paste every epoch" while the study runs (epochs far past any run's length).
 OPEN_ENDED = 1000
-# The committed models trained before the study (simulator v1, 3 epochs, one seed): the schedule their
-# folders' train_config.json records, and the zoo's until the study has picked the new one.
-LEGACY_SCHEDULE = "--epochs 3 --bf16 --seed 0 --val-every 3"
-LEGACY_TRANS_SCHEDULE = "--schedule step"
-
-
-def study_body_epochs(study_file: Path = STUDY_FILE) -> int | None:
-    """The convergence study's constant-lr length, None while it has not picked one (or no study was run)."""
-    if not Path(study_file).exists():
-        return None
-    try:
-        data = read_json(study_file, "convergence study")
-    except DataFileError as e:
-        raise ValueError(f"unreadable convergence study: {e}") from None
-    body = data.get("body_epochs") if isinstance(data, dict) else None
-    if body is not None and (not isinstance(body, int) or isinstance(body, bool) or body < 1):
-        raise ValueError(f"{study_file}: body_epochs must be a positive integer, got {body!r}")
-    return body
 
 
 def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: int = 0) -> str:
@@ -92,20 +67,6 @@ def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: 
             f"--val-every {total} --seed {seed}")
 
 
-def _committed_body_epochs() -> int | None:
-    try:
-        return study_body_epochs()
-    except ValueError as e:  # the app and every command import the zoo: say it, and use the first schedule
-        log.warning("%s; the zoo's schedule stays the first zoo's until it is fixed", e)
-        return None
-
-
-ZOO_BODY_EPOCHS = _committed_body_epochs()
-# The flags of the zoo's seed-0 runs: the study's schedule once it has picked one, else the legacy one.
-ZOO_SCHEDULE = zoo_schedule(CENTER, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else LEGACY_SCHEDULE
-TRANS_SCHEDULE = zoo_schedule(TRANS, ZOO_BODY_EPOCHS) if ZOO_BODY_EPOCHS else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}"
-
-
 def run_name(variant: Variant, seed: int = 0) -> str:
     """A zoo run's folder under runs/: the variant's name, with `-seed<k>` for another seed than 0."""
     return variant.name if seed == 0 else f"{variant.name}-{SEED_PREFIX}{seed}"
@@ -114,17 +75,19 @@ def run_name(variant: Variant, seed: int = 0) -> str:
 def train_command(variant: Variant, preset: str = "lite", seed: int = 0, body_epochs: int | None = None) -> str:
     """The command that trains a variant at a seed (on the bench data, made on first use) into runs/.
 
-    The schedule is the zoo's (`ZOO_SCHEDULE`; with `body_epochs`, the study's schedule of that length); at a
-    paper preset, the official config's (`main.py train`'s default there: no schedule flags)."""
+    The budgeted protocol's fine-tune of the variant and seed (`ProtocolRun.command`), at the zoo's preset
+    started from its source's committed checkpoint (`assets/zoo/lo-pretrain[/seed<k>]`, trans_lo's for
+    FUTR3D-LR), as a fresh clone has it; with `body_epochs`, the convergence study's schedule of that length
+    from scratch; at a paper preset, the official config's (`main.py train`'s default there: no schedule
+    flags)."""
     if preset in {p.value for p in PAPER_PRESETS}:
         return variant_command(variant, preset, f"--seed {seed}", run_name(variant, seed))
-    body = ZOO_BODY_EPOCHS if body_epochs is None else body_epochs
-    if body:
-        schedule = zoo_schedule(variant.head, body, seed)
-    else:
-        schedule = (LEGACY_SCHEDULE if variant.head is CENTER else f"{LEGACY_SCHEDULE} {LEGACY_TRANS_SCHEDULE}")
-        schedule = schedule.replace("--seed 0", f"--seed {seed}")
-    return variant_command(variant, preset, schedule, run_name(variant, seed))
+    if body_epochs is not None:
+        return variant_command(variant, preset, zoo_schedule(variant.head, body_epochs, seed), run_name(variant, seed))
+    run = protocol_run(variant, seed, Stage.FINETUNE)
+    command = run.command(preset)
+    # The zoo's preset starts from the committed source (a fresh clone has no runs/); others from runs/.
+    return set_init_from(command, committed_run_folder(run.source)) if preset == ZOO_PRESET else command
 
 
 def variant_command(variant: Variant, preset: str, schedule: str, out_name: str) -> str:
@@ -530,6 +493,37 @@ class PilotLine:
 
 
 _SCRATCH_EPOCHS = PRETRAIN_EPOCHS + FINETUNE_EPOCHS
+def protocol_run(variant: Variant, seed: int, stage: Stage) -> ProtocolRun:
+    """The protocol's run of a variant, seed and stage, with its source chain: a fine-tune starts from its seed's
+    lo pretrain, FUTR3D-LR from trans_lo's fine-tune (`FINETUNE_SOURCE`)."""
+    by_name = {v.name: v for v in KNOWN_VARIANTS}
+    if stage is Stage.PRETRAIN:
+        if variant.name != "lo":
+            raise ValueError(f"only lo is pretrained, not {variant.name}")
+        return ProtocolRun(variant, seed, Stage.PRETRAIN)
+    source_name = FINETUNE_SOURCE.get(variant.name)
+    source = (protocol_run(by_name["lo"], seed, Stage.PRETRAIN) if source_name is None
+              else protocol_run(by_name[source_name], seed, Stage.FINETUNE))
+    return ProtocolRun(variant, seed, Stage.FINETUNE, source)
+
+
+def committed_run_folder(run: "ProtocolRun") -> str:
+    """Where a protocol run is committed, as the commands spell it (relative to the repository): the zoo's seed
+    folder of a fine-tune, `assets/zoo/lo-pretrain[/seed<k>]` of a pretrain."""
+    if run.stage is Stage.PRETRAIN:
+        folder = ZOO_DIR / PRETRAIN_NAME
+        folder = folder if run.seed == 0 else folder / f"{SEED_PREFIX}{run.seed}"
+    else:
+        folder = seed_folder(run.variant, ZOO_DIR, run.seed)
+    return str(folder.relative_to(ZOO_DIR.parent.parent))
+
+
+def set_init_from(command: str, source: str) -> str:
+    """`command` starting from `source` (its `--init-from` replaced)."""
+    head, flag, tail = command.partition(" --init-from ")
+    return f"{head}{flag}{source} {tail.split(' ', 1)[1]}" if flag else command
+
+
 # The pilot (issue 23 §2): short runs that settle the open choices, each queued right after the run it is
 # read against; docs/design.md §1 "Budgeted protocol" has the readings. Seed 0's pretrain validates every
 # epoch: its curve is the pretrain budget's own evidence.

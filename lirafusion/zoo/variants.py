@@ -32,7 +32,7 @@ class Variant:
     name: str
     fusion: FusionMode
     gate: GateMode  # meaningful with middle fusion only; channel-specific elsewhere
-    train_args: str = ""  # on top of ZOO_SCHEDULE (and TRANS_SCHEDULE for a TransHead)
+    train_args: str = ""  # on top of the zoo's schedule flags (lirafusion/zoo/schedule.py)
     head: HeadKind = CENTER
     baseline: str | None = None  # the paper's name of the method when it is one of its baselines, else None
     seven_classes: bool = False  # the 7 classes of the paper's CenterHead models (Table II), not the 10
