@@ -230,3 +230,70 @@ def test_radar_helpers_have_the_bits_of_the_numpy_calls_they_replace() -> None:
         _, first, counts = np.unique(keys, return_index=True, return_counts=True)
         got_first, got_counts = _first_of_each(keys)
         assert np.array_equal(got_first, first) and np.array_equal(got_counts, counts)
+
+
+def test_a_batch_of_sweeps_gives_each_sweep_the_bits_it_gets_alone() -> None:
+    """scenes.py simulates the radar sweeps between two LiDAR sweeps as one batch (issue 25): every sweep of
+    it, targets included, must be byte for byte the sweep it is alone (the simulator's output is frozen)."""
+    from lirafusion.sim.radar import RadarView, ghost_targets_batch, object_targets_batch, static_targets, static_targets_batch
+    from lirafusion.sim.world import StaticScatterers
+
+    agents, wall = _street_with_traffic(14)
+    rng = np.random.default_rng(7)
+    n = 2500
+    scat = StaticScatterers(np.concatenate([rng.uniform(150.0, 250.0, (n, 2)), rng.uniform(0.0, 3.0, (n, 1))], axis=1),
+                            rng.normal(5.0, 8.0, n), np.zeros(n, np.int8))
+    p0 = rng.uniform(150.0, 250.0, (6, 2))
+    walls = Reflectors(np.concatenate([wall.p0, p0]), np.concatenate([wall.p1, p0 + rng.normal(0.0, 20.0, (6, 2))]),
+                       np.concatenate([wall.loss_db, rng.uniform(3.0, 9.0, 6)]))
+    views = [("RADAR_FRONT", 0.3, 0.0), ("RADAR_FRONT_LEFT", 0.34, 0.05), ("RADAR_BACK_LEFT", 0.41, 0.1),
+             ("RADAR_BACK_RIGHT", 0.47, -0.2), ("RADAR_FRONT_RIGHT", 0.5, 0.3)]
+    weather = WeatherState.rain(8.0)
+    radar = Radar()
+
+    def inputs(k: int):
+        ch, t, yaw = views[k]
+        s2w, mount_xy = _radar_pose(ch, yaw)
+        st = agents.states(t)
+        return s2w, st, sensor_velocity(np.array([6.0, 0.5]), 0.1, yaw, mount_xy), agents.solids(st)
+
+    alone = []
+    for k in range(len(views)):
+        s2w, st, v, occ = inputs(k)
+        r = np.random.default_rng(k)
+        obj = object_targets(agents, st, s2w[:2, 3], FAR_RANGE_M)
+        targets = RadarTargets.concat([obj, static_targets(scat, s2w[:2, 3], FAR_RANGE_M), clutter_targets(s2w, r),
+                                       ghost_targets(obj, walls, s2w[:2, 3])])
+        alone.append(radar.sweep(s2w, v, targets, occ, weather, r))
+    assert sum(len(sw.points) == MAX_DETECTIONS for sw in alone) >= 1 and all(len(sw.points) for sw in alone)
+    assert sum(int((sw.kind == TargetKind.GHOST).sum()) for sw in alone) > 0
+
+    ins = [inputs(k) for k in range(len(views))]
+    rngs = [np.random.default_rng(k) for k in range(len(views))]
+    radar_xy = np.stack([s2w[:2, 3] for s2w, *_ in ins])
+    objects, o_view = object_targets_batch(agents, [st for _, st, _, _ in ins], radar_xy, FAR_RANGE_M)
+    statics, s_view = static_targets_batch(scat, radar_xy, FAR_RANGE_M)
+    clutter = [clutter_targets(s2w, r) for (s2w, *_), r in zip(ins, rngs)]
+    ghosts, g_view = ghost_targets_batch(objects, o_view, walls, radar_xy)
+    view = np.concatenate([o_view, s_view, np.repeat(np.arange(len(views)), [len(c) for c in clutter]), g_view])
+    perm = np.argsort(view, kind="stable")
+    t = RadarTargets.concat([objects, statics, *clutter, ghosts])
+    t = RadarTargets(t.xyz[perm], t.velocity[perm], t.rcs_dbsm[perm], t.kind[perm], t.owner[perm], t.doppler_spread[perm],
+                     t.stopped[perm])
+    batch = radar.sweep_batch([RadarView(s2w, v, occ, r) for (s2w, _, v, occ), r in zip(ins, rngs)], t, view[perm], weather)
+    for a, b in zip(alone, batch):
+        assert a.points.tobytes() == b.points.tobytes() and a.info == b.info
+        for f in ("owner", "kind", "true_radial", "true_radial_comp"):
+            assert getattr(a, f).tobytes() == getattr(b, f).tobytes()
+
+
+def test_the_ghosts_pair_einsums_have_the_bits_of_the_table_einsums() -> None:
+    """ghost_targets_batch evaluates the (target, wall) tables' two-term einsums pair by pair: the same products
+    and sum per element, whatever the table's shape."""
+    rng = np.random.default_rng(1)
+    for t, w in ((1, 1), (7, 3), (60, 25), (200, 90)):
+        q, nrm, img = rng.normal(0, 80, (t, 2)), rng.normal(0, 1, (w, 2)), rng.normal(0, 80, (t, w, 2))
+        ti, wi = np.repeat(np.arange(t), w), np.tile(np.arange(w), t)
+        assert np.array_equal(np.einsum("tk,wk->tw", q, nrm).ravel(), np.einsum("pk,pk->p", q[ti], nrm[wi]))
+        assert np.array_equal(np.einsum("twk,wk->tw", img, nrm).ravel(),
+                              np.einsum("pk,pk->p", img.reshape(-1, 2), nrm[wi]))

@@ -227,12 +227,22 @@ SCATTER_HEIGHT_FRAC = 0.4
 
 def object_targets(agents: AgentSet, st: AgentStates, radar_xy: np.ndarray, max_range: float) -> RadarTargets:
     """Scattering centres on the agents' surfaces visible from `radar_xy`."""
-    act = np.flatnonzero(st.active & (_norm2(st.xy - radar_xy) < max_range + 15.0))
-    if not len(act):
-        return _empty_targets()
-    xy, yaw, wlh = st.xy[act], st.yaw[act], st.wlh[act]
+    return object_targets_batch(agents, [st], np.asarray(radar_xy)[None], max_range)[0]
+
+
+def object_targets_batch(agents: AgentSet, states: list[AgentStates], radar_xy: np.ndarray, max_range: float
+                         ) -> tuple[RadarTargets, np.ndarray]:
+    """`object_targets` of several views (agents at states[v] seen from radar_xy[v]) in one pass, and each
+    target's view: view by view, each view's targets in the order and with the bits `object_targets` gives
+    it alone (every operation is elementwise or within one agent's row)."""
+    sxy = np.stack([st.xy for st in states])  # (V, N, 2)
+    near = np.stack([st.active for st in states]) & (_norm2(sxy - radar_xy[:, None]) < max_range + 15.0)
+    v_row, act = np.nonzero(near)  # (view, agent) rows, view by view
+    xy = sxy[v_row, act]
+    yaw = np.stack([st.yaw for st in states])[v_row, act]
+    wlh = np.stack([st.wlh for st in states])[v_row, act]
     c, s = np.cos(yaw), np.sin(yaw)
-    rel = radar_xy[None] - xy
+    rel = radar_xy[v_row] - xy
     rl = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)  # radar in box frame
     half = np.stack([wlh[:, 1], wlh[:, 0]], axis=1) / 2  # (l/2, w/2)
     pts = _PERIM[None] * (2 * half[:, None, :])  # (A, 8, 2) local
@@ -247,26 +257,30 @@ def object_targets(agents: AgentSet, st: AgentStates, radar_xy: np.ndarray, max_
     rank = np.argsort(order, axis=1)
     chosen = facing & (rank < (k_max - 1)[:, None])
     ai, pi = np.nonzero(chosen)
-    local = np.concatenate([near_local, pts[ai, pi]])
-    owner_local = np.concatenate([np.arange(len(act)), ai])
+    # Per view: its dominant centres, then its other centres (a stable sort by view of all dominants, then all others).
+    perm = np.argsort(np.concatenate([v_row, v_row[ai]]), kind="stable")
+    local = np.concatenate([near_local, pts[ai, pi]])[perm]
+    o = np.concatenate([np.arange(len(act)), ai])[perm]
     n_extra = chosen.sum(axis=1)
-    dominant = np.concatenate([np.ones(len(act), bool), np.zeros(len(ai), bool)])
-    o = owner_local
+    dominant = np.concatenate([np.ones(len(act), bool), np.zeros(len(ai), bool)])[perm]
     world = np.stack([xy[o, 0] + c[o] * local[:, 0] - s[o] * local[:, 1],
                       xy[o, 1] + s[o] * local[:, 0] + c[o] * local[:, 1]], axis=1)
-    z = st.z_base[act][o] + SCATTER_HEIGHT_FRAC * wlh[o, 2]
+    z = np.stack([st.z_base for st in states])[v_row, act][o] + SCATTER_HEIGHT_FRAC * wlh[o, 2]
     total = agents.rcs_dbsm[act][o]
     share = np.where(dominant, DOMINANT_SCATTERER_SHARE,
                      np.where(n_extra[o] > 0, (1 - DOMINANT_SCATTERER_SHARE) / np.maximum(n_extra[o], 1), 0.0))
     share = np.where(dominant & (n_extra[o] == 0), 1.0, share)
     rcs = total + 10 * np.log10(share)
     agent_ids = act[o]
+    vo = v_row[o]
     role = agents.doppler_role[agent_ids]
     spread = np.where(role == Role.PEDESTRIAN.value, PEDESTRIAN_DOPPLER_SPREAD_MPS,
                       np.where(role == Role.CYCLE.value, CYCLIST_DOPPLER_SPREAD_MPS, 0.0))
-    stopped = agents.is_vehicle[agent_ids] & (st.speed[agent_ids] < MOVING_SPEED_MPS)
-    return RadarTargets(np.concatenate([world, z[:, None]], axis=1), st.velocity[agent_ids], rcs,
-                        np.full(len(o), TargetKind.OBJECT, np.int8), agent_ids.astype(np.int32), spread, stopped)
+    vel = np.stack([st.velocity for st in states])[vo, agent_ids]
+    speed = np.hypot(vel[:, 0], vel[:, 1])  # AgentStates.speed, elementwise
+    stopped = agents.is_vehicle[agent_ids] & (speed < MOVING_SPEED_MPS)
+    return RadarTargets(np.concatenate([world, z[:, None]], axis=1), vel, rcs,
+                        np.full(len(o), TargetKind.OBJECT, np.int8), agent_ids.astype(np.int32), spread, stopped), vo
 
 
 def _empty_targets() -> RadarTargets:
@@ -276,10 +290,15 @@ def _empty_targets() -> RadarTargets:
 
 
 def static_targets(scat: StaticScatterers, radar_xy: np.ndarray, max_range: float) -> RadarTargets:
-    near = np.flatnonzero(_norm2(scat.xyz[:, :2] - radar_xy) < max_range)
+    return static_targets_batch(scat, np.asarray(radar_xy)[None], max_range)[0]
+
+
+def static_targets_batch(scat: StaticScatterers, radar_xy: np.ndarray, max_range: float) -> tuple[RadarTargets, np.ndarray]:
+    """`static_targets` from each radar_xy[v] in one pass, and each target's view (view by view)."""
+    vi, near = np.nonzero(_norm2(scat.xyz[None, :, :2] - radar_xy[:, None]) < max_range)
     n = len(near)
     return RadarTargets(scat.xyz[near], np.zeros((n, 2)), scat.rcs_dbsm[near], np.full(n, TargetKind.STATIC, np.int8),
-                        np.full(n, -1, np.int32), np.zeros(n), np.zeros(n, bool))
+                        np.full(n, -1, np.int32), np.zeros(n), np.zeros(n, bool)), vi
 
 
 def clutter_targets(sensor_to_world: np.ndarray, rng: np.random.Generator) -> RadarTargets:
@@ -301,43 +320,63 @@ def ghost_targets(primary: RadarTargets, refl: Reflectors, radar_xy: np.ndarray)
     image moves with the mirrored velocity. A ghost exists when radar and target are on the same
     side of the wall and the specular point lies on the wall segment.
     """
+    return ghost_targets_batch(primary, np.zeros(len(primary), np.int64), refl, np.asarray(radar_xy)[None])[0]
+
+
+def ghost_targets_batch(primary: RadarTargets, view: np.ndarray, refl: Reflectors, radar_xy: np.ndarray
+                        ) -> tuple[RadarTargets, np.ndarray]:
+    """`ghost_targets` of several views in one pass: primary targets sorted by `view`, radar_xy[v] each view's
+    radar. The (target, wall) table of each view becomes a list of its pairs in the table's row-major order;
+    every operation on a pair is the table's own elementwise one (its two-term einsums are exact products
+    and one sum, tests/test_sim_radar.py), the radar-wall distances are one matrix product per view on the
+    same array as alone, so each view's ghosts keep their order and bits."""
+    nv = len(radar_xy)
     if not len(primary) or not len(refl.p0):
-        return _empty_targets()
+        return _empty_targets(), np.zeros(0, np.int64)
     q = primary.xyz[:, :2]
-    near_t = _norm2(q - radar_xy) < GHOST_MAX_RANGE_M
+    ti = np.flatnonzero(_norm2(q - radar_xy[view]) < GHOST_MAX_RANGE_M)
     mid = (refl.p0 + refl.p1) / 2
-    near_w = _norm2(mid - radar_xy) < GHOST_MAX_RANGE_M + _norm2(refl.p1 - refl.p0) / 2
-    ti, wi = np.flatnonzero(near_t), np.flatnonzero(near_w)
+    wv, wi = np.nonzero(_norm2(mid[None] - radar_xy[:, None]) < GHOST_MAX_RANGE_M + _norm2(refl.p1 - refl.p0) / 2)
     if not len(ti) or not len(wi):
-        return _empty_targets()
-    a, b = refl.p0[wi], refl.p1[wi]
-    seg_len = _norm2(b - a)
-    t_dir = (b - a) / np.maximum(seg_len, 1e-9)[:, None]
-    nrm = np.stack([-t_dir[:, 1], t_dir[:, 0]], axis=1)
-    a_n = np.einsum("wk,wk->w", a, nrm)  # the wall line's offset along its normal (used three times)
-    qq = q[ti]
-    dq = np.einsum("tk,wk->tw", qq, nrm) - a_n[None]  # signed distance target-wall
-    dr = radar_xy @ nrm.T - a_n  # signed distance radar-wall (W,)
-    same_side = (np.sign(dq) == np.sign(dr)[None]) & (np.abs(dq) > 0.3)
-    image = qq[:, None, :] - 2 * dq[..., None] * nrm[None]  # (T, W, 2)
+        return _empty_targets(), np.zeros(0, np.int64)
+    # Each wall's line (elementwise per wall, so over all walls once).
+    a_all, b_all = refl.p0, refl.p1
+    seg_all = _norm2(b_all - a_all)
+    tdir_all = (b_all - a_all) / np.maximum(seg_all, 1e-9)[:, None]
+    nrm_all = np.stack([-tdir_all[:, 1], tdir_all[:, 0]], axis=1)
+    an_all = np.einsum("wk,wk->w", a_all, nrm_all)  # the wall line's offset along its normal
+    wb = _bounds(wv, nv)
+    dr_w = np.concatenate([radar_xy[k] @ nrm_all[wi[wb[k]:wb[k + 1]]].T - an_all[wi[wb[k]:wb[k + 1]]]
+                           for k in range(nv)])  # signed distance radar-wall, per (view, wall)
+    # The pairs: each near target with each near wall of its view, target-major.
+    tv = view[ti]
+    n_w = wb[1:] - wb[:-1]
+    count = n_w[tv]
+    pt = np.repeat(np.arange(len(ti)), count)
+    pw = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + np.repeat(wb[:-1][tv], count)
+    w = wi[pw]
+    nrm, a_n, dr = nrm_all[w], an_all[w], dr_w[pw]
+    rxy = radar_xy[tv[pt]]
+    qq = q[ti[pt]]
+    dq = np.einsum("pk,pk->p", qq, nrm) - a_n  # signed distance target-wall
+    same_side = (np.sign(dq) == np.sign(dr)) & (np.abs(dq) > 0.3)
+    image = qq - 2 * dq[:, None] * nrm
     # Where radar -> image crosses the wall line, as a fraction along the segment.
-    denom = dr[None] - (np.einsum("twk,wk->tw", image, nrm) - a_n[None])
-    frac = dr[None] / np.where(np.abs(denom) < 1e-9, 1e-9, denom)
-    hit = radar_xy[None, None] + frac[..., None] * (image - radar_xy[None, None])
-    along = np.einsum("twk,wk->tw", hit - a[None], t_dir)
-    ok = same_side & (frac > 0) & (frac < 1) & (along >= 0) & (along <= seg_len[None])
-    t_sel, w_sel = np.nonzero(ok)
-    if not len(t_sel):
-        return _empty_targets()
-    src = ti[t_sel]
-    n_w = nrm[w_sel]
+    denom = dr - (np.einsum("pk,pk->p", image, nrm) - a_n)
+    frac = dr / np.where(np.abs(denom) < 1e-9, 1e-9, denom)
+    hit = rxy + frac[:, None] * (image - rxy)
+    along = np.einsum("pk,pk->p", hit - a_all[w], tdir_all[w])
+    ok = np.flatnonzero(same_side & (frac > 0) & (frac < 1) & (along >= 0) & (along <= seg_all[w]))
+    src = ti[pt[ok]]
+    w_sel = w[ok]
+    n_ws = nrm_all[w_sel]
     v = primary.velocity[src]
-    v_img = v - 2 * np.einsum("sk,sk->s", v, n_w)[:, None] * n_w
-    xyz = np.concatenate([image[t_sel, w_sel], primary.xyz[src, 2:3]], axis=1)
-    rcs = primary.rcs_dbsm[src] - refl.loss_db[wi][w_sel]
+    v_img = v - 2 * np.einsum("sk,sk->s", v, n_ws)[:, None] * n_ws
+    xyz = np.concatenate([image[ok], primary.xyz[src, 2:3]], axis=1)
+    rcs = primary.rcs_dbsm[src] - refl.loss_db[w_sel]
     n = len(src)
     return RadarTargets(xyz, v_img, rcs, np.full(n, TargetKind.GHOST, np.int8), np.full(n, -1, np.int32),
-                        primary.doppler_spread[src], np.zeros(n, bool))
+                        primary.doppler_spread[src], np.zeros(n, bool)), view[src]
 
 
 @dataclass(frozen=True)
@@ -384,6 +423,22 @@ def _first_of_each(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return perm[start], counts
 
 
+@dataclass
+class RadarView:
+    """One radar sweep's inputs beside its targets: where the sensor is, how it moves, what may hide a target,
+    and its channel's random stream."""
+
+    sensor_to_world: np.ndarray  # (4, 4)
+    sensor_velocity_world: np.ndarray  # (2,)
+    occluders: Solids
+    rng: np.random.Generator
+
+
+def _bounds(group: np.ndarray, n_groups: int) -> np.ndarray:
+    """(n_groups + 1,) start of each group in an array sorted by group index."""
+    return np.searchsorted(group, np.arange(n_groups + 1), side="left")
+
+
 class Radar:
     """One ARS 408-21 at a mount; `sweep` turns candidate targets into a nuScenes radar point array."""
 
@@ -392,15 +447,31 @@ class Radar:
 
     def sweep(self, sensor_to_world: np.ndarray, sensor_velocity_world: np.ndarray, targets: RadarTargets,
               occluders: Solids, weather: WeatherState, rng: np.random.Generator) -> RadarSweep:
-        n_all = len(targets)
-        # Draw all random numbers up front, fixed in number per target (determinism independent of culling).
-        u = rng.random((n_all, 8))
-        g = rng.standard_normal((n_all, 4))
-        expo = rng.exponential(1.0, n_all)
+        return self.sweep_batch([RadarView(sensor_to_world, sensor_velocity_world, occluders, rng)], targets,
+                                np.zeros(len(targets), np.int64), weather)[0]
 
-        rot = sensor_to_world[:3, :3]
-        origin = sensor_to_world[:3, 3]
-        rel = (targets.xyz - origin) @ rot  # sensor frame
+    def sweep_batch(self, views: list[RadarView], targets: RadarTargets, view: np.ndarray, weather: WeatherState
+                    ) -> list[RadarSweep]:
+        """Several radar sweeps in one set of numpy passes (the per-call overhead of tens-element arrays is
+        most of a sweep's cost, docs/design.md section 6 "What the simulator saves"). Each sweep gets exactly
+        the bits `sweep` gave it alone: its own random draws in the same order, the same elementwise
+        operations on each element, its matrix products on the same arrays, and the sorts and cell merges
+        kept within it (the view index leads every key). `targets` are those of all views, sorted by `view`
+        (each view's in the order `sweep` would get them). A view's rng must not serve another view of the
+        batch after it (the draws are taken view by view, up front)."""
+        nv = len(views)
+        # Draw all random numbers up front, fixed in number per target (determinism independent of culling).
+        u, g, expo, rel = [], [], [], []
+        bt = _bounds(view, nv)
+        for k, v in enumerate(views):
+            n_all = int(bt[k + 1] - bt[k])
+            u.append(v.rng.random((n_all, 8)))
+            g.append(v.rng.standard_normal((n_all, 4)))
+            expo.append(v.rng.exponential(1.0, n_all))
+            # The sensor frame: one matrix product per view on that view's own array (BLAS's bits depend on it).
+            rel.append((targets.xyz[bt[k]:bt[k + 1]] - v.sensor_to_world[:3, 3]) @ v.sensor_to_world[:3, :3])
+        u, g, expo, rel = (np.concatenate(a) for a in (u, g, expo, rel))
+
         r = np.hypot(rel[:, 0], rel[:, 1])
         az = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
         in_near = (np.abs(az) <= NEAR_FOV_DEG) & (r <= NEAR_RANGE_M)
@@ -417,15 +488,21 @@ class Radar:
         # Occlusion (ghosts travel via the wall; their blocking is not modelled). Targets below 0 dB SNR
         # are detected with P_d < 1e-3 (Swerling I) and occlusion only lowers it: they skip the test.
         real = (targets.kind[cand] != TargetKind.GHOST) & (snr_db > 0.0)
-        if real.any() and len(occluders):
+        if real.any():
             ci = cand[real]
-            blocker = segments_blocked(origin, targets.xyz[ci], occluders, targets.owner[ci])
             loss = np.zeros(len(ci))
-            hit = blocker >= 0
-            by_agent = hit & (occluders.owner[np.maximum(blocker, 0)] >= 0)
-            loss[by_agent] = VEHICLE_OCCLUSION_LOSS_DB
-            loss[hit & ~by_agent] = np.inf
-            snr_db[real] -= loss
+            b = _bounds(view[ci], nv)
+            for k, v in enumerate(views):
+                if b[k] == b[k + 1] or not len(v.occluders):
+                    continue
+                cv = ci[b[k]:b[k + 1]]
+                blocker = segments_blocked(v.sensor_to_world[:3, 3], targets.xyz[cv], v.occluders, targets.owner[cv])
+                lv = loss[b[k]:b[k + 1]]
+                hit = blocker >= 0
+                by_agent = hit & (v.occluders.owner[np.maximum(blocker, 0)] >= 0)
+                lv[by_agent] = VEHICLE_OCCLUSION_LOSS_DB
+                lv[hit & ~by_agent] = np.inf
+            snr_db[real] -= loss  # x - 0.0 is x: views without occluders keep their SNR
 
         snr = 10.0 ** (snr_db / 10.0)
         power = (1.0 + snr) * expo[cand]  # Swerling I: signal + noise power is exponential about 1 + SNR
@@ -437,16 +514,23 @@ class Radar:
         # Resolution cells: one cluster per beam/range/azimuth cell (the strongest).
         res_r = np.where(far_beam, RANGE_RESOLUTION_FAR_M, RANGE_RESOLUTION_NEAR_M)
         res_a = np.where(far_beam, ANGLE_RESOLUTION_FAR_DEG, _interp_table(ANGLE_RESOLUTION_NEAR_DEG, az[d]))
-        # One int64 key per cell: beam, range bin (< 1e5), azimuth bin (|bin| < 1e4, shifted positive).
-        cell = (far_beam.astype(np.int64) * 10**9 + np.floor(r[d] / res_r).astype(np.int64) * 10**4
+        # One int64 key per cell: view (< 1e6), beam, range bin (< 1e5), azimuth bin (|bin| < 1e4, shifted positive).
+        cell = (view[d] * 10**11 + far_beam.astype(np.int64) * 10**9 + np.floor(r[d] / res_r).astype(np.int64) * 10**4
                 + np.floor(az[d] / res_a).astype(np.int64) + 5000)
         order = np.argsort(-power, kind="stable")
         first, counts = _first_of_each(cell[order])
         keep = order[first]
         merged = np.zeros(len(d), bool)
         merged[keep] = counts > 1
-        keep = keep[np.argsort(-power[keep], kind="stable")][: self.spec.max_detections]
+        # The strongest first within each view (two stable sorts: by power, then by view), at most
+        # max_detections a view.
+        keep = keep[np.argsort(-power[keep], kind="stable")]
+        keep = keep[np.argsort(view[d[keep]], kind="stable")]
+        vk = view[d[keep]]
+        keep = keep[np.arange(len(keep)) - np.searchsorted(vk, vk, side="left") < self.spec.max_detections]
         d, far_beam, power, margin_db, merged, snr = (a[keep] for a in (d, far_beam, power, margin_db, merged, snr))
+        vd = view[d]
+        b = _bounds(vd, nv)
 
         # Measurement noise.
         sig_r = np.where(far_beam, RANGE_ACCURACY_FAR_M, RANGE_ACCURACY_NEAR_M)
@@ -460,18 +544,25 @@ class Radar:
         norm = np.maximum(np.hypot(x, y), 1e-6)
         ux, uy = np.where(norm > 1e-5, x / norm, np.cos(az_m)), np.where(norm > 1e-5, y / norm, np.sin(az_m))
 
-        # Doppler: radial velocity of the target relative to the moving sensor.
-        v_t = np.concatenate([targets.velocity[d], np.zeros((len(d), 1))], axis=1) @ rot  # sensor frame
-        v_s = np.append(sensor_velocity_world[:2], 0.0) @ rot
+        # Doppler: radial velocity of the target relative to the moving sensor (sensor frame: one matrix
+        # product per view on its own detections, as alone).
+        v_t, v_s = [], []
+        for k, v in enumerate(views):
+            rot = v.sensor_to_world[:3, :3]
+            dk = d[b[k]:b[k + 1]]
+            v_t.append(np.concatenate([targets.velocity[dk], np.zeros((len(dk), 1))], axis=1) @ rot)
+            v_s.append(np.append(v.sensor_velocity_world[:2], 0.0) @ rot)
+        v_t = np.concatenate(v_t)
+        v_s = np.stack(v_s)[vd]  # (n, 3): each detection's sensor velocity
         u_true = rel[d, :2] / np.maximum(r[d], 1e-6)[:, None]
-        vr_true = np.einsum("nk,nk->n", v_t[:, :2] - v_s[None, :2], u_true)
+        vr_true = np.einsum("nk,nk->n", v_t[:, :2] - v_s[:, :2], u_true)
         vr_comp_true = np.einsum("nk,nk->n", v_t[:, :2], u_true)
         sig_v = np.hypot(VELOCITY_ACCURACY_MPS, targets.doppler_spread[d])
         vr = vr_true + sig_v * g[d, 2]
         cos_a = np.maximum(ux, 0.2)  # VrelLong = v_r / cos(azimuth), bounded at the FoV edge
         vx = np.round(vr / cos_a / VREL_RESOLUTION_MPS) * VREL_RESOLUTION_MPS
         vr_reported = vx * cos_a
-        vr_comp = vr_reported + (v_s[0] * ux + v_s[1] * uy)
+        vr_comp = vr_reported + (v_s[:, 0] * ux + v_s[:, 1] * uy)
         rcs_est = targets.rcs_dbsm[d] + 10 * np.log10(np.maximum(power - 1.0, 1e-3) / np.maximum(snr, 1e-12))
 
         kind = targets.kind[d]
@@ -496,12 +587,19 @@ class Radar:
         pts["x_rms"], pts["y_rms"], pts["vx_rms"] = rms_index(np.stack([sx, sy, sv]))  # elementwise: one call
         pts["vy_rms"] = _VY_RMS  # vy is never measured: the table's floor
 
-        # Cluster list order: by range, ids 0..n-1.
-        order = np.argsort(r_m, kind="stable")
-        pts = pts[order]
-        pts["id"] = np.arange(len(pts), dtype=np.int16)
-        return RadarSweep(pts, targets.owner[d][order], kind[order], vr_true[order], vr_comp_true[order],
-                          {"candidates": int(len(cand)), "detected": int(det.sum())})
+        # Cluster list order: by range, ids 0..n-1, within each view.
+        owner = targets.owner[d]
+        n_cand = np.bincount(view[cand], minlength=nv)
+        n_det = np.bincount(view[cand[det]], minlength=nv)
+        out = []
+        for k in range(nv):
+            sl = slice(b[k], b[k + 1])
+            order = np.argsort(r_m[sl], kind="stable")
+            pk = pts[sl][order]
+            pk["id"] = np.arange(len(pk), dtype=np.int16)
+            out.append(RadarSweep(pk, owner[sl][order], kind[sl][order], vr_true[sl][order], vr_comp_true[sl][order],
+                                  {"candidates": int(n_cand[k]), "detected": int(n_det[k])}))
+        return out
 
     @staticmethod
     def _dyn_prop(vr_comp: np.ndarray, targets: RadarTargets, d: np.ndarray, strong: np.ndarray, u1: np.ndarray,

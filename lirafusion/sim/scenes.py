@@ -26,12 +26,14 @@ from lirafusion.sim.radar import (
     FAR_RANGE_M,
     NUSCENES_RADAR_HZ,
     Radar,
+    RadarSweep,
     RadarTargets,
+    RadarView,
     clutter_targets,
-    ghost_targets,
-    object_targets,
+    ghost_targets_batch,
+    object_targets_batch,
     sensor_velocity,
-    static_targets,
+    static_targets_batch,
 )
 from lirafusion.sim.mesh import TriMesh, boxes_mesh
 from lirafusion.sim.mesh_cast import MeshCaster
@@ -240,15 +242,19 @@ class SceneSimulator:
         # Every event's ego pose in one vectorised pass (the same bits as sc.ego_pose(t) one by one).
         ego_xys, ego_yaws, ego_vs, ego_ws = sc.ego_poses(np.array(times))
         ego_zs = self._ground_z(ego_xys)  # elementwise too
+
+        def pose_of(i: int) -> tuple[Pose, np.ndarray]:
+            ego_xy, ego_yaw, ego_z = ego_xys[i], float(ego_yaws[i]), float(ego_zs[i])
+            ego_tf = transform_matrix([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
+            return Pose([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw)), ego_tf @ self.mount_tf[self.events[i].channel]
+
+        radar_ready: dict[int, RadarSweep] = {}
         for i, ev in enumerate(self.events):
             t = times[i]
-            ego_xy, ego_yaw, ego_v, ego_w = ego_xys[i], float(ego_yaws[i]), ego_vs[i], float(ego_ws[i])
-            ego_z = float(ego_zs[i])
-            ego_tf = transform_matrix([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
-            pose = Pose([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw))
-            s2w = ego_tf @ self.mount_tf[ev.channel]
-            st = self._on_ground(agents.states(t))
+            pose, s2w = pose_of(i)
             if ev.channel == LIDAR_CHANNEL:
+                ego_xy = ego_xys[i]
+                st = self._on_ground(agents.states(t))
                 mesh, vel, t_pass = self._agent_meshes(st, s2w)
                 sw = self.lidar.sweep_rolling(self.caster, self._column_poses(t), s2w, mesh, vel, t_pass,
                                               self._column_time, self.world.ground, self.spec.weather, self.rng_lidar)
@@ -260,25 +266,47 @@ class SceneSimulator:
                     solids = Solids.concat([self.world.solids, self.world.occluders, agents.solids(st)])
                     rec.visibility = self._visibility(st, s2w[:3, 3], solids)
             else:
-                pts = self._radar_sweep(ev.channel, s2w, ego_v, ego_w, ego_yaw, st).points
+                if i not in radar_ready:
+                    # The radar sweeps up to the next LiDAR sweep in one batch (one channel once: each draws
+                    # from its own channel's stream, in event order), yielded one by one as before.
+                    batch, seen = [], set()
+                    for j in range(i, len(self.events)):
+                        ch = self.events[j].channel
+                        if ch == LIDAR_CHANNEL or ch in seen:
+                            break
+                        seen.add(ch)
+                        batch.append(j)
+                    poses = [(self.events[j].channel, s2w if j == i else pose_of(j)[1], ego_vs[j], float(ego_ws[j]),
+                              float(ego_yaws[j]), self._on_ground(agents.states(times[j]))) for j in batch]
+                    radar_ready.update(zip(batch, self._radar_sweeps(poses)))
+                pts = radar_ready.pop(i).points
                 if ev.keyframe is not None:
                     xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
                     self._kf[ev.keyframe].radar_world.append(xyz @ s2w[:3, :3].T + s2w[:3, 3])
             yield Sweep(ev.channel, ev.t_us, pose, pts, ev.keyframe)
         self._done = True
 
-    def _radar_sweep(self, channel: str, s2w: np.ndarray, ego_v: np.ndarray, ego_w: float, ego_yaw: float,
-                     st: AgentStates):
-        sc = self.scenario
-        radar_xy = s2w[:2, 3]
-        objects = object_targets(sc.agents, st, radar_xy, FAR_RANGE_M)
-        parts = [objects, static_targets(self.world.scatterers, radar_xy, FAR_RANGE_M),
-                 clutter_targets(s2w, self.rng_radar[channel]),
-                 ghost_targets(objects, self.world.reflectors, radar_xy)]
-        targets = RadarTargets.concat(parts)
-        occluders = Solids.concat([self._static_occluders, _agent_boxes(st)])
-        v_sensor = sensor_velocity(ego_v, ego_w, ego_yaw, self.mount_tf[channel][:2, 3])
-        return self.radar.sweep(s2w, v_sensor, targets, occluders, self.spec.weather, self.rng_radar[channel])
+    def _radar_sweeps(self, poses: list[tuple[str, np.ndarray, np.ndarray, float, float, AgentStates]]) -> list[RadarSweep]:
+        """Radar sweeps of distinct channels, (channel, sensor-to-world, ego velocity, yaw rate, yaw, agent states)
+        each, in one batch: the targets of all of them in one pass per kind (each sweep's own random road clutter
+        drawn in order), then `Radar.sweep_batch`. Each sweep is bit for bit the one it would be alone."""
+        agents = self.scenario.agents
+        s2ws = [p[1] for p in poses]
+        radar_xy = np.stack([s2w[:2, 3] for s2w in s2ws])
+        objects, o_view = object_targets_batch(agents, [p[5] for p in poses], radar_xy, FAR_RANGE_M)
+        statics, s_view = static_targets_batch(self.world.scatterers, radar_xy, FAR_RANGE_M)
+        clutter = [clutter_targets(s2w, self.rng_radar[p[0]]) for p, s2w in zip(poses, s2ws)]
+        ghosts, g_view = ghost_targets_batch(objects, o_view, self.world.reflectors, radar_xy)
+        c_view = np.repeat(np.arange(len(poses)), [len(c) for c in clutter])
+        # Each sweep's targets as it would concatenate them: objects, static, clutter, ghosts (a stable sort by view).
+        view = np.concatenate([o_view, s_view, c_view, g_view])
+        perm = np.argsort(view, kind="stable")
+        targets = RadarTargets.concat([objects, statics, *clutter, ghosts])
+        targets = RadarTargets(*(getattr(targets, f.name)[perm] for f in dataclasses.fields(RadarTargets)))
+        views = [RadarView(s2w, sensor_velocity(ego_v, ego_w, ego_yaw, self.mount_tf[ch][:2, 3]),
+                           Solids.concat([self._static_occluders, _agent_boxes(st)]), self.rng_radar[ch])
+                 for ch, s2w, ego_v, ego_w, ego_yaw, st in poses]
+        return self.radar.sweep_batch(views, targets, view[perm], self.spec.weather)
 
     def _visibility(self, st: AgentStates, origin: np.ndarray, solids: Solids) -> np.ndarray:
         """Fraction of probe points on each agent box that the LiDAR can see (nuScenes visibility is
