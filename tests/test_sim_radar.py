@@ -297,3 +297,27 @@ def test_the_ghosts_pair_einsums_have_the_bits_of_the_table_einsums() -> None:
         assert np.array_equal(np.einsum("tk,wk->tw", q, nrm).ravel(), np.einsum("pk,pk->p", q[ti], nrm[wi]))
         assert np.array_equal(np.einsum("twk,wk->tw", img, nrm).ravel(),
                               np.einsum("pk,pk->p", img.reshape(-1, 2), nrm[wi]))
+
+
+def test_the_ghosts_pair_preselection_drops_no_ghost(monkeypatch) -> None:
+    """ghost_targets_batch leaves out (target, wall) pairs whose feet on the wall line both lie beyond one end of
+    the segment: on random streets with many walls it gives exactly what every pair's full test gives."""
+    import lirafusion.sim.radar as radar_mod
+
+    rng = np.random.default_rng(11)
+    agents, _ = _street_with_traffic(16)
+    for trial in range(6):
+        k = 40
+        p0 = EGO_XY + rng.uniform(-70.0, 70.0, (k, 2))
+        walls = Reflectors(p0, p0 + rng.normal(0.0, 15.0, (k, 2)) * rng.choice([0.01, 1.0, 3.0], (k, 1)),
+                           rng.uniform(3.0, 9.0, k))
+        radar_xy = EGO_XY + rng.normal(0.0, 3.0, (3, 2))
+        states = [agents.states(0.3 * trial + 0.05 * v) for v in range(3)]
+        objects, view = radar_mod.object_targets_batch(agents, states, radar_xy, FAR_RANGE_M)
+        got, got_view = radar_mod.ghost_targets_batch(objects, view, walls, radar_xy)
+        monkeypatch.setattr(radar_mod, "GHOST_FOOT_MARGIN_M", np.inf)  # every pair tested
+        ref, ref_view = radar_mod.ghost_targets_batch(objects, view, walls, radar_xy)
+        monkeypatch.undo()
+        assert len(ref) > 10 and np.array_equal(got_view, ref_view)
+        for f in ("xyz", "velocity", "rcs_dbsm", "kind", "owner", "doppler_spread", "stopped"):
+            assert getattr(got, f).tobytes() == getattr(ref, f).tobytes()

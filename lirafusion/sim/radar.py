@@ -78,6 +78,9 @@ CLUTTER_PER_SWEEP = 6.0
 CLUTTER_RCS_DBSM = (-10.0, 4.0)
 # One-bounce ghosts: only strong targets near the radar produce them above the noise.
 GHOST_MAX_RANGE_M = 80.0
+# The margin (m) by which ghost_targets_batch's pre-selection of (target, wall) pairs exceeds the exact test:
+# the specular point's computed place along a wall is off by ~1e-10 m at most here.
+GHOST_FOOT_MARGIN_M = 0.01
 # Share of an object's RCS on its dominant (nearest, most normal) scattering centre; the rest is
 # spread over the other visible corners and edges.
 DOMINANT_SCATTERER_SHARE = 0.5
@@ -326,10 +329,11 @@ def ghost_targets(primary: RadarTargets, refl: Reflectors, radar_xy: np.ndarray)
 def ghost_targets_batch(primary: RadarTargets, view: np.ndarray, refl: Reflectors, radar_xy: np.ndarray
                         ) -> tuple[RadarTargets, np.ndarray]:
     """`ghost_targets` of several views in one pass: primary targets sorted by `view`, radar_xy[v] each view's
-    radar. The (target, wall) table of each view becomes a list of its pairs in the table's row-major order;
-    every operation on a pair is the table's own elementwise one (its two-term einsums are exact products
-    and one sum, tests/test_sim_radar.py), the radar-wall distances are one matrix product per view on the
-    same array as alone, so each view's ghosts keep their order and bits."""
+    radar. The (target, wall) table of each view becomes a list of its pairs in the table's row-major order,
+    less the pairs a conservative bound rules out; every operation on a pair is the table's own elementwise
+    one (its two-term einsums are exact products and one sum, tests/test_sim_radar.py), the radar-wall
+    distances are one matrix product per view on the same array as alone, so each view's ghosts keep their
+    order and bits."""
     nv = len(radar_xy)
     if not len(primary) or not len(refl.p0):
         return _empty_targets(), np.zeros(0, np.int64)
@@ -354,7 +358,20 @@ def ghost_targets_batch(primary: RadarTargets, view: np.ndarray, refl: Reflector
     count = n_w[tv]
     pt = np.repeat(np.arange(len(ti)), count)
     pw = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + np.repeat(wb[:-1][tv], count)
+    # Which pairs can make a ghost at all: a ghost needs radar -> image to cross the wall line at a fraction
+    # in (0, 1), and that point's place along the wall lies between the feet of radar and target on its line
+    # (the image's foot is the target's). Pairs whose two feet both lie beyond one end of the segment, by more
+    # than GHOST_FOOT_MARGIN_M (far above rounding), are left out; the others get the exact test as before.
+    a_t = np.einsum("wk,wk->w", a_all, tdir_all)
+    foot_r = np.einsum("pk,pk->p", radar_xy[wv], tdir_all[wi]) - a_t[wi]  # per (view, wall)
+    tb = _bounds(tv, nv)
+    foot_q = np.concatenate([(q[ti[tb[k]:tb[k + 1]]] @ tdir_all[wi[wb[k]:wb[k + 1]]].T - a_t[wi[wb[k]:wb[k + 1]]]).ravel()
+                             for k in range(nv)])  # per pair, target-major within each view
+    fr = foot_r[pw]
     w = wi[pw]
+    may = np.flatnonzero((np.maximum(foot_q, fr) >= -GHOST_FOOT_MARGIN_M)
+                         & (np.minimum(foot_q, fr) <= seg_all[w] + GHOST_FOOT_MARGIN_M))
+    pt, pw, w = pt[may], pw[may], w[may]
     nrm, a_n, dr = nrm_all[w], an_all[w], dr_w[pw]
     rxy = radar_xy[tv[pt]]
     qq = q[ti[pt]]
