@@ -121,3 +121,34 @@ def test_segments_blocked_equals_the_dense_pair_table() -> None:
         ref = _segments_blocked_dense(origin, ends, solids, skip)
         assert got.dtype == ref.dtype and np.array_equal(got, ref), trial
         assert (got >= 0).sum() > 20
+
+
+def test_segments_blocked_batch_gives_each_view_its_own_answer() -> None:
+    """The radar's occlusion of a batch of sweeps (issue 25) in one call: each view, with its own origin and
+    solids (some with none, some without segments), gets exactly what segments_blocked gives it alone."""
+    from lirafusion.sim.raycast import segments_blocked_batch
+
+    rng = np.random.default_rng(5)
+    for trial in range(8):
+        nv = 5
+        origins = np.c_[rng.uniform(-20, 20, (nv, 2)), rng.uniform(0.3, 2.0, nv)]
+        solids = [_random_world(rng, int(rng.integers(40, 160)), o) for o in origins]
+        if trial % 2:
+            solids[1] = Solids.empty()
+            solids[3] = Solids.concat([solids[3], Solids(np.r_[origins[3, :2], 1.0][None], np.array([[2.0, 1.0, 1.0]]),
+                                                         np.zeros(1), np.zeros(1, np.float32), np.zeros(1, np.int16),
+                                                         np.array([999], np.int32))])
+        counts = rng.integers(0, 200, nv)
+        counts[2] = 0 if trial % 3 == 0 else counts[2]
+        ends, skips, alone = [], [], []
+        for o, sv, n in zip(origins, solids, counts):
+            az, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 120.0, n)
+            e = np.c_[o[0] + r * np.cos(az), o[1] + r * np.sin(az), rng.uniform(0.0, 5.0, n)]
+            sk = rng.choice(np.r_[sv.owner, -9], n).astype(np.int32)
+            ends.append(e)
+            skips.append(sk)
+            alone.append(segments_blocked(o, e, sv, sk))
+        got = segments_blocked_batch(origins, np.concatenate(ends), np.repeat(np.arange(nv), counts), solids,
+                                     np.concatenate(skips))
+        assert got.dtype == np.int32 and np.array_equal(got, np.concatenate(alone)), trial
+        assert (got >= 0).sum() > 20

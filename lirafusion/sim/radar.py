@@ -29,7 +29,7 @@ import numpy as np
 
 from lirafusion.data.pointfiles import radar_points
 from lirafusion.sim.agents import MOVING_SPEED_MPS, AgentSet, AgentStates, Role
-from lirafusion.sim.raycast import Solids, segments_blocked
+from lirafusion.sim.raycast import Solids, segments_blocked_batch
 from lirafusion.sim.weather import WeatherState, radar_attenuation_db_per_km
 from lirafusion.sim.world import Reflectors, StaticScatterers
 
@@ -507,19 +507,18 @@ class Radar:
         real = (targets.kind[cand] != TargetKind.GHOST) & (snr_db > 0.0)
         if real.any():
             ci = cand[real]
+            occ = [v.occluders for v in views]
+            blocker = segments_blocked_batch(np.stack([v.sensor_to_world[:3, 3] for v in views]), targets.xyz[ci], view[ci],
+                                             occ, targets.owner[ci])
             loss = np.zeros(len(ci))
-            b = _bounds(view[ci], nv)
-            for k, v in enumerate(views):
-                if b[k] == b[k + 1] or not len(v.occluders):
-                    continue
-                cv = ci[b[k]:b[k + 1]]
-                blocker = segments_blocked(v.sensor_to_world[:3, 3], targets.xyz[cv], v.occluders, targets.owner[cv])
-                lv = loss[b[k]:b[k + 1]]
-                hit = blocker >= 0
-                by_agent = hit & (v.occluders.owner[np.maximum(blocker, 0)] >= 0)
-                lv[by_agent] = VEHICLE_OCCLUSION_LOSS_DB
-                lv[hit & ~by_agent] = np.inf
-            snr_db[real] -= loss  # x - 0.0 is x: views without occluders keep their SNR
+            hit = np.flatnonzero(blocker >= 0)
+            if len(hit):
+                # The blocker's owner, in its view's occluders (all views' owners end to end).
+                base = np.cumsum([len(o) for o in occ]) - [len(o) for o in occ]
+                by_agent = Solids.concat(occ).owner[base[view[ci[hit]]] + blocker[hit]] >= 0
+                loss[hit[by_agent]] = VEHICLE_OCCLUSION_LOSS_DB
+                loss[hit[~by_agent]] = np.inf
+            snr_db[real] -= loss  # x - 0.0 is x: targets nothing blocks keep their SNR
 
         snr = 10.0 ** (snr_db / 10.0)
         power = (1.0 + snr) * expo[cand]  # Swerling I: signal + noise power is exponential about 1 + SNR

@@ -266,47 +266,70 @@ def segments_blocked(
     not occluded by the object itself). Segments stop `shrink` metres short of their end. Candidate
     pairs come from each solid's azimuth interval and nearest distance seen from the origin.
     """
-    origin = np.asarray(origin, dtype=np.float64).reshape(3)
     end = np.asarray(end, dtype=np.float64).reshape(-1, 3)
-    n = len(end)
+    return segments_blocked_batch(np.asarray(origin, dtype=np.float64).reshape(1, 3), end, np.zeros(len(end), np.int64),
+                                  [solids], skip_owner, shrink)
+
+
+def segments_blocked_batch(
+    origins: np.ndarray, end: np.ndarray, seg_view: np.ndarray, solids: list[Solids], skip_owner: np.ndarray,
+    shrink: float = 0.05,
+) -> np.ndarray:
+    """`segments_blocked` of several views at once: segment i runs from origins[seg_view[i]] (seg_view sorted) to
+    end[i] among the view's `solids[seg_view[i]]`; (S,) int32 blocker index within that view's solids, or -1.
+    Every quantity is the single view's own elementwise one (the view's origin per segment and per solid), the
+    candidate pairs a superset of each view's own, and a segment's blocker the maximum over its hits, so each
+    view gets what `segments_blocked` alone gives it."""
+    origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    end = np.asarray(end, dtype=np.float64).reshape(-1, 3)
+    nv, n = len(origins), len(end)
     out = np.full(n, -1, np.int32)
-    if n == 0 or len(solids) == 0:
+    sizes = np.array([len(sv) for sv in solids], np.int64)
+    if n == 0 or not sizes.sum():
         return out
-    vec = end - origin
+    vec = end - origins[seg_view]
     length = np.linalg.norm(vec, axis=1)
     unit = vec / np.maximum(length, 1e-9)[:, None]
     t_stop = np.maximum(length - shrink, 0.0)
     seg_az = np.arctan2(vec[:, 1], vec[:, 0])
     seg_r = np.hypot(vec[:, 0], vec[:, 1])
 
-    # Only solids nearer than the farthest segment end can block anything.
-    reach = np.hypot(solids.center[:, 0] - origin[0], solids.center[:, 1] - origin[1]) - np.hypot(solids.half[:, 0], solids.half[:, 1])
-    keep = np.flatnonzero(reach < seg_r.max())
+    # Only solids nearer than the farthest segment end of their view can block anything.
+    r_max = np.full(nv, -np.inf)
+    np.maximum.at(r_max, seg_view, seg_r)
+    all_solids = Solids.concat(list(solids))
+    s_view = np.repeat(np.arange(nv), sizes)
+    o_sol = origins[s_view]
+    reach = (np.hypot(all_solids.center[:, 0] - o_sol[:, 0], all_solids.center[:, 1] - o_sol[:, 1])
+             - np.hypot(all_solids.half[:, 0], all_solids.half[:, 1]))
+    keep = np.flatnonzero(reach < r_max[s_view])
     if not len(keep):
         return out
-    solids = solids.select(keep)
-    half, center = solids.half, solids.center
+    local = (keep - np.repeat(np.cumsum(sizes) - sizes, sizes)[keep]).astype(np.int32)  # index in its view's solids
+    kv, ko = s_view[keep], o_sol[keep]
+    sol = all_solids.select(keep)
+    half, center = sol.half, sol.center
     # The footprint's corners relative to the origin and the origin in each box's frame: the expressions
     # of Solids.corners (its four lower corners, x and y) and _to_local, with one cos and sin per box.
-    c, s = np.cos(solids.yaw)[:, None], np.sin(solids.yaw)[:, None]
+    c, s = np.cos(sol.yaw)[:, None], np.sin(sol.yaw)[:, None]
     lx = _FOOT_SX * half[:, :1]
     ly = _FOOT_SY * half[:, 1:2]
-    cx = lx * c - ly * s + center[:, :1] - origin[0]
-    cy = lx * s + ly * c + center[:, 1:2] - origin[1]
-    az_c = np.arctan2(center[:, 1] - origin[1], center[:, 0] - origin[0])
+    cx = lx * c - ly * s + center[:, :1] - ko[:, :1]
+    cy = lx * s + ly * c + center[:, 1:2] - ko[:, 1:2]
+    az_c = np.arctan2(center[:, 1] - ko[:, 1], center[:, 0] - ko[:, 0])
     daz = (np.arctan2(cy, cx) - az_c[:, None] + np.pi) % (2 * np.pi) - np.pi
     lo, hi = daz.min(axis=1) - 1e-3, daz.max(axis=1) + 1e-3
-    d = origin - center
+    d = ko - center
     c, s = c[:, 0], s[:, 0]
     q = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
     d_min = np.hypot(np.maximum(np.abs(q[:, 0]) - half[:, 0], 0.0), np.maximum(np.abs(q[:, 1]) - half[:, 1], 0.0))
     around = d_min < 1e-6  # the origin is over the footprint: any azimuth
-    si, bi = _azimuth_pairs(seg_az, az_c, lo, hi, around)
+    si, bi = _azimuth_pairs(seg_az, seg_view, az_c, lo, hi, around, kv, nv)
     # The candidate test itself, per pair, the same expressions as over the dense (segment, solid) table.
     rel = (seg_az[si] - az_c[bi] + np.pi) % (2 * np.pi) - np.pi
     cand = ((rel >= lo[bi]) & (rel <= hi[bi])) | around[bi]
     cand &= d_min[bi] < seg_r[si]
-    cand &= solids.owner[bi] != skip_owner[si]
+    cand &= sol.owner[bi] != skip_owner[si]
     si, bi = si[cand], bi[cand]
     if not len(si):
         return out
@@ -316,7 +339,7 @@ def segments_blocked(
     d_loc = np.stack([c * u[:, 0] + s * u[:, 1], -s * u[:, 0] + c * u[:, 1], u[:, 2]], axis=1)
     # _slab's interval without its entry axis: t_near is the row maximum (the value at the argmax). The
     # guarded divisor keeps |1 / d| <= 1e12, so float64 neither divides by zero nor overflows here.
-    h = solids.half[bi]
+    h = half[bi]
     inv = 1.0 / np.where(np.abs(d_loc) < 1e-12, np.float32(1e-12), d_loc)
     t1 = (-h - o_loc) * inv
     t2 = (h - o_loc) * inv
@@ -324,7 +347,7 @@ def segments_blocked(
     t_far = np.maximum(t1, t2).min(axis=1)
     hit = (t_near <= t_far) & (t_far > 0) & (t_near < t_stop[si])
     # A segment through several solids reports the last one (the highest index), as the table's row order did.
-    np.maximum.at(out, si[hit], keep[bi[hit]].astype(np.int32))
+    np.maximum.at(out, si[hit], local[bi[hit]])
     return out
 
 
@@ -333,18 +356,27 @@ def segments_blocked(
 _PAIR_MARGIN_RAD = 1e-6
 
 
-def _azimuth_pairs(seg_az: np.ndarray, az_c: np.ndarray, lo: np.ndarray, hi: np.ndarray, around: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """(segment, solid) index pairs whose segment azimuth can fall in the solid's interval az_c + [lo, hi]
-    (mod 2 pi), every segment for solids `around` the origin: a superset of the pairs the exact test keeps,
-    found by binary search over the sorted azimuths instead of a dense (segments x solids) table."""
-    order = np.argsort(seg_az, kind="stable")
-    sorted_az = seg_az[order]
+# Views' azimuths are kept apart in _azimuth_pairs' one sorted array by this stride (rad): far beyond the
+# +-3 pi its queries span.
+_VIEW_AZIMUTH_STRIDE = 100.0
+
+
+def _azimuth_pairs(seg_az: np.ndarray, seg_view: np.ndarray, az_c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                   around: np.ndarray, sol_view: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
+    """(segment, solid) index pairs of the same view whose segment azimuth can fall in the solid's interval
+    az_c + [lo, hi] (mod 2 pi), every segment of its view for solids `around` the origin: a superset of the
+    pairs the exact test keeps, found by binary search over the sorted azimuths (each view's shifted by its
+    own multiple of _VIEW_AZIMUTH_STRIDE) instead of a dense (segments x solids) table."""
+    key = seg_az + _VIEW_AZIMUTH_STRIDE * seg_view
+    order = np.argsort(key, kind="stable")
+    sorted_az = key[order]
     shift = 2 * np.pi * np.arange(-1, 2)
-    start = np.searchsorted(sorted_az, (az_c + lo - _PAIR_MARGIN_RAD)[:, None] + shift, side="left")
-    stop = np.searchsorted(sorted_az, (az_c + hi + _PAIR_MARGIN_RAD)[:, None] + shift, side="right")
+    base = (_VIEW_AZIMUTH_STRIDE * sol_view)[:, None] + shift
+    start = np.searchsorted(sorted_az, (az_c + lo - _PAIR_MARGIN_RAD)[:, None] + base, side="left")
+    stop = np.searchsorted(sorted_az, (az_c + hi + _PAIR_MARGIN_RAD)[:, None] + base, side="right")
+    view_start = np.searchsorted(seg_view, np.arange(n_views + 1), side="left")  # seg_view is sorted
     start[around], stop[around] = 0, 0
-    start[around, 0], stop[around, 0] = 0, len(seg_az)
+    start[around, 0], stop[around, 0] = view_start[sol_view[around]], view_start[sol_view[around] + 1]
     count = np.maximum(stop - start, 0).reshape(-1)
     total = int(count.sum())
     solid = np.repeat(np.repeat(np.arange(len(az_c)), len(shift)), count)
