@@ -137,3 +137,17 @@ def test_ego_poses_in_one_pass_have_the_bits_of_ego_pose() -> None:
         for i, t in enumerate(ts):
             xy_i, yaw_i, vel_i, w_i = sc.ego_pose(float(t))
             assert np.array_equal(xy[i], xy_i) and yaw[i] == yaw_i and np.array_equal(vel[i], vel_i) and w[i] == w_i
+
+
+def test_radar_batches_change_no_sweep(monkeypatch) -> None:
+    """The radar sweeps are simulated in batches spanning several LiDAR sweeps, a channel appearing more than once
+    in a batch (issue 25): every sweep is byte for byte the one simulated with a batch per radar sweep."""
+    import lirafusion.sim.scenes as scenes
+
+    def radar_sweeps(batch: int) -> list[bytes]:
+        monkeypatch.setattr(scenes, "RADAR_BATCH_LIDAR_SWEEPS", batch)
+        sim = SceneSimulator(SceneRequest("scene-0061", rain=True, seed=(7, 1), duration_s=1.0))
+        return [sw.channel.encode() + sw.points.tobytes() for sw in sim.sweeps() if sw.channel != LIDAR_CHANNEL]
+
+    one = radar_sweeps(1)
+    assert len(one) > 30 and radar_sweeps(scenes.RADAR_BATCH_LIDAR_SWEEPS) == one and radar_sweeps(9) == one

@@ -467,27 +467,31 @@ class Radar:
         return self.sweep_batch([RadarView(sensor_to_world, sensor_velocity_world, occluders, rng)], targets,
                                 np.zeros(len(targets), np.int64), weather)[0]
 
-    def sweep_batch(self, views: list[RadarView], targets: RadarTargets, view: np.ndarray, weather: WeatherState
-                    ) -> list[RadarSweep]:
+    @staticmethod
+    def draws(rng: np.random.Generator, n_targets: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A sweep's random numbers, drawn up front and fixed in number per target (determinism independent of
+        culling): uniforms (n, 8), normals (n, 4), exponentials (n,)."""
+        return rng.random((n_targets, 8)), rng.standard_normal((n_targets, 4)), rng.exponential(1.0, n_targets)
+
+    def sweep_batch(self, views: list[RadarView], targets: RadarTargets, view: np.ndarray, weather: WeatherState,
+                    draws: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None) -> list[RadarSweep]:
         """Several radar sweeps in one set of numpy passes (the per-call overhead of tens-element arrays is
         most of a sweep's cost, docs/design.md section 6 "What the simulator saves"). Each sweep gets exactly
         the bits `sweep` gave it alone: its own random draws in the same order, the same elementwise
         operations on each element, its matrix products on the same arrays, and the sorts and cell merges
         kept within it (the view index leads every key). `targets` are those of all views, sorted by `view`
-        (each view's in the order `sweep` would get them). A view's rng must not serve another view of the
-        batch after it (the draws are taken view by view, up front)."""
+        (each view's in the order `sweep` would get them). `draws`: each view's `Radar.draws`, taken by the
+        caller where a channel serves several views of the batch; None: drawn here from each view's rng, view
+        by view (then no rng may serve two views)."""
         nv = len(views)
-        # Draw all random numbers up front, fixed in number per target (determinism independent of culling).
-        u, g, expo, rel = [], [], [], []
         bt = _bounds(view, nv)
-        for k, v in enumerate(views):
-            n_all = int(bt[k + 1] - bt[k])
-            u.append(v.rng.random((n_all, 8)))
-            g.append(v.rng.standard_normal((n_all, 4)))
-            expo.append(v.rng.exponential(1.0, n_all))
-            # The sensor frame: one matrix product per view on that view's own array (BLAS's bits depend on it).
-            rel.append((targets.xyz[bt[k]:bt[k + 1]] - v.sensor_to_world[:3, 3]) @ v.sensor_to_world[:3, :3])
-        u, g, expo, rel = (np.concatenate(a) for a in (u, g, expo, rel))
+        if draws is None:
+            draws = [self.draws(v.rng, int(bt[k + 1] - bt[k])) for k, v in enumerate(views)]
+        # The sensor frame: one matrix product per view on that view's own array (BLAS's bits depend on it).
+        rel = [(targets.xyz[bt[k]:bt[k + 1]] - v.sensor_to_world[:3, 3]) @ v.sensor_to_world[:3, :3]
+               for k, v in enumerate(views)]
+        u, g, expo = (np.concatenate([dr[i] for dr in draws]) for i in range(3))
+        rel = np.concatenate(rel)
 
         r = np.hypot(rel[:, 0], rel[:, 1])
         az = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))

@@ -61,6 +61,9 @@ VISIBILITY_LEVELS = (0.4, 0.6, 0.8)  # nuScenes visibility bins 0-40, 40-60, 60-
 # path is smooth on 6 ms scales: at 15 m/s and the tightest turns here, linear interpolation between
 # samples is off by well under a millimetre).
 EGO_POSE_SAMPLES_PER_SWEEP = 9
+# The radar sweeps over this many LiDAR sweeps' time are simulated as one batch (numpy's per-call overhead
+# on their tens-element arrays is most of their cost; the batch changes no byte).
+RADAR_BATCH_LIDAR_SWEEPS = 4
 
 # The ego vehicle, a Renault ZOE (nuScenes' car): 4.084 x 1.730 x 1.562 m, wheelbase 2.588 m; the ego
 # frame's origin is the rear axle (nuScenes), so the body spans x -0.657 .. 3.427 m. Boxes: the lower
@@ -267,15 +270,16 @@ class SceneSimulator:
                     rec.visibility = self._visibility(st, s2w[:3, 3], solids)
             else:
                 if i not in radar_ready:
-                    # The radar sweeps up to the next LiDAR sweep in one batch (one channel once: each draws
-                    # from its own channel's stream, in event order), yielded one by one as before.
-                    batch, seen = [], set()
+                    # The radar sweeps of the next RADAR_BATCH_LIDAR_SWEEPS LiDAR sweeps' time in one batch
+                    # (each draws from its own channel's stream, in event order), yielded one by one as before.
+                    batch, lidar_seen = [], 0
                     for j in range(i, len(self.events)):
-                        ch = self.events[j].channel
-                        if ch == LIDAR_CHANNEL or ch in seen:
-                            break
-                        seen.add(ch)
-                        batch.append(j)
+                        if self.events[j].channel == LIDAR_CHANNEL:
+                            lidar_seen += 1
+                            if lidar_seen == RADAR_BATCH_LIDAR_SWEEPS:
+                                break
+                        else:
+                            batch.append(j)
                     poses = [(self.events[j].channel, s2w if j == i else pose_of(j)[1], ego_vs[j], float(ego_ws[j]),
                               float(ego_yaws[j]), self._on_ground(agents.states(times[j]))) for j in batch]
                     radar_ready.update(zip(batch, self._radar_sweeps(poses)))
@@ -287,16 +291,24 @@ class SceneSimulator:
         self._done = True
 
     def _radar_sweeps(self, poses: list[tuple[str, np.ndarray, np.ndarray, float, float, AgentStates]]) -> list[RadarSweep]:
-        """Radar sweeps of distinct channels, (channel, sensor-to-world, ego velocity, yaw rate, yaw, agent states)
-        each, in one batch: the targets of all of them in one pass per kind (each sweep's own random road clutter
-        drawn in order), then `Radar.sweep_batch`. Each sweep is bit for bit the one it would be alone."""
+        """Radar sweeps in time order, (channel, sensor-to-world, ego velocity, yaw rate, yaw, agent states) each,
+        in one batch: the targets of all of them in one pass per kind, then `Radar.sweep_batch`. Each sweep's
+        random numbers come from its channel's stream in the order they did alone, sweep by sweep: its road
+        clutter, then its detection draws (whose count is its number of targets). Each sweep is bit for bit
+        the one it would be alone."""
         agents = self.scenario.agents
         s2ws = [p[1] for p in poses]
         radar_xy = np.stack([s2w[:2, 3] for s2w in s2ws])
         objects, o_view = object_targets_batch(agents, [p[5] for p in poses], radar_xy, FAR_RANGE_M)
         statics, s_view = static_targets_batch(self.world.scatterers, radar_xy, FAR_RANGE_M)
-        clutter = [clutter_targets(s2w, self.rng_radar[p[0]]) for p, s2w in zip(poses, s2ws)]
         ghosts, g_view = ghost_targets_batch(objects, o_view, self.world.reflectors, radar_xy)
+        nv = len(poses)
+        n_fixed = sum(np.bincount(v, minlength=nv) for v in (o_view, s_view, g_view))
+        clutter, draws = [], []
+        for k, (p, s2w) in enumerate(zip(poses, s2ws)):
+            rng = self.rng_radar[p[0]]
+            clutter.append(clutter_targets(s2w, rng))
+            draws.append(Radar.draws(rng, int(n_fixed[k]) + len(clutter[-1])))
         c_view = np.repeat(np.arange(len(poses)), [len(c) for c in clutter])
         # Each sweep's targets as it would concatenate them: objects, static, clutter, ghosts (a stable sort by view).
         view = np.concatenate([o_view, s_view, c_view, g_view])
@@ -306,7 +318,7 @@ class SceneSimulator:
         views = [RadarView(s2w, sensor_velocity(ego_v, ego_w, ego_yaw, self.mount_tf[ch][:2, 3]),
                            Solids.concat([self._static_occluders, _agent_boxes(st)]), self.rng_radar[ch])
                  for ch, s2w, ego_v, ego_w, ego_yaw, st in poses]
-        return self.radar.sweep_batch(views, targets, view[perm], self.spec.weather)
+        return self.radar.sweep_batch(views, targets, view[perm], self.spec.weather, draws)
 
     def _visibility(self, st: AgentStates, origin: np.ndarray, solids: Solids) -> np.ndarray:
         """Fraction of probe points on each agent box that the LiDAR can see (nuScenes visibility is
