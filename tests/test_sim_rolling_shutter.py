@@ -133,29 +133,3 @@ def test_skipping_the_rays_the_body_stops_changes_no_point() -> None:
         b, _, _ = _sweep(lidar, caster, car, np.array([10.0, 0.0]), *args)
         assert np.array_equal(a.points, b.points) and np.array_equal(a.source, b.source)
     assert skipped[0] > 1000 and skipped[1] < skipped[0]
-
-
-def test_the_reused_static_clearance_skips_the_same_body_rays() -> None:
-    """_static_rays lets the caster answer from its last closest-point query when that bound still clears every
-    body ray (issue 25): over an ego driving past a wall, towards a branch over its path, it picks exactly the
-    rays a fresh query picks, and the reuse happens."""
-    from lirafusion.sim.scenes import EGO_BODY_REFLECTANCE, _ego_body_solids
-
-    walls = boxes_mesh(np.array([[ORIGIN[0] + 60.0, ORIGIN[1], 5.0], [ORIGIN[0], ORIGIN[1] + 6.0, 5.0]]),
-                       np.array([[0.5, 40.0, 5.0], [60.0, 0.5, 5.0]]), np.zeros(2), Material.FACADE, 0.35)
-    branch = boxes_mesh(np.array([[ORIGIN[0] + 14.0, ORIGIN[1], 1.3]]), np.array([[0.3, 0.4, 0.05]]), np.zeros(1),
-                        Material.WOOD, 0.3)
-    caster, fresh = MeshCaster(TriMesh.concat([walls, branch])), MeshCaster(TriMesh.concat([walls, branch]))
-    lidar = Lidar()
-    lidar.mount_on(_ego_body_solids(np.zeros(2), 0.0), MOUNT_TF, EGO_BODY_REFLECTANCE)
-    reused, kinds = 0, set()
-    for k in range(40):
-        poses = _column_poses(lidar, ORIGIN + [0.5 * k, 0.0], np.array([10.0, 0.0]))
-        before = caster._last_clearance
-        got, cap = lidar._static_rays(caster, poses)
-        fresh._last_clearance = None
-        ref, cap_ref = lidar._static_rays(fresh, poses)
-        reused += caster._last_clearance is before and before is not None
-        kinds.add(None if ref is None else len(ref))
-        assert (got is None) == (ref is None) and (got is None or np.array_equal(got, ref)) and cap is cap_ref
-    assert reused >= 10 and len(kinds) >= 2  # reuse happened, and the branch held the skip back somewhere

@@ -138,7 +138,6 @@ class Lidar:
         self._tilt: tuple[np.ndarray, np.ndarray, float] | None = None  # Lidar._column_geometry's cache
         self._self_live_t: np.ndarray | None = None  # the body's distance per cast ray (rows from r0), inf: none
         self._self_live = np.zeros(0, np.int64)  # the cast rays the body stops
-        self._self_need: float | None = None  # a static clearance above this skips every body ray (with room)
 
     def mount_on(self, body: Solids, sensor_to_vehicle: np.ndarray, reflectance: float) -> None:
         """Fix the sensor on a vehicle whose body (solids in the vehicle frame) some rays always hit.
@@ -157,10 +156,6 @@ class Lidar:
         live_t = hits.t.reshape(self.grid.n_cols, self.grid.n_rows)[:, self.self_first_row:].reshape(-1)
         self._self_live_t = np.ascontiguousarray(live_t, np.float32)
         self._self_live = np.flatnonzero(np.isfinite(self._self_live_t))
-        # The largest threshold _static_rays compares the clearance with, and a margin far above float32's
-        # rounding of the clearance in that comparison.
-        self._self_need = (float((self._self_live_t[self._self_live] + SELF_CLEAR_MARGIN_M).max()) + SELF_CLEAR_MARGIN_M
-                           if len(self._self_live) else None)
 
     def cast(self, sensor_to_world: np.ndarray, solids: Solids) -> RayHits:
         return cast_grid(sensor_to_world[:3, 3], sensor_to_world[:3, :3], self.grid, self.dirs, solids,
@@ -281,8 +276,7 @@ class Lidar:
         cap = self._self_live_t
         if not len(self._self_live):
             return None, cap
-        # Every body ray skips once the bound exceeds the largest threshold: then an older query's bound will do.
-        clear = caster.static_clearance(column_poses[:, :3, 3], at_least=self._self_need)
+        clear = caster.static_clearance(column_poses[:, :3, 3])
         skip = self._self_live[cap[self._self_live] + SELF_CLEAR_MARGIN_M < clear]
         if not len(skip):
             return None, cap

@@ -32,9 +32,6 @@ GROUND_ITERATIONS = 3
 HEIGHT_BOUND_MARGIN_M = 1e-6
 # Embree's threads: the simulator runs one scene per process (datasets.py), two processes on two cores.
 EMBREE_THREADS = 1
-# What MeshCaster.static_clearance's reuse of its last query leaves for rounding (m): the query point's float32
-# coordinates (~1e-4 m at 1 km) and Embree's float32 distances are off by far less.
-CLEARANCE_SLACK_M = 0.01
 
 
 @dataclass
@@ -69,7 +66,6 @@ class MeshCaster:
         self.threads = int(threads)
         self.ground_height = ground_height
         self._static_scene = _scene(static, self.threads)
-        self._last_clearance: tuple[np.ndarray, float] | None = None  # (query point, distance) of static_clearance
 
     def _cast_one(self, scene, rays: np.ndarray, dirs: np.ndarray, t_best: np.ndarray, tri_best: np.ndarray,
                   cos: np.ndarray, from_static: np.ndarray, is_static: bool, subset: np.ndarray | None = None) -> None:
@@ -91,28 +87,15 @@ class MeshCaster:
         cos[at] = np.abs(np.einsum("ij,ij->i", normals, dirs.take(at, axis=0)))
         from_static[at] = is_static
 
-    def static_clearance(self, points: np.ndarray, at_least: float | None = None) -> float:
+    def static_clearance(self, points: np.ndarray) -> float:
         """A lower bound of the distance from each of `points` (P, 3) to the static mesh: the distance from
-        their centroid (an Embree closest-point query) less their largest distance from it; inf if empty.
-
-        With `at_least`, the last query's distance less how far the centroid has moved since (and
-        CLEARANCE_SLACK_M for float32 rounding) is returned instead when it exceeds `at_least`: a fresh query
-        would give at least as much, so a caller that compares the bound with thresholds up to `at_least`
-        decides exactly as with the fresh query, for one query every few sweeps."""
+        their centroid (an Embree closest-point query) less their largest distance from it; inf if empty."""
         if self._static_scene is None or not len(points):
             return np.inf
         c = np.asarray(points, np.float64).mean(axis=0)
         spread = float(np.sqrt(((points - c) ** 2).sum(axis=1).max()))
-        if at_least is not None and self._last_clearance is not None:
-            c0, d0 = self._last_clearance
-            moved = float(np.sqrt(((c - c0) ** 2).sum()))
-            bound = d0 - moved - spread - CLEARANCE_SLACK_M
-            if bound > at_least:
-                return bound
-        c32 = c[None].astype(np.float32)
-        d = float(self._static_scene.compute_distance(o3d.core.Tensor(c32), nthreads=self.threads).numpy()[0])
-        self._last_clearance = (c32[0].astype(np.float64), d)
-        return d - spread
+        d = self._static_scene.compute_distance(o3d.core.Tensor(c[None].astype(np.float32)), nthreads=self.threads)
+        return float(d.numpy()[0]) - spread
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: TriMesh, max_range: float,
              ground_material=None, dynamic_rays: np.ndarray | None = None, static_rays: np.ndarray | None = None,
