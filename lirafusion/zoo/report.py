@@ -1120,8 +1120,8 @@ PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
         ("shape_wide", "shape_lean64"), None, (CORE_MINUTES,), schedule.PRETRAIN_NAME, curve=True),
     PilotQuestion("k", "K, the fine-tune's epochs", (
         f"full_cs fine-tuned from seed 0's lo pretrain for K epochs, beside the zoo's full_cs seed 0 (K = "
-        f"{schedule.FINETUNE_EPOCHS}, `FINETUNE_EPOCHS`). Δ: pilot − zoo."),
-        ("k2_full_cs", "k4_full_cs"), "full_cs", (), "full_cs"),
+        f"{schedule.FINETUNE_EPOCHS}, `FINETUNE_EPOCHS`, chosen by these runs). Δ: pilot − zoo."),
+        ("k2_full_cs", "k3_full_cs", "k4_full_cs"), "full_cs", (), "full_cs"),
     PilotQuestion("velocity", "the velocity code weight", (
         "full_cs fine-tuned with the box code's velocity weight 1.0, beside the zoo's full_cs seed 0 (the paper's "
         f"{CODE_WEIGHTS[8]:g}). Δ: pilot − zoo."),

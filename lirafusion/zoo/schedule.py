@@ -403,7 +403,9 @@ def recipe_table() -> list[str]:
 # 12: lean64's run for the core-minutes of the first zoo's lite's 8 epochs (1.43x cheaper an epoch side by
 # side); annealed, val NDS 0.399 against 0.388, and its last, decayed epoch added +1.8 NDS (0.381 -> 0.399).
 PRETRAIN_EPOCHS = 12
-FINETUNE_EPOCHS = 3  # K (pilot: k2_full_cs / k4_full_cs against full_cs 0)
+# 4: full_cs fine-tuned 2 / 3 / 4 epochs reached val NDS 0.409 / 0.430 / 0.450 (mAP 0.444 / 0.473 / 0.499),
+# still +2 NDS an epoch at 4, and the list at K = 4 fits the 20 core-hours (`main.py queue --status`).
+FINETUNE_EPOCHS = 4
 PRETRAIN_NAME = "lo-pretrain"
 
 
@@ -534,8 +536,9 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
               "--lite-shape wide --epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1", PRETRAIN_NAME),
     PilotLine("shape_lean64", PRETRAIN_NAME, 0,
               "--lite-shape lean64 --epochs 12 --decay-epochs 11 --paste-epochs 11 --val-every 1", PRETRAIN_NAME),
-    # K: full_cs fine-tuned 2 and 4 epochs, beside the zoo's own K = FINETUNE_EPOCHS run of full_cs seed 0.
+    # K: full_cs fine-tuned 2, 3 and 4 epochs (the 4-epoch run is the zoo's full_cs seed 0: K = 4 won).
     PilotLine("k2_full_cs", "full_cs", 0, "--epochs 2 --decay-epochs 1 --paste-epochs 1", PRETRAIN_NAME),
+    PilotLine("k3_full_cs", "full_cs", 0, "--epochs 3 --decay-epochs 2 --paste-epochs 2", PRETRAIN_NAME),
     PilotLine("k4_full_cs", "full_cs", 0, "--epochs 4 --decay-epochs 3 --paste-epochs 3", PRETRAIN_NAME),
     # The velocity code weight: the paper's 0.2 against 1.0 (velocity is learnable but learned last:
     # benchmarks/velocity_probe.py), full_cs at the zoo's K.
