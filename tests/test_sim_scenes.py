@@ -151,3 +151,18 @@ def test_radar_batches_change_no_sweep(monkeypatch) -> None:
 
     one = radar_sweeps(1)
     assert len(one) > 30 and radar_sweeps(scenes.RADAR_BATCH_LIDAR_SWEEPS) == one and radar_sweeps(9) == one
+
+
+def test_agent_states_at_many_times_have_the_bits_of_each_time_alone() -> None:
+    """AgentSet.states_at evaluates a radar batch's instants in one pass (issue 25): each instant's states are
+    exactly those of states(t), platoons' speed profiles and agents leaving the world included."""
+    rng = np.random.default_rng(4)
+    agents = build_scenario(draw_spec(rng, rain=False), rng).agents
+    ts = np.r_[np.linspace(-0.5, 25.0, 37), 3.0, 3.0]
+    batch = agents.states_at(ts)
+    assert len(agents._profiles) >= 1  # a platoon's speed profile is among them
+    for t, got in zip(ts, batch):
+        ref = agents.states(float(t))
+        for f in ("active", "xy", "yaw", "velocity", "z_base", "wlh", "travelled"):
+            assert getattr(got, f).tobytes() == getattr(ref, f).tobytes(), (t, f)
+    assert not batch[0].active.all() and not batch[-2].active.all()  # some agents have left or not yet come

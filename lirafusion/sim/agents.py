@@ -268,31 +268,38 @@ class AgentSet:
         self._part_mat = a[:, 8].astype(np.int16)
 
     def states(self, t: float) -> AgentStates:
-        n = len(self.agents)
-        xy = self._fixed[:, :2].copy()
-        yaw = self._fixed[:, 2].copy()
-        vel = np.zeros((n, 2))
-        active = np.ones(n, bool)
-        travelled = self._speed * t
-        speed = self._speed.copy()
+        return self.states_at(np.array([t], np.float64))[0]
+
+    def states_at(self, ts: np.ndarray) -> list[AgentStates]:
+        """`states` at each of the times ts (M,) in one pass: every quantity is elementwise over (time, agent)
+        (np.interp included), so each time's states have the bits `states` gives alone."""
+        ts = np.asarray(ts, np.float64)
+        m, n = len(ts), len(self.agents)
+        xy = np.repeat(self._fixed[None, :, :2], m, axis=0)
+        yaw = np.repeat(self._fixed[None, :, 2], m, axis=0)
+        vel = np.zeros((m, n, 2))
+        active = np.ones((m, n), bool)
+        travelled = self._speed[None] * ts[:, None]
+        speed = np.repeat(self._speed[None], m, axis=0)
         for k, prof in enumerate(self._profiles):
             sel = self._prof_of == k
-            s_k, v_k = prof.at(t)
-            travelled[sel], speed[sel] = float(s_k), float(v_k)
+            s_k, v_k = prof.at(ts)
+            travelled[:, sel], speed[:, sel] = s_k[:, None], v_k[:, None]
         idx = self._on_path
         if len(idx):
-            s = self._s0[idx] + travelled[idx]
+            s = self._s0[idx] + travelled[:, idx]
             inside = (s >= 0.0) & (s <= self._path_len)
             q = np.clip(s, 0.0, self._path_len) + self._path_k * _BANK_STRIDE
             head = np.interp(q, self._bank_s, self._bank_h)
-            xy[idx, 0] = np.interp(q, self._bank_s, self._bank_x)
-            xy[idx, 1] = np.interp(q, self._bank_s, self._bank_y)
-            yaw[idx] = head
-            v = np.where(inside, speed[idx], 0.0)
-            vel[idx, 0] = v * np.cos(head)
-            vel[idx, 1] = v * np.sin(head)
-            active[idx] = inside | ~self._leave[idx]
-        return AgentStates(active, xy, yaw, vel, self.z_base.copy(), self.wlh.copy(), travelled)
+            xy[:, idx, 0] = np.interp(q, self._bank_s, self._bank_x)
+            xy[:, idx, 1] = np.interp(q, self._bank_s, self._bank_y)
+            yaw[:, idx] = head
+            v = np.where(inside, speed[:, idx], 0.0)
+            vel[:, idx, 0] = v * np.cos(head)
+            vel[:, idx, 1] = v * np.sin(head)
+            active[:, idx] = inside | ~self._leave[idx]
+        return [AgentStates(active[i], xy[i], yaw[i], vel[i], self.z_base.copy(), self.wlh.copy(), travelled[i])
+                for i in range(m)]
 
     def solids(self, st: AgentStates) -> Solids:
         """The agents' parts as world solids (inactive agents left out)."""

@@ -205,11 +205,24 @@ class SceneSimulator:
     def _on_ground(self, st: AgentStates) -> AgentStates:
         """Agents on the carriageway (z_base 0) stand on its crown; those on sidewalks are at kerb height
         already."""
-        road = st.z_base < 0.5 * KERB_HEIGHT_M
-        if road.any() and self.world.ground_height is not None:
-            st.z_base = st.z_base.copy()
-            st.z_base[road] += self._ground_z(st.xy[road])
-        return st
+        return self._on_ground_all([st])[0]
+
+    def _on_ground_all(self, states: list[AgentStates]) -> list[AgentStates]:
+        """`_on_ground` of several instants, the ground's height looked up once (elementwise: the same bits)."""
+        if self.world.ground_height is None:
+            return states
+        roads = [st.z_base < 0.5 * KERB_HEIGHT_M for st in states]
+        if not any(r.any() for r in roads):
+            return states
+        z = self._ground_z(np.concatenate([st.xy[r] for st, r in zip(states, roads)]))
+        at = 0
+        for st, r in zip(states, roads):
+            k = int(np.count_nonzero(r))
+            if k:
+                st.z_base = st.z_base.copy()
+                st.z_base[r] += z[at:at + k]
+                at += k
+        return states
 
     def _column_poses(self, t: float) -> np.ndarray:
         """(n_cols, 4, 4) LIDAR_TOP-to-world at each column's firing time of the sweep ending at t."""
@@ -252,9 +265,10 @@ class SceneSimulator:
             return Pose([ego_xy[0], ego_xy[1], ego_z], yaw_to_quaternion(ego_yaw)), ego_tf @ self.mount_tf[self.events[i].channel]
 
         radar_ready: dict[int, RadarSweep] = {}
+        posed: dict[int, tuple[Pose, np.ndarray]] = {}  # the radar batch's poses, kept for their sweeps
         for i, ev in enumerate(self.events):
             t = times[i]
-            pose, s2w = pose_of(i)
+            pose, s2w = posed.pop(i) if i in posed else pose_of(i)
             if ev.channel == LIDAR_CHANNEL:
                 ego_xy = ego_xys[i]
                 st = self._on_ground(agents.states(t))
@@ -280,8 +294,10 @@ class SceneSimulator:
                                 break
                         else:
                             batch.append(j)
-                    poses = [(self.events[j].channel, s2w if j == i else pose_of(j)[1], ego_vs[j], float(ego_ws[j]),
-                              float(ego_yaws[j]), self._on_ground(agents.states(times[j]))) for j in batch]
+                    posed.update((j, pose_of(j)) for j in batch[1:])
+                    states = self._on_ground_all(agents.states_at(np.array([times[j] for j in batch])))
+                    poses = [(self.events[j].channel, s2w if j == i else posed[j][1], ego_vs[j], float(ego_ws[j]),
+                              float(ego_yaws[j]), st_j) for j, st_j in zip(batch, states)]
                     radar_ready.update(zip(batch, self._radar_sweeps(poses)))
                 pts = radar_ready.pop(i).points
                 if ev.keyframe is not None:
