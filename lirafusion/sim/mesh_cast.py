@@ -125,10 +125,10 @@ class MeshCaster:
         for mesh, sel in ((self.static, np.flatnonzero(hit & from_static)), (dynamic, np.flatnonzero(hit & ~from_static))):
             if not len(sel):
                 continue
-            k = tri[sel]
-            material[sel] = mesh.material[k]
-            refl[sel] = mesh.reflectance[k]
-            owner[sel] = mesh.owner[k]
+            k = tri.take(sel)  # take: the same values as fancy indexing, faster on these 1-D gathers
+            material[sel] = mesh.material.take(k)
+            refl[sel] = mesh.reflectance.take(k)
+            owner[sel] = mesh.owner.take(k)
 
         # Ground plane: nearer than any triangle and within range. Masks become index arrays once (boolean
         # indexing over every ray costs several times more, for the same elements).
