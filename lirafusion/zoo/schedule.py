@@ -50,21 +50,14 @@ class HeadRate:
 # TransHead at the paper's 2e-4. 200 warm-up steps (of 280 an epoch) from lr / 3.
 HEAD_RATE = {CENTER: HeadRate(0.0005, 200), TRANS: HeadRate(0.0002, 200)}
 HEAD_LR = {head: rate.flags() for head, rate in HEAD_RATE.items()}
-# "No decay / paste every epoch" while the study runs (epochs far past any run's length).
-OPEN_ENDED = 1000
 
 
-def zoo_schedule(head: HeadKind = CENTER, body_epochs: int | None = None, seed: int = 0) -> str:
-    """The `main.py train` flags of a zoo run of `head` and `seed` whose constant-lr part is `body_epochs`
-    long; None: the study's open-ended form (no decay, GT paste throughout, length set by --epochs)."""
-    common = f"--schedule step {HEAD_LR[head]}"
-    if body_epochs is None:
-        return f"{common} --decay-epochs {OPEN_ENDED} --paste-epochs {OPEN_ENDED} --val-every 1 --seed {seed}"
-    # Validated after the last epoch only: a validation costs 15-25 % of an epoch here, and only the
-    # study needs the curve.
+def zoo_schedule(head: HeadKind, body_epochs: int, seed: int = 0) -> str:
+    """The `main.py train` flags of a zoo run of `head` and `seed`: `body_epochs` at the constant lr, then
+    FINAL_EPOCHS decayed. Validated after the last epoch only: a validation costs 15-25 % of an epoch here."""
     total = body_epochs + FINAL_EPOCHS
-    return (f"{common} --epochs {total} --decay-epochs {body_epochs} --paste-epochs {body_epochs} "
-            f"--val-every {total} --seed {seed}")
+    return (f"--schedule step {HEAD_LR[head]} --epochs {total} --decay-epochs {body_epochs} "
+            f"--paste-epochs {body_epochs} --val-every {total} --seed {seed}")
 
 
 def run_name(variant: Variant, seed: int = 0) -> str:
