@@ -99,11 +99,9 @@ def publish_command(variant: Variant, seed: int = 0) -> str:
             f"'{variant.name}', seed={seed})\"")
 
 
-def zoo_train_config(head: HeadKind = CENTER, body_epochs: int | None = None, seed: int = 0) -> TrainConfig:
-    """The TrainConfig `main.py train` makes of `zoo_schedule(head, body_epochs, seed)` at `lite` once the
-    study has picked `body_epochs` (tests/test_recipes.py parses the flags and compares)."""
-    if body_epochs is None:
-        raise ValueError("the open-ended study schedule has no fixed length; pass body_epochs")
+def zoo_train_config(head: HeadKind = CENTER, body_epochs: int = 1, seed: int = 0) -> TrainConfig:
+    """The TrainConfig `main.py train` makes of `zoo_schedule(head, body_epochs, seed)` at `lite`
+    (tests/test_recipes.py parses the flags and compares)."""
     rate, total = HEAD_RATE[head], body_epochs + FINAL_EPOCHS
     return TrainConfig(epochs=total, lr=rate.lr, schedule=LrSchedule.STEP,
                        step=StepSchedule(rate.warmup_iters, 1.0 / 3.0, (body_epochs,)), paste_epochs=body_epochs,
