@@ -178,6 +178,11 @@ def _norm2(v: np.ndarray) -> np.ndarray:
     return np.sqrt(x * x + y * y)
 
 
+def _bounds(group: np.ndarray, n_groups: int) -> np.ndarray:
+    """(n_groups + 1,) start of each group in an array sorted by group index."""
+    return np.searchsorted(group, np.arange(n_groups + 1), side="left")
+
+
 def rms_index(sigma: np.ndarray) -> np.ndarray:
     """ARS 408 rms signal index of a standard deviation."""
     i = np.round(RMS_TABLE_STEPS * np.log(np.maximum(sigma, 1e-9) / RMS_TABLE_MIN) / np.log(RMS_TABLE_RATIO))
@@ -449,11 +454,6 @@ class RadarView:
     sensor_velocity_world: np.ndarray  # (2,)
     occluders: Solids
     rng: np.random.Generator
-
-
-def _bounds(group: np.ndarray, n_groups: int) -> np.ndarray:
-    """(n_groups + 1,) start of each group in an array sorted by group index."""
-    return np.searchsorted(group, np.arange(n_groups + 1), side="left")
 
 
 class Radar:
