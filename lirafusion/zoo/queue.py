@@ -722,12 +722,14 @@ class Queue:
 
     def _figure(self, variant: variants.Variant) -> costs.StepCost | None:
         """The variant's measured cost per step (`costs.StepCost`): its own runs' logs, this machine's first,
-        then the committed ones; else the nearest measured variant's (same head and radar, then same head)."""
+        then the committed ones; else the nearest measured variant's (same head, radar and middle fusion, whose
+        second radar backbone and gates cost most, then fewer of these alike)."""
         if variant not in self._figures:
             own = self._own_figure(variant)
             if own is None:
                 ranked = sorted((v for v in variants.KNOWN_VARIANTS if v != variant),
-                                key=lambda v: (v.head is not variant.head, v.fusion.uses_radar != variant.fusion.uses_radar))
+                                key=lambda v: (v.head is not variant.head, v.fusion.uses_radar != variant.fusion.uses_radar,
+                                               v.fusion.middle_fusion != variant.fusion.middle_fusion))
                 for v in ranked:
                     other = self._own_figure(v)
                     if other is not None:
