@@ -142,7 +142,11 @@ def read_pauses(path: Path) -> list[tuple[float, float]]:
 def measure_log(path: Path, pauses: list[tuple[float, float]] = ()) -> MeasuredLog:
     """The epochs a training log records, with their wall times less `pauses`. Raises DataFileError naming the
     file when it cannot be read; lines it does not know are ignored."""
-    text = read_text(path, "training log", LOG_CAP)
+    return measure_text(path, read_text(path, "training log", LOG_CAP), pauses)
+
+
+def measure_text(path: Path, text: str, pauses: list[tuple[float, float]] = ()) -> MeasuredLog:
+    """`measure_log` of a log's text already read (e.g. decompressed), named `path`."""
     epochs: list[LoggedEpoch] = []
     threads, steps, device = 1, 0, "?"
     val_start: tuple[int, float] | None = None  # (epoch, time) its validation began

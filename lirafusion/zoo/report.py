@@ -43,7 +43,6 @@ import math
 import platform
 import shlex
 import statistics
-import tempfile
 import zlib
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -1296,12 +1295,7 @@ def read_training_log(folder: Path, locks: Path | None, name: str) -> costs.Meas
                                     f"{costs.LOG_CAP.why}")
     if not unzip.eof:
         raise DataFileError(packed, "a truncated gzip stream")
-    decode_text(packed, text, "gzipped training log")
-    # costs.measure_log reads a file: the log's text goes through a temporary one.
-    with tempfile.TemporaryDirectory() as tmp:
-        atomic_write_bytes(Path(tmp) / RUN_LOG, text)
-        measured = costs.measure_log(Path(tmp) / RUN_LOG, pauses)
-    return costs.MeasuredLog(packed, measured.epochs)
+    return costs.measure_text(packed, decode_text(packed, text, "gzipped training log"), pauses)
 
 
 def _pilot_record(line: schedule.PilotLine, pilot_dir: Path, columns: tuple[PilotColumn, ...],
