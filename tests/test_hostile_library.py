@@ -243,9 +243,10 @@ def test_item6_publish_refuses_a_checkpoint_whose_validation_is_not_the_last(tmp
     from lirafusion.zoo import store
 
     run = tmp_path / "run"
-    shutil.copytree(ZOO_DIR / "lo", run)  # its checkpoint ends with epoch 3's validation
-    write_history(run / "metrics.json", [_result(3), _result(4)])
-    with pytest.raises(ValueError, match=r"validation \(epoch 3\) is not the run's last \(4"):
+    shutil.copytree(ZOO_DIR / "lo", run)
+    last = _checkpoint_val_epoch(run)  # the validation the committed checkpoint ends with
+    write_history(run / "metrics.json", [_result(last), _result(last + 1)])
+    with pytest.raises(ValueError, match=rf"validation \(epoch {last}\) is not the run's last \({last + 1}"):
         store.publish(run, "lo", zoo=tmp_path / "zoo")
     assert not (tmp_path / "zoo").exists()
 
@@ -262,6 +263,11 @@ def crash_after_temp(monkeypatch):
         raise OSError("crash before replace")
 
     monkeypatch.setattr(lirafusion.files.os, "replace", crash)
+
+
+def _checkpoint_val_epoch(run: Path) -> int:
+    """The epoch of the validation a run's checkpoint records (the zoo's models differ in length)."""
+    return json.loads((run / "model.json").read_text())["extra"]["val"]["epoch"]
 
 
 def _result(epoch: int) -> ValidationResult:
@@ -315,10 +321,11 @@ def test_item7_zoo_publish_copies_atomically(tmp_path, request):
 
     run = tmp_path / "run"
     shutil.copytree(ZOO_DIR / "lo", run)
-    write_history(run / "metrics.json", [_result(3)])
+    last = _checkpoint_val_epoch(run)
+    write_history(run / "metrics.json", [_result(last)])
     out = store.publish(run, "lo", zoo=tmp_path / "zoo")
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    write_history(run / "metrics.json", [_result(2), _result(3)])
+    write_history(run / "metrics.json", [_result(last - 1), _result(last)])
     request.getfixturevalue("crash_after_temp")
     with pytest.raises(OSError, match="crash before replace"):
         store.publish(run, "lo", zoo=tmp_path / "zoo")
