@@ -40,6 +40,7 @@ import io
 import json
 import logging
 import math
+import os
 import platform
 import shlex
 import statistics
@@ -385,6 +386,7 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
                     entry["latency_ms"] = latency_ms(model, cfg, frames, tokens)
                     apply_precision(model, "bf16")
                     entry["latency_ms_bf16"] = latency_ms(model, cfg, frames, tokens)
+                    entry["latency_load"] = round(os.getloadavg()[0], 2)  # beside the figures: a busy machine inflates them
                 finally:
                     torch.set_num_threads(eval_threads)
         if "0" not in seeds:
@@ -591,8 +593,9 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
               ""]
     stages = sorted({k for e in variants.values() for k in e["latency_ms"] if k != "total"})
     rows = [[name, _f(e["latency_ms"].get("total"), 1), _f(e.get("latency_ms_bf16", {}).get("total"), 1),
-             *(_f(e["latency_ms"].get(s), 1) for s in stages)] for name, e in variants.items()]
-    lines += [_table(["variant", "fp32", "bf16", *stages], rows), "",
+             *(_f(e["latency_ms"].get(s), 1) for s in stages), _f(e.get("latency_load"), 2)]
+            for name, e in variants.items()]
+    lines += [_table(["variant", "fp32", "bf16", *stages, "load (1 min)"], rows), "",
               "## Reproduction: recomputed vs committed validation metrics", "",
               ("The largest absolute difference over mAP, NDS, every per-class AP and TP error between this "
                "report's radar-on numbers and the checkpoint's `val_metrics.json` (written at the end of training; "
