@@ -204,6 +204,20 @@ def test_shape_pilots_against_each_other_with_curve_and_core_seconds(tmp_path):
     assert "`shape_wide` trained 2 epochs (10.2): NDS 20.00 against `shape_lean64`'s 33.00 at its end (-13.00)." in text
 
 
+def test_transhead_k_pilot_beside_the_zoo_trans_lo_with_its_curve(tmp_path):
+    zoo, pd = tmp_path / "zoo", tmp_path / "pilot"
+    zoo_run(zoo, "trans_lo", epoch=4, nds=0.27, m=0.24)
+    pilot_run(pd, "k8_trans_lo", epoch=8, nds=0.33, m=0.30, history=[0.1, 0.15, 0.2, 0.24, 0.27, 0.29, 0.30, 0.33],
+              log=_log([150.0] * 8))
+    p = pilot_results(zoo, pd)
+    k8 = pilot(p, "k_trans", "k8_trans_lo")
+    assert k8["epochs"] == 8 and k8["delta"]["nds"] == pytest.approx(0.06) and k8["delta"]["map"] == pytest.approx(0.06)
+    assert [pt["nds"] for pt in k8["curve"]] == [0.1, 0.15, 0.2, 0.24, 0.27, 0.29, 0.30, 0.33]
+    text = "\n".join(render_pilot(p))
+    assert "### K for the TransHead" in text and "| `trans_lo` (zoo, seed 0) | 4 | 27.00 | 24.00 |" in text
+    assert "| `k8_trans_lo` (pilot, 1 seed) | 8 | 33.00 (+6.00) | 30.00 (+6.00) |" in text
+
+
 def test_scratch_beside_fine_tuned_and_lo(tmp_path):
     zoo, pd = tmp_path / "zoo", tmp_path / "pilot"
     zoo_run(zoo, "full_cs", nds=0.42, m=0.33)

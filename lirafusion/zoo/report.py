@@ -1132,6 +1132,11 @@ PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
         "full_cs fine-tuned on CBGS's resampled frame list, cut to a plain epoch's frames, beside the zoo's "
         "full_cs seed 0 (no CBGS). AP of the rare classes. Δ: pilot − zoo."),
         ("cbgs_full_cs",), "full_cs", RARE_AP, "full_cs"),
+    PilotQuestion("k_trans", "K for the TransHead", (
+        "trans_lo fine-tuned 8 epochs from seed 0's lo pretrain, beside the zoo's trans_lo seed 0 (K = "
+        f"{schedule.FINETUNE_EPOCHS}): the TransHead's head starts new rather than from lo's, so the CenterHead's "
+        "K need not fit it. Δ: pilot − zoo."),
+        ("k8_trans_lo",), "trans_lo", (), "trans_lo", curve=True),
 )
 SCRATCH_PILOT = "scratch_full_cs"
 SCRATCH_COLUMNS = PILOT_COLUMNS[:2]  # NDS, mAP

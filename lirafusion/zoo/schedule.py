@@ -538,6 +538,10 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
     PilotLine("vel1_full_cs", "full_cs", 0, "--velocity-weight 1.0", "full_cs"),
     # CBGS at a plain epoch's cost: each epoch the first 1120 (bench's training frames) of the resampled list.
     PilotLine("cbgs_full_cs", "full_cs", 0, "--class-balanced --epoch-frames 1120", "full_cs"),
+    # K for the TransHead: its head (queries, decoder) starts new, not from lo's, and trans_lo's 4-epoch loss
+    # still fell 8 % in its last epoch (val NDS 0.272 against CenterHead lo's 0.427): 8 epochs, validated each.
+    PilotLine("k8_trans_lo", "trans_lo", 0, "--epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1",
+              "trans_full_cs"),
     # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
     # beside its fine-tuned twin in assets/RESULTS.md; after seed 0's last run.
     PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
