@@ -2,6 +2,7 @@
 
     python benchmarks/velocity_errors.py --checkpoint assets/zoo/full_cs [--cache /tmp/vel_full_cs.npz]
                                          [--dataroot DIR --version V] [--max-frames N] [--json OUT]
+                                         [--doppler] [--zero-dt | --zero-radar-velocity | --shuffle-lidar]
 
 Predicts every val keyframe once (the predictions are kept in `--cache`, an .npz, and read back on a
 second run), builds the evaluation's own filtered set (`build_eval_set`) and its matching at the TP
@@ -16,7 +17,13 @@ threshold (2 m), and prints, over those true positives (the pairs AVE averages o
 - counterfactual AVEs, recomputed by the evaluation itself (`compute_metrics`) with the matched
   predictions' velocities replaced: zero everywhere; GT on still objects and 0 on moving ones; GT on
   still objects only; GT on moving ones only; the GT speed along the predicted direction; the predicted
-  speed along the GT direction. The per-pair work is `lirafusion/eval/velocity_errors.py`.
+  speed along the GT direction;
+- heading errors of the same pairs (flips against small errors, moving against still, by range) and how
+  often the predicted velocity lies along the predicted heading;
+- with `--doppler`, the evaluation re-run with each box's velocity read from the radar's Doppler alone
+  (`doppler_velocity`, a diagnostic of what the radar holds, not the model);
+- input ablations at test: `--zero-dt` (LiDAR time), `--zero-radar-velocity`, `--shuffle-lidar`.
+The per-pair work is `lirafusion/eval/velocity_errors.py`; docs/design.md §1 (the head's velocity code).
 """
 
 from __future__ import annotations
@@ -78,10 +85,10 @@ class _Altered:
         return f
 
 
-def _save(path: Path, tokens: list[str], preds) -> None:
+def _save(path: Path, tokens: list[str], preds, inputs: str) -> None:
     arr = [preds[t].as_array() for t in tokens]
     np.savez_compressed(
-        path, tokens=np.array(tokens), counts=np.array([len(a) for a in arr]),
+        path, tokens=np.array(tokens), inputs=np.array(inputs), counts=np.array([len(a) for a in arr]),
         boxes=np.concatenate(arr) if arr else np.zeros((0, 9)),
         labels=np.concatenate([preds[t].labels for t in tokens]),
         scores=np.concatenate([preds[t].scores for t in tokens]),
@@ -93,10 +100,11 @@ def _load(path: Path):
 
     z = np.load(path, allow_pickle=False)
     tokens = [str(t) for t in z["tokens"]]
+    inputs = str(z["inputs"]) if "inputs" in z else "as loaded"
     bounds = np.concatenate([[0], np.cumsum(z["counts"])])
     preds = {t: Boxes.from_array(z["boxes"][a:b], z["labels"][a:b], z["scores"][a:b])
              for t, a, b in zip(tokens, bounds[:-1], bounds[1:])}
-    return tokens, preds
+    return tokens, preds, inputs
 
 
 def _light_frames(frames, tokens):
@@ -352,10 +360,14 @@ def main(argv: list[str] | None = None) -> int:
     dataroot, version = resolve_dataset(args.dataroot, args.version, "bench")
     frames = NuScenesFrames.for_inputs(dataroot, version, config.input)
     tokens = frames.sample_tokens(frames.split_scene_names(eval_split_for(version)))[: args.max_frames]
+    inputs = ", ".join(n for n, on in (("shuffled LiDAR", args.shuffle_lidar), ("dt = 0", args.zero_dt),
+                                         ("radar velocity = 0", args.zero_radar_velocity)) if on) or "as loaded"
     if args.cache is not None and args.cache.exists():
-        cached, preds = _load(args.cache)
+        cached, preds, cached_inputs = _load(args.cache)
         if cached != tokens:
             sys.exit(f"--cache {args.cache}: holds {len(cached)} other keyframes than the {len(tokens)} asked for")
+        if cached_inputs != inputs:
+            sys.exit(f"--cache {args.cache}: predicted from inputs '{cached_inputs}', not '{inputs}' as asked")
         light = _light_frames(frames, tokens)
         log.info("read %d keyframes' predictions from %s", len(tokens), args.cache)
     else:
@@ -364,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         source = _Altered(frames, args.shuffle_lidar, args.zero_dt, args.zero_radar_velocity) if altered else frames
         light, preds = _predict(args, model, config, source, tokens)
         if args.cache is not None:
-            _save(args.cache, tokens, preds)
+            _save(args.cache, tokens, preds, inputs)
     det = DetectionConfig.for_classes(config.classes)
     es = build_eval_set(light, preds, det)
     out = report(es, det, _ego_velocity(frames.nusc, light))
