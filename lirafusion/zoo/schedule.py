@@ -435,16 +435,16 @@ class ProtocolRun:
 
 
 # The fine-tunes' order (issue 23 §3): seed 0 of the six CenterHead variants the app toggles, the TransHead
-# pair, the three baselines, full_cs with radar dropout (the report's sensor-failure rows; its first-zoo
-# checkpoint was trained on simulator v1), seeds 1 and 2 of the six, seed 1 of the TransHead pair. Seed 0's
+# pair, the three baselines, seeds 1 and 2 of the six, seed 1 of the TransHead pair, then full_cs with radar
+# dropout (the report's sensor-failure rows; its first-zoo checkpoint was trained on simulator v1). Seed 0's
 # full_cs comes first: the K pilot's runs (PILOT_RUNS) are read against it, before the other five train with that K.
 _SIX = ("lo", "early", "middle_cs", "middle_cc", "full_cs", "full_cc")
 _TRANS_PAIR = ("trans_lo", "trans_full_cs")
 PROTOCOL_ORDER: tuple[tuple[str, int], ...] = (
     ("full_cs", 0), *((v, 0) for v in _SIX if v != "full_cs"), *((v, 0) for v in _TRANS_PAIR), ("futr3d_lr", 0),
     ("ezfusion_lr", 0),
-    ("centerpoint_7", 0), ("full_cs_radar_dropout", 0), *((v, s) for s in (1, 2) for v in _SIX),
-    *((v, 1) for v in _TRANS_PAIR),
+    ("centerpoint_7", 0), *((v, s) for s in (1, 2) for v in _SIX), *((v, 1) for v in _TRANS_PAIR),
+    ("full_cs_radar_dropout", 0),
 )
 # FUTR3D-LR reads radar through the TransHead's queries: it starts from trans_lo (issue 23 §2), not from lo.
 FINETUNE_SOURCE = {"futr3d_lr": "trans_lo"}
@@ -543,10 +543,10 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
     PilotLine("k8_trans_lo", "trans_lo", 0, "--epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1",
               "trans_full_cs"),
     # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
-    # beside its fine-tuned twin in assets/RESULTS.md; after seed 0's last run.
+    # beside its fine-tuned twin in assets/RESULTS.md; last, after the seeds the must-show needs.
     PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
               f"--fusion full --epochs {_SCRATCH_EPOCHS} --decay-epochs {_SCRATCH_EPOCHS - 1} "
-              f"--paste-epochs {_SCRATCH_EPOCHS - 1}", "centerpoint_7"),
+              f"--paste-epochs {_SCRATCH_EPOCHS - 1}", "full_cs_radar_dropout"),
 )
 
 
