@@ -4,6 +4,7 @@
                           [--poses poses.json] [--calibration CHANNEL=calib.json ...]
                           [--checkpoint CKPT] [--out FILE.json]
     python main.py detect --sample TOKEN [--dataroot DIR [--version V]] [--checkpoint CKPT] [--out FILE.json]
+    (either with [--radar-velocity doppler])
 
 Sweeps. Give a model the sweeps it was trained with (`config.input`: `lite` uses 5 LiDAR sweeps, the
 first zoo's checkpoints 2, and 4 per radar sensor, keyframe included; fewer give one warning and lower accuracy):
@@ -26,6 +27,12 @@ A sample. --sample TOKEN loads one sample of a nuScenes folder exactly as valida
 --dataroot: the simulator's demo data, generated on first use).
 
 Without --checkpoint the best zoo variant for the inputs is used (lirafusion/model/detect.py).
+
+Velocity. --radar-velocity doppler (off by default; not in the paper) replaces each box's velocity by the
+radar's Doppler read-out and turns its heading where the radar says it moves backwards; each box written
+then has "velocity_source" ("radar_doppler" or "model") and "heading_turned_by_radar" (docs/design.md §3).
+It reads the radar returns, so it needs --radar files (or --sample); with a LiDAR-only checkpoint the
+result is a LiDAR + radar system.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ from lirafusion.zoo.store import ZOO_DIR, default_checkpoint
 log = logging.getLogger(__name__)
 
 SAMPLE_DATASET = "demo"
+RADAR_VELOCITY_CHOICES = ("model", "doppler")
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -73,6 +81,10 @@ def register(subparsers, common: argparse.ArgumentParser) -> argparse.ArgumentPa
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                    help="dense-part arithmetic; auto = bf16 where the CPU/GPU has native bf16, else fp32")
+    # The values of lirafusion.model.radar_velocity.RadarVelocity (not imported here: `--help` stays fast).
+    p.add_argument("--radar-velocity", choices=RADAR_VELOCITY_CHOICES, default="model",
+                   help="each box's velocity from the model (default) or from the radar's Doppler read-out, a "
+                        "post-process not in the paper that needs radar returns (docs/design.md §3)")
     p.set_defaults(func=run)
     return p
 
@@ -130,6 +142,9 @@ def _run(args: argparse.Namespace) -> int:
     else:
         if args.dataroot is not None or args.version is not None:
             raise UsageError("--dataroot/--version go with --sample; --lidar reads your own files")
+        if args.radar_velocity == "doppler" and not args.radar:
+            raise UsageError("--radar-velocity doppler reads the radar returns: give --radar CHANNEL=FILE sweeps "
+                             "(or use --sample)")
         poses = read_poses(args.poses) if args.poses is not None else None
         lidar = order_sweeps(expand_files(args.lidar, LIDAR_SUFFIX, "LiDAR"), poses, "LiDAR")
         radar = {ch: order_sweeps(files, poses, ch) for ch, files in radar_files(args.radar).items()}
@@ -144,8 +159,10 @@ def _run(args: argparse.Namespace) -> int:
 
     from lirafusion.model.checkpoint import load_checkpoint
     from lirafusion.model.detect import (
-        assemble_files, boxes_to_json, detect_inputs, fewer_sweeps_warning, format_table, sample_inputs,
+        assemble_files, boxes_to_json, detect_inputs, fewer_sweeps_warning, format_table, radar_velocity_boxes,
+        sample_inputs,
     )
+    from lirafusion.model.radar_velocity import RadarVelocity
     from lirafusion.model.detector import apply_precision
 
     model, config = load_checkpoint(ckpt, map_location=args.device)
@@ -157,13 +174,21 @@ def _run(args: argparse.Namespace) -> int:
         inputs = sample_inputs(dataroot, version, args.sample, config.input, nusc)
     else:
         inputs = assemble_files(lidar, radar, config.input, poses, calibrations)
-        if radar and not config.fusion.mode.uses_radar:
+        if radar and not config.fusion.mode.uses_radar and args.radar_velocity != "doppler":
             log.warning("checkpoint %s is LiDAR-only (fusion %s): the radar files are not used", ckpt, config.fusion.mode.value)
     shortfall = fewer_sweeps_warning(config.input, inputs, config.fusion.mode.uses_radar)
     if shortfall:
         log.warning("checkpoint %s: %s", ckpt, shortfall)
     det = detect_inputs(model, config, inputs, with_radar, args.device)
-    rows = boxes_to_json(det.boxes)
+    boxes, readout = radar_velocity_boxes(det.boxes, inputs, RadarVelocity(args.radar_velocity))
+    if readout is not None:
+        lo = "" if config.fusion.mode.uses_radar else (
+            f"; the model is LiDAR-only (fusion {config.fusion.mode.value}), with the read-out a LiDAR + radar system")
+        log.info("radar Doppler velocity read-out applied (post-process, not in the paper): %s%s",
+                 readout.count().describe(), lo)
+        if not len(inputs.radar):
+            log.warning("--radar-velocity doppler: the frame has no radar returns; every box keeps the model's velocity")
+    rows = boxes_to_json(boxes, readout)
     sys.stdout.write(format_table(rows) + "\n")
     log.info("%d boxes in %.0f ms (%s)", len(rows), det.timings.total, ", ".join(f"{k} {v:.0f}" for k, v in det.timings))
     if args.out is not None:

@@ -4,7 +4,7 @@ evaluation split.
     main.py eval --results results_nusc.json --dataroot data/nuscenes [--version v1.0-mini]
                  [--official] [--breakdowns] [--output metrics.json]
     main.py eval --checkpoint assets/zoo/full_cs [--dataroot DIR --version V] [--radar off]
-                 [--official] [--breakdowns] [--output metrics.json]
+                 [--radar-velocity doppler] [--official] [--breakdowns] [--output metrics.json]
 
 Our vectorized metrics run on the GT the devkit's own loader returns; `--official` also runs the
 devkit's DetectionEval and reports the largest difference; `--breakdowns` adds the distance-band
@@ -12,6 +12,12 @@ and weather tables. With `--checkpoint` the detector runs over the split first (
 as training's validation), is scored over the classes it predicts (a 7-class model over its 7; the
 devkit, with `--official`, always scores all 10, and both are reported) and, when the checkpoint
 folder holds `val_metrics.json`, the largest difference to those committed metrics is printed.
+
+`--radar-velocity doppler` (off by default; not in the paper) replaces each detected box's velocity by the
+radar's Doppler read-out before scoring, and turns its heading where the radar says it moves backwards
+(`lirafusion/model/radar_velocity.py`, docs/design.md §3 "Radar Doppler velocity read-out"). It reads the
+radar, not the model: a LiDAR-only checkpoint with it is a LiDAR + radar system ("lo + radar read-out").
+The metrics are then not compared with the committed ones, which are the model's own.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ log = logging.getLogger(__name__)
 
 EXIT_EVAL_FAILED = 1
 CHECKPOINT_DATASET = "bench"
+RADAR_VELOCITY_CHOICES = ("model", "doppler")
 
 
 def register(subparsers, common: argparse.ArgumentParser) -> None:
@@ -40,6 +47,11 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     src.add_argument("--checkpoint", type=Path, help="a checkpoint (stem, .safetensors, or a zoo folder) to run first")
     add_dataset_args(p, f"{CHECKPOINT_DATASET} (with --checkpoint; --results needs --dataroot)")
     p.add_argument("--radar", choices=("on", "off"), default="on", help="with --checkpoint: feed the model radar or not")
+    # The values of lirafusion.model.radar_velocity.RadarVelocity (not imported here: `--help` stays fast).
+    p.add_argument("--radar-velocity", choices=RADAR_VELOCITY_CHOICES, default="model",
+                   help="with --checkpoint: each box's velocity from the model (default, the paper's) or from the "
+                        "radar's Doppler read-out, a post-process not in the paper that also turns headings the radar "
+                        "says point backwards (docs/design.md §3)")
     p.add_argument("--batch-size", type=BATCH_SIZE, default=None,
                    help="with --checkpoint: frames per forward (default: the batch size validation uses)")
     p.add_argument("--threads", type=THREADS, default=None,
@@ -57,6 +69,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_radar_velocity(args)  # flags first: no file is read for a combination that cannot run
     if args.results is not None:  # a regular file within its cap (a FIFO or /dev/zero is refused unread)
         from lirafusion.errors import DataFileError
         from lirafusion.files import RESULTS_CAP, check_input
@@ -80,6 +93,16 @@ def run(args: argparse.Namespace) -> int:
         atomic_write_json(args.output, strict_json(out), indent=2, allow_nan=False)
         log.info("wrote metrics to %s", args.output)
     return 0
+
+
+def check_radar_velocity(args: argparse.Namespace) -> None:
+    """The read-out reads the frames' radar returns: it needs a checkpoint run over a dataset, with radar."""
+    if args.radar_velocity != "doppler":
+        return
+    if args.results is not None:
+        raise BadInput("--radar-velocity doppler goes with --checkpoint: a results file has no radar returns to read")
+    if args.radar == "off":
+        raise BadInput("--radar-velocity doppler reads the radar returns: it cannot go with --radar off")
 
 
 def _print_official(out: dict, official: dict, ours: dict) -> None:
@@ -154,10 +177,23 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
              config.fusion.mode.value, config.fusion.gate.value, len(tokens), split, args.radar, torch.get_num_threads())
     val_frames, preds = predict(model, frames, tokens, config.input, args.batch_size or EVAL_BATCH_SIZE,
                                 radar_enabled=args.radar == "on", tta=args.tta)
+    readout = None
+    if args.radar_velocity == "doppler":
+        from lirafusion.model.radar_velocity import read_out_predictions
+
+        preds, readout = read_out_predictions(val_frames, preds)
     scored = DetectionConfig.for_classes(config.classes)  # the classes the model predicts, as its validation
     report = breakdowns(val_frames, preds, scored)
     metrics = report.overall
-    out = {"checkpoint": str(stem), "radar": args.radar, "tta": args.tta, "overall": metrics.to_dict()}
+    out = {"checkpoint": str(stem), "radar": args.radar, "tta": args.tta, "radar_velocity": args.radar_velocity,
+           "overall": metrics.to_dict()}
+    if readout is not None:
+        system = "" if config.fusion.mode.uses_radar else (
+            f" The model is LiDAR-only (fusion {config.fusion.mode.value}): with the read-out this is a LiDAR + "
+            "radar system (lo + radar read-out).")
+        out["radar_readout"] = readout.to_dict()
+        print(f"Radar Doppler velocity read-out applied (post-process, not the model's output, not in the paper; "
+              f"docs/design.md §3): {readout.describe()}.{system}")
     print(metrics.table())
     if args.breakdowns:
         out.update(report.to_dict())
@@ -168,6 +204,9 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
         # Like with like only: committed metrics of another dataset say nothing about this run.
         out["not_compared_to_committed"] = other_data
         print(f"\nCommitted {committed_path}: not compared, it was computed on other data: {other_data}")
+    elif committed is not None and readout is not None:
+        out["not_compared_to_committed"] = "read-out on"
+        print(f"\nCommitted {committed_path}: not compared: read-out on (the committed metrics are the model's own)")
     elif committed is not None and args.radar == "on" and not args.tta:
         diff = max_difference(out["overall"], committed.metrics)
         out["difference_to_committed"] = diff

@@ -16,6 +16,7 @@ import numpy as np
 from lirafusion.eval.config import DetectionConfig
 from lirafusion.eval.detection_metrics import match
 from lirafusion.eval.eval_set import EvalSet
+from lirafusion.model.radar_velocity import doppler_readout
 
 STILL_MPS = 0.5  # GT slower than this counts as still (the simulator's parked objects have 0)
 MOVING_MPS = 1.0  # GT faster than this counts as moving (for speed ratios and directions)
@@ -133,42 +134,10 @@ def counterfactual_velocities(es: EvalSet, pairs: VelocityPairs, still_mps: floa
     }
 
 
-DOPPLER_MARGIN_M = 1.0  # radar returns this far outside a predicted box still count as its own
-DOPPLER_MIN_COS = 0.5  # |cos(heading, line of sight)| below this: the radial speed says too little
-DOPPLER_MAX_DT_S = 0.08  # only each radar's newest sweep (its returns are where the object is now)
-
-
 def doppler_velocity(center: np.ndarray, lwh: np.ndarray, yaw: np.ndarray, velocity: np.ndarray,
                      radar_xy: np.ndarray, radar_v: np.ndarray, radar_dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A diagnostic read-out of what the radar alone says about each box's speed (LiDAR frame).
-
-    For each box, the returns of the newest radar sweeps inside its footprint + DOPPLER_MARGIN_M give
-    the median radial speed r (the ego-compensated (vx_comp, vy_comp) along the line of sight from the
-    LiDAR origin). Along the box's heading h, a speed s with s (h . u) = r explains it, u the line of
-    sight to the box centre. Boxes with a return and |h . u| >= DOPPLER_MIN_COS get velocity s h (a
-    negative s: the object moves against its predicted heading); the others keep `velocity`.
-    Returns the (N, 2) velocities and an (N,) bool of the boxes the radar decided.
-    """
-    out = np.array(velocity, np.float64, copy=True).reshape(-1, 2)
-    decided = np.zeros(len(out), bool)
-    new = radar_dt <= DOPPLER_MAX_DT_S
-    rxy, rv = radar_xy[new].astype(np.float64), radar_v[new].astype(np.float64)
-    if not len(rxy) or not len(out):
-        return out, decided
-    rng = np.linalg.norm(rxy, axis=1)
-    radial = (rv * rxy).sum(1) / np.maximum(rng, 1e-6)
-    for i in range(len(out)):
-        c, s = np.cos(yaw[i]), np.sin(yaw[i])
-        d = rxy - center[i, :2]
-        inside = ((np.abs(d[:, 0] * c + d[:, 1] * s) <= lwh[i, 0] / 2 + DOPPLER_MARGIN_M)
-                  & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= lwh[i, 1] / 2 + DOPPLER_MARGIN_M))
-        if not inside.any():
-            continue
-        u = center[i, :2] / max(float(np.linalg.norm(center[i, :2])), 1e-6)
-        hu = c * u[0] + s * u[1]
-        if abs(hu) < DOPPLER_MIN_COS:
-            continue
-        speed = float(np.median(radial[inside])) / hu
-        out[i] = speed * np.array([c, s])
-        decided[i] = True
-    return out, decided
+    """What the radar alone says about each box's speed (LiDAR frame): the library's read-out
+    (`lirafusion.model.radar_velocity.doppler_readout`, its constants and method there). Returns the
+    (N, 2) velocities and an (N,) bool of the boxes the radar decided."""
+    r = doppler_readout(center, lwh, yaw, velocity, radar_xy, radar_v, radar_dt)
+    return r.velocity, r.decided

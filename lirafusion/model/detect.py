@@ -16,6 +16,10 @@ record. Each sensor keeps the newest sweeps up to the model's count (`config.inp
 their times and poses, and every check made before the model loads: `lirafusion/data/user_sweeps.py`.
 
 A sample. `--sample TOKEN` loads the frame with `NuScenesFrames.for_inputs`, exactly as validation.
+
+Velocity. The boxes carry the model's velocity unless `RadarVelocity.DOPPLER` asks for the radar's Doppler
+read-out (`radar_velocity_boxes`; a post-process not in the paper, docs/design.md §3): each box written
+then says where its velocity came from.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from lirafusion.data.user_sweeps import (  # noqa: F401  (main.py detect's file 
 from lirafusion.geometry import lwh_to_wlh, transform_matrix
 from lirafusion.model.detector import Detections
 from lirafusion.model.inputs import Batch, crop_to_range
+from lirafusion.model.radar_velocity import DopplerReadout, RadarVelocity, read_out_boxes
 
 log = logging.getLogger(__name__)
 
@@ -121,13 +126,19 @@ def fewer_sweeps_warning(inputs: InputConfig, got: DetectInputs, uses_radar: boo
     return f"the model was trained {' and '.join(short)} (keyframe included): expect lower accuracy"
 
 
-def boxes_to_json(boxes: Boxes) -> list[dict]:
-    """nuScenes-style sizes (w, l, h) in the LiDAR frame, one dict per box, best score first."""
+# `velocity_source` of a box written with the read-out on: read from the radar, or the model's kept.
+SOURCE_RADAR, SOURCE_MODEL = "radar_doppler", "model"
+
+
+def boxes_to_json(boxes: Boxes, readout: DopplerReadout | None = None) -> list[dict]:
+    """nuScenes-style sizes (w, l, h) in the LiDAR frame, one dict per box, best score first; with the
+    Doppler read-out's record, each box also says where its velocity came from (`velocity_source`)."""
     order = np.argsort(-boxes.scores) if boxes.scores is not None else np.arange(len(boxes))
     wlh = lwh_to_wlh(boxes.lwh)
     names = boxes.label_names()
-    return [
-        {
+    rows = []
+    for i in order:
+        row = {
             "center": [float(v) for v in boxes.center[i]],
             "size": [float(v) for v in wlh[i]],
             "yaw": float(boxes.yaw[i]),
@@ -135,8 +146,20 @@ def boxes_to_json(boxes: Boxes) -> list[dict]:
             "label": names[i],
             "score": float(boxes.scores[i]) if boxes.scores is not None else None,
         }
-        for i in order
-    ]
+        if readout is not None:
+            row["velocity_source"] = SOURCE_RADAR if readout.decided[i] else SOURCE_MODEL
+            row["heading_turned_by_radar"] = bool(readout.flipped[i])
+        rows.append(row)
+    return rows
+
+
+def radar_velocity_boxes(boxes: Boxes, inputs: DetectInputs, mode: RadarVelocity) -> tuple[Boxes, DopplerReadout | None]:
+    """The boxes with their velocity as `mode` says: the model's (unchanged, no record), or read out from
+    the inputs' radar returns (all of them, as the frame holds them: a box at the range's edge keeps its
+    returns just outside)."""
+    if mode is RadarVelocity.MODEL:
+        return boxes, None
+    return read_out_boxes(boxes, inputs.radar)
 
 
 def format_table(rows: list[dict]) -> str:

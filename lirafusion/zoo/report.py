@@ -16,6 +16,11 @@ checkpoint and dataset are unchanged since the previous report (same fingerprint
 it) keeps its accuracy numbers, so adding one model re-evaluates one model. Latency is measured anew
 every time (it depends on the machine's load); `--fresh` recomputes every variant, `--fresh NAME ...` those named.
 
+Radar Doppler read-out (a post-process not in the paper, `lirafusion/model/radar_velocity.py`): every
+CenterHead seed's radar-on predictions are also scored with their velocity read from the radar's Doppler
+(`doppler_readout` in its seed entry: the overall metrics and the boxes decided), cached with the seed's
+accuracy numbers; it has its own section and enters no other table.
+
 Seeds: a variant may be committed with several training seeds (`zoo.store.seed_dirs`: its folder is seed 0, the
 model the app toggles; `seed<k>/` the others). Every seed is evaluated (and cached by its own fingerprint);
 latency is measured for seed 0 only. In the JSON a variant's entry is seed 0's, as before, plus `seeds`:
@@ -60,6 +65,8 @@ from lirafusion.config import CODE_WEIGHTS, DetectorConfig, FusionMode, GateMode
 from lirafusion.data.nuscenes_frames import NuScenesFrames
 from lirafusion.eval.breakdowns import DISTANCE_BANDS, Weather, band_name, breakdowns
 from lirafusion.eval.config import DetectionConfig
+from lirafusion.eval.detection_metrics import compute_metrics
+from lirafusion.eval.eval_set import build_eval_set
 from lirafusion.eval.official import eval_split_for
 from lirafusion.eval.seed_stats import (
     Claim,
@@ -77,6 +84,7 @@ from lirafusion.model.checkpoint_files import folder_checkpoint, read_checkpoint
 from lirafusion.model.detector import apply_precision
 from lirafusion.model.inputs import frames_to_batch
 from lirafusion.model.predict import EVAL_BATCH_SIZE, predict
+from lirafusion.model.radar_velocity import read_out_predictions
 from lirafusion.paper_tables import (
     BASELINE_OF,
     MAIN_TABLE_BY_HEAD,
@@ -153,13 +161,41 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
     return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows])
 
 
+# A seed entry's field: its radar-on predictions scored with the radar Doppler read-out (CenterHead seeds).
+READOUT = "doppler_readout"
+
+
+def wants_readout(config: DetectorConfig) -> bool:
+    """The read-out section's models: the CenterHead ones (Table II's), LiDAR-only included (it reads the
+    frames' radar, not the model)."""
+    return config.head_kind is HeadKind.CENTER
+
+
 def evaluate_variant(model, config, frames, tokens: list[str], radar_enabled: bool) -> dict:
-    """Overall, distance and weather metrics over the classes the model predicts (as its validation)."""
+    """Overall, distance and weather metrics over the classes the model predicts (as its validation). The
+    radar-on run of a CenterHead model also scores the same predictions with the Doppler read-out, under
+    READOUT (`build_report` moves it into the seed entry): one forward pass for both."""
     # No test-time augmentation for either head: Table I has none, TTA refuses the TransHead (docs/design.md
     # §1 "Neck and heads"), and the CenterHead rows are scored as its validation was.
     val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=radar_enabled,
                                 tta=False)
-    return breakdowns(val_frames, preds, DetectionConfig.for_classes(config.classes)).to_dict()
+    out = breakdowns(val_frames, preds, DetectionConfig.for_classes(config.classes)).to_dict()
+    if radar_enabled and wants_readout(config):
+        out[READOUT] = readout_metrics(val_frames, preds, config)
+    return out
+
+
+def readout_metrics(val_frames, preds, config) -> dict:
+    """The overall metrics of `preds` with the radar Doppler read-out applied, and its box counts."""
+    read, count = read_out_predictions(val_frames, preds)
+    scored = DetectionConfig.for_classes(config.classes)
+    return {"overall": compute_metrics(build_eval_set(val_frames, read, scored), scored).to_dict(), **count.to_dict()}
+
+
+def evaluate_readout(model, config, frames, tokens: list[str]) -> dict:
+    """The read-out of a seed whose accuracy numbers are cached without it (a report before the read-out)."""
+    val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=True, tta=False)
+    return readout_metrics(val_frames, preds, config)
 
 
 def latency_ms(model, config, frames, tokens: list[str], n: int = 20) -> dict[str, float]:
@@ -211,7 +247,7 @@ SKIPPABLE = (LiraFusionError, OSError, ValueError)
 
 
 # What a seed's accuracy entry holds (the fields kept from an earlier report when its fingerprint matches).
-_CACHED_FIELDS = ("radar_on", "radar_off", "num_frames", "evaluated", "threads")
+_CACHED_FIELDS = ("radar_on", "radar_off", READOUT, "num_frames", "evaluated", "threads")
 
 
 FRESH_HINT = "; run `main.py report --fresh` to evaluate every variant anew (it rewrites this file)"
@@ -260,6 +296,13 @@ def _check_seed_entry(s, where: str, bad) -> None:
         for group in ("by_distance", "by_weather"):
             if group in m and not (isinstance(m[group], dict) and all(isinstance(x, dict) for x in m[group].values())):
                 raise bad(f"{where}.{k}.{group}", "an object of metrics objects")
+    if READOUT in s:
+        r = s[READOUT]
+        if not isinstance(r, dict) or not isinstance(r.get("overall"), dict):
+            raise bad(f"{where}.{READOUT}", "an object with the `overall` metrics")
+        for k in ("boxes", "decided", "flipped"):
+            if not isinstance(r.get(k), int) or isinstance(r.get(k), bool):
+                raise bad(f"{where}.{READOUT}.{k}", "an int")
 
 
 def _previous_seed(old: dict | None, seed: int) -> dict | None:
@@ -351,22 +394,28 @@ def build_report(zoo: Path, dataroot: Path, version: str, previous: dict | None 
             frames = frames_of(cfg)
             tokens = frames.sample_tokens(frames.split_scene_names(split))
             old = _previous_seed(old_variant, seed)
-            if old is not None and old.get("fingerprint") == key and v.name not in refresh:
+            cached = old is not None and old.get("fingerprint") == key and v.name not in refresh
+            if cached:
                 log.info("report: %s seed %d unchanged since the previous report; keeping its accuracy numbers",
                          v.name, seed)
                 got = {k: old[k] for k in _CACHED_FIELDS if k in old}
-            else:
-                if model is None:
-                    try:
-                        model, _ = load_checkpoint(stem)
-                    except SKIPPABLE as e:
-                        skip(d, f"unreadable checkpoint ({_one_line(e)})")
-                        continue
+            if model is None and (not cached or (wants_readout(cfg) and READOUT not in got)):
+                try:
+                    model, _ = load_checkpoint(stem)
+                except SKIPPABLE as e:
+                    skip(d, f"unreadable checkpoint ({_one_line(e)})")
+                    continue
+            if not cached:
                 log.info("report: %s seed %d over %d %s frames", v.name, seed, len(tokens), split)
                 got = {"radar_on": evaluate_variant(model, cfg, frames, tokens, True), "num_frames": len(tokens),
                        "evaluated": f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC}", "threads": torch.get_num_threads()}
+                if READOUT in got["radar_on"]:
+                    got[READOUT] = got["radar_on"].pop(READOUT)
                 if v.fusion.uses_radar:
                     got["radar_off"] = evaluate_variant(model, cfg, frames, tokens, False)
+            if wants_readout(cfg) and READOUT not in got:  # cached before the read-out existed: it alone is run
+                log.info("report: %s seed %d: the radar Doppler read-out over %d %s frames", v.name, seed, len(tokens), split)
+                got[READOUT] = evaluate_readout(model, cfg, frames, tokens)
             got["fingerprint"] = key
             got["folder"] = _display(d, zoo)
             try:
@@ -583,8 +632,9 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
              _n_seeds(e)]
             for name, e in variants.items() if "radar_off" in e]
     lines += [_table(["variant", "NDS on", "NDS off", "mAP on", "mAP off", "mAVE on", "mAVE off", SEEDS_COLUMN], rows),
-              "",
-              f"## Latency per frame (ms, median of 20 validation frames, batch 1, {results.get('latency_threads', '-')} threads)",
+              ""]
+    lines += readout_section(variants)
+    lines += [f"## Latency per frame (ms, median of 20 validation frames, batch 1, {results.get('latency_threads', '-')} threads)",
               "",
               ("Stages in fp32; `bf16` is the end-to-end time with bf16 sparse features, bf16 autocast and "
                "channels-last (the detector's fast mode, `Precision.BF16`). Measured when the report runs, for "
@@ -628,6 +678,63 @@ def render(results: dict, chart: str | None = None, convergence: str | None = No
                   f"![Convergence study of lo and full_cs]({convergence})", "",
                   "The convergence study of `lo` and `full_cs`: their validation curves over a longer training.", ""]
     return "\n".join(lines)
+
+
+READOUT_TITLE = "Radar Doppler velocity read-out (post-process, not in the paper)"
+# (column, path into the model's radar-on metrics / the read-out's metrics, digits, scale)
+_READOUT_COLUMNS = (("NDS", ("nd_score",), 2, 100.0), ("mAP", ("mean_ap",), 2, 100.0),
+                    ("mAVE", ("tp_errors", "vel_err"), 3, 1.0), ("car AVE", ("label_tp_errors", "car", "vel_err"), 3, 1.0),
+                    ("mAOE", ("tp_errors", "orient_err"), 3, 1.0),
+                    ("car AOE", ("label_tp_errors", "car", "orient_err"), 3, 1.0))
+_READOUT_DELTAS = ("NDS", "mAVE", "car AOE")
+
+
+def _delta(s: Spread | None, scale: float, digits: int) -> str:
+    """A paired difference's cell: "+3.45 ± 0.20" (mean ± std of the per-seed differences), "-" without one."""
+    if s is None:
+        return "-"
+    return f"{scale * s.mean:+.{digits}f}" + ("" if s.std is None else f" ± {scale * s.std:.{digits}f}")
+
+
+def _readout_share(e: dict, key: str) -> str:
+    """The share of boxes the read-out decided (key "decided") or turned ("flipped"), in %, over the seeds."""
+    return format_spread(Spread.of(s[READOUT][key] / s[READOUT]["boxes"] for s in seed_entries(e)
+                                   if READOUT in s and s[READOUT]["boxes"]), 100.0, 1, count=False)
+
+
+def readout_section(variants: dict) -> list[str]:
+    """Each CenterHead variant's model alone, then with the radar Doppler read-out applied to the same
+    predictions (`lirafusion/model/radar_velocity.py`); mean ± std over the seeds that have it."""
+    names = [n for n, e in variants.items() if any(READOUT in s for s in seed_entries(e))]
+    if not names:
+        return []
+    rows = []
+    for name in names:
+        e = variants[name]
+        with_r = {**e, "seeds": {k: s for k, s in (e.get("seeds") or {"0": e}).items() if READOUT in s}}
+        model = [_cell(with_r, (*ON, *path), digits, scale) for _, path, digits, scale in _READOUT_COLUMNS]
+        read = [_cell(with_r, (READOUT, "overall", *path), digits, scale) for _, path, digits, scale in _READOUT_COLUMNS]
+        gain = [_delta(_paired(with_r, (READOUT, "overall", *path), (*ON, *path)), scale, digits)
+                for c, path, digits, scale in _READOUT_COLUMNS if c in _READOUT_DELTAS]
+        lidar_only = e.get("sensor") == "LO"
+        rows.append([name, e.get("sensor", "-"), *model, "-", "-", "-", "-", "-", _n_seeds(with_r)])
+        rows.append([f"{name} + radar read-out", "LR", *read, *gain, _readout_share(with_r, "decided"),
+                     _readout_share(with_r, "flipped"), _n_seeds(with_r)])
+        if lidar_only:  # the read-out reads the radar: a LiDAR-only model with it is a LiDAR + radar system
+            rows[-1][0] += " (LiDAR + radar)"
+    head = ["variant", "Sensor", *(c for c, *_ in _READOUT_COLUMNS), *(f"Δ {c}" for c in _READOUT_DELTAS), "boxes decided (%)",
+            "headings turned (%)", SEEDS_COLUMN]
+    return [f"## {READOUT_TITLE}", "",
+            ("Each CenterHead model alone (its radar-on numbers, as in the tables above), then the same predictions "
+             "with each box's velocity read from the radar's ego-compensated Doppler: the median radial speed of the "
+             "radars' two newest sweeps' returns inside the box (+ 1 m) divided by the cosine between heading and "
+             "line of sight, the heading turned by π where that says the object moves backwards faster than 1 m/s; "
+             "boxes without a return or seen side-on keep the model's velocity (`lirafusion/model/radar_velocity.py`, "
+             "docs/design.md §3). A hand-written post-process, not in the paper and not the model's output: off by "
+             "default (`main.py eval --checkpoint ... --radar-velocity doppler` prints the same), in no other table. "
+             "It reads the radar, so a LiDAR-only model with it is a LiDAR + radar system. Δ is the read-out minus "
+             "the model, paired within each seed; mAP cannot change (positions, sizes and scores are kept)."),
+            "", _table(head, rows), ""]
 
 
 def _head_note(g: _Group) -> list[str]:
