@@ -30,7 +30,7 @@ Without --checkpoint the best zoo variant for the inputs is used (lirafusion/mod
 
 Velocity. --radar-velocity doppler (off by default; not in the paper) replaces each box's velocity by the
 radar's Doppler read-out and turns its heading where the radar says it moves backwards; each box written
-then has "velocity_source" ("radar_doppler" or "model") and "heading_turned_by_radar" (docs/design.md §3).
+then has "velocity_source" ("radar_doppler" or "model") and "heading_turned_by_radar" (docs/design.md §4).
 It reads the radar returns, so it needs --radar files (or --sample); with a LiDAR-only checkpoint the
 result is a LiDAR + radar system.
 """
@@ -84,7 +84,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> argparse.ArgumentPa
     # The values of lirafusion.model.radar_velocity.RadarVelocity (not imported here: `--help` stays fast).
     p.add_argument("--radar-velocity", choices=RADAR_VELOCITY_CHOICES, default="model",
                    help="each box's velocity from the model (default) or from the radar's Doppler read-out, a "
-                        "post-process not in the paper that needs radar returns (docs/design.md §3)")
+                        "post-process not in the paper that needs radar returns (docs/design.md §4)")
     p.set_defaults(func=run)
     return p
 

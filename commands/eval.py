@@ -15,7 +15,7 @@ folder holds `val_metrics.json`, the largest difference to those committed metri
 
 `--radar-velocity doppler` (off by default; not in the paper) replaces each detected box's velocity by the
 radar's Doppler read-out before scoring, and turns its heading where the radar says it moves backwards
-(`lirafusion/model/radar_velocity.py`, docs/design.md §3 "Radar Doppler velocity read-out"). It reads the
+(`lirafusion/model/radar_velocity.py`, docs/design.md §4 "Radar Doppler velocity read-out"). It reads the
 radar, not the model: a LiDAR-only checkpoint with it is a LiDAR + radar system ("lo + radar read-out").
 The metrics are then not compared with the committed ones, which are the model's own.
 """
@@ -51,7 +51,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     p.add_argument("--radar-velocity", choices=RADAR_VELOCITY_CHOICES, default="model",
                    help="with --checkpoint: each box's velocity from the model (default, the paper's) or from the "
                         "radar's Doppler read-out, a post-process not in the paper that also turns headings the radar "
-                        "says point backwards (docs/design.md §3)")
+                        "says point backwards (docs/design.md §4)")
     p.add_argument("--batch-size", type=BATCH_SIZE, default=None,
                    help="with --checkpoint: frames per forward (default: the batch size validation uses)")
     p.add_argument("--threads", type=THREADS, default=None,
@@ -193,7 +193,7 @@ def run_checkpoint(args: argparse.Namespace) -> dict:
             "radar system (lo + radar read-out).")
         out["radar_readout"] = readout.to_dict()
         print(f"Radar Doppler velocity read-out applied (post-process, not the model's output, not in the paper; "
-              f"docs/design.md §3): {readout.describe()}.{system}")
+              f"docs/design.md §4): {readout.describe()}.{system}")
     print(metrics.table())
     if args.breakdowns:
         out.update(report.to_dict())

@@ -18,7 +18,7 @@ their times and poses, and every check made before the model loads: `lirafusion/
 A sample. `--sample TOKEN` loads the frame with `NuScenesFrames.for_inputs`, exactly as validation.
 
 Velocity. The boxes carry the model's velocity unless `RadarVelocity.DOPPLER` asks for the radar's Doppler
-read-out (`radar_velocity_boxes`; a post-process not in the paper, docs/design.md §3): each box written
+read-out (`radar_velocity_boxes`; a post-process not in the paper, docs/design.md §4): each box written
 then says where its velocity came from.
 """
 

@@ -3,7 +3,7 @@ velocity by what the radar's ego-compensated Doppler (vx_comp, vy_comp) says alo
 
 Not in the paper (a CenterFusion-like radar association, hand-written, no training) and off by default:
 `eval` / `detect --radar-velocity doppler` turn it on and say so, and the report shows it in its own
-section beside the model alone (docs/design.md §3 "Radar Doppler velocity read-out"). It reads the
+section beside the model alone (docs/design.md §4 "Radar Doppler velocity read-out"). It reads the
 radar, not the model, so it applies to any model's boxes when the frame has radar returns: a LiDAR-only
 model with it is a LiDAR + radar system ("lo + radar read-out").
 
@@ -25,15 +25,15 @@ import numpy as np
 from lirafusion.data.frame import Boxes, Frame
 from lirafusion.data.schema import RADAR
 
-# The constants are the diagnosis's (docs/design.md §3 "Radar Doppler velocity read-out", where each is
-# measured on the bench val split).
+# The constants are the diagnosis's, the sweep age aside (its 0.08 s cut the second sweep in two); each one's
+# measured effect on the bench val split: docs/design.md §4 "Radar Doppler velocity read-out".
 DOPPLER_MARGIN_M = 1.0  # a return this far outside a predicted box still counts as its own
 DOPPLER_MIN_COS = 0.5  # |cos(heading, line of sight)| below this: r / (h . u) amplifies the noise too much
 # Returns at most this old: each radar's two newest sweeps, whole (bench val: dt 0, then 0.070-0.083 s at
 # 13 Hz, then >= 0.146 s), so a return is at most ~0.8 m behind a 10 m/s object, inside the margin.
 DOPPLER_MAX_DT_S = 0.12
 DOPPLER_FLIP_MPS = 1.0  # a backwards read-out faster than this turns the heading (still returns read ~0.2 m/s)
-# Boxes x returns per block of the vectorised inside test (~32 MB of float64 temporaries a block).
+# Boxes x returns per block of the vectorised inside test (a few 8 MB float64 temporaries a block).
 _BLOCK_ELEMENTS = 1 << 20
 
 

@@ -730,7 +730,7 @@ def readout_section(variants: dict) -> list[str]:
              "radars' two newest sweeps' returns inside the box (+ 1 m) divided by the cosine between heading and "
              "line of sight, the heading turned by π where that says the object moves backwards faster than 1 m/s; "
              "boxes without a return or seen side-on keep the model's velocity (`lirafusion/model/radar_velocity.py`, "
-             "docs/design.md §3). A hand-written post-process, not in the paper and not the model's output: off by "
+             "docs/design.md §4). A hand-written post-process, not in the paper and not the model's output: off by "
              "default (`main.py eval --checkpoint ... --radar-velocity doppler` prints the same), in no other table. "
              "It reads the radar, so a LiDAR-only model with it is a LiDAR + radar system. Δ is the read-out minus "
              "the model, paired within each seed; mAP cannot change (positions, sizes and scores are kept)."),
