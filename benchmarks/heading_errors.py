@@ -47,20 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
 
-    import torch
-
-    from commands.args import resolve_dataset
-    from lirafusion.data.nuscenes_frames import NuScenesFrames
-    from lirafusion.eval.official import eval_split_for
-    from lirafusion.model.checkpoint import load_checkpoint
-    from lirafusion.model.checkpoint_files import checkpoint_stem
+    from checkpoint_on_val import checkpoint_on_val
     from lirafusion.model.predict import predict
 
-    torch.set_num_threads(args.threads)
-    model, config = load_checkpoint(checkpoint_stem(args.checkpoint))
-    dataroot, version = resolve_dataset(args.dataroot, args.version, "bench")
-    frames = NuScenesFrames.for_inputs(dataroot, version, config.input)
-    tokens = frames.sample_tokens(frames.split_scene_names(eval_split_for(version)))[: args.max_frames]
+    model, config, frames, tokens, dataroot = checkpoint_on_val(args.checkpoint, args.dataroot, args.version,
+                                                                args.threads, args.max_frames)
     log.info("%s on %d val frames of %s", args.checkpoint, len(tokens), dataroot)
     val_frames, preds = predict(model, frames, tokens, config.input)
 
