@@ -161,7 +161,8 @@ def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_bud
     assert lines[1].startswith("early-seed1") and "measured 8 core-min; est. 7 core-min left" in lines[1]
     assert "est. 14 core-min left" in lines[2]
     assert lines[3] == "total left: est. 29 core-min (0.5 core-hours) over 3 runs"
-    assert lines[4] == "budget 20 core-hours: fits: 19.5 core-hours to spare"
+    # The budget is the whole list's: early-seed1's measured 8 core-min spent, plus the 29 left.
+    assert lines[4] == "budget 20 core-hours for the whole list (spent 0.1 + left 0.5 = 0.6): fits: 19.4 core-hours to spare"
     assert any(line.startswith("  estimated for lo, middle_cc: early's 20.00 core-s/step x 10 steps/epoch") and
                "(cpu (Test CPU(R) @ 2GHz, 2 cores))" in line for line in lines)
 

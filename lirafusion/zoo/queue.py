@@ -772,11 +772,13 @@ class Queue:
     def status(self) -> list[str]:
         """One line a run: where it stands and its core-minutes, measured and estimated; then the total left,
         whether it fits the campaign's budget, and where each estimate's figure comes from (`queue --status`)."""
-        lines, total, unknown, figures = [], 0.0, [], {}
+        lines, total, spent, unknown, figures = [], 0.0, 0.0, [], {}
         training = self.training_now()  # read once for every run's line
         for run in self.runs:
             st = self.run_status(run, training)
             lines.append(st.line())
+            if st.measured is not None and st.measured.epochs:
+                spent += st.measured.core_minutes
             if st.left is None:
                 unknown.append(run.name)
             elif st.left:
@@ -786,10 +788,12 @@ class Queue:
         lines.append(f"total left: est. {total:.0f} core-min ({total / 60:.1f} core-hours) over "
                      f"{len(self.runs) - len(unknown)} runs" + (
                          f"; not estimated: {', '.join(unknown)}" if unknown else ""))
-        hours = total / 60
+        # The budget is the whole list's: what its runs have spent (their logs, measured) and what is left.
+        hours = (spent + total) / 60
         verdict = (f"fits: {BUDGET_CORE_HOURS - hours:.1f} core-hours to spare" if hours <= BUDGET_CORE_HOURS
                    else f"does not fit: {hours - BUDGET_CORE_HOURS:.1f} core-hours over")
-        lines.append(f"budget {BUDGET_CORE_HOURS:g} core-hours: {verdict}"
+        lines.append(f"budget {BUDGET_CORE_HOURS:g} core-hours for the whole list (spent {spent / 60:.1f} + left "
+                     f"{total / 60:.1f} = {hours:.1f}): {verdict}"
                      + (" (without the runs not estimated)" if unknown else ""))
         by_figure: dict[str, list[str]] = {}
         for name, f in figures.items():
