@@ -175,14 +175,17 @@ def evaluate_variant(model, config, frames, tokens: list[str], radar_enabled: bo
     """Overall, distance and weather metrics over the classes the model predicts (as its validation). The
     radar-on run of a CenterHead model also scores the same predictions with the Doppler read-out, under
     READOUT (`build_report` moves it into the seed entry): one forward pass for both."""
-    # No test-time augmentation for either head: Table I has none, TTA refuses the TransHead (docs/design.md
-    # §1 "Neck and heads"), and the CenterHead rows are scored as its validation was.
-    val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=radar_enabled,
-                                tta=False)
+    val_frames, preds = _predict_val(model, config, frames, tokens, radar_enabled)
     out = breakdowns(val_frames, preds, DetectionConfig.for_classes(config.classes)).to_dict()
     if radar_enabled and wants_readout(config):
         out[READOUT] = readout_metrics(val_frames, preds, config)
     return out
+
+
+def _predict_val(model, config, frames, tokens: list[str], radar_enabled: bool):
+    """The report's forward passes. No test-time augmentation for either head: Table I has none, TTA refuses
+    the TransHead (docs/design.md §1 "Neck and heads"), and the CenterHead rows are scored as its validation was."""
+    return predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=radar_enabled, tta=False)
 
 
 def readout_metrics(val_frames, preds, config) -> dict:
@@ -194,8 +197,7 @@ def readout_metrics(val_frames, preds, config) -> dict:
 
 def evaluate_readout(model, config, frames, tokens: list[str]) -> dict:
     """The read-out of a seed whose accuracy numbers are cached without it (a report before the read-out)."""
-    val_frames, preds = predict(model, frames, tokens, config.input, EVAL_BATCH_SIZE, radar_enabled=True, tta=False)
-    return readout_metrics(val_frames, preds, config)
+    return readout_metrics(*_predict_val(model, config, frames, tokens, True), config)
 
 
 def latency_ms(model, config, frames, tokens: list[str], n: int = 20) -> dict[str, float]:
