@@ -55,6 +55,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     add_dataset_args(p, TRAIN_DATASET)
     p.add_argument("--velocity-weight", type=VELOCITY_WEIGHT, metavar="W",
                    help="the box loss's weight of vx and vy (default: the paper's 0.2)")
+    p.add_argument("--direction-classifier", action="store_true",
+                   help="a CenterHead with a 2-bin direction classifier (SECOND's), against front/back flips of "
+                        "the regressed yaw; not in the paper (docs/design.md §1, the direction pilot)")
     p.add_argument("--out", help="run folder (resumed if it holds a run); required unless --print-recipe")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in a folder that holds a run: its training state and checkpoint are replaced")
@@ -111,6 +114,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 ITEM_FLAGS = {"schedule": "schedule", "epochs": "epochs", "lr": "lr", "warm-up": "warmup_iters",
               "decay epochs": "decay_epochs", "beta1": "beta1", "GT paste": ("paste_epochs", "no_gt_paste"),
               "CBGS": "class_balanced", "batch per process": "batch_size", "velocity weight": "velocity_weight",
+              "direction classifier": "direction_classifier",
               "samples per epoch": "epoch_frames"}
 
 
@@ -187,6 +191,10 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
     if args.velocity_weight is not None:
         det = det.with_velocity_weight(args.velocity_weight)
+    if args.direction_classifier:
+        if det.head is None:
+            raise BadInput("--direction-classifier is a CenterHead option; this run has a TransHead")
+        det = det.replace(head=dataclasses.replace(det.head, direction_classifier=True))
     det.check_fusion_head()  # e.g. --fusion query without --head trans: say so before reading any data
     cfg = train_config(args, det)
     if args.print_recipe:

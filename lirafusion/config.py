@@ -255,6 +255,11 @@ class HeadConfig:
     # these fields existed load with the defaults (`_from_jsonable`).
     dcn_heads: bool = False
     dcn_groups: int = 4
+    # A 2-bin direction classifier per task (SECOND's `dir_cls`, not in CenterPoint or the paper): it picks
+    # which half turn the regressed yaw lies in, against the sin/cos regression's front/back flips
+    # (docs/design.md §1 "Budgeted protocol", the direction pilot). Off in every preset.
+    direction_classifier: bool = False
+    direction_weight: float = 0.2  # its cross-entropy's weight beside the box loss (SECOND's 0.2)
 
     def __post_init__(self) -> None:
         if not self.tasks or not all(task and all(c in CLASSES for c in task) for task in self.tasks):
@@ -279,6 +284,7 @@ class HeadConfig:
             _fail(self, "nms_min_radius", self.nms_min_radius, f"one radius per task ({len(self.tasks)})")
         _check_range(self, "post_center_range")
         _check_int(self, "dcn_groups", 1, MAX_CHANNELS)
+        _check_float(self, "direction_weight", 0.0)
 
     @property
     def classes(self) -> tuple[str, ...]:

@@ -14,6 +14,7 @@ implemented here in plain torch (`deform_conv2d`, the reason at its definition).
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -36,6 +37,25 @@ FOCAL_GAMMA = 4.0
 SIGMOID_CLAMP = 1e-4
 # GT box columns (GtBoxes): x y z l w h yaw vx vy.
 GT_X, GT_Y, GT_Z, GT_L, GT_W, GT_H, GT_YAW, GT_VX, GT_VY = range(9)
+# The direction classifier (HeadConfig.direction_classifier): bin 0 holds yaws in [DIR_OFFSET, DIR_OFFSET + pi),
+# bin 1 the other half turn. In the LiDAR frame traffic along and across the ego's road has yaws near
+# multiples of pi/2 (global rotation augmentation moves them by at most 0.39 rad), so few objects sit on a
+# boundary at pi/4 + k pi, where the classifier's decision is hardest.
+DIR_OFFSET = math.pi / 4
+DIR_BINS = 2
+
+
+def direction_bin(yaw: torch.Tensor) -> torch.Tensor:
+    """The direction classifier's target: which half turn from DIR_OFFSET the yaw lies in (0 or 1)."""
+    return (torch.remainder(yaw - DIR_OFFSET, 2 * math.pi) >= math.pi).long()
+
+
+def resolve_yaw(sin: torch.Tensor, cos: torch.Tensor, direction_logits: torch.Tensor) -> torch.Tensor:
+    """The yaw of a regressed (sin, cos) placed in the half turn the classifier's (..., 2) logits pick, in
+    (-pi, pi]: the regression decides the axis, the classifier front or back (SECOND's decode)."""
+    axis = torch.remainder(torch.atan2(sin, cos) - DIR_OFFSET, math.pi)
+    yaw = axis + DIR_OFFSET + math.pi * (direction_logits[..., 1] > direction_logits[..., 0]).to(axis.dtype)
+    return torch.atan2(yaw.sin(), yaw.cos())
 
 
 @dataclass(frozen=True)
@@ -452,12 +472,32 @@ class CenterHead(nn.Module):
         self.heads = GroupedSeparateHeads(config.share_channels, [(name, n) for _, name, n in self.head_outputs],
                                           config.head_channels, config.head_convs, config.heatmap_init_bias, first)
         self.register_buffer("code_weights", torch.tensor(config.code_weights, dtype=torch.float32), persistent=False)
+        # A module of its own, not more groups of `heads`: every other tensor keeps the shape it has without
+        # the classifier, so `train --init-from` a model without one copies the whole head and adds only this.
+        self.direction_heads = (GroupedSeparateHeads(config.share_channels, [("dir", DIR_BINS)] * len(config.tasks),
+                                                     config.head_channels, config.head_convs, config.heatmap_init_bias)
+                                if config.direction_classifier else None)
 
     def forward(self, x: torch.Tensor) -> list[dict[str, torch.Tensor]]:
         outs: list[dict[str, torch.Tensor]] = [{} for _ in self.config.tasks]
-        for (t, name, _), y in zip(self.head_outputs, self.heads(self.shared(x))):
+        shared = self.shared(x)
+        for (t, name, _), y in zip(self.head_outputs, self.heads(shared)):
             outs[t][name] = y
+        if self.direction_heads is not None:
+            for t, y in enumerate(self.direction_heads(shared)):
+                outs[t]["dir"] = y
         return outs
+
+    def resolve_direction_maps(self, preds: list[dict[str, torch.Tensor]]) -> list[dict[str, torch.Tensor]]:
+        """Head maps whose `rot` is the unit (sin, cos) of the yaw the classifier resolved, without `dir`: maps
+        that mirror and average as a model without the classifier's do (double-flip TTA). Unchanged without one."""
+        if self.direction_heads is None:
+            return preds
+        out = []
+        for p in preds:
+            yaw = resolve_yaw(p["rot"][:, 0].float(), p["rot"][:, 1].float(), p["dir"].float().movedim(1, -1))
+            out.append({**{k: v for k, v in p.items() if k != "dir"}, "rot": torch.stack([yaw.sin(), yaw.cos()], 1)})
+        return out
 
     # --- training -------------------------------------------------------------------------------
     # Targets and losses run for all tasks and frames at once: the per-(task, frame) loops cost ~40 small
@@ -555,6 +595,17 @@ class CenterHead(nn.Module):
             losses[f"task{t}.heatmap"] = l_heat[t]
             losses[f"task{t}.bbox"] = l_box[t]
         losses["total"] = l_heat.sum() + l_box.sum()
+        if self.direction_heads is not None:
+            # Cross-entropy of the half turn at the objects' cells, normalised as the box loss is.
+            logits = torch.cat([p["dir"] for p in preds], 1).float().permute(0, 2, 3, 1).reshape(bsz, h * w, nt, DIR_BINS)
+            target = direction_bin(torch.atan2(tg.box[..., 6], tg.box[..., 7]))  # code columns 6, 7: sin, cos yaw
+            ce = F.cross_entropy(logits[b_idx, tg.index, t_idx].reshape(-1, DIR_BINS), target.reshape(-1),
+                                 reduction="none").reshape(target.shape)
+            l_dir = (ce * (tg.weight[..., 0] > 0)).sum((0, 2))
+            l_dir = l_dir / global_normalizer(tg.num_objects, eps=1e-4) * self.config.direction_weight
+            for t in range(nt):
+                losses[f"task{t}.direction"] = l_dir[t]
+            losses["total"] = losses["total"] + l_dir.sum()
         return losses
 
     # --- inference ------------------------------------------------------------------------------
@@ -591,7 +642,11 @@ class CenterHead(nn.Module):
         reg, height, dim, rot, vel = torch.split(code, list(HEAD_OUTPUTS.values()), dim=3)
         x = g.x0 + (xs + reg[..., 0]) * g.cell_x
         y = g.y0 + (ys + reg[..., 1]) * g.cell_y
-        yaw = torch.atan2(rot[..., 0], rot[..., 1])
+        if "dir" in preds[0]:
+            logits = torch.stack([p["dir"][frame, :, row[:, t], col[:, t]] for t, p in enumerate(preds)], 1).float()
+            yaw = resolve_yaw(rot[..., 0], rot[..., 1], logits)
+        else:
+            yaw = torch.atan2(rot[..., 0], rot[..., 1])
         boxes = torch.cat([x[..., None], y[..., None], height, dim.exp(), yaw[..., None], vel], dim=-1)
         offsets = torch.tensor([0] + [len(t) for t in self.task_labels], device=cls.device).cumsum(0)[:-1]
         labels = self.class_labels.to(cls.device)[offsets[None, :, None] + cls]
@@ -639,9 +694,11 @@ __all__ = [
     "TaskTargets",
     "circle_nms",
     "deform_conv2d",
+    "direction_bin",
     "draw_gaussians",
     "gaussian_focal_loss",
     "gaussian_radius",
     "greedy_circle_nms",
     "head_grid",
+    "resolve_yaw",
 ]

@@ -183,7 +183,7 @@ def detect_tta(model: LiRaFusionDetector, batch: Batch, radar_enabled: bool = Tr
             if len(captured) != 1:
                 raise RuntimeError("TTA reads the head's maps through a forward hook, which did not fire once "
                                    f"({len(captured)} calls); a compile_dense'd model hides it: run TTA eager")
-            preds = captured[0]
+            preds = model.head.resolve_direction_maps(captured[0])  # a direction classifier's yaw, as rot
             h, w = preds[0]["heatmap"].shape[-2:]
             check_mirror_symmetric(model, h, w)
             runs.append(flip_head_maps(preds, flip))

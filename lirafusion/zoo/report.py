@@ -1198,6 +1198,7 @@ PILOT_COLUMNS: tuple[PilotColumn, ...] = (
     PilotColumn("maoe", "mAOE", ("tp_errors", "orient_err")), PilotColumn("mave", "mAVE", ("tp_errors", "vel_err")))
 CORE_MINUTES = PilotColumn("core_min", "train core-min", None, 1.0, 1)  # the epochs' training, validations not counted
 CAR_MAVE = PilotColumn("car_mave", "car mAVE", ("label_tp_errors", "car", "vel_err"))
+CAR_AOE = PilotColumn("car_aoe", "car AOE", ("label_tp_errors", "car", "orient_err"))
 RARE_CLASSES = ("bicycle", "motorcycle", "bus", "construction_vehicle")  # the ones CBGS is meant to lift
 RARE_AP = tuple(PilotColumn(f"ap_{c}", f"AP {c}", ("mean_dist_aps", c), 100.0, 1) for c in RARE_CLASSES)
 
@@ -1246,6 +1247,11 @@ PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
         f"{schedule.FINETUNE_EPOCHS}): the TransHead's head starts new rather than from lo's, so the CenterHead's "
         "K need not fit it. Δ: pilot − zoo."),
         ("k8_trans_lo",), "trans_lo", (), "trans_lo", curve=True),
+    PilotQuestion("direction", "a direction classifier", (
+        "lo fine-tuned from seed 0's lo pretrain with a 2-bin direction classifier added to the CenterHead (SECOND's; "
+        "not in the paper), beside the zoo's lo seed 0: whether it takes out the sin/cos regression's front/back "
+        "flips. Δ: pilot − zoo."),
+        ("dir_lo",), "lo", (CAR_AOE, CORE_MINUTES), "lo"),
 )
 SCRATCH_PILOT = "scratch_full_cs"
 SCRATCH_COLUMNS = PILOT_COLUMNS[:2]  # NDS, mAP

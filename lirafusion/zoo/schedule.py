@@ -151,6 +151,7 @@ class Recipe:
     weight_decay: float
     grad_clip: float
     epoch_frames: int | None = None  # samples an epoch draws from its (CBGS: resampled) order; None: all
+    direction_classifier: bool = False  # a CenterHead's 2-bin direction classifier (no official config has one)
 
     def items(self) -> tuple[tuple[str, str], ...]:
         """(item, value) in the order `--print-recipe` and the design table show them; n/a items left out."""
@@ -174,6 +175,8 @@ class Recipe:
         if self.cross_attention is not None:
             rows.append(("cross-attention", self.cross_attention))
         rows.append(("velocity weight", f"{self.velocity_weight:g}"))
+        if self.direction_classifier:
+            rows.append(("direction classifier", "yes"))
         rows += [("batch per process", str(self.batch_per_process)), ("weight decay", f"{self.weight_decay:g}"),
                  ("grad clip", f"{self.grad_clip:g}")]
         return tuple(rows)
@@ -262,7 +265,8 @@ def recipe_of(cfg: TrainConfig, config: DetectorConfig) -> Recipe:
                   None if one else tuple(step.decay_epochs), paste_off,
                   cfg.paste_radar and config.fusion.mode.uses_radar and paste_off < cfg.epochs,
                   cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, config.velocity_weight,
-                  cfg.batch_size, cfg.weight_decay, cfg.grad_clip, cfg.epoch_frames)
+                  cfg.batch_size, cfg.weight_decay, cfg.grad_clip, cfg.epoch_frames,
+                  config.head is not None and config.head.direction_classifier)
 
 
 @dataclass(frozen=True)
@@ -542,6 +546,10 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
     # still fell 8 % in its last epoch (val NDS 0.272 against CenterHead lo's 0.427): 8 epochs, validated each.
     PilotLine("k8_trans_lo", "trans_lo", 0, "--epochs 8 --decay-epochs 7 --paste-epochs 7 --val-every 1",
               "trans_full_cs"),
+    # The direction classifier (a CenterHead option, not the paper's): car AOE is 0.83 rad for lo and 0.79 for
+    # full_cs at seed 0, most of it front/back flips of the sin/cos regression. lo's control with the classifier
+    # added, read against the zoo's lo seed 0: what a 2-bin classifier buys in AOE, NDS and cost.
+    PilotLine("dir_lo", "lo", 0, "--direction-classifier", "centerpoint_7"),
     # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
     # beside its fine-tuned twin in assets/RESULTS.md; last, after the seeds the must-show needs.
     PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
