@@ -30,6 +30,7 @@ from lirafusion.model.inputs import GtBoxes
 # Regression outputs, in the order of the 10-value box code that `code_weights` weights.
 HEAD_OUTPUTS: dict[str, int] = {"reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2}
 CODE_SIZE = sum(HEAD_OUTPUTS.values())
+CODE_SIN = sum(n for name, n in list(HEAD_OUTPUTS.items())[:list(HEAD_OUTPUTS).index("rot")])  # rot's sin, then cos
 # Gaussian focal loss exponents (CornerNet/CenterNet; mmdet `GaussianFocalLoss` defaults).
 FOCAL_ALPHA = 2.0
 FOCAL_GAMMA = 4.0
@@ -598,7 +599,7 @@ class CenterHead(nn.Module):
         if self.direction_heads is not None:
             # Cross-entropy of the half turn at the objects' cells, normalised as the box loss is.
             logits = torch.cat([p["dir"] for p in preds], 1).float().permute(0, 2, 3, 1).reshape(bsz, h * w, nt, DIR_BINS)
-            target = direction_bin(torch.atan2(tg.box[..., 6], tg.box[..., 7]))  # code columns 6, 7: sin, cos yaw
+            target = direction_bin(torch.atan2(tg.box[..., CODE_SIN], tg.box[..., CODE_SIN + 1]))
             ce = F.cross_entropy(logits[b_idx, tg.index, t_idx].reshape(-1, DIR_BINS), target.reshape(-1),
                                  reduction="none").reshape(target.shape)
             l_dir = (ce * (tg.weight[..., 0] > 0)).sum((0, 2))
