@@ -7,6 +7,7 @@ import json
 import re
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -332,6 +333,19 @@ def test_given_map_mask_is_used(tmp_path):
     drive.scenes[0].map_mask = np.ones((h // 2, w), dtype=np.uint8)
     with pytest.raises(ValueError, match=r"scene 'scene-0061': ego pose at global .* outside the singapore-onenorth map"):
         plan_dataset(drive)
+
+
+def test_uint8_masks_take_the_table_path_with_the_same_bytes():
+    """_scene_mask maps uint8 masks through a lookup table (issue 25): the same bytes as the np.where path,
+    for every value and for a strided view."""
+    rng = np.random.default_rng(0)
+    m = rng.integers(0, 256, (37, 53), dtype=np.uint8)
+    m[:, :5] = 0
+    for mask in (m, m[::2, 1::3]):
+        scene = SimpleNamespace(name="s", map_mask=mask)
+        got = nuscenes_writer._scene_mask(scene)
+        assert got.dtype == np.uint8 and got.flags.c_contiguous
+        assert got.tobytes() == np.where(mask != 0, 255, 0).astype(np.uint8).tobytes()
 
 
 def test_ego_must_be_at_positive_coordinates(tmp_path):

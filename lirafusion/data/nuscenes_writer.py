@@ -58,6 +58,8 @@ ALL_TABLES: tuple[str, ...] = (
 # Map masks (nuscenes.utils.map_mask.MapMask): native resolution 0.1 m/px, foreground 255.
 MAP_RESOLUTION_M = 0.1
 MAP_FOREGROUND = 255
+_FOREGROUND_LUT = np.full(256, MAP_FOREGROUND, np.uint8)
+_FOREGROUND_LUT[0] = 0
 MAP_CATEGORY = "semantic_prior"
 # The devkit's render_sample_data underlays the map by cropping axes_limit * sqrt(2) around the ego
 # (axes_limit defaults to 40 m: 56.6 m); masks we rasterize reach this far beyond the ego path.
@@ -458,6 +460,8 @@ def _scene_mask(scene: Scene) -> np.ndarray:
     if m.ndim != 2 or m.size == 0:
         raise ValueError(f"scene {scene.name!r}: map_mask must be a non-empty 2D array (rows, cols), got shape {m.shape}")
     # Drivable is whatever is non-zero; the devkit tests pixels against 255.
+    if m.dtype == np.uint8:  # a 256-entry table: one pass (np.where over a demo scene's 14 Mpx took ~0.4 s)
+        return cv2.LUT(np.ascontiguousarray(m), _FOREGROUND_LUT)
     return np.where(m != 0, MAP_FOREGROUND, 0).astype(np.uint8)
 
 
