@@ -300,8 +300,13 @@ class Lidar:
         if not len(owners):
             return none
         orig = column_poses[:, :3, 3]
-        o_ref = orig[:, :2].mean(axis=0)
-        spread = float(np.sqrt(((orig[:, :2] - o_ref) ** 2).sum(axis=1).max()))
+        # Any reference point will do with its own spread; x and y apart and contiguous (strided (n, 2) rows
+        # cost ~4x more here).
+        dx, dy = column_poses[:, 0, 3].copy(), column_poses[:, 1, 3].copy()
+        o_ref = np.array([dx.mean(), dy.mean()])
+        dx -= o_ref[0]
+        dy -= o_ref[1]
+        spread = float(np.sqrt((dx * dx + dy * dy).max()))
         radius = radius + REACH_MARGIN_M
         v = center - o_ref
         dist = np.hypot(v[:, 0], v[:, 1])
@@ -378,13 +383,14 @@ class Lidar:
         u_detect = rng.standard_normal(m, dtype=np.float32)
         u_drop = rng.random(m, dtype=np.float32)
         noise = rng.standard_normal((2, m), dtype=np.float32)
-        t = surf.t[idx]
-        mat = surf.material[idx]
-        refl = surf.reflectance[idx]
+        # 1-D gathers with take: the same values as fancy indexing, faster on these ~30k-element arrays.
+        t = surf.t.take(idx)
+        mat = surf.material.take(idx)
+        refl = surf.reflectance.take(idx)
         if weather.is_rain:
             refl = refl * WET_FACTOR_TABLE[mat]
         retro = mat == Material.RETROREFLECTOR
-        cos_term = np.maximum(surf.cos_incidence[idx], 1e-3) ** BACKSCATTER_COS_EXPONENT
+        cos_term = np.maximum(surf.cos_incidence.take(idx), 1e-3) ** BACKSCATTER_COS_EXPONENT
         alpha = lidar_extinction_per_m(weather.rain_rate_mm_h) if weather.is_rain else 0.0
         echo = refl * cos_term  # apparent reflectance (times 1 without rain: the same bits)
         if alpha > 0:
@@ -400,17 +406,17 @@ class Lidar:
         if len(leaf):
             t = t.copy()
             t[leaf] += np.minimum(rng.exponential(FOLIAGE_MEAN_DEPTH_M, len(leaf)), FOLIAGE_MAX_DEPTH_M).astype(np.float32)
-        ray = idx[keep]
-        rng_true = t[keep]
-        source = surf.owner[ray].astype(np.int32)
-        material = mat[keep].astype(np.int16)
-        echo_kept = echo[keep]
+        ray = idx.take(keep)
+        rng_true = t.take(keep)
+        source = surf.owner.take(ray).astype(np.int32)
+        material = mat.take(keep).astype(np.int16)
+        echo_kept = echo.take(keep)
         intensity = np.where(
-            retro[keep],
+            retro.take(keep),
             np.clip(RETRO_INTENSITY_MIN + 77.0 * echo_kept, RETRO_INTENSITY_MIN, 255.0),
             np.clip(100.0 * echo_kept, 0.0, 100.0),
-        ) + INTENSITY_NOISE * noise[1][keep]
-        measured = rng_true + spec.range_noise_m * noise[0][keep]
+        ) + INTENSITY_NOISE * noise[1].take(keep)
+        measured = rng_true + spec.range_noise_m * noise[0].take(keep)
 
         # Rain: spurious returns from drops near the window replace the ray's return (or fill an empty ray).
         n_spur = 0

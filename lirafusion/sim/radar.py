@@ -519,7 +519,7 @@ class Radar:
             if len(hit):
                 # The blocker's owner, in its view's occluders (all views' owners end to end).
                 base = np.cumsum([len(o) for o in occ]) - [len(o) for o in occ]
-                by_agent = Solids.concat(occ).owner[base[view[ci[hit]]] + blocker[hit]] >= 0
+                by_agent = np.concatenate([o.owner for o in occ])[base[view[ci[hit]]] + blocker[hit]] >= 0
                 loss[hit[by_agent]] = VEHICLE_OCCLUSION_LOSS_DB
                 loss[hit[~by_agent]] = np.inf
             snr_db[real] -= loss  # x - 0.0 is x: targets nothing blocks keep their SNR

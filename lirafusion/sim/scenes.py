@@ -202,13 +202,9 @@ class SceneSimulator:
         gh = self.world.ground_height
         return np.zeros(len(xy)) if gh is None else gh.height(xy)
 
-    def _on_ground(self, st: AgentStates) -> AgentStates:
-        """Agents on the carriageway (z_base 0) stand on its crown; those on sidewalks are at kerb height
-        already."""
-        return self._on_ground_all([st])[0]
-
     def _on_ground_all(self, states: list[AgentStates]) -> list[AgentStates]:
-        """`_on_ground` of several instants, the ground's height looked up once (elementwise: the same bits)."""
+        """Agents on the carriageway (z_base 0) stand on its crown, those on sidewalks are at kerb height already;
+        for several instants, the ground's height looked up once (elementwise: each instant's bits as alone)."""
         if self.world.ground_height is None:
             return states
         roads = [st.z_base < 0.5 * KERB_HEIGHT_M for st in states]
@@ -266,12 +262,16 @@ class SceneSimulator:
 
         radar_ready: dict[int, RadarSweep] = {}
         posed: dict[int, tuple[Pose, np.ndarray]] = {}  # the radar batch's poses, kept for their sweeps
+        # Every LiDAR sweep's agent states in one pass (AgentSet.states_at and _on_ground_all are elementwise:
+        # each instant gets the bits it gets alone).
+        lidar_at = [i for i, ev in enumerate(self.events) if ev.channel == LIDAR_CHANNEL]
+        lidar_states = dict(zip(lidar_at, self._on_ground_all(agents.states_at(np.array([times[i] for i in lidar_at])))))
         for i, ev in enumerate(self.events):
             t = times[i]
             pose, s2w = posed.pop(i) if i in posed else pose_of(i)
             if ev.channel == LIDAR_CHANNEL:
                 ego_xy = ego_xys[i]
-                st = self._on_ground(agents.states(t))
+                st = lidar_states.pop(i)
                 mesh, vel, t_pass = self._agent_meshes(st, s2w)
                 sw = self.lidar.sweep_rolling(self.caster, self._column_poses(t), s2w, mesh, vel, t_pass,
                                               self._column_time, self.world.ground, self.spec.weather, self.rng_lidar)
