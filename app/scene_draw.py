@@ -273,28 +273,39 @@ def draw_points(scene, frame: Frame, mode: ColorMode, point_size: float, show_ra
         scene.remove_by_name(NODE_RADAR_VELOCITY)
 
 
-def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labels: bool) -> DrawCounts:
-    """One line-segment node for all `boxes` (`/boxes/<kind>`) and one label per box (`/labels/<kind>/i`)."""
-    node = f"{NODE_BOXES}/{kind}"
-    label_root = f"{NODE_LABELS}/{kind}"
-    scene.remove_by_name(label_root)
+def draw_boxes(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], labels: bool,
+               node: str | None = None, visible: bool = True) -> DrawCounts:
+    """One line-segment node for all `boxes` (`node`, by default `/boxes/<kind>`) and one label per box
+    (`/labels/<kind>/i`, see `draw_labels`)."""
+    node = node or f"{NODE_BOXES}/{kind}"
+    if labels:
+        n_labels = draw_labels(scene, kind, boxes)
+    else:
+        scene.remove_by_name(f"{NODE_LABELS}/{kind}")
+        n_labels = 0
     if len(boxes) == 0:
         scene.remove_by_name(node)
         return DrawCounts()
     seg = box_segments(boxes)
-    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen")
-    n_labels = 0
-    if labels:
-        order = label_order(boxes)[:MAX_LABELS]
-        texts = box_label_texts(boxes)
-        pos = label_positions(boxes, kind)
-        anchor = label_anchor(kind)
-        scene.add_frame(label_root, show_axes=False)
-        for j, i in enumerate(order):
-            scene.add_label(f"{label_root}/{j}", texts[i], position=tuple(pos[i]), anchor=anchor,
-                            font_screen_scale=0.8)
-        n_labels = len(order)
+    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen", visible=visible)
     return DrawCounts(len(seg), n_labels)
+
+
+def draw_labels(scene, kind: str, boxes: Boxes) -> int:
+    """`kind`'s labels (`/labels/<kind>/i`) for its MAX_LABELS boxes nearest the sensor; none for no boxes."""
+    label_root = f"{NODE_LABELS}/{kind}"
+    scene.remove_by_name(label_root)
+    if len(boxes) == 0:
+        return 0
+    order = label_order(boxes)[:MAX_LABELS]
+    texts = box_label_texts(boxes)
+    pos = label_positions(boxes, kind)
+    anchor = label_anchor(kind)
+    scene.add_frame(label_root, show_axes=False)
+    for j, i in enumerate(order):
+        scene.add_label(f"{label_root}/{j}", texts[i], position=tuple(pos[i]), anchor=anchor,
+                        font_screen_scale=0.8)
+    return len(order)
 
 
 def label_order(boxes: Boxes) -> np.ndarray:
@@ -304,14 +315,16 @@ def label_order(boxes: Boxes) -> np.ndarray:
     return np.lexsort((-score, dist))
 
 
-def draw_velocities(scene, kind: str, boxes: Boxes, color: tuple[int, int, int]) -> int:
-    """The boxes' predicted velocity arrows as one line-segment node (`/velocity/<kind>`); the arrows drawn."""
-    node = f"{NODE_VELOCITY}/{kind}"
+def draw_velocities(scene, kind: str, boxes: Boxes, color: tuple[int, int, int], node: str | None = None,
+                    visible: bool = True) -> int:
+    """The boxes' predicted velocity arrows as one line-segment node (`node`, by default `/velocity/<kind>`);
+    the arrows drawn."""
+    node = node or f"{NODE_VELOCITY}/{kind}"
     seg = velocity_arrow_segments(boxes)
     if not len(seg):
         scene.remove_by_name(node)
         return 0
-    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen")
+    scene.add_line_segments(node, seg, color, thickness=BOX_LINE_WIDTH_PX, thickness_units="screen", visible=visible)
     return len(seg) // 3
 
 

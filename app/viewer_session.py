@@ -28,6 +28,7 @@ from dataclasses import replace
 import numpy as np
 
 from app import box_pick, colormap, scene_draw
+from app.box_pool import BoxPool
 from app import gates as gate_images
 from app.ablation import (
     AblationRunner,
@@ -133,6 +134,7 @@ class ViewerSession:
                                        settings=ctx.ablation_settings)
         self._seeds_refresh = Throttle(self._on_seeds_change, SEEDS_REFRESH_S)
         self.seeds = SeedSpreadRunner(ctx.worker, ctx.scene_metrics, ctx.zoo, ctx.source.frame, self._seeds_refresh)
+        self.box_pool = BoxPool(self.scene, Slot.A.value, BOX_COLORS[Slot.A])  # slot A's drawings, for toggles back
         self.scene.set_up_direction("+z")
         # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
         # after load (the first toggle's click waited for it); the default lights, without shadow maps,
@@ -466,6 +468,13 @@ class ViewerSession:
         n = len(tokens)
         return [tokens[(self.state.frame_index + d) % n] for d in range(1, min(PREFETCH_FRAMES, n - 1) + 1)]
 
+    def box_node(self, root: str, kind: str):
+        """The drawn node of `kind` under `root` (`scene_draw.NODE_BOXES` or `NODE_VELOCITY`), None if none
+        (slot A's is the box pool's shown drawing)."""
+        if kind == Slot.A.value:
+            return self.box_pool.handle(root)
+        return self.scene.get_handle_by_name(f"{root}/{kind}")
+
     def visible_boxes(self, slot: Slot):
         p = self.controller.shown(slot)
         if p is None:
@@ -561,8 +570,17 @@ class ViewerSession:
             self._drop_pick(slot.value)
             boxes = self.visible_boxes(slot)
             if boxes is None or not st.show_pred:
+                if slot is Slot.A:  # a pending result hides the boxes; hidden by the user, nothing is kept
+                    self.box_pool.hide() if boxes is None and st.show_pred else self.box_pool.clear()
                 scene_draw.clear_boxes(self.scene, slot.value)
                 self.counts[slot.value] = scene_draw.DrawCounts()
+            elif slot is Slot.A:
+                counts = replace(self.box_pool.show(self.controller.shown(slot), (st.score_threshold, st.classes), boxes))
+                if st.show_labels:
+                    counts.labels = scene_draw.draw_labels(self.scene, slot.value, boxes)
+                else:
+                    self.scene.remove_by_name(f"{scene_draw.NODE_LABELS}/{slot.value}")
+                self.counts[slot.value] = counts
             else:
                 counts = scene_draw.draw_boxes(self.scene, slot.value, boxes, BOX_COLORS[slot], st.show_labels)
                 counts.arrows = scene_draw.draw_velocities(self.scene, slot.value, boxes, BOX_COLORS[slot])

@@ -20,6 +20,7 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -29,24 +30,91 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 TIMEOUT_MS = 600_000
 
-# --trace: what the page does between a click and the new boxes (viser's websocket lives in a worker, out of
-# the page's sight): every requestAnimationFrame callback (start, duration: three.js renders there, in software WebGL), the
-# main thread's long tasks, and when the model-input text changed.
-TRACE_JS = """
+# What the page does, on its own clock (installed in every run): every requestAnimationFrame callback (start,
+# duration, and what it drew: the WebGL draw calls' mode, count and instance count, which change in the frame
+# that draws new boxes), the main thread's long tasks (a frame's task ends when the canvas is read back for
+# compositing, docs/design.md §4), every pointerdown, and when the text the benchmark waits for first appeared
+# in the page (`want`, armed before each action; a MutationObserver, no polling).
+PAGE_JS = """
 (() => {
-  const T = window.__trace = {frames: [], long: [], clicks: [], text: []};
+  const T = window.__trace = {frames: [], long: [], clicks: [], want: /model input:/, seen: null};
+  let draws = [];
+  for (const C of [window.WebGL2RenderingContext, window.WebGLRenderingContext]) {
+    if (!C) continue;
+    for (const [f, n, i] of [["drawArrays", 2, -1], ["drawElements", 1, -1], ["drawArraysInstanced", 2, 3],
+                             ["drawElementsInstanced", 1, 4]]) {
+      const orig = C.prototype[f];
+      if (orig) C.prototype[f] = function (...a) { draws.push(a[0] + ":" + a[n] + ":" + (i < 0 ? 1 : a[i])); return orig.apply(this, a); };
+    }
+  }
   const raf = window.requestAnimationFrame.bind(window);
-  window.requestAnimationFrame = (cb) => raf((t) => { const s = performance.now(); cb(t); T.frames.push([s, performance.now() - s]); });
+  window.requestAnimationFrame = (cb) => raf((t) => { const s = performance.now(); draws = []; cb(t);
+    T.frames.push([s, performance.now() - s, draws.join(" ")]); });
   try { new PerformanceObserver((l) => { for (const e of l.getEntries()) T.long.push([e.startTime, e.duration]); })
           .observe({type: "longtask", buffered: true}); } catch (e) {}
   document.addEventListener("pointerdown", () => T.clicks.push(performance.now()), true);
-  const re = /model input:/;
-  new MutationObserver((ms) => { for (const m of ms) { const n = m.target.nodeType === 3 ? m.target.parentElement : m.target;
-      const txt = (n && n.textContent) || "";
-      if (re.test(txt) && txt.length < 2000) { T.text.push([performance.now(), txt.slice(0, 200)]); break; } } })
-    .observe(document.documentElement, {subtree: true, childList: true, characterData: true});
+  new MutationObserver(() => { if (T.want && T.seen === null && document.body && T.want.test(document.body.textContent))
+      T.seen = performance.now(); })
+    .observe(document, {subtree: true, childList: true, characterData: true});  // no documentElement yet
 })();
 """
+
+
+def arm(page, pattern: re.Pattern) -> float:
+    """Watch for `pattern` in the page's text from now on; returns the page clock (ms)."""
+    return page.evaluate("(src) => { const T = window.__trace; T.want = new RegExp(src); T.seen = null;"
+                         " if (T.want.test(document.body.textContent)) throw new Error('already shown: ' + src);"
+                         " return performance.now(); }", pattern.pattern)
+
+
+@dataclass
+class PageTimes:
+    """One action on the page's clock (ms from the click, or from navigation start for the first load)."""
+
+    text_ms: float  # the awaited text is in the page
+    boxes_ms: float  # the frame that draws the new boxes is composited
+    frames: int  # rAF frames from the click to that frame, both included
+    frame_ms: list  # their task durations (the long task around each, else the rAF callback's own time)
+    by_draws: bool  # that frame was found by its draw calls (else: the first frame after the text)
+
+
+def page_times(page, since_ms: float | None) -> PageTimes:
+    """`since_ms` None: from navigation start (the page load); else from the first pointerdown after it.
+
+    The boxes are drawn in the first frame after the click whose WebGL draw calls differ from the last frame's
+    before it (nothing else in the scene changes on a toggle or a step); they are on screen when that frame's
+    task ends: its long task's end (frames here take 50+ ms), else the following frame's start. Where the draw
+    calls do not tell (the page load, or a change that keeps every count), the first frame after the text is
+    taken: viser's client applies a batch at the start of a frame that three.js still renders with the old
+    scene, React commits the batch's nodes and text right after, and the next frame draws them."""
+    t = page.evaluate("window.__trace")
+    if since_ms is None:
+        origin = 0.0
+    else:
+        origin = next((c for c in t["clicks"] if c >= since_ms), float("nan"))
+    seen = t["seen"] if t["seen"] is not None else float("nan")
+    frames = sorted(t["frames"])
+    longs = sorted(t["long"])
+
+    def task_end(start: float, dur: float) -> float:
+        lt = next(((a, d) for a, d in longs if a <= start + 0.5 and a + d >= start), None)
+        return lt[0] + lt[1] if lt is not None else start + dur
+
+    before = [f for f in frames if f[0] < origin and f[2]]
+    changed = [f for f in frames if f[0] >= origin and f[2] and before and f[2] != before[-1][2]]
+    by_draws = since_ms is not None and bool(changed) and changed[0][0] <= seen + 1000
+    after = changed if by_draws else [f for f in frames if f[0] > seen]
+    if after:
+        s0, d0 = after[0][:2]
+        end = task_end(s0, d0)
+        nxt = [f for f in frames if f[0] > s0]
+        if end == s0 + d0 and nxt:  # no long task seen: the next frame starts once this one is composited
+            end = nxt[0][0]
+    else:
+        end = float("nan")
+    window = [f for f in frames if origin <= f[0] <= (after[0][0] if after else seen)]
+    return PageTimes(seen - origin, end - origin, len(window), [round(task_end(a, d) - a) for a, d, _ in window],
+                     by_draws)
 
 
 class MessageTrace:
@@ -132,21 +200,41 @@ class TimelineTrace:
         return " | ".join(out) + " (ms, nested events overlap)"
 
 
+class JsProfile:
+    """The page's JavaScript CPU profile of one toggle (CDP Profiler, 200 us samples): self time by function."""
+
+    def __init__(self, cdp):
+        self.cdp = cdp
+        cdp.send("Profiler.enable")
+        cdp.send("Profiler.setSamplingInterval", {"interval": 200})
+
+    def start(self) -> None:
+        self.cdp.send("Profiler.start")
+
+    def stop(self, top: int = 14) -> str:
+        prof = self.cdp.send("Profiler.stop")["profile"]
+        nodes = {n["id"]: n for n in prof["nodes"]}
+        dts = prof.get("timeDeltas", [])
+        self_ms: dict[str, float] = {}
+        for sid, dt in zip(prof.get("samples", []), dts[1:] + [0]):
+            cf = nodes[sid]["callFrame"]
+            key = f"{cf['functionName'] or '(anon)'}@{cf['lineNumber'] + 1}:{cf['columnNumber'] + 1}" \
+                if cf.get("url") else cf["functionName"] or "(anon)"
+            self_ms[key] = self_ms.get(key, 0.0) + dt / 1e3
+        busy = {k: v for k, v in self_ms.items() if k != "(idle)"}
+        return (f"JS profile: busy {sum(busy.values()):.0f} ms (idle {self_ms.get('(idle)', 0):.0f}): "
+                + ", ".join(f"{k} {v:.1f}" for k, v in sorted(busy.items(), key=lambda kv: -kv[1])[:top]))
+
+
 def page_trace(page, since_ms: float) -> str:
-    """The page's trace after `since_ms` (page clock): click, websocket frames, rAF work, long tasks, text."""
+    """The page's long tasks and rAF work after `since_ms` (page clock), from the click on."""
     t = page.evaluate("window.__trace")
-    if not t:
-        return "no page trace"
     click = next((c for c in t["clicks"] if c >= since_ms), since_ms)
-    frames = [(a - click, d) for a, d in t["frames"] if a >= click]
+    frames = [(a - click, d) for a, d, _ in t["frames"] if a >= click]
     long = [(a - click, d) for a, d in t["long"] if a >= click]
-    text = [a - click for a, _ in t["text"] if a >= click]
-    done = text[-1] if text else float("nan")
-    frames_before = [f for f in frames if f[0] <= done]
-    return (f"page: text changed at {done:.0f} ms after the click | {len(frames_before)} rAF frames before it, "
-            f"{sum(d for _, d in frames_before):.0f} ms of rAF work (max {max((d for _, d in frames_before), default=0):.0f} ms); "
-            f"{len(frames)} frames, {sum(d for _, d in frames):.0f} ms in all | long tasks {len(long)}, "
-            f"{sum(d for _, d in long):.0f} ms (max {max((d for _, d in long), default=0):.0f} ms)")
+    return (f"page: {len(frames)} rAF frames in the 1.5 s after the click, {sum(d for _, d in frames):.0f} ms of rAF "
+            f"callbacks | long tasks {len(long)}, {sum(d for _, d in long):.0f} ms: "
+            + ", ".join(f"{a:.0f}+{d:.0f}" for a, d in long))
 
 
 def rss_mb(pid: int) -> float:
@@ -267,22 +355,37 @@ def main() -> int:
         print(f"warm-up: {warm.total} models built and run once in {time.monotonic() - t_start:.1f} s")
     rss0 = rss_mb(os.getpid())
     computed_browser, computed_server, computed_model, cached_browser, cached_server = [], [], [], [], []
+    computed_page, cached_page = [], []  # click -> boxes composited, on the page's clock (s)
 
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path=CHROMIUM, args=FLAGS,
                                                    headless=True, viewport={"width": 1280, "height": 800})
         page = ctx.new_page()
+        page.add_init_script(PAGE_JS)
         if trace is not None:
-            page.add_init_script(TRACE_JS)
-            timeline = TimelineTrace(ctx.new_cdp_session(page))
+            cdp = ctx.new_cdp_session(page)
+            timeline = TimelineTrace(cdp)
+            js_profile = JsProfile(cdp) if os.environ.get("BENCH_APP_JS_PROFILE") else None
+        if trace is not None and js_profile is not None:
+            js_profile.start()
         t0 = time.monotonic()
         page.goto(url)
         page.get_by_text("model input:", exact=False).first.wait_for(timeout=TIMEOUT_MS)
         session = next(iter(app.sessions.values()))
         first = session.controller.shown(Slot.A)
         first_s = time.monotonic() - t0
-        print(f"first page load to first detections: {first_s:.2f} s "
+        page.wait_for_timeout(500)  # the frame after the text
+        first_page = page_times(page, None)
+        print(f"first page load to first detections: {first_page.boxes_ms / 1e3:.2f} s to the boxes on the page's clock "
+              f"(navigation start -> the text {first_page.text_ms / 1e3:.2f} s -> the next frame composited); "
+              f"{first_s:.2f} s by Playwright (goto -> text seen) "
               f"({first.model_name}, model {first.timings.total:.0f} ms, {'cold' if args.cold or warm is None else 'warm'} start)")
+        if trace is not None:
+            t = page.evaluate("window.__trace")
+            long = [(round(a), round(d)) for a, d in t["long"] if a <= first_page.boxes_ms]
+            print(f"  page load: long tasks before the boxes {sum(d for _, d in long)} ms: {long}")
+            if js_profile is not None:
+                print(f"  load {js_profile.stop(top=20)}")
 
         if args.screenshots_only:
             save_screenshots(page, session, Path(args.screenshots or "assets/screenshots"))
@@ -298,16 +401,22 @@ def main() -> int:
         def toggle_radar(label: str, computed: bool) -> None:
             nonlocal radar_on
             radar_on = not radar_on
+            want = RADAR_ON_TEXT if radar_on else RADAR_OFF_TEXT
             if trace is not None:
                 page.wait_for_timeout(1000)  # the page idle: the trace holds this toggle only
-                since = page.evaluate("performance.now()")
                 trace.start()
                 timeline.start()
+                if js_profile is not None:
+                    js_profile.start()
+            since = arm(page, want)
             t0, p0 = time.monotonic(), time.perf_counter()
             page.get_by_label("radar", exact=True).click()
             # The metrics panel changes in the same step that draws the new boxes.
-            page.get_by_text(RADAR_ON_TEXT if radar_on else RADAR_OFF_TEXT).first.wait_for(timeout=TIMEOUT_MS)
+            page.get_by_text(want).first.wait_for(timeout=TIMEOUT_MS)
             browser_s, server_s = time.monotonic() - t0, session.last_draw_latency_s
+            page.wait_for_timeout(400)  # the frame that draws the boxes
+            pt = page_times(page, since)
+            (computed_page if computed else cached_page).append(pt.boxes_ms / 1e3)
             click_s = session.controller.requested_at - p0  # click -> the tab's callback ran on the server
             shown = session.controller.shown(Slot.A)
             (computed_browser if computed else cached_browser).append(browser_s)
@@ -315,13 +424,18 @@ def main() -> int:
             if computed:
                 computed_model.append(shown.wall_ms / 1e3)
             print(f"toggle {label} (radar {'on' if radar_on else 'off'}, {'computed' if computed else 'cached'}): "
-                  f"{browser_s:.2f} s click -> new boxes in the browser (click reached the server after {click_s:.2f} s; "
-                  f"server side request -> drawn {server_s:.2f} s"
+                  f"{pt.boxes_ms / 1e3:.2f} s click -> new boxes on the page's clock (pointerdown -> text "
+                  f"{pt.text_ms / 1e3:.2f} s; {'the frame whose draw calls changed' if pt.by_draws else 'the next frame'} "
+                  f"composited; {pt.frames} frames, tasks {pt.frame_ms} ms); "
+                  f"{browser_s:.2f} s by Playwright (click call -> text seen) "
+                  f"(click reached the server after {click_s:.2f} s; server side request -> drawn {server_s:.2f} s"
                   + (f", model run {shown.wall_ms / 1e3:.2f} s)" if computed else ")"))
             if trace is not None:
                 page.wait_for_timeout(1500)  # what follows the text (late frames, panel updates) counts too
                 print(f"  server: {trace.report()}")
                 print(f"  chromium timeline: {timeline.stop(page)}")
+                if js_profile is not None:
+                    print(f"  {js_profile.stop()}")
                 print(f"  {page_trace(page, since)}")
 
         for i in range(args.toggles):
@@ -347,13 +461,18 @@ def main() -> int:
         session.panels.frames.frame.value = 0
         page.get_by_text(f"frame 1/{len(sc.sample_tokens)}", exact=False).first.wait_for(timeout=TIMEOUT_MS)
         t0 = time.monotonic()
+        steps = []
         for i in range(1, n):
+            want = re.compile(re.escape(f"frame {i + 1}/{len(sc.sample_tokens)}") + r"(?!\d)")
+            since = arm(page, want)
             page.get_by_role("button", name="next ▶").click()
-            page.get_by_text(f"frame {i + 1}/{len(sc.sample_tokens)}", exact=False).first.wait_for(timeout=TIMEOUT_MS)
+            page.get_by_text(want).first.wait_for(timeout=TIMEOUT_MS)
             session.controller.wait_for_predictions(60)
+            page.wait_for_timeout(400)
+            steps.append(page_times(page, since).boxes_ms / 1e3)
         dt = time.monotonic() - t0
-        print(f"frame stepping with cached detections (browser click -> new frame text, boxes drawn): "
-              f"{(n - 1) / dt:.2f} frames/s over {n - 1} steps")
+        print(f"frame stepping with cached detections: click -> new frame drawn {statistics.median(steps):.2f} s median on "
+              f"the page's clock ({steps}); {(n - 1) / dt:.2f} steps/s by Playwright over {n - 1} steps (400 ms pause each)")
         t0 = time.monotonic()
         for _ in range(n):
             session.step(+1, wrap=True)
@@ -381,9 +500,11 @@ def main() -> int:
         def med(v: list[float]) -> float:
             return statistics.median(v) if v else float("nan")
 
-        print(f"SUMMARY first detections {first_s:.2f} s | computed toggle median {med(computed_browser):.2f} s browser, "
-              f"{med(computed_server):.2f} s server (model run {med(computed_model):.2f} s; n={len(computed_browser)}) | "
-              f"cached toggle median {med(cached_browser):.2f} s browser, {med(cached_server):.2f} s server "
+        print(f"SUMMARY page clock (click -> boxes composited): first boxes {first_page.boxes_ms / 1e3:.2f} s, computed "
+              f"toggle median {med(computed_page):.2f} s, cached {med(cached_page):.2f} s | Playwright (click call -> text "
+              f"seen): first detections {first_s:.2f} s, computed {med(computed_browser):.2f} s, cached "
+              f"{med(cached_browser):.2f} s | server: computed {med(computed_server):.2f} s (model run "
+              f"{med(computed_model):.2f} s; n={len(computed_browser)}), cached {med(cached_server):.2f} s "
               f"(n={len(cached_browser)}) | load average {os.getloadavg()[0]:.1f}")
         ctx.close()
     app.stop()

@@ -117,7 +117,7 @@ def _check_boxes_and_arrows(app, session, shown) -> None:
 
     scene = app.server.get_clients()[session.client_id].scene
     boxes = session.visible_boxes(Slot.A)
-    pred = scene.get_handle_by_name(f"{scene_draw.NODE_BOXES}/{Slot.A.value}")
+    pred = session.box_node(scene_draw.NODE_BOXES, Slot.A.value)
     assert pred is not None and pred.points.shape == (scene_draw.SEGMENTS_PER_BOX * len(boxes), 2, 3)
     seg = pred.points.reshape(len(boxes), scene_draw.SEGMENTS_PER_BOX, 2, 3)
     heading = seg[:, 12]  # top-face centre -> the front edge: along the box's yaw
@@ -128,7 +128,7 @@ def _check_boxes_and_arrows(app, session, shown) -> None:
     for kind, b in ((Slot.A.value, boxes), ("gt", session.frame.gt.boxes)):
         speed = np.hypot(*np.nan_to_num(b.velocity).T)
         moving = int((speed >= scene_draw.RADAR_ARROW_MIN_SPEED_MPS).sum())
-        arrows = scene.get_handle_by_name(f"{scene_draw.NODE_VELOCITY}/{kind}")
+        arrows = session.box_node(scene_draw.NODE_VELOCITY, kind)
         assert (arrows.points.shape if arrows is not None else (0, 2, 3)) == (3 * moving, 2, 3), kind
         assert session.counts[kind].arrows == moving
     assert session.counts["gt"].arrows > 0, "the tiny drive's agents move: their annotated velocity is drawn"

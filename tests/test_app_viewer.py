@@ -72,11 +72,11 @@ def test_scene_nodes_match_the_frame(session, server):
     pred = session.controller.shown(Slot.A)
     n = len(pred.boxes)
     assert n > 0
-    assert node(server, "/boxes/pred").points.shape == (scene_draw.SEGMENTS_PER_BOX * n, 2, 3)
+    assert session.box_node(scene_draw.NODE_BOXES, "pred").points.shape == (scene_draw.SEGMENTS_PER_BOX * n, 2, 3)
     # Predicted velocity arrows: shaft and two barbs for each box predicted to move.
     speed = np.hypot(*np.nan_to_num(pred.boxes.velocity).T)
     moving = int((speed >= scene_draw.RADAR_ARROW_MIN_SPEED_MPS).sum())
-    vel = node(server, f"{scene_draw.NODE_VELOCITY}/pred")
+    vel = session.box_node(scene_draw.NODE_VELOCITY, "pred")
     assert (vel.points.shape if vel is not None else (0, 2, 3)) == (3 * moving, 2, 3)
     assert session.counts[Slot.A.value].arrows == moving
     # Labels only when asked, and then the nearest MAX_LABELS of each kind.
@@ -94,9 +94,9 @@ def test_display_toggles_redraw_without_inference(session, server, ctx):
     scores = session.controller.shown(Slot.A).boxes.scores
     th = float(np.median(scores))
     session.panels.model.threshold.value = th
-    assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * int((scores >= th).sum())
+    assert session.box_node(scene_draw.NODE_BOXES, "pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * int((scores >= th).sum())
     session.panels.model.threshold.value = 1.0
-    assert node(server, "/boxes/pred") is None and not label_nodes(server, "pred")
+    assert session.box_node(scene_draw.NODE_BOXES, "pred") is None and not label_nodes(server, "pred")
     session.panels.model.threshold.value = 0.0
     labels = session.controller.shown(Slot.A).boxes.label_names()
     session.panels.model.classes["car"].value = False
@@ -107,7 +107,7 @@ def test_display_toggles_redraw_without_inference(session, server, ctx):
     session.panels.model.show_gt.value = False
     assert node(server, "/boxes/gt") is None
     session.panels.model.show_pred.value = False
-    assert node(server, "/boxes/pred") is None
+    assert session.box_node(scene_draw.NODE_BOXES, "pred") is None
     session.panels.model.show_pred.value = True
     session.panels.display.show_radar.value = False
     assert node(server, scene_draw.NODE_RADAR) is None and node(server, scene_draw.NODE_RADAR_VELOCITY) is None
@@ -202,7 +202,7 @@ def test_an_untrained_variant_says_so_and_the_tab_keeps_serving(session, server,
     assert "not trained" in session.status.content and "computing" not in session.status.content
     # Nothing asked, nothing awaited, no boxes; points and ground truth stay.
     assert session.controller.settings(Slot.A) is None and not session.controller.pending()
-    assert node(server, "/boxes/pred") is None and session.visible_boxes(Slot.A) is None
+    assert session.box_node(scene_draw.NODE_BOXES, "pred") is None and session.visible_boxes(Slot.A) is None
     assert node(server, "/boxes/gt").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * gt
     assert node(server, scene_draw.NODE_LIDAR) is not None
     assert "not trained" in session.panels.metrics.frame.content and "not trained" in session.panels.gates.caption.content
@@ -276,7 +276,7 @@ def test_gui_toggles_change_model_and_radar_input(session, server):
 
 
 def test_new_setting_never_shows_stale_boxes(session, server, ctx):
-    assert node(server, "/boxes/pred") is not None
+    assert session.box_node(scene_draw.NODE_BOXES, "pred") is not None
     # Rapid toggling: each change drops the drawn boxes at once unless that setting is cached.
     for radar, fusion in ((False, "full"), (True, "early"), (False, "early"), (True, "full"), (True, "early")):
         session.panels.model.radar.value = radar
@@ -286,16 +286,49 @@ def test_new_setting_never_shows_stale_boxes(session, server, ctx):
         if shown is not None:
             assert shown.settings == want and shown.sample_token == session.frame.sample_token
         else:
-            assert node(server, "/boxes/pred") is None
+            assert session.box_node(scene_draw.NODE_BOXES, "pred") is None
     assert session.controller.wait_for_predictions(WAIT_S)
     assert session.controller.shown(Slot.A).settings == ModelSettings(True, FusionMode.EARLY).canonical()
     n = len(session.controller.shown(Slot.A).boxes)
-    assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
+    assert session.box_node(scene_draw.NODE_BOXES, "pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
     # Back to a cached setting: drawn immediately, no model run.
     runs = ctx.worker.runs
     session.panels.model.fusion.value = "full"
     assert session.controller.shown(Slot.A).settings == ModelSettings(True, FusionMode.FULL).canonical()
     assert ctx.worker.runs == runs
+
+
+def test_toggling_back_shows_the_kept_drawing_by_a_visibility_flip(session, server, monkeypatch):
+    """Slot A's drawing of a setting shown moments ago stays in the scene, hidden: toggling back shows it by a
+    visibility flip, no new node (viser draws a flip in the frame that applies it, a new node a frame later).
+    What is shown is exactly a fresh drawing of the shown boxes; a threshold change drops the kept ones."""
+    from app.box_pool import POOL_SIZE
+
+    def pred_nodes():
+        return {n: h for n, h in server.scene._handle_from_node_name.items()
+                if n.startswith(f"{scene_draw.NODE_BOXES}/pred~")}
+
+    session.panels.model.radar.value = False
+    assert session.controller.wait_for_predictions(WAIT_S)
+    off = session.box_node(scene_draw.NODE_BOXES, "pred")
+    assert off is not None and off.visible and len(pred_nodes()) == 2, "radar on kept, hidden"
+    added = []
+    add = session.scene.add_line_segments
+    monkeypatch.setattr(session.scene, "add_line_segments", lambda *a, **kw: added.append(a[0]) or add(*a, **kw))
+    flips = session.box_pool.flips
+    session.panels.model.radar.value = True  # cached: the kept drawing
+    assert session.controller.shown(Slot.A).radar_points_in > 0 and session.box_pool.flips == flips + 1
+    assert added == [], "a flip sends no line segments"
+    back = session.box_node(scene_draw.NODE_BOXES, "pred")
+    assert back.visible and not off.visible and sum(h.visible for h in pred_nodes().values()) == 1
+    np.testing.assert_array_equal(back.points, scene_draw.box_segments(session.visible_boxes(Slot.A)))
+    assert session.counts[Slot.A.value].segments == len(back.points)
+    assert "radar on" in session.status.content
+    monkeypatch.setattr(session.scene, "add_line_segments", add)
+    session.panels.model.threshold.value = 0.05
+    assert len(pred_nodes()) == 1 <= POOL_SIZE, "another threshold's drawings are not kept"
+    shown = session.box_node(scene_draw.NODE_BOXES, "pred")
+    np.testing.assert_array_equal(shown.points, scene_draw.box_segments(session.visible_boxes(Slot.A)))
 
 
 def test_a_model_change_answered_within_the_grace_is_one_batch(session, server, ctx):
@@ -308,13 +341,13 @@ def test_a_model_change_answered_within_the_grace_is_one_batch(session, server, 
     status0 = session.status.content
     session.panels.model.radar.value = False
     if session.controller.pending():
-        assert node(server, "/boxes/pred") is not None and session.status.content == status0
+        assert session.box_node(scene_draw.NODE_BOXES, "pred") is not None and session.status.content == status0
     assert session.controller.wait_for_predictions(WAIT_S)
     time.sleep(viewer_session.STALE_GRACE_S + 0.2)
     shown = session.controller.shown(Slot.A)
     assert shown.settings == session.state.model.canonical() and shown.radar_points_in == 0
     n = len(session.visible_boxes(Slot.A))
-    assert node(server, "/boxes/pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
+    assert session.box_node(scene_draw.NODE_BOXES, "pred").points.shape[0] == scene_draw.SEGMENTS_PER_BOX * n
     assert "radar OFF" in session.status.content and "computing" not in session.status.content
 
 
