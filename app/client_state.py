@@ -13,6 +13,7 @@ from enum import Enum
 
 from app.prediction import ModelSettings
 from lirafusion.classes import CLASSES
+from lirafusion.model.radar_velocity import RadarVelocity
 
 
 class ColorMode(str, Enum):
@@ -50,6 +51,9 @@ class ClientState:
     scene_index: int = 0
     frame_index: int = 0
     model: ModelSettings = field(default_factory=ModelSettings)
+    # Slot A's box velocities: the head's (the paper's), or the radar Doppler read-out (a post-process, not in
+    # the paper; docs/design.md §4). Display-side: the model's cached result is read out, never re-run.
+    velocity: RadarVelocity = RadarVelocity.MODEL
     score_threshold: float = DEFAULT_SCORE_THRESHOLD
     classes: frozenset[str] = frozenset(CLASSES)
     show_gt: bool = True

@@ -26,6 +26,7 @@ from app.models import VariantInfo, Weights, display_path
 from app.prediction import GateArrays, ModelSettings
 from lirafusion.classes import CLASSES
 from lirafusion.config import FusionMode, GateMode, HeadKind
+from lirafusion.model.radar_velocity import RadarVelocity
 from lirafusion.zoo.variants import BASELINES, heads_for
 
 NO_GATES_IMAGE_PX = 64
@@ -96,7 +97,21 @@ HINTS = {
     "fusion": "lo: LiDAR only; early: joint voxels; middle: gated BEV fusion; full: both (LiRaFusion); "
               "paint / query: baselines",
     "gate": "how the middle fusion gates each modality's BEV features: one weight per channel, or one per cell",
+    "velocity": "head: the boxes' velocity as the model predicts it; radar Doppler: read from the radar returns "
+                "in each box (a post-process, not in the paper; eval --radar-velocity doppler)",
 }
+# The velocity widget's labels for RadarVelocity's values.
+VELOCITY_LABELS = {RadarVelocity.MODEL: "head", RadarVelocity.DOPPLER: "radar Doppler"}
+
+
+def readout_inert(settings: ModelSettings) -> str | None:
+    """Why the radar Doppler read-out cannot apply to this setting, or None: it reads the radar, so not with
+    radar off (a radar failure), nor with a LiDAR-only model (it would make that a LiDAR + radar system)."""
+    if not settings.fusion.uses_radar:
+        return f"`{settings.fusion.value}` reads no radar (the read-out would make it LiDAR + radar)"
+    if not settings.radar:
+        return "radar is off: the read-out reads the radar"
+    return None
 
 
 def inert_controls(settings: ModelSettings) -> dict[str, str]:
@@ -119,7 +134,7 @@ def inert_markdown(inert: dict[str, str]) -> str:
     """The line under the model widgets naming the disabled ones and why."""
     if not inert:
         return ""
-    names = {"radar": "radar", "head": "head", "gate": "gating"}
+    names = {"radar": "radar", "head": "head", "gate": "gating", "velocity": "velocity from"}
     parts = "; ".join(f"**{names[k]}**: {why}" for k, why in inert.items())
     return f"*no effect now* — {parts}. Their values are kept for when they apply again."
 
@@ -142,9 +157,10 @@ def _model_widgets(gui, prefix: str, settings: ModelSettings) -> tuple:
     return radar, head, fusion, gate
 
 
-def show_applicable(widgets: dict, note, settings: ModelSettings) -> dict[str, str]:
-    """Disable the widgets with no effect, hint why, and write the reasons into `note` (a markdown handle)."""
-    inert = inert_controls(settings)
+def show_applicable(widgets: dict, note, settings: ModelSettings, extra: dict[str, str] | None = None) -> dict[str, str]:
+    """Disable the widgets with no effect, hint why, and write the reasons into `note` (a markdown handle).
+    `extra`: reasons for widgets `inert_controls` does not know (the model panel's velocity source)."""
+    inert = {**inert_controls(settings), **(extra or {})}
     for name, w in widgets.items():
         off = name in inert
         if w.disabled != off:
@@ -196,6 +212,8 @@ class ModelPanel:
             self.show_gt = gui.add_checkbox("show ground truth", state.show_gt)
             self.show_pred = gui.add_checkbox("show predictions", state.show_pred)
             self.show_labels = gui.add_checkbox("labels", state.show_labels)
+            self.velocity = gui.add_dropdown("velocity from", list(VELOCITY_LABELS.values()),
+                                             initial_value=VELOCITY_LABELS[state.velocity], hint=HINTS["velocity"])
             with gui.add_folder("classes", expand_by_default=False):
                 self.classes = {c: gui.add_checkbox(c, c in state.classes) for c in CLASSES}
         self.show_applicable()
@@ -213,13 +231,23 @@ class ModelPanel:
         on_value(self.show_gt, lock, lambda: on_boxes(show_gt=bool(self.show_gt.value)))
         on_value(self.show_pred, lock, lambda: on_boxes(show_pred=bool(self.show_pred.value)))
         on_value(self.show_labels, lock, lambda: on_boxes(show_labels=bool(self.show_labels.value)))
+        on_value(self.velocity, lock, lambda: on_boxes(velocity=velocity_of_label(str(self.velocity.value))))
         for box in self.classes.values():
             on_value(box, lock, lambda: on_boxes(classes=frozenset(c for c, b in self.classes.items() if b.value)))
 
     def show_applicable(self) -> dict[str, str]:
         """Disable (and explain) the widgets that have no effect on the setting the widgets show."""
-        widgets = {"radar": self.radar, "head": self.head, "gate": self.gate}
-        return show_applicable(widgets, self.inert, settings_of_widgets(self.radar, self.head, self.fusion, self.gate))
+        widgets = {"radar": self.radar, "head": self.head, "gate": self.gate, "velocity": self.velocity}
+        settings = settings_of_widgets(self.radar, self.head, self.fusion, self.gate)
+        why = readout_inert(settings)
+        return show_applicable(widgets, self.inert, settings, {"velocity": why} if why else None)
+
+
+def velocity_of_label(label: str) -> RadarVelocity:
+    for v, text in VELOCITY_LABELS.items():
+        if text == label:
+            return v
+    raise ValueError(f"velocity source {label!r} is not one of {list(VELOCITY_LABELS.values())}")
 
 
 class DisplayPanel:

@@ -48,6 +48,7 @@ from app.metrics_panel import box_errors, frame_summary, per_frame_metrics, scen
 from app.panels import (
     BLANK_GATES,
     NO_BASELINE,
+    VELOCITY_LABELS,
     AblationPanel,
     ComparePanel,
     DisplayPanel,
@@ -59,12 +60,14 @@ from app.panels import (
     Panels,
     add_legend,
     baseline_label,
+    readout_inert,
     variant_markdown,
 )
 from app.prediction import ModelSettings
 from app.seed_spread import SeedSpreadRunner, seed_spread_markdown
 from lirafusion.config import FusionMode
 from lirafusion.data.frame import Frame
+from lirafusion.model.radar_velocity import RadarVelocity, ReadoutCount, read_out_boxes
 from lirafusion.zoo.variants import baseline_variant
 
 log = logging.getLogger(__name__)
@@ -78,6 +81,7 @@ SCREENSHOT_TIMEOUT_S = 15.0
 STALE_GRACE_S = 0.4
 ABLATION_REFRESH_S = 1.0  # the ablation panel's refresh period: its progress changes every model run
 SEEDS_REFRESH_S = 0.5  # the Seeds block's: its progress changes every model run too
+READOUTS_KEPT = 16  # slot A's predictions whose radar Doppler read-out is kept (~1 ms each to redo)
 COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
 VIEW_CHASE, VIEW_TOP = "chase", "top-down"
 PICK_HINT = "*click a box for its label: class, score, speed, heading error vs its GT*"
@@ -135,6 +139,8 @@ class ViewerSession:
         self._seeds_refresh = Throttle(self._on_seeds_change, SEEDS_REFRESH_S)
         self.seeds = SeedSpreadRunner(ctx.worker, ctx.scene_metrics, ctx.zoo, ctx.source.frame, self._seeds_refresh)
         self.box_pool = BoxPool(self.scene, Slot.A.value, BOX_COLORS[Slot.A])  # slot A's drawings, for toggles back
+        # Slot A's predictions read out by the radar's Doppler: id -> (prediction, read out, count), oldest first.
+        self._readouts: collections.OrderedDict[int, tuple] = collections.OrderedDict()
         self.scene.set_up_direction("+z")
         # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
         # after load (the first toggle's click waited for it); the default lights, without shadow maps,
@@ -390,11 +396,13 @@ class ViewerSession:
         with self._lock, self._atomic():
             t0 = time.perf_counter()
             self._set_state(**changes)
-            self.redraw_boxes()
-            if "score_threshold" in changes:
-                self._update_metrics()
-            self._last_change = ", ".join(f"threshold {v:.2f}" if k == "score_threshold" else k.replace("_", " ")
-                                          for k, v in changes.items())
+            if set(changes) == {"velocity"}:  # slot A's velocities only: its boxes, arrows and metrics
+                self._draw_detections(Slot.A)
+            else:
+                self.redraw_boxes()
+                if "score_threshold" in changes:
+                    self._update_metrics()
+            self._last_change = ", ".join(_change_text(k, v) for k, v in changes.items())
             self._report_pending(time.perf_counter() - t0)  # a redraw: no request, no model run
 
     @_guarded
@@ -458,7 +466,7 @@ class ViewerSession:
             self.status.content = status_text(
                 self._last_change, p, len(self.visible_boxes(Slot.A)),
                 self.last_draw_latency_s if redraw_s is None else redraw_s,
-                redraw_s is not None or self.controller.was_cached(Slot.A))
+                redraw_s is not None or self.controller.was_cached(Slot.A)) + self._readout_note()
 
     def _upcoming(self) -> list[str]:
         """The keyframes playback reaches next (prefetched), none while paused."""
@@ -475,8 +483,43 @@ class ViewerSession:
             return self.box_pool.handle(root)
         return self.scene.get_handle_by_name(f"{root}/{kind}")
 
-    def visible_boxes(self, slot: Slot):
+    def shown(self, slot: Slot):
+        """What the tab shows of the slot's prediction: the controller's, or for slot A with the velocity from
+        the radar's Doppler (where it applies) that prediction read out (`lirafusion.model.radar_velocity`: the
+        velocity and heading of the boxes with radar returns; positions, sizes and scores untouched)."""
         p = self.controller.shown(slot)
+        if slot is not Slot.A or p is None or not self._readout_on() or self.frame is None \
+                or p.sample_token != self.frame.sample_token:
+            return p
+        return self._read_out(p)[0]
+
+    def _readout_on(self) -> bool:
+        return self.state.velocity is RadarVelocity.DOPPLER and readout_inert(self.state.model) is None
+
+    def _read_out(self, p) -> tuple:
+        """(read-out prediction, ReadoutCount) of `p` on the current frame's radar, kept per prediction."""
+        hit = self._readouts.get(id(p))
+        if hit is not None and hit[0] is p:
+            self._readouts.move_to_end(id(p))
+            return hit[1], hit[2]
+        boxes, r = read_out_boxes(p.boxes, self.frame.radar)
+        out = (p, replace(p, boxes=boxes), r.count())
+        self._readouts[id(p)] = out
+        while len(self._readouts) > READOUTS_KEPT:
+            self._readouts.popitem(last=False)
+        return out[1], out[2]
+
+    def _readout_note(self) -> str:
+        """The status line's word on the velocity source, when the read-out is on."""
+        p = self.controller.shown(Slot.A)
+        if p is None or not self._readout_on() or self.frame is None or p.sample_token != self.frame.sample_token:
+            return ""
+        c: ReadoutCount = self._read_out(p)[1]
+        return (f" · **velocity: radar Doppler** ({c.decided} of {c.boxes} boxes read out, "
+                f"{c.flipped} headings turned)")
+
+    def visible_boxes(self, slot: Slot):
+        p = self.shown(slot)
         if p is None:
             return None
         return scene_draw.filter_boxes(p.boxes, self.state.score_threshold, self.state.classes)
@@ -575,7 +618,7 @@ class ViewerSession:
                 scene_draw.clear_boxes(self.scene, slot.value)
                 self.counts[slot.value] = scene_draw.DrawCounts()
             elif slot is Slot.A:
-                counts = replace(self.box_pool.show(self.controller.shown(slot), (st.score_threshold, st.classes), boxes))
+                counts = replace(self.box_pool.show(self.shown(slot), (st.score_threshold, st.classes), boxes))
                 if st.show_labels:
                     counts.labels = scene_draw.draw_labels(self.scene, slot.value, boxes)
                 else:
@@ -597,7 +640,7 @@ class ViewerSession:
             st, frame = self.state, self.frame
             if frame is None:
                 return
-            shown = {s.value: self.controller.shown(s) for s in Slot}
+            shown = {s.value: self.shown(s) for s in Slot}
             layers = [(s.value, self.visible_boxes(s)) for s in Slot if st.show_pred and shown[s.value] is not None]
             if st.show_gt:
                 layers.append(("gt", scene_draw.filter_boxes(frame.gt.boxes, None, st.classes)))
@@ -615,7 +658,7 @@ class ViewerSession:
             text = box_pick.pick_label(pick.kind, boxes, pick.index, error, label)
         with self._lock:
             if (self.state is not st or self.frame is not frame
-                    or any(self.controller.shown(s) is not shown[s.value] for s in Slot)):
+                    or any(self.shown(s) is not shown[s.value] for s in Slot)):
                 return  # the tab changed meanwhile (its state is replaced on every edit): the pick is stale
             self.picked = pick
             if pick is None:
@@ -637,7 +680,7 @@ class ViewerSession:
     # ----- panels -----
 
     def _update_metrics(self) -> None:
-        p, f = self.controller.shown(Slot.A), self.frame
+        p, f = self.shown(Slot.A), self.frame
         md = self.panels.metrics.frame
         untrained = self._untrained(self.state.model)
         if untrained is not None:
@@ -777,7 +820,7 @@ class ViewerSession:
         only_a, only_b = a.select(r.only_a), b.select(r.only_b)
         self.counts["only_a"] = scene_draw.draw_boxes(self.scene, "only_a", only_a, colormap.ONLY_A_COLOR, False)
         self.counts["only_b"] = scene_draw.draw_boxes(self.scene, "only_b", only_b, colormap.ONLY_B_COLOR, False)
-        pa, pb = self.controller.shown(Slot.A), self.controller.shown(Slot.B)
+        pa, pb = self.shown(Slot.A), self.shown(Slot.B)
         panel.show_text(
             f"A = {pa.settings.label}: {len(a)} boxes, **{len(only_a)} only in A** ({colormap.COLOR_NAMES[colormap.ONLY_A_COLOR]})  \n"
             f"B = {pb.settings.label}: {len(b)} boxes, **{len(only_b)} only in B** ({colormap.COLOR_NAMES[colormap.ONLY_B_COLOR]})")
@@ -852,7 +895,8 @@ class ViewerSession:
         if self.client is None:
             raise RuntimeError("downloads need a connected browser tab")
         with self._lock:
-            p, frame = self.controller.shown(Slot.A), self.frame
+            p, frame = self.shown(Slot.A), self.frame
+            doppler = "_doppler" if p is not self.controller.shown(Slot.A) else ""  # velocities read out
             untrained = self._untrained(self.state.model)
             if untrained is not None:
                 raise RuntimeError(f"no detections to export: zoo variant {untrained} is not trained")
@@ -860,7 +904,7 @@ class ViewerSession:
                 raise RuntimeError("no detections of this frame yet")
             boxes = scene_draw.filter_boxes(p.boxes, self.state.score_threshold, self.state.classes)
         data = results_json_bytes([(frame, replace(p, boxes=boxes))])
-        self.client.send_file_download(f"{frame.sample_token}_{p.settings.slug}.json", data, save_immediately=True)
+        self.client.send_file_download(f"{frame.sample_token}_{p.settings.slug}{doppler}.json", data, save_immediately=True)
 
     # ----- lifetime -----
 
@@ -895,6 +939,15 @@ def describe_change(old: ModelSettings, new: ModelSettings) -> str:
     if new.seven_classes != old.seven_classes:
         parts.append("7 classes" if new.seven_classes else "10 classes")
     return ", ".join(parts) or "no change"
+
+
+def _change_text(key: str, value) -> str:
+    """A display edit in the status line's words."""
+    if key == "score_threshold":
+        return f"threshold {value:.2f}"
+    if key == "velocity":
+        return f"velocity from {VELOCITY_LABELS[value]}"
+    return key.replace("_", " ")
 
 
 def status_text(change: str, p, drawn: int, request_s: float | None, cached: bool) -> str:

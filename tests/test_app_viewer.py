@@ -331,6 +331,46 @@ def test_toggling_back_shows_the_kept_drawing_by_a_visibility_flip(session, serv
     np.testing.assert_array_equal(shown.points, scene_draw.box_segments(session.visible_boxes(Slot.A)))
 
 
+def test_velocity_from_the_radar_doppler_reads_out_slot_a_without_a_model_run(session, ctx):
+    """The Model panel's "velocity from: radar Doppler" reads slot A's cached boxes out of the frame's radar
+    returns (lirafusion.model.radar_velocity, as `eval --radar-velocity doppler`): the drawn arrows, the
+    metrics and the status line follow, no model runs, and the read-out is kept per prediction. It is disabled,
+    with its reason, where it cannot apply: radar off, a LiDAR-only fusion."""
+    from lirafusion.model.radar_velocity import read_out_boxes
+
+    panel = session.panels.model
+    p, runs = session.controller.shown(Slot.A), ctx.worker.runs
+    assert session.shown(Slot.A) is p and not panel.velocity.disabled
+    panel.velocity.value = "radar Doppler"
+    assert ctx.worker.runs == runs and session.controller.shown(Slot.A) is p
+    want, r = read_out_boxes(p.boxes, session.frame.radar)
+    read = session.shown(Slot.A)
+    np.testing.assert_array_equal(read.boxes.velocity, want.velocity)
+    np.testing.assert_array_equal(read.boxes.yaw, want.yaw)
+    np.testing.assert_array_equal(read.boxes.center, p.boxes.center)
+    vel = session.box_node(scene_draw.NODE_VELOCITY, "pred")
+    arrows = scene_draw.velocity_arrow_segments(session.visible_boxes(Slot.A))
+    assert (vel.points.shape if vel is not None else (0, 2, 3)) == arrows.shape
+    c = r.count()
+    assert f"velocity: radar Doppler** ({c.decided} of {c.boxes} boxes read out" in session.status.content
+    assert "velocity from radar Doppler" in session.status.content and "(cached)" in session.status.content
+    panel.velocity.value = "head"
+    assert session.shown(Slot.A) is p and "velocity: radar Doppler" not in session.status.content
+    panel.velocity.value = "radar Doppler"
+    assert session.shown(Slot.A) is read, "kept, not read out again"
+    panel.radar.value = False
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert panel.velocity.disabled and "radar is off" in panel.velocity.hint and "**velocity from**" in panel.inert.content
+    assert session.shown(Slot.A) is session.controller.shown(Slot.A), "no read-out without radar"
+    assert "velocity: radar Doppler" not in session.status.content
+    panel.fusion.value = "lo"
+    assert session.controller.wait_for_predictions(WAIT_S)
+    assert panel.velocity.disabled and "reads no radar" in panel.velocity.hint
+    panel.radar.value = True
+    panel.fusion.value = "full"
+    assert not panel.velocity.disabled and panel.velocity.value == "radar Doppler", "kept for when it applies"
+
+
 def test_a_model_change_answered_within_the_grace_is_one_batch(session, server, ctx):
     """A tab keeps its old boxes and status until the new result or STALE_GRACE_S (each batch costs the page
     a window of software-WebGL frames); after either, nothing stale is up."""
