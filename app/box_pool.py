@@ -23,7 +23,7 @@ from lirafusion.data.frame import Boxes
 POOL_SIZE = 4  # drawings per tab: the shown one and three to go back to (a few KiB each in the page)
 
 
-@dataclass
+@dataclass(eq=False)  # identity: list.remove / `in` must not compare the boxes' arrays
 class _Entry:
     prediction: object  # the `Prediction` drawn (identity: cached results are the same object)
     view: tuple  # (score threshold, classes) it was drawn under
