@@ -59,12 +59,17 @@ class BoxPool:
         for name in self._names(e):
             self.scene.remove_by_name(name)
 
-    def show(self, prediction, view: tuple, boxes: Boxes) -> scene_draw.DrawCounts:
-        """Show `boxes` (the filtered boxes of `prediction` under `view`); what is drawn."""
+    def show(self, prediction, view: tuple, boxes: Boxes, flip: bool = True) -> scene_draw.DrawCounts:
+        """Show `boxes` (the filtered boxes of `prediction` under `view`); what is drawn. `flip` False: draw it
+        anew even if kept (what changes with it is drawn as new nodes, a frame later: labels, highlights)."""
         shown = self._shown
         if shown is not None and shown.prediction is prediction and shown.view == view:
             return shown.counts
         hit = next((e for e in self._entries if e.prediction is prediction and e.view == view), None)
+        if hit is not None and not flip:
+            self._remove(hit)
+            self._entries.remove(hit)
+            hit = None
         if hit is not None:
             self._set_visible(hit, True)
             if shown is not None:

@@ -610,7 +610,7 @@ class ViewerSession:
         """These slots' boxes (each one line-segment node) and the compare view."""
         st = self.state
         for slot in slots:
-            self._drop_pick(slot.value)
+            dropped = self._drop_pick(slot.value)
             boxes = self.visible_boxes(slot)
             if boxes is None or not st.show_pred:
                 if slot is Slot.A:  # a pending result hides the boxes; hidden by the user, nothing is kept
@@ -618,7 +618,10 @@ class ViewerSession:
                 scene_draw.clear_boxes(self.scene, slot.value)
                 self.counts[slot.value] = scene_draw.DrawCounts()
             elif slot is Slot.A:
-                counts = replace(self.box_pool.show(self.shown(slot), (st.score_threshold, st.classes), boxes))
+                # A flip shows the boxes a frame before new nodes (labels, highlights, a dropped pick's removal)
+                # would: those come with a drawing made anew, so the boxes and they change in the same frame.
+                flip = not (st.show_labels or st.compare or dropped)
+                counts = replace(self.box_pool.show(self.shown(slot), (st.score_threshold, st.classes), boxes, flip))
                 if st.show_labels:
                     counts.labels = scene_draw.draw_labels(self.scene, slot.value, boxes)
                 else:
@@ -670,12 +673,15 @@ class ViewerSession:
                                  anchor=scene_draw.label_anchor(pick.kind), font_screen_scale=0.9)
             self.picked_line.content = f"**picked:** {text}"
 
-    def _drop_pick(self, kind: str) -> None:
-        """(Under the lock.) A redraw of the picked box's kind takes its label away (the box may be gone)."""
+    def _drop_pick(self, kind: str) -> bool:
+        """(Under the lock.) A redraw of the picked box's kind takes its label away (the box may be gone);
+        whether it did."""
         if self.picked is not None and self.picked.kind == kind:
             self.picked = None
             self.scene.remove_by_name(scene_draw.NODE_PICKED)
             self.picked_line.content = PICK_HINT
+            return True
+        return False
 
     # ----- panels -----
 

@@ -69,6 +69,9 @@ def test_a_toggle_back_is_a_flip_and_a_new_drawing_keeps_the_old_one_hidden():
     assert counts.segments == 3 * scene_draw.SEGMENTS_PER_BOX
     np.testing.assert_array_equal(pool.handle(scene_draw.NODE_BOXES).points, scene_draw.box_segments(_boxes(3)))
     assert pool.show(on, view, _boxes(3)) == counts and scene.sent == [], "the shown drawing again: nothing sent"
+    pool.show(off, view, _boxes(2), flip=False)  # kept, but drawn anew (labels come with it as new nodes)
+    assert pool.flips == 1 and any(m.startswith("add ") for m in scene.sent)
+    assert len([n for n in scene.nodes if "/boxes/" in n]) == 2 and len(_shown(scene)) == 1
 
 
 def test_only_the_frames_and_views_drawings_are_kept_at_most_pool_size():
