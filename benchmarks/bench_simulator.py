@@ -22,6 +22,16 @@ scenes, one thread, planned outside the timing), after one warm-up round; it pri
 rates and the median of the per-round ratios, which drift mostly cancels out of:
 
     .venv/bin/python benchmarks/bench_simulator.py --ab /tmp/sim-before --rounds 6
+
+`--stages` prints instead where the sensor simulation's time goes: ms per LiDAR sweep (with its radar
+sweeps) by stage, one thread, planned and Embree's static hierarchy built outside the timing. The
+stages are the simulator's own functions, wrapped here for the run (the library has no timers, so a
+normal run pays nothing); each stage is its own time, the stages it calls apart:
+
+    .venv/bin/python benchmarks/bench_simulator.py --stages --seconds 5 --scenes 2
+
+With `--unwrapped` the same loop runs with nothing wrapped: its total and its sweeps' digest (the same)
+show what the wrapping costs.
 """
 
 from __future__ import annotations
@@ -47,6 +57,9 @@ def main() -> None:
     ap.add_argument("--ab", type=Path, metavar="OLD_TREE",
                     help="interleave the sensor simulation of OLD_TREE (a checkout) and this tree, --rounds times")
     ap.add_argument("--rounds", type=int, default=6, help="rounds of --ab (each: old, then this tree)")
+    ap.add_argument("--stages", action="store_true",
+                    help="print the sensor simulation's ms per LiDAR sweep by stage (and nothing else)")
+    ap.add_argument("--unwrapped", action="store_true", help="with --stages: wrap nothing (the timers' cost)")
     ap.add_argument("--sensor-only", action="store_true", help=argparse.SUPPRESS)  # one --ab child
     args = ap.parse_args()
     jobs = [int(j) for j in args.jobs.split(",") if j.strip()]
@@ -58,6 +71,11 @@ def main() -> None:
         if args.rounds < 1:
             ap.error(f"--rounds: expected a positive integer, got {args.rounds}")
         _interleave(args.ab, args.rounds, args.seconds, args.scenes)
+        return
+    if args.unwrapped and not args.stages:
+        ap.error("--unwrapped: only with --stages")
+    if args.stages:
+        _stages(args.seconds, args.scenes, wrapped=not args.unwrapped)
         return
     if args.sensor_only:
         import lirafusion
@@ -182,6 +200,134 @@ def _sensor_simulation(seconds: float, scenes: int) -> tuple[int, float, float]:
         wall += time.perf_counter() - t0
         cpu += time.process_time() - c0
     return n_lidar, wall, cpu
+
+
+class _StageTimer:
+    """Wraps functions so that each call adds its own time (less that of the wrapped calls inside it) to
+    its stage; `unwrap` puts the originals back."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+        self.on = False  # timing only while on (not while a scene is planned)
+        self._stack: list[list] = []  # [stage, time of wrapped calls inside]
+        self._undo: list[tuple[object, str, object]] = []
+
+    def wrap(self, owner: object, name: str, stage) -> None:
+        """Time `owner.name` under `stage`: a name, or f(args, enclosing stage) -> name. Missing: skipped
+        (an older tree run through PYTHONPATH may lack a function)."""
+        orig = owner.__dict__.get(name) if isinstance(owner, type) else getattr(owner, name, None)
+        if orig is None:
+            return
+        is_static = isinstance(orig, staticmethod)
+        fn = orig.__func__ if is_static else orig
+        timer = self
+
+        def timed(*args, **kwargs):
+            if not timer.on:
+                return fn(*args, **kwargs)
+            label = stage if isinstance(stage, str) else stage(args, timer._stack[-1][0] if timer._stack else "")
+            frame = [label, 0.0]
+            timer._stack.append(frame)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                timer._stack.pop()
+                timer.ms[label] = timer.ms.get(label, 0.0) + 1e3 * (dt - frame[1])
+                if timer._stack:
+                    timer._stack[-1][1] += dt
+
+        setattr(owner, name, staticmethod(timed) if is_static else timed)
+        self._undo.append((owner, name, orig))
+
+    def unwrap(self) -> None:
+        for owner, name, orig in reversed(self._undo):
+            setattr(owner, name, orig)
+        self._undo.clear()
+
+
+def _stages(seconds: float, scenes: int, wrapped: bool = True) -> None:
+    """The sensor simulation (sweeps and annotations) of the demo scenes, one thread, by stage."""
+    import cv2
+    import open3d as o3d
+    from threadpoolctl import threadpool_limits
+
+    import lirafusion
+    from lirafusion.data.sensors import LIDAR_CHANNEL
+    from lirafusion.sim import agents, lidar, mesh_cast, radar, scenes as scenes_mod, world
+    from lirafusion.sim.datasets import preset_config, scene_seed, with_duration
+
+    cfg = with_duration(preset_config("demo", n_scenes=scenes), seconds)
+    threadpool_limits(1)
+    cv2.setNumThreads(1)
+    print(f"simulator: {Path(lirafusion.__file__).parent.parent}")
+    print(f"sensor simulation by stage, one thread, {scenes} demo scenes of {seconds:.1f} s")
+    timer = _StageTimer()
+    if not wrapped:
+        timer.wrap = lambda *a: None
+    sim_cls, caster, lid, rad = scenes_mod.SceneSimulator, mesh_cast.MeshCaster, lidar.Lidar, radar.Radar
+    timer.wrap(o3d.t.geometry.RaycastingScene, "cast_rays",
+               lambda a, up: {"static hits: keeping the nearer": "Embree, static scene",
+                              "agents' hits: keeping the nearer": "Embree, agents' scene (its hierarchy built on the "
+                                                                   "first query) and cast"}.get(up, "Embree, other casts"))
+    # _cast_one(self, scene, rays, dirs, t_best, tri_best, cos, from_static, is_static, ...)
+    timer.wrap(caster, "_cast_one", lambda a, up: "static hits: keeping the nearer" if a[8] else "agents' hits: keeping the nearer")
+    timer.wrap(mesh_cast, "_scene", "agents' scene: triangles handed to Embree")
+    timer.wrap(caster, "_on_height_field", "height field (fixed-point steps)")
+    timer.wrap(caster, "static_clearance", "body rays' closest-point query")
+    timer.wrap(caster, "cast", "the caster's bookkeeping (ground plane, materials, range)")
+    timer.wrap(world.GroundMap, "lookup", "ground material lookup")
+    timer.wrap(lid, "_rays_reaching", "rays reaching the agents")
+    timer.wrap(lid, "_static_rays", "body rays left out of the static cast")
+    timer.wrap(lid, "returns", "returns() (detection, noise, rain, points)")
+    timer.wrap(lid, "sweep_rolling", "LiDAR sweep's own bookkeeping (rays, frames, motion)")
+    timer.wrap(sim_cls, "_agent_meshes", "agent meshes posed per sweep")
+    timer.wrap(sim_cls, "_column_poses", "column poses (rolling shutter)")
+    timer.wrap(agents.AgentSet, "states_at", "agent states")
+    timer.wrap(sim_cls, "_on_ground_all", "agent states")
+    for name, label in (("object_targets_batch", "radar: object targets"), ("static_targets_batch", "radar: static targets"),
+                        ("ghost_targets_batch", "radar: ghost targets"), ("clutter_targets", "radar: road clutter")):
+        timer.wrap(scenes_mod, name, label)
+    timer.wrap(rad, "draws", "radar: random draws")
+    timer.wrap(radar, "segments_blocked_batch", "radar: occlusion pairs")
+    timer.wrap(rad, "sweep_batch", "radar: detection, cells, points")
+    timer.wrap(sim_cls, "_radar_sweeps", "radar: views and target lists")
+    timer.wrap(sim_cls, "_visibility", "keyframes: visibility probes")
+    timer.wrap(sim_cls, "annotations", "annotations")
+    total, n_lidar, n_radar = 0.0, 0, 0
+    digest = hashlib.sha256()
+    try:
+        for e in cfg.scenes:
+            sim = sim_cls(scenes_mod.SceneRequest(e.name, e.rain, scene_seed(0, e.name), cfg.duration_s, e.location))
+            if sim.caster._static_scene is not None:  # Embree builds the static hierarchy on its first query
+                sim.caster._static_scene.cast_rays(o3d.core.Tensor(np.zeros((1, 6), np.float32)), nthreads=1)
+            timer.on = True
+            it = sim.sweeps()
+            while True:
+                t0 = time.perf_counter()
+                sw = next(it, None)
+                total += time.perf_counter() - t0
+                if sw is None:
+                    break
+                n_lidar += sw.channel == LIDAR_CHANNEL
+                n_radar += sw.channel != LIDAR_CHANNEL
+                digest.update(np.ascontiguousarray(sw.points).tobytes())
+            t0 = time.perf_counter()
+            sim.annotations()
+            total += time.perf_counter() - t0
+            timer.on = False
+    finally:
+        timer.unwrap()
+    per = 1e3 / n_lidar
+    rest = 1e3 * total - sum(timer.ms.values())
+    rows = sorted(timer.ms.items(), key=lambda kv: -kv[1]) + [("the rest (the sweeps() loop: poses, keyframe records)", rest)]
+    print(f"{n_lidar} LiDAR + {n_radar} radar sweeps in {total:.2f} s: {total * per:.1f} ms per LiDAR sweep in all "
+          f"({n_lidar / total:.1f} sweeps/s); sweeps digest {digest.hexdigest()[:16]}")
+    print("| stage | ms per LiDAR sweep | share |")
+    print("| --- | --- | --- |")
+    for label, ms in rows:
+        print(f"| {label} | {ms / n_lidar:.2f} | {100 * ms / (1e3 * total):.1f} % |")
 
 
 def _interleave(old_tree: Path, rounds: int, seconds: float, scenes: int) -> None:

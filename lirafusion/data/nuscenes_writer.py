@@ -460,7 +460,7 @@ def _scene_mask(scene: Scene) -> np.ndarray:
     if m.ndim != 2 or m.size == 0:
         raise ValueError(f"scene {scene.name!r}: map_mask must be a non-empty 2D array (rows, cols), got shape {m.shape}")
     # Drivable is whatever is non-zero; the devkit tests pixels against 255.
-    if m.dtype == np.uint8:  # a 256-entry table: one pass (np.where over a demo scene's 14 Mpx took ~0.4 s)
+    if m.dtype == np.uint8:  # a 256-entry table: one pass, the same bytes (docs/design.md §6 "What the simulator saves")
         return cv2.LUT(np.ascontiguousarray(m), _FOREGROUND_LUT)
     return np.where(m != 0, MAP_FOREGROUND, 0).astype(np.uint8)
 
