@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from app import scene_draw
 from app.box_pool import POOL_SIZE, BoxPool
@@ -69,9 +70,19 @@ def test_a_toggle_back_is_a_flip_and_a_new_drawing_keeps_the_old_one_hidden():
     assert counts.segments == 3 * scene_draw.SEGMENTS_PER_BOX
     np.testing.assert_array_equal(pool.handle(scene_draw.NODE_BOXES).points, scene_draw.box_segments(_boxes(3)))
     assert pool.show(on, view, _boxes(3)) == counts and scene.sent == [], "the shown drawing again: nothing sent"
+    scene.sent.clear()
     pool.show(off, view, _boxes(2), flip=False)  # kept, but drawn anew (labels come with it as new nodes)
-    assert pool.flips == 1 and any(m.startswith("add ") for m in scene.sent)
-    assert len([n for n in scene.nodes if "/boxes/" in n]) == 2 and len(_shown(scene)) == 1
+    adds = [m for m in scene.sent if m.startswith("add ")]
+    assert pool.flips == 1 and len(adds) == 2, "the new drawing's boxes and arrows only: the shown one not re-sent"
+    assert len([n for n in scene.nodes if "/boxes/" in n]) == 1 and len(_shown(scene)) == 1
+    np.testing.assert_array_equal(pool.handle(scene_draw.NODE_BOXES).points, scene_draw.box_segments(_boxes(2)))
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="at least 1"):
+        BoxPool(Scene(), "pred", (230, 159, 0), size=0)
+    with pytest.raises(ValueError, match="root"):
+        BoxPool(Scene(), "pred", (230, 159, 0)).handle("/labels")
 
 
 def test_only_the_frames_and_views_drawings_are_kept_at_most_pool_size():
