@@ -105,11 +105,11 @@ VELOCITY_LABELS = {RadarVelocity.MODEL: "head", RadarVelocity.DOPPLER: "radar Do
 
 
 def readout_inert(settings: ModelSettings) -> str | None:
-    """Why the radar Doppler read-out cannot apply to this setting, or None: it reads the radar, so not with
-    radar off (a radar failure), nor with a LiDAR-only model (it would make that a LiDAR + radar system)."""
-    if not settings.fusion.uses_radar:
-        return f"`{settings.fusion.value}` reads no radar (the read-out would make it LiDAR + radar)"
-    if not settings.radar:
+    """Why the radar Doppler read-out cannot apply to this setting, or None. As `eval --radar-velocity doppler`:
+    not for a radar model with its radar off (`eval` refuses `--radar off`: the read-out reads the radar a
+    failure took away); a LiDAR-only model takes it as a LiDAR + radar system ("lo + radar read-out"; the
+    radar checkbox is inert there, so its value does not matter)."""
+    if settings.fusion.uses_radar and not settings.radar:
         return "radar is off: the read-out reads the radar"
     return None
 

@@ -23,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -63,11 +63,11 @@ from app.panels import (
     readout_inert,
     variant_markdown,
 )
-from app.prediction import ModelSettings
+from app.prediction import ModelSettings, Prediction
 from app.seed_spread import SeedSpreadRunner, seed_spread_markdown
 from lirafusion.config import FusionMode
 from lirafusion.data.frame import Frame
-from lirafusion.model.radar_velocity import RadarVelocity, ReadoutCount, read_out_boxes
+from lirafusion.model.radar_velocity import DopplerReadout, RadarVelocity, ReadoutCount, read_out_boxes
 from lirafusion.zoo.variants import baseline_variant
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,22 @@ COMPARE_BEV = BevView(extent_m=40.0, size_px=360)
 VIEW_CHASE, VIEW_TOP = "chase", "top-down"
 PICK_HINT = "*click a box for its label: class, score, speed, heading error vs its GT*"
 BOX_COLORS = {Slot.A: colormap.PRED_COLOR, Slot.B: colormap.PRED_B_COLOR}
+# Under the scene metrics and the Seeds block while the read-out is on: they are the head's own velocities.
+HEAD_VELOCITY_NOTE = "velocity: the head's (the radar Doppler read-out applies to this frame only)"
+
+
+@dataclass(frozen=True)
+class _Readout:
+    """Slot A's prediction `source` read out by the radar's Doppler: `shown` (its boxes with the read-out's
+    velocity and heading) and the read-out's record (per box: decided, turned)."""
+
+    source: Prediction
+    shown: Prediction
+    readout: DopplerReadout
+
+    @property
+    def count(self) -> ReadoutCount:
+        return self.readout.count()
 
 
 def _guarded(fn):
@@ -139,8 +155,8 @@ class ViewerSession:
         self._seeds_refresh = Throttle(self._on_seeds_change, SEEDS_REFRESH_S)
         self.seeds = SeedSpreadRunner(ctx.worker, ctx.scene_metrics, ctx.zoo, ctx.source.frame, self._seeds_refresh)
         self.box_pool = BoxPool(self.scene, Slot.A.value, BOX_COLORS[Slot.A])  # slot A's drawings, for toggles back
-        # Slot A's predictions read out by the radar's Doppler: id -> (prediction, read out, count), oldest first.
-        self._readouts: collections.OrderedDict[int, tuple] = collections.OrderedDict()
+        # Slot A's predictions read out by the radar's Doppler, by id(source prediction), oldest first.
+        self._readouts: collections.OrderedDict[int, _Readout] = collections.OrderedDict()
         self.scene.set_up_direction("+z")
         # No image-based lighting: prefiltering viser's default HDRI blocks a software-WebGL page for 8-17 s
         # after load (the first toggle's click waited for it); the default lights, without shadow maps,
@@ -396,8 +412,10 @@ class ViewerSession:
         with self._lock, self._atomic():
             t0 = time.perf_counter()
             self._set_state(**changes)
-            if set(changes) == {"velocity"}:  # slot A's velocities only: its boxes, arrows and metrics
+            if set(changes) == {"velocity"}:  # slot A's velocities only: its boxes, arrows, metrics and notes
                 self._draw_detections(Slot.A)
+                self._update_scene_metrics()
+                self._show_seeds()
             else:
                 self.redraw_boxes()
                 if "score_threshold" in changes:
@@ -488,35 +506,49 @@ class ViewerSession:
         the radar's Doppler (where it applies) that prediction read out (`lirafusion.model.radar_velocity`: the
         velocity and heading of the boxes with radar returns; positions, sizes and scores untouched)."""
         p = self.controller.shown(slot)
-        if slot is not Slot.A or p is None or not self._readout_on() or self.frame is None \
-                or p.sample_token != self.frame.sample_token:
+        if slot is not Slot.A or not self._readout_applies(p):
             return p
-        return self._read_out(p)[0]
+        return self._read_out(p).shown
 
     def _readout_on(self) -> bool:
+        """The read-out is asked for and applies to the setting (not a radar model with its radar off)."""
         return self.state.velocity is RadarVelocity.DOPPLER and readout_inert(self.state.model) is None
 
-    def _read_out(self, p) -> tuple:
-        """(read-out prediction, ReadoutCount) of `p` on the current frame's radar, kept per prediction."""
+    def _readout_applies(self, p: Prediction | None) -> bool:
+        """Whether slot A's prediction `p` is shown read out: the read-out is on and `p` is the frame's."""
+        return (p is not None and self._readout_on() and self.frame is not None
+                and p.sample_token == self.frame.sample_token)
+
+    def _read_out(self, p: Prediction) -> _Readout:
+        """`p` read out on the radar of the frame the model read (its own sweep counts, as `eval
+        --radar-velocity doppler` reads it), kept per prediction."""
         hit = self._readouts.get(id(p))
-        if hit is not None and hit[0] is p:
+        if hit is not None and hit.source is p:
             self._readouts.move_to_end(id(p))
-            return hit[1], hit[2]
-        boxes, r = read_out_boxes(p.boxes, self.frame.radar)
-        out = (p, replace(p, boxes=boxes), r.count())
+            return hit
+        radar = self.ctx.source.frame(p.sample_token, self.ctx.zoo.input_for(p.settings)).radar
+        boxes, r = read_out_boxes(p.boxes, radar)
+        out = _Readout(p, replace(p, boxes=boxes), r)
         self._readouts[id(p)] = out
         while len(self._readouts) > READOUTS_KEPT:
             self._readouts.popitem(last=False)
-        return out[1], out[2]
+        return out
 
     def _readout_note(self) -> str:
         """The status line's word on the velocity source, when the read-out is on."""
         p = self.controller.shown(Slot.A)
-        if p is None or not self._readout_on() or self.frame is None or p.sample_token != self.frame.sample_token:
+        if not self._readout_applies(p):
             return ""
-        c: ReadoutCount = self._read_out(p)[1]
+        c = self._read_out(p).count
+        lo = ("; lo + radar read-out: a LiDAR + radar system" if not p.settings.fusion.uses_radar else "")
+        if not self._model_radar(p):
+            return f" · **velocity: radar Doppler**: the frame has no radar returns, every box keeps the head's{lo}"
         return (f" · **velocity: radar Doppler** ({c.decided} of {c.boxes} boxes read out, "
-                f"{c.flipped} headings turned)")
+                f"{_plural(c.flipped, 'heading')} turned{lo})")
+
+    def _model_radar(self, p: Prediction) -> bool:
+        """Whether the frame the model read has radar returns (what the read-out reads)."""
+        return len(self.ctx.source.frame(p.sample_token, self.ctx.zoo.input_for(p.settings)).radar) > 0
 
     def visible_boxes(self, slot: Slot):
         p = self.shown(slot)
@@ -614,7 +646,10 @@ class ViewerSession:
             boxes = self.visible_boxes(slot)
             if boxes is None or not st.show_pred:
                 if slot is Slot.A:  # a pending result hides the boxes; hidden by the user, nothing is kept
-                    self.box_pool.hide() if boxes is None and st.show_pred else self.box_pool.clear()
+                    if boxes is None and st.show_pred:
+                        self.box_pool.hide()
+                    else:
+                        self.box_pool.clear()
                 scene_draw.clear_boxes(self.scene, slot.value)
                 self.counts[slot.value] = scene_draw.DrawCounts()
             elif slot is Slot.A:
@@ -703,8 +738,15 @@ class ViewerSession:
         if untrained is not None:
             self.panels.metrics.scene.content = f"scene {sc.name}: no scene metrics, `{untrained}` is not trained"
             return
-        self.panels.metrics.scene.content = scene_metrics_markdown(
+        self.panels.metrics.scene.content = self._scene_markdown(
             self.ctx.scene_metrics.get(sc.name, self.state.model), sc.name, self.state.model)
+
+    def _head_velocity_note(self) -> str:
+        """Under a block of the head's own velocities (scene metrics, Seeds) while the frame's are read out."""
+        return f"  \n*{HEAD_VELOCITY_NOTE}*" if self._readout_on() else ""
+
+    def _scene_markdown(self, fut, name: str, settings: ModelSettings) -> str:
+        return scene_metrics_markdown(fut, name, settings) + self._head_velocity_note()
 
     def _update_seeds(self) -> None:
         """(Under the lock.) The Seeds block follows the tab's scene and setting; its evaluations run elsewhere."""
@@ -713,7 +755,7 @@ class ViewerSession:
         self._show_seeds()
 
     def _show_seeds(self) -> None:
-        md = seed_spread_markdown(self.seeds.status())
+        md = seed_spread_markdown(self.seeds.status()) + self._head_velocity_note()
         if self.panels.metrics.seeds.content != md:
             self.panels.metrics.seeds.content = md
 
@@ -728,7 +770,7 @@ class ViewerSession:
                 sc = self.ctx.source.scenes[self.state.scene_index]
                 fut = self.ctx.scene_metrics.get(sc.name, self.state.model)
                 if fut is not None and fut.done() and self._untrained(self.state.model) is None:
-                    md = scene_metrics_markdown(fut, sc.name, self.state.model)
+                    md = self._scene_markdown(fut, sc.name, self.state.model)
                     if self.panels.metrics.scene.content != md:
                         self.panels.metrics.scene.content = md
             except Exception:
@@ -756,14 +798,14 @@ class ViewerSession:
         def done(fut):
             with self._lock:
                 if still_wanted():
-                    md.content = scene_metrics_markdown(fut, sc.name, settings)
+                    md.content = self._scene_markdown(fut, sc.name, settings)
 
         fut = self.ctx.scene_metrics.evaluate(
             sc.name, settings, sc.sample_tokens, self.ctx.source.frame, lambda t: self.controller.compute(t, settings),
             progress,
         )
         with self._lock:
-            md.content = scene_metrics_markdown(fut, sc.name, settings)
+            md.content = self._scene_markdown(fut, sc.name, settings)
         fut.add_done_callback(done)
 
     def _update_gates(self) -> None:
@@ -827,8 +869,9 @@ class ViewerSession:
         self.counts["only_a"] = scene_draw.draw_boxes(self.scene, "only_a", only_a, colormap.ONLY_A_COLOR, False)
         self.counts["only_b"] = scene_draw.draw_boxes(self.scene, "only_b", only_b, colormap.ONLY_B_COLOR, False)
         pa, pb = self.shown(Slot.A), self.shown(Slot.B)
+        doppler = " (A: velocity from radar Doppler)" if self._readout_applies(self.controller.shown(Slot.A)) else ""
         panel.show_text(
-            f"A = {pa.settings.label}: {len(a)} boxes, **{len(only_a)} only in A** ({colormap.COLOR_NAMES[colormap.ONLY_A_COLOR]})  \n"
+            f"A = {pa.settings.label}{doppler}: {len(a)} boxes, **{len(only_a)} only in A** ({colormap.COLOR_NAMES[colormap.ONLY_A_COLOR]})  \n"
             f"B = {pb.settings.label}: {len(b)} boxes, **{len(only_b)} only in B** ({colormap.COLOR_NAMES[colormap.ONLY_B_COLOR]})")
         if self.frame is not None:
             gt = BoxLayer(self.frame.gt.boxes, colormap.GT_COLOR, 1)
@@ -900,17 +943,28 @@ class ViewerSession:
     def on_export_results(self) -> None:
         if self.client is None:
             raise RuntimeError("downloads need a connected browser tab")
+        data, name = self.export_results()
+        self.client.send_file_download(name, data, save_immediately=True)
+
+    def export_results(self) -> tuple[bytes, str]:
+        """Slot A's shown boxes above the threshold as a results JSON, and its file name; read out by the
+        radar's Doppler, the file says so (`app.export`) and its name ends `_doppler`."""
         with self._lock:
             p, frame = self.shown(Slot.A), self.frame
-            doppler = "_doppler" if p is not self.controller.shown(Slot.A) else ""  # velocities read out
             untrained = self._untrained(self.state.model)
             if untrained is not None:
                 raise RuntimeError(f"no detections to export: zoo variant {untrained} is not trained")
             if p is None or frame is None:
                 raise RuntimeError("no detections of this frame yet")
-            boxes = scene_draw.filter_boxes(p.boxes, self.state.score_threshold, self.state.classes)
-        data = results_json_bytes([(frame, replace(p, boxes=boxes))])
-        self.client.send_file_download(f"{frame.sample_token}_{p.settings.slug}{doppler}.json", data, save_immediately=True)
+            keep = scene_draw.filter_mask(p.boxes, self.state.score_threshold, self.state.classes)
+            source = self.controller.shown(Slot.A)
+            readouts = None
+            if self._readout_applies(source):
+                r = self._read_out(source).readout
+                readouts = {frame.sample_token: DopplerReadout(r.velocity[keep], r.yaw[keep], r.decided[keep],
+                                                               r.flipped[keep])}
+            data = results_json_bytes([(frame, replace(p, boxes=p.boxes.select(keep)))], readouts=readouts)
+        return data, f"{frame.sample_token}_{p.settings.slug}{'_doppler' if readouts else ''}.json"
 
     # ----- lifetime -----
 

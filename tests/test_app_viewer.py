@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -302,7 +303,6 @@ def test_toggling_back_shows_the_kept_drawing_by_a_visibility_flip(session, serv
     """Slot A's drawing of a setting shown moments ago stays in the scene, hidden: toggling back shows it by a
     visibility flip, no new node (viser draws a flip in the frame that applies it, a new node a frame later).
     What is shown is exactly a fresh drawing of the shown boxes; a threshold change drops the kept ones."""
-    from app.box_pool import POOL_SIZE
 
     def pred_nodes():
         return {n: h for n, h in server.scene._handle_from_node_name.items()
@@ -326,16 +326,19 @@ def test_toggling_back_shows_the_kept_drawing_by_a_visibility_flip(session, serv
     assert "radar on" in session.status.content
     monkeypatch.setattr(session.scene, "add_line_segments", add)
     session.panels.model.threshold.value = 0.05
-    assert len(pred_nodes()) == 1 <= POOL_SIZE, "another threshold's drawings are not kept"
+    assert len(pred_nodes()) == 1, "another threshold's drawings are not kept"
     shown = session.box_node(scene_draw.NODE_BOXES, "pred")
     np.testing.assert_array_equal(shown.points, scene_draw.box_segments(session.visible_boxes(Slot.A)))
 
 
 def test_velocity_from_the_radar_doppler_reads_out_slot_a_without_a_model_run(session, ctx):
-    """The Model panel's "velocity from: radar Doppler" reads slot A's cached boxes out of the frame's radar
-    returns (lirafusion.model.radar_velocity, as `eval --radar-velocity doppler`): the drawn arrows, the
-    metrics and the status line follow, no model runs, and the read-out is kept per prediction. It is disabled,
-    with its reason, where it cannot apply: radar off, a LiDAR-only fusion."""
+    """The Model panel's "velocity from: radar Doppler" reads slot A's cached boxes out of the radar of the frame
+    the model read (lirafusion.model.radar_velocity, as `eval --radar-velocity doppler`): the drawn arrows, the
+    frame's metrics, the status line and the export follow, no model runs, the read-out is kept per prediction,
+    and the scene metrics and Seeds block say they are the head's. Disabled, with its reason, for a radar model
+    with radar off (`eval` refuses `--radar off` with it); a LiDAR-only fusion takes it as LiDAR + radar."""
+    from app.metrics_panel import frame_summary, summary_markdown
+    from lirafusion.model.detect import SOURCE_MODEL, SOURCE_RADAR
     from lirafusion.model.radar_velocity import read_out_boxes
 
     panel = session.panels.model
@@ -343,19 +346,47 @@ def test_velocity_from_the_radar_doppler_reads_out_slot_a_without_a_model_run(se
     assert session.shown(Slot.A) is p and not panel.velocity.disabled
     panel.velocity.value = "radar Doppler"
     assert ctx.worker.runs == runs and session.controller.shown(Slot.A) is p
-    want, r = read_out_boxes(p.boxes, session.frame.radar)
+    model_frame = ctx.source.frame(p.sample_token, ctx.zoo.input_for(p.settings))
+    want, r = read_out_boxes(p.boxes, model_frame.radar)
+    c = r.count()
+    assert c.decided > 0, "the tiny scene's radar returns fall in some boxes"
     read = session.shown(Slot.A)
     np.testing.assert_array_equal(read.boxes.velocity, want.velocity)
     np.testing.assert_array_equal(read.boxes.yaw, want.yaw)
     np.testing.assert_array_equal(read.boxes.center, p.boxes.center)
     vel = session.box_node(scene_draw.NODE_VELOCITY, "pred")
     arrows = scene_draw.velocity_arrow_segments(session.visible_boxes(Slot.A))
-    assert (vel.points.shape if vel is not None else (0, 2, 3)) == arrows.shape
-    c = r.count()
+    np.testing.assert_array_equal(vel.points if vel is not None else np.zeros((0, 2, 3)), arrows)
+    head_arrows = scene_draw.velocity_arrow_segments(
+        scene_draw.filter_boxes(p.boxes, session.state.score_threshold, session.state.classes))
+    assert not (arrows.shape == head_arrows.shape and np.array_equal(arrows, head_arrows)), "the arrows changed"
+    th = session.state.score_threshold
+    assert session.panels.metrics.frame.content == summary_markdown(frame_summary(session.frame, read, th))
+    assert viewer_session.HEAD_VELOCITY_NOTE in session.panels.metrics.scene.content
+    assert viewer_session.HEAD_VELOCITY_NOTE in session.panels.metrics.seeds.content
     assert f"velocity: radar Doppler** ({c.decided} of {c.boxes} boxes read out" in session.status.content
     assert "velocity from radar Doppler" in session.status.content and "(cached)" in session.status.content
+
+    data, name = session.export_results()
+    d = json.loads(data)
+    rows = d["results"][session.frame.sample_token]
+    keep = scene_draw.filter_mask(p.boxes, th, session.state.classes)
+    assert name.endswith("_doppler.json") and len(rows) == int(keep.sum())
+    assert d["meta"]["radar_readout"] == {"boxes": int(keep.sum()), "decided": int(r.decided[keep].sum()),
+                                          "flipped": int(r.flipped[keep].sum())}
+    assert [row["velocity_source"] for row in rows] == [SOURCE_RADAR if k else SOURCE_MODEL for k in r.decided[keep]]
+    assert [row["heading_turned_by_radar"] for row in rows] == r.flipped[keep].tolist()
+    assert [row["velocity"][0] for row in rows] != [row["velocity"][0] for row in
+                                                    results_dict([(session.frame, replace(p, boxes=p.boxes.select(keep)))],
+                                                                 errors=False)["results"][session.frame.sample_token]]
+
     panel.velocity.value = "head"
     assert session.shown(Slot.A) is p and "velocity: radar Doppler" not in session.status.content
+    assert viewer_session.HEAD_VELOCITY_NOTE not in session.panels.metrics.scene.content
+    assert viewer_session.HEAD_VELOCITY_NOTE not in session.panels.metrics.seeds.content
+    d = json.loads(session.export_results()[0])
+    assert "radar_readout" not in d["meta"] and all("velocity_source" not in row
+                                                   for row in d["results"][session.frame.sample_token])
     panel.velocity.value = "radar Doppler"
     assert session.shown(Slot.A) is read, "kept, not read out again"
     panel.radar.value = False
@@ -365,7 +396,9 @@ def test_velocity_from_the_radar_doppler_reads_out_slot_a_without_a_model_run(se
     assert "velocity: radar Doppler" not in session.status.content
     panel.fusion.value = "lo"
     assert session.controller.wait_for_predictions(WAIT_S)
-    assert panel.velocity.disabled and "reads no radar" in panel.velocity.hint
+    assert not panel.velocity.disabled, "lo + radar read-out: a LiDAR + radar system, as eval runs it"
+    assert session.shown(Slot.A) is not session.controller.shown(Slot.A)
+    assert "lo + radar read-out: a LiDAR + radar system" in session.status.content
     panel.radar.value = True
     panel.fusion.value = "full"
     assert not panel.velocity.disabled and panel.velocity.value == "radar Doppler", "kept for when it applies"
