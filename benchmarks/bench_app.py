@@ -74,7 +74,7 @@ class PageTimes:
     text_ms: float  # the awaited text is in the page
     boxes_ms: float  # the frame that draws the new boxes is composited
     frames: int  # rAF frames from the click to that frame, both included
-    frame_ms: list  # their task durations (the long task around each, else the rAF callback's own time)
+    frame_ms: list[int]  # their task durations (the long task around each, else the rAF callback's own time)
     by_draws: bool  # that frame was found by its draw calls (else: the first frame after the text)
 
 
