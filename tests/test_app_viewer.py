@@ -532,6 +532,10 @@ def test_compare_highlights_one_sided_detections(session, server):
     assert session.counts["only_b"].segments == scene_draw.SEGMENTS_PER_BOX * n_b
     assert f"{n_a} only in A" in session.panels.compare.text.content
     assert session.panels.compare.image.visible and session.panels.compare.image.image.shape[2] == 3
+    assert "(A: velocity from radar Doppler)" not in session.panels.compare.text.content
+    session.panels.model.velocity.value = "radar Doppler"  # A's velocities read out: its line says so
+    assert "(A: velocity from radar Doppler)" in session.panels.compare.text.content
+    session.panels.model.velocity.value = "head"
     session.panels.compare.compare.value = False
     assert node(server, "/boxes/pred_b") is None and node(server, "/boxes/only_a") is None
 
