@@ -75,7 +75,7 @@ def test_item2_train_refuses_a_checkpoint_folder_without_state(dataset, tmp_path
     root, version = dataset
     run = tmp_path / "lo"
     shutil.copytree(ZOO_DIR / "lo", run)
-    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}  # seed<k>/ folders aside
     with pytest.raises(RunFolderError, match="holds a checkpoint .* --overwrite"):
         train(TrainConfig(**FAST), preset("tiny", "lo"), root, version, run)
     args = ["train", "--preset", "tiny", "--fusion", "lo", "--dataroot", str(root), "--epochs", "1", "--batch-size",
@@ -84,7 +84,7 @@ def test_item2_train_refuses_a_checkpoint_folder_without_state(dataset, tmp_path
     with caplog.at_level(logging.ERROR):
         assert main(args) == 2
     assert "--overwrite" in caplog.text
-    assert {p.name: p.read_bytes() for p in run.iterdir()} == before  # nothing touched
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # nothing touched
     assert main([*args, "--overwrite"]) == 0
     meta = json.loads((run / "model.json").read_text())
     assert meta["preset"] == "tiny" and meta["extra"]["val"]["epoch"] == 1

@@ -381,8 +381,12 @@ def test_committed_zoo_configs_load_as_centerhead_models_unchanged():
         saved = json.loads(path.read_text())["config"]
         if "head_kind" not in saved:
             legacy.append(saved)
-        else:
-            assert DetectorConfig.from_dict(saved).to_dict() == saved, path
+        else:  # what it said, plus any field added since at its default (a new model's default config)
+            written = DetectorConfig.from_dict(saved).to_dict()
+            within(saved, written, str(path))
+            added = {k for k in written.get("head") or {} if k not in (saved.get("head") or {})}
+            default_head = preset("lite", "full").to_dict()["head"]
+            assert {k: written["head"][k] for k in added} == {k: default_head[k] for k in added}, path
     for saved in legacy:
         assert "head_kind" not in saved and "trans_head" not in saved
         cfg = DetectorConfig.from_dict(saved)
