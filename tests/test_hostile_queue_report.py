@@ -167,6 +167,23 @@ def test_status_measures_and_estimates_each_run_and_says_whether_it_fits_the_bud
                "(cpu (Test CPU(R) @ 2GHz, 2 cores))" in line for line in lines)
 
 
+def test_a_pilots_pauses_are_taken_out_of_its_measured_cost(tmp_path):
+    # A pilot trains in runs/pilot/<name> and its pauses are recorded under its lock name, pilot-<name>.
+    queue = _queue_with_early_seed1_at_epoch_2(tmp_path, "pretrain lo 1\nearly 1\npilot px early 1 --epochs 2\n")
+    pilot = queue.runs[2]
+    folder = tmp_path / "runs" / "pilot" / "px"
+    folder.mkdir(parents=True)
+    (folder / "train.log").write_text(LOG)
+    plain = queue.run_status(pilot).measured.core_minutes
+    locks = tmp_path / "runs" / "locks"
+    locks.mkdir(exist_ok=True)
+    (locks / f"{pilot.name}.pauses").write_text(  # 20 s inside epoch 2, 2 threads: 40 core-s less
+        json.dumps({"event": "pause", "time": _unix("2026-01-01 10:02:30")}) + "\n"
+        + json.dumps({"event": "resume", "time": _unix("2026-01-01 10:02:50")}) + "\n")
+    assert pilot.name == "pilot-px"
+    assert queue.run_status(pilot).measured.core_minutes == pytest.approx(plain - 40 / 60)
+
+
 def test_status_says_which_runs_are_training_now(tmp_path):
     # A run in its first epoch has no finished epoch in its log yet: "training", never "not started".
     runs = tmp_path / "runs"

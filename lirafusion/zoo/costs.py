@@ -179,13 +179,16 @@ def measure_text(path: Path, text: str, pauses: list[tuple[float, float]] = ()) 
     return MeasuredLog(Path(path), tuple(epochs))
 
 
-def measure_run(run_dir: Path, locks: Path | None = None) -> MeasuredLog | None:
-    """A run folder's training log, measured (pauses from `locks`), None without a readable one (a warning)."""
+def measure_run(run_dir: Path, locks: Path | None = None, name: str | None = None) -> MeasuredLog | None:
+    """A run folder's training log, measured with the pauses `locks` records under the run's lock name `name`
+    (default: the folder's name, which is it for runs/<run>; a pilot's is `pilot-<name>`, a committed seed
+    folder's `<variant>-seed<k>`), None without a readable one (a warning)."""
     path = Path(run_dir) / RUN_LOG
     if not path.exists():
         return None
     try:
-        return measure_log(path, read_pauses(pauses_path(locks, Path(run_dir).name)) if locks is not None else [])
+        pauses = read_pauses(pauses_path(locks, name or Path(run_dir).name)) if locks is not None else []
+        return measure_log(path, pauses)
     except LiraFusionError as e:
         log.warning("%s; its cost is not measured", e)
         return None

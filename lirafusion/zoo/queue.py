@@ -717,7 +717,7 @@ class Queue:
             folders.append(Path(self.pilot_dir) / run.pilot.name if run.pilot else self.committed_dir(run.protocol))
         for d in folders:
             if (d / RUN_LOG).exists():
-                return costs.measure_run(d, _locks(self.runs_dir))
+                return costs.measure_run(d, _locks(self.runs_dir), run.name)  # its pauses are under its lock name
         return None
 
     def _figure(self, variant: variants.Variant) -> costs.StepCost | None:
@@ -763,11 +763,18 @@ class Queue:
         want = variant.config(self.preset)
         folders = [d for d in folders if _trains(d, want)]
         found = [c for d in folders if (d / RUN_LOG).exists()
-                 and (m := costs.measure_run(d, _locks(self.runs_dir))) is not None and (c := costs.step_cost(m))
-                 and c.device != "?"]
+                 and (m := costs.measure_run(d, _locks(self.runs_dir), self._lock_name(d))) is not None
+                 and (c := costs.step_cost(m)) and c.device != "?"]
         here = [c for c in found if c.device == _THIS_DEVICE]  # the same CPU first: another's steps cost otherwise
         self._own_figures[variant] = (here or found or [None])[0]
         return self._own_figures[variant]
+
+    def _lock_name(self, folder: Path) -> str | None:
+        """The lock name a run folder's pauses are recorded under: `pilot-<name>` for runs/pilot/<name>, the
+        folder's name for runs/<run>; None (the folder's name) elsewhere."""
+        if Path(folder).parent == Path(self.runs_dir) / "pilot":
+            return f"{PILOT_PREFIX}{Path(folder).name}"
+        return None
 
     def status(self) -> list[str]:
         """One line a run: where it stands and its core-minutes, measured and estimated; then the total left,
