@@ -21,6 +21,7 @@ from commands.args import (
     resolve_dataset,
 )
 from lirafusion.config import (
+    O1_FEATURE_SCALE,
     ONE_CYCLE_LR,
     PRESET_NAMES,
     FusionMode,
@@ -55,6 +56,9 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
     add_dataset_args(p, TRAIN_DATASET)
     p.add_argument("--velocity-weight", type=VELOCITY_WEIGHT, metavar="W",
                    help="the box loss's weight of vx and vy (default: the paper's 0.2)")
+    p.add_argument("--lidar-feature-scale", choices=["raw", "o1"], default=None,
+                   help="each voxel's x y z intensity dt as they are (raw, the paper's) or brought to order 1 (o1: "
+                        "x, y / 10 m, intensity / 10, dt in sweeps; the input-scale pilot, docs/design.md §1)")
     p.add_argument("--direction-classifier", action="store_true",
                    help="a CenterHead with a 2-bin direction classifier (SECOND's), against front/back flips of "
                         "the regressed yaw; not in the paper (docs/design.md §1, the direction pilot)")
@@ -114,7 +118,7 @@ def register(subparsers, common: argparse.ArgumentParser) -> None:
 ITEM_FLAGS = {"schedule": "schedule", "epochs": "epochs", "lr": "lr", "warm-up": "warmup_iters",
               "decay epochs": "decay_epochs", "beta1": "beta1", "GT paste": ("paste_epochs", "no_gt_paste"),
               "CBGS": "class_balanced", "batch per process": "batch_size", "velocity weight": "velocity_weight",
-              "direction classifier": "direction_classifier",
+              "direction classifier": "direction_classifier", "LiDAR feature scale": "lidar_feature_scale",
               "samples per epoch": "epoch_frames"}
 
 
@@ -191,6 +195,8 @@ def run(args: argparse.Namespace) -> int:
             raise BadInput(f"--lite-shape {args.lite_shape}: {e}") from None
     if args.velocity_weight is not None:
         det = det.with_velocity_weight(args.velocity_weight)
+    if args.lidar_feature_scale == "o1":
+        det = det.with_lidar_feature_scale(O1_FEATURE_SCALE)
     if args.direction_classifier:
         if det.head is None:
             raise BadInput("--direction-classifier is a CenterHead option; this run has a TransHead")

@@ -161,6 +161,9 @@ class LidarStreamConfig:
     backbone_out: tuple[int, int]
     backbone_layers: tuple[int, int]  # 3x3 convs after the first conv of each block
     backbone_strides: tuple[int, int]
+    # Each voxel's mean x y z intensity dt is multiplied by these before the sparse encoder (docs/design.md §1,
+    # the input-scale pilot). All ones: the raw values, as mmdet3d's HardSimpleVFE feeds them (every preset).
+    feature_scale: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         for name in ("stem_channels", "stage_channels", "sparse_out_channels", "backbone_out"):
@@ -168,6 +171,9 @@ class LidarStreamConfig:
         _check_int(self, "blocks_per_stage", 0, 16)
         _check_int(self, "backbone_layers", 0, 64)
         _check_int(self, "backbone_strides", 1, 16)
+        _check_float(self, "feature_scale", 0.0, 1e6, lo_open=True)
+        if len(self.feature_scale) != 5:
+            _fail(self, "feature_scale", self.feature_scale, "5 factors (x y z intensity dt)")
 
 
 @dataclass(frozen=True)
@@ -461,6 +467,10 @@ class DetectorConfig:
         assert head is not None
         return head.code_weights[8]
 
+    def with_lidar_feature_scale(self, scale: tuple[float, float, float, float, float]) -> "DetectorConfig":
+        """This config with each voxel's x y z intensity dt multiplied by `scale` (`train --lidar-feature-scale`)."""
+        return self.replace(lidar=dataclasses.replace(self.lidar, feature_scale=tuple(float(s) for s in scale)))
+
     def with_velocity_weight(self, weight: float) -> "DetectorConfig":
         """This config with vx and vy weighted `weight` in the box loss, either head (`train --velocity-weight`;
         docs/design.md §1 "Budgeted protocol" says why a pilot tried another weight than the paper's 0.2)."""
@@ -468,6 +478,13 @@ class DetectorConfig:
         assert head is not None
         weighted = dataclasses.replace(head, code_weights=(*head.code_weights[:8], weight, weight))
         return self.replace(**{"trans_head" if self.trans_head is not None else "head": weighted})
+
+
+# `train --lidar-feature-scale o1`: every voxel column to order 1 on bench (its mean |value| per voxel was
+# 14 m for x and y, 1.5 m for z, 14 for intensity and 0.09 s for dt): x, y in 10 m, z in m, intensity / 10, dt
+# in sweep periods (0.05 s). Raw, dt is 0.2 % of the input and its weights' effect grows ~300x slower under Adam
+# than x's (docs/design.md §1, the input-scale pilot).
+O1_FEATURE_SCALE = (0.1, 0.1, 1.0, 0.1, 20.0)
 
 
 # --- Paper numbers (docs/design.md §1; LiRaFusion `lidar_radar_lirafusion_futr3d.py`, `centerpoint_7.py`) ---

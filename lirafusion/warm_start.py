@@ -46,15 +46,18 @@ class WarmStart:
     padded: tuple[str, ...]  # "name (in a -> b)": the source's inputs copied, the new inputs zero
     new: tuple[str, ...]  # no tensor of that name, or one of another shape: fresh initialisation
     unused: tuple[str, ...]  # source tensors the model has no place for (e.g. the old head)
+    rescaled: tuple[str, ...] = ()  # copied tensors divided by a changed input scale (`_rescale_stem`)
 
     def to_json(self) -> dict:
-        return {"source": str(self.source), "source_preset": self.source_preset, "copied": len(self.copied),
-                "padded": list(self.padded), "new": list(self.new), "unused": len(self.unused)}
+        out = {"source": str(self.source), "source_preset": self.source_preset, "copied": len(self.copied),
+               "padded": list(self.padded), "new": list(self.new), "unused": len(self.unused)}
+        return {**out, "rescaled": list(self.rescaled)} if self.rescaled else out
 
     def log_lines(self) -> list[str]:
         lines = [f"init-from {self.source} ({self.source_preset}): {len(self.copied)} tensors copied, "
                  f"{len(self.padded)} zero-padded, {len(self.new)} new, {len(self.unused)} source tensors unused"]
         lines += [f"  zero-padded {p}" for p in self.padded]
+        lines += [f"  rescaled {r}" for r in self.rescaled]
         lines += [f"  new {n}" for n in self.new]
         lines += [f"  unused {u}" for u in self.unused]
         return lines
@@ -134,6 +137,24 @@ def _padded_into(own: torch.Tensor, src: torch.Tensor) -> bool:
     return same and src.shape[INPUT_DIM] < own.shape[INPUT_DIM]
 
 
+# The sparse encoder's first conv: the one tensor that reads the voxel features (x y z intensity dt first).
+STEM_WEIGHT = "sparse_encoder.conv_input.0.weight"
+
+
+def _rescale_stem(own: dict[str, torch.Tensor], trained: DetectorConfig, config: DetectorConfig,
+                  copied: list[str], padded: list[str]) -> list[str]:
+    """Where the source fed its voxel features at another scale (`LidarStreamConfig.feature_scale`), divide the
+    copied stem weights of those inputs by the ratio, so the first forward is the source's (in place); the
+    lines to log. What changes is how fast Adam moves each input's contribution: ~lr x the input's scale."""
+    ratio = [a / b for a, b in zip(trained.lidar.feature_scale, config.lidar.feature_scale)]
+    if all(r == 1.0 for r in ratio) or not any(n == STEM_WEIGHT or n.startswith(STEM_WEIGHT + " ") for n in copied + padded):
+        return []
+    w = own[STEM_WEIGHT]
+    w.narrow(INPUT_DIM, 0, len(ratio)).mul_(torch.tensor(ratio, dtype=w.dtype).view(1, -1, *([1] * (w.ndim - 2))))
+    return [f"{STEM_WEIGHT} (inputs x y z intensity dt rescaled by the feature scales' ratio "
+            f"{', '.join(f'{r:g}' for r in ratio)})"]
+
+
 @torch.no_grad()
 def warm_start(model: nn.Module, config: DetectorConfig, source: str | Path) -> WarmStart:
     """Copy the source's matching tensors into `model` (in place); see the module docstring."""
@@ -156,7 +177,8 @@ def warm_start(model: nn.Module, config: DetectorConfig, source: str | Path) -> 
         else:
             new.append(name if src is None else f"{name} {tuple(src.shape)} -> {tuple(tensor.shape)}")
     unused = tuple(sorted(set(tensors) - set(own)))
-    result = WarmStart(origin, trained.preset, tuple(copied), tuple(padded), tuple(new), unused)
+    rescaled = _rescale_stem(own, trained, config, copied, padded)
+    result = WarmStart(origin, trained.preset, tuple(copied), tuple(padded), tuple(new), unused, tuple(rescaled))
     for line in result.log_lines():
         log.info("%s", line)
     return result

@@ -388,7 +388,12 @@ def build_detector(config: DetectorConfig) -> LiRaFusionDetector:
     lc, rc, mode = config.lidar, config.radar, config.fusion.mode
     painter = None
     voxel_encoder: nn.Module
+    raw = all(s == 1.0 for s in lc.feature_scale)
+    scale = None if raw else lc.feature_scale
     if mode is FusionMode.PAINT:
+        if not raw:
+            raise ValueError("lidar.feature_scale is for the mean and joint voxel encoders; EZFusion-LR*'s painted "
+                             "columns keep the raw scale")
         # EZFusion-LR*: the mean voxel encoder over the painted columns (5 LiDAR + the radar canvas's C).
         pc = config.paint
         assert pc is not None  # DetectorConfig checks it
@@ -396,7 +401,7 @@ def build_detector(config: DetectorConfig) -> LiRaFusionDetector:
         painter = RadarPointPainter(pfn_paint, pc.pillar.voxel_size, config.input.point_range)
         voxel_encoder = MeanVoxelEncoder(painter.out_channels)
     else:
-        voxel_encoder = JointVoxelEncoder() if mode.early_fusion else MeanVoxelEncoder(len(LIDAR))
+        voxel_encoder = JointVoxelEncoder(scale) if mode.early_fusion else MeanVoxelEncoder(len(LIDAR), scale)
     sparse = SparseEncoder(
         voxel_encoder.out_channels, lidar_sparse_shape(config), lc.stem_channels, lc.stage_channels,
         lc.sparse_out_channels, lc.blocks_per_stage,

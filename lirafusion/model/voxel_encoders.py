@@ -25,6 +25,13 @@ def valid_point_mask(num_points: torch.Tensor, max_points: int) -> torch.Tensor:
     return torch.arange(max_points, device=num_points.device)[None, :] < num_points[:, None]
 
 
+def _column_scale(scale: tuple[float, ...], channels: int) -> torch.Tensor:
+    """(channels,) factors: `scale` on the first len(scale) columns, 1 on the rest."""
+    out = torch.ones(channels)
+    out[: len(scale)] = torch.tensor(scale, dtype=torch.float32)
+    return out
+
+
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean over the P axis of (V, P, C) `values` where (V, P) `mask`; 0 where a voxel has none."""
     m = mask.to(values.dtype).unsqueeze(-1)
@@ -37,9 +44,11 @@ class MeanVoxelEncoder(nn.Module):
     The LiDAR-only encoder (`lo`, `middle`): LIDAR columns x y z intensity dt.
     """
 
-    def __init__(self, num_features: int = len(LIDAR)):
+    def __init__(self, num_features: int = len(LIDAR), scale: tuple[float, ...] | None = None):
         super().__init__()
         self.num_features = num_features
+        # LidarStreamConfig.feature_scale on the first len(scale) columns (None: the raw means).
+        self.register_buffer("scale", None if scale is None else _column_scale(scale, num_features), persistent=False)
 
     @property
     def out_channels(self) -> int:
@@ -47,7 +56,8 @@ class MeanVoxelEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
         mask = valid_point_mask(num_points, points.shape[1])
-        return _masked_mean(points[..., : self.num_features], mask)
+        mean = _masked_mean(points[..., : self.num_features], mask)
+        return mean if self.scale is None else mean * self.scale.to(mean.dtype)
 
 
 class JointVoxelEncoder(nn.Module):
@@ -58,9 +68,12 @@ class JointVoxelEncoder(nn.Module):
     (the linear map has no bias, so zero in gives zero out).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, scale: tuple[float, ...] | None = None) -> None:
         super().__init__()
         self.radar_proj = nn.Linear(len(RADAR_VOXEL_FEATURES), len(RADAR_VOXEL_FEATURES), bias=False)
+        # LidarStreamConfig.feature_scale on the x y z intensity dt columns (the first five); radar's as they are.
+        self.register_buffer("scale", None if scale is None else _column_scale(scale, JOINT_VOXEL_FEATURES),
+                             persistent=False)
         nn.init.normal_(self.radar_proj.weight, mean=0.0, std=RADAR_PROJ_INIT_STD)
 
     @property
@@ -77,4 +90,5 @@ class JointVoxelEncoder(nn.Module):
         xyz = _masked_mean(FUSED.cols(points, "x", "y", "z"), valid)
         lidar = _masked_mean(FUSED.cols(points, "intensity", "dt"), is_lidar)
         radar = self.radar_proj(_masked_mean(FUSED.cols(points, *RADAR_VOXEL_FEATURES), is_radar))
-        return torch.cat([xyz, lidar, radar], dim=1)
+        out = torch.cat([xyz, lidar, radar], dim=1)
+        return out if self.scale is None else out * self.scale.to(out.dtype)

@@ -1252,6 +1252,12 @@ PILOT_QUESTIONS: tuple[PilotQuestion, ...] = (
         "not in the paper), beside the zoo's lo seed 0: whether it takes out the sin/cos regression's front/back "
         "flips. Δ: pilot − zoo."),
         ("dir_lo",), "lo", (CAR_AOE, CORE_MINUTES), "lo"),
+    PilotQuestion("input_scale", "the voxel features' scale", (
+        "lo fine-tuned from seed 0's lo pretrain with each voxel's x y z intensity dt brought to order 1 (x, y / 10 m, "
+        "intensity / 10, dt in sweeps; the stem's copied weights divided to match, so it starts as lo), beside the "
+        "zoo's lo seed 0 (raw features, as the paper's): whether a visible dt lets the LiDAR model learn motion. "
+        "Δ: pilot − zoo."),
+        ("o1_lo",), "lo", (CAR_MAVE, CAR_AOE), "lo"),
 )
 SCRATCH_PILOT = "scratch_full_cs"
 SCRATCH_COLUMNS = PILOT_COLUMNS[:2]  # NDS, mAP

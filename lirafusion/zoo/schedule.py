@@ -152,6 +152,7 @@ class Recipe:
     grad_clip: float
     epoch_frames: int | None = None  # samples an epoch draws from its (CBGS: resampled) order; None: all
     direction_classifier: bool = False  # a CenterHead's 2-bin direction classifier (no official config has one)
+    feature_scale: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)  # the voxel features' scale (official: raw)
 
     def items(self) -> tuple[tuple[str, str], ...]:
         """(item, value) in the order `--print-recipe` and the design table show them; n/a items left out."""
@@ -177,6 +178,8 @@ class Recipe:
         rows.append(("velocity weight", f"{self.velocity_weight:g}"))
         if self.direction_classifier:
             rows.append(("direction classifier", "yes"))
+        if any(s != 1.0 for s in self.feature_scale):
+            rows.append(("LiDAR feature scale", " ".join(f"{s:g}" for s in self.feature_scale)))
         rows += [("batch per process", str(self.batch_per_process)), ("weight decay", f"{self.weight_decay:g}"),
                  ("grad clip", f"{self.grad_clip:g}")]
         return tuple(rows)
@@ -266,7 +269,7 @@ def recipe_of(cfg: TrainConfig, config: DetectorConfig) -> Recipe:
                   cfg.paste_radar and config.fusion.mode.uses_radar and paste_off < cfg.epochs,
                   cfg.class_balanced, config.lidar.voxel.max_points_per_voxel, attention, config.velocity_weight,
                   cfg.batch_size, cfg.weight_decay, cfg.grad_clip, cfg.epoch_frames,
-                  config.head is not None and config.head.direction_classifier)
+                  config.head is not None and config.head.direction_classifier, config.lidar.feature_scale)
 
 
 @dataclass(frozen=True)
@@ -550,6 +553,9 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
     # full_cs at seed 0, most of it front/back flips of the sin/cos regression. lo's control with the classifier
     # added, read against the zoo's lo seed 0: what a 2-bin classifier buys in AOE, NDS and cost.
     PilotLine("dir_lo", "lo", 0, "--direction-classifier", "centerpoint_7"),
+    # The input scale: raw, dt is 0.2 % of the voxel features and moving objects are predicted far too slow;
+    # lo's control with every column brought to order 1 (the stem rescaled at the warm start), against lo seed 0.
+    PilotLine("o1_lo", "lo", 0, "--lidar-feature-scale o1", "centerpoint_7"),
     # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
     # beside its fine-tuned twin in assets/RESULTS.md; last, after the seeds the must-show needs.
     PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
