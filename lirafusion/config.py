@@ -480,10 +480,9 @@ class DetectorConfig:
         return self.replace(**{"trans_head" if self.trans_head is not None else "head": weighted})
 
 
-# `train --lidar-feature-scale o1`: every voxel column to order 1 on bench (its mean |value| per voxel was
-# 14 m for x and y, 1.5 m for z, 14 for intensity and 0.09 s for dt): x, y in 10 m, z in m, intensity / 10, dt
-# in sweep periods (0.05 s). Raw, dt is 0.2 % of the input and its weights' effect grows ~300x slower under Adam
-# than x's (docs/design.md §1, the input-scale pilot).
+# `train --lidar-feature-scale o1`: every voxel column to order 1 on bench: x, y in 10 m, z in m, intensity / 10,
+# dt in sweep periods (0.05 s). Raw, dt is 0.2 % of what the stem reads (`benchmarks/voxel_features.py`;
+# docs/design.md §1, the input-scale pilot).
 O1_FEATURE_SCALE = (0.1, 0.1, 1.0, 0.1, 20.0)
 
 
