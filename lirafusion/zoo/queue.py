@@ -69,6 +69,11 @@ PILOT_DIR = REPO / "assets" / "pilot"  # each pilot's record, committed (runs/pi
 CONVERGENCE_DIR = schedule.CONVERGENCE_DIR  # the study's committed curves and logs, one folder a variant
 PILOT_RECORD = "pilot.json"  # in a pilot's committed folder: its line (variant, seed, flags)
 PILOT_PREFIX = "pilot-"  # a pilot's lock and log name: pilot-<name>
+
+
+def pilot_lock_name(name: str) -> str:
+    """The lock (and pause record, log) name of the pilot `name`: runs/locks/pilot-<name>.*"""
+    return f"{PILOT_PREFIX}{name}"
 LOG_GZIP_BYTES = 1 << 20  # a pilot's train.log over this is committed gzipped (one line a step)
 BUDGET_CORE_HOURS = 20.0  # the whole campaign's budget (docs/design.md §1 "Budgeted protocol")
 POLL_S = 5.0
@@ -113,7 +118,7 @@ class QueuedRun:
     @property
     def name(self) -> str:
         """Its lock and log name (unique in a queue): the protocol run's folder name, `pilot-<name>` for a pilot."""
-        return f"{PILOT_PREFIX}{self.pilot.name}" if self.pilot else self.protocol.name
+        return pilot_lock_name(self.pilot.name) if self.pilot else self.protocol.name
 
     @property
     def folder(self) -> str:
@@ -773,7 +778,7 @@ class Queue:
         """The lock name a run folder's pauses are recorded under: `pilot-<name>` for runs/pilot/<name>, the
         folder's name for runs/<run>; None (the folder's name) elsewhere."""
         if Path(folder).parent == Path(self.runs_dir) / "pilot":
-            return f"{PILOT_PREFIX}{Path(folder).name}"
+            return pilot_lock_name(Path(folder).name)
         return None
 
     def status(self) -> list[str]:

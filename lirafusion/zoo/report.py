@@ -1406,7 +1406,7 @@ def read_training_log(folder: Path, locks: Path | None, name: str) -> costs.Meas
     """A pilot's committed training log (train.log, or train.log.gz when the queue gzipped it), measured by
     `costs.measure_log` with the pauses `locks` still records for it (None: none taken out); None without a log.
     A damaged log is a DataFileError naming it."""
-    pauses = [] if locks is None else costs.read_pauses(costs.pauses_path(locks, f"{queue.PILOT_PREFIX}{name}"))
+    pauses = [] if locks is None else costs.read_pauses(costs.pauses_path(locks, queue.pilot_lock_name(name)))
     plain, packed = folder / RUN_LOG, folder / (RUN_LOG + ".gz")
     if plain.exists():
         return costs.measure_log(plain, pauses)
@@ -1447,7 +1447,7 @@ def _pilot_record(line: schedule.PilotLine, pilot_dir: Path, columns: tuple[Pilo
     if measured is not None and measured.epochs:
         rec["log"] = _shown(measured.path)
         rec["values"]["core_min"] = sum(e.train_s * e.threads for e in measured.epochs) / 60
-        rec["pauses_taken_out"] = locks is not None and (costs.pauses_path(locks, f"{queue.PILOT_PREFIX}{line.name}")
+        rec["pauses_taken_out"] = locks is not None and (costs.pauses_path(locks, queue.pilot_lock_name(line.name))
                                                          .exists())
     if curve:
         rec["curve"] = _curve(folder, measured)
