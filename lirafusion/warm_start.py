@@ -142,12 +142,13 @@ STEM_WEIGHT = "sparse_encoder.conv_input.0.weight"
 
 
 def _rescale_stem(own: dict[str, torch.Tensor], trained: DetectorConfig, config: DetectorConfig,
-                  copied: list[str], padded: list[str]) -> list[str]:
+                  filled: set[str]) -> list[str]:
     """Where the source fed its voxel features at another scale (`LidarStreamConfig.feature_scale`), divide the
     copied stem weights of those inputs by the ratio, so the first forward is the source's (in place); the
-    lines to log. What changes is how fast Adam moves each input's contribution: ~lr x the input's scale."""
+    lines to log. `filled`: the tensors copied or padded from the source. What changes is how fast Adam moves
+    each input's contribution: ~lr x the input's scale."""
     ratio = [a / b for a, b in zip(trained.lidar.feature_scale, config.lidar.feature_scale)]
-    if all(r == 1.0 for r in ratio) or not any(n == STEM_WEIGHT or n.startswith(STEM_WEIGHT + " ") for n in copied + padded):
+    if all(r == 1.0 for r in ratio) or STEM_WEIGHT not in filled:
         return []
     w = own[STEM_WEIGHT]
     w.narrow(INPUT_DIM, 0, len(ratio)).mul_(torch.tensor(ratio, dtype=w.dtype).view(1, -1, *([1] * (w.ndim - 2))))
@@ -164,20 +165,23 @@ def warm_start(model: nn.Module, config: DetectorConfig, source: str | Path) -> 
     if bad:
         raise CheckpointError(f"--init-from {origin}: weights hold NaN/Inf values: {', '.join(bad[:6])}")
     copied, padded, new = [], [], []
+    filled: set[str] = set()  # the names copied or padded (`padded` holds them with their shapes)
     own = model.state_dict()
     for name, tensor in own.items():
         src = tensors.get(name)
         if src is not None and src.shape == tensor.shape and src.dtype == tensor.dtype:
             tensor.copy_(src)
             copied.append(name)
+            filled.add(name)
         elif src is not None and _padded_into(tensor, src):
             tensor.zero_()
             tensor.narrow(INPUT_DIM, 0, src.shape[INPUT_DIM]).copy_(src)
             padded.append(f"{name} (in {src.shape[INPUT_DIM]} -> {tensor.shape[INPUT_DIM]})")
+            filled.add(name)
         else:
             new.append(name if src is None else f"{name} {tuple(src.shape)} -> {tuple(tensor.shape)}")
     unused = tuple(sorted(set(tensors) - set(own)))
-    rescaled = _rescale_stem(own, trained, config, copied, padded)
+    rescaled = _rescale_stem(own, trained, config, filled)
     result = WarmStart(origin, trained.preset, tuple(copied), tuple(padded), tuple(new), unused, tuple(rescaled))
     for line in result.log_lines():
         log.info("%s", line)
