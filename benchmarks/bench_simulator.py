@@ -273,28 +273,33 @@ def _stages(seconds: float, scenes: int, wrapped: bool = True) -> None:
                                                                    "first query) and cast"}.get(up, "Embree, other casts"))
     # _cast_one(self, scene, rays, dirs, t_best, tri_best, cos, from_static, is_static, ...)
     timer.wrap(caster, "_cast_one", lambda a, up: "static hits: keeping the nearer" if a[8] else "agents' hits: keeping the nearer")
-    timer.wrap(mesh_cast, "_scene", "agents' scene: triangles handed to Embree")
-    timer.wrap(caster, "_on_height_field", "height field (fixed-point steps)")
-    timer.wrap(caster, "static_clearance", "body rays' closest-point query")
-    timer.wrap(caster, "cast", "the caster's bookkeeping (ground plane, materials, range)")
-    timer.wrap(world.GroundMap, "lookup", "ground material lookup")
-    timer.wrap(lid, "_rays_reaching", "rays reaching the agents")
-    timer.wrap(lid, "_static_rays", "body rays left out of the static cast")
-    timer.wrap(lid, "returns", "returns() (detection, noise, rain, points)")
-    timer.wrap(lid, "sweep_rolling", "LiDAR sweep's own bookkeeping (rays, frames, motion)")
-    timer.wrap(sim_cls, "_agent_meshes", "agent meshes posed per sweep")
-    timer.wrap(sim_cls, "_column_poses", "column poses (rolling shutter)")
-    timer.wrap(agents.AgentSet, "states_at", "agent states")
-    timer.wrap(sim_cls, "_on_ground_all", "agent states")
-    for name, label in (("object_targets_batch", "radar: object targets"), ("static_targets_batch", "radar: static targets"),
-                        ("ghost_targets_batch", "radar: ghost targets"), ("clutter_targets", "radar: road clutter")):
-        timer.wrap(scenes_mod, name, label)
-    timer.wrap(rad, "draws", "radar: random draws")
-    timer.wrap(radar, "segments_blocked_batch", "radar: occlusion pairs")
-    timer.wrap(rad, "sweep_batch", "radar: detection, cells, points")
-    timer.wrap(sim_cls, "_radar_sweeps", "radar: views and target lists")
-    timer.wrap(sim_cls, "_visibility", "keyframes: visibility probes")
-    timer.wrap(sim_cls, "annotations", "annotations")
+    stages = (  # (owner, function, stage): each function's own time goes to its stage
+        (mesh_cast, "_scene", "agents' scene: triangles handed to Embree"),
+        (caster, "_on_height_field", "height field (fixed-point steps)"),
+        (caster, "static_clearance", "body rays' closest-point query"),
+        (caster, "cast", "the caster's bookkeeping (ground plane, materials, range)"),
+        (world.GroundMap, "lookup", "ground material lookup"),
+        (lid, "_rays_reaching", "rays reaching the agents"),
+        (lid, "_static_rays", "body rays left out of the static cast"),
+        (lid, "returns", "returns() (detection, noise, rain, points)"),
+        (lid, "sweep_rolling", "LiDAR sweep's own bookkeeping (rays, frames, motion)"),
+        (sim_cls, "_agent_meshes", "agent meshes posed per sweep"),
+        (sim_cls, "_column_poses", "column poses (rolling shutter)"),
+        (agents.AgentSet, "states_at", "agent states"),
+        (sim_cls, "_on_ground_all", "agent states"),
+        (scenes_mod, "object_targets_batch", "radar: object targets"),
+        (scenes_mod, "static_targets_batch", "radar: static targets"),
+        (scenes_mod, "ghost_targets_batch", "radar: ghost targets"),
+        (scenes_mod, "clutter_targets", "radar: road clutter"),
+        (rad, "draws", "radar: random draws"),
+        (radar, "segments_blocked_batch", "radar: occlusion pairs"),
+        (rad, "sweep_batch", "radar: detection, cells, points"),
+        (sim_cls, "_radar_sweeps", "radar: views and target lists"),
+        (sim_cls, "_visibility", "keyframes: visibility probes"),
+        (sim_cls, "annotations", "annotations"),
+    )
+    for owner, name, label in stages:
+        timer.wrap(owner, name, label)
     total, n_lidar, n_radar = 0.0, 0, 0
     digest = hashlib.sha256()
     try:
