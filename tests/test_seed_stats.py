@@ -86,8 +86,16 @@ def test_claim_with_a_margin_is_about_the_gap_beyond_it():
     assert claim("full_cs", "lo", full, lo, margin=0.02).verdict is Verdict.HOLDS
     c = claim("full_cs", "lo", full, lo, margin=0.045)
     assert c.verdict is Verdict.NOT_SEPARABLE and c.sentence.startswith("full_cs > lo by ≥ 4.50 NDS points: +5.00 ± 1.50")
-    assert "difference − 4.50 0.50 ≤ combined spread 1.50" in c.sentence
-    assert claim("full_cs", "lo", full, lo, margin=0.08).verdict is Verdict.REVERSED
+    assert ("difference − 4.50 = 0.50 ≤ combined spread 1.50; the difference itself is ≥ 4.50 and separable "
+            "from none (5.00 > 1.50)") in c.sentence
+    c = claim("full_cs", "lo", full, lo, margin=0.08)
+    assert c.verdict is Verdict.REVERSED
+    assert "the difference itself is < 8.00 and separable from none (5.00 > 1.50)" in c.sentence
+    # A gap within the spread is not separable from none either way.
+    c = claim("full_cs", "lo", Spread.of([0.33, 0.36, 0.30]), lo, margin=0.02)
+    assert c.verdict is Verdict.NOT_SEPARABLE
+    assert "the difference itself is ≥ 2.00 and not separable from none (3.00 ≤ 3.50)" in c.sentence
+    assert "the difference itself" not in claim("full_cs", "lo", full, lo).sentence  # no margin: one reading
 
 
 def test_cells_in_the_papers_percent():

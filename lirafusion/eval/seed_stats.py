@@ -104,15 +104,22 @@ def claim(a_name: str, b_name: str, a: Spread | None, b: Spread | None, unit: st
         return Claim(Verdict.ONE_SEED, f"{title}: {diff:+.{digits}f} {unit}, not separable here (1 seed)")
     c *= scale
     stated = f"{title}: {diff:+.{digits}f} ± {c:.{digits}f} {unit}"
-    excess = diff - scale * margin  # what the claim is about: the difference beyond the margin
-    what = "difference" if not margin else f"difference − {scale * margin:.{digits}f}"
+    m = scale * margin
+    excess = diff - m  # what the claim is about: the difference beyond the margin
+    what = "difference" if not margin else f"difference − {m:.{digits}f} ="
+    # With a margin the verdict asks for the excess over it to clear the spread; the weaker reading (the
+    # difference reaches the margin and is itself separable from none, issue 23's must-show test) is said too.
+    plain = "" if not margin else (
+        f"; the difference itself is {'≥' if diff >= m else '<'} {m:.{digits}f} and "
+        + (f"separable from none ({abs(diff):.{digits}f} > {c:.{digits}f})" if abs(diff) > c
+           else f"not separable from none ({abs(diff):.{digits}f} ≤ {c:.{digits}f})"))
     if separable(a, b, margin):
         if excess > 0:
             return Claim(Verdict.HOLDS, f"{stated} (holds)")
         return Claim(Verdict.REVERSED, f"{stated}, does not hold: separably the other way "
-                                       f"({what} {excess:+.{digits}f}, combined spread {c:.{digits}f})")
+                                       f"({what} {excess:+.{digits}f}, combined spread {c:.{digits}f}{plain})")
     return Claim(Verdict.NOT_SEPARABLE, f"{stated}, not separable here ({what} {abs(excess):.{digits}f} ≤ combined "
-                                        f"spread {c:.{digits}f})")
+                                        f"spread {c:.{digits}f}{plain})")
 
 
 def format_spread(s: Spread | None, scale: float = 100.0, digits: int = 2, count: bool = True) -> str:

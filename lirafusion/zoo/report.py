@@ -582,7 +582,8 @@ COMBINED_SPREAD_RULE = ("An ordering a > b holds only when both have at least tw
                         "means exceeds the combined spread, std_a + std_b (each the sample standard deviation over "
                         "that variant's seeds, ddof = 1): `lirafusion/eval/seed_stats.py`, `separable`. ± after a "
                         "difference is that combined spread. A claim with a margin (by ≥ m points) holds when "
-                        "the difference minus the margin exceeds it. A variant with one seed is \"not separable here "
+                        "the difference minus the margin exceeds it; its sentence also says whether the difference reaches "
+                        "the margin and is itself separable from none, the weaker reading. A variant with one seed is \"not separable here "
                         "(1 seed)\", one without a checkpoint \"not trained\": never a claim.")
 
 
