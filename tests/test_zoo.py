@@ -149,7 +149,7 @@ def test_detect_default_checkpoint_goes_by_its_order_and_the_identity_rule(tmp_p
     from lirafusion.model.detector import build_detector
     from lirafusion.zoo.store import NoZooCheckpoint, default_checkpoint, default_order
 
-    assert [v.name for v in default_order(True)] == ["full_cs", "middle_cs", "middle_cc", "full_cc", "early", "lo"]
+    assert [v.name for v in default_order(True)] == ["full_cs", "middle_cs", "full_cc", "middle_cc", "early", "lo"]
     assert [v.name for v in default_order(False)] == ["lo", "early", "middle_cc", "full_cc", "middle_cs", "full_cs"]
     with pytest.raises(NoZooCheckpoint, match="no --checkpoint given and no zoo checkpoint"):
         default_checkpoint(tmp_path, with_radar=True)

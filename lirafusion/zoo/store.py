@@ -188,12 +188,13 @@ def seed_checkpoints(variant: Variant, preset_name: str, zoo: Path = ZOO_DIR,
     return tuple(out)
 
 
-# `detect`'s choice when no --checkpoint is given, the first committed of these, ordered by the seed-0 zoo's
-# bench val NDS (assets/RESULTS.md). With radar, full_cs first: the middle and full variants lie within 0.6 NDS
-# on one seed (middle_cs 0.456, middle_cc 0.451, full_cc 0.450, full_cs 0.450), and full_cs has the best car AP
-# and mAVE of them; then early 0.437, lo 0.427. Without radar, lo (0.427) and then the radar models by their
-# NDS fed no radar (early 0.420, middle_cc 0.415, full_cc 0.411, middle_cs 0.411, full_cs 0.399).
-DEFAULT_ORDER_WITH_RADAR: tuple[str, ...] = ("full_cs", "middle_cs", "middle_cc", "full_cc", "early", "lo")
+# `detect`'s choice when no --checkpoint is given, the first committed of these, ordered by the zoo's bench val
+# NDS, the mean over its three training seeds (assets/RESULTS.md). With radar: full_cs 0.454, middle_cs 0.453,
+# full_cc 0.451, middle_cc 0.447, early 0.438, lo 0.426; the four middle and full variants are not separable
+# (std 0.011-0.015 each), and full_cs, the paper's LiRaFusion, has the best mean. Without radar, lo and then
+# the radar models by their mean NDS fed no radar (early 0.421, middle_cc 0.416, full_cc 0.414, middle_cs 0.412,
+# full_cs 0.403).
+DEFAULT_ORDER_WITH_RADAR: tuple[str, ...] = ("full_cs", "middle_cs", "full_cc", "middle_cc", "early", "lo")
 DEFAULT_ORDER_LIDAR_ONLY: tuple[str, ...] = ("lo", "early", "middle_cc", "full_cc", "middle_cs", "full_cs")
 
 
