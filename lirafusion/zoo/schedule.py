@@ -559,7 +559,7 @@ PILOT_RUNS: tuple[PilotLine, ...] = (
     # The check (issue 23 §2): full_cs from scratch for the pretrain's and the fine-tune's epochs together,
     # beside its fine-tuned twin in assets/RESULTS.md; after the seeds the must-show needs, and before the
     # TransHead seed and the dropout run: its 16 epochs are the longest run, and the two parallel slots end
-    # together only when it starts early (≈ 17 min of wall sooner than last).
+    # together only when it starts early (~17 min of wall sooner than last, by the queue's step estimates).
     PilotLine("scratch_full_cs", PRETRAIN_NAME, 0,
               f"--fusion full --epochs {_SCRATCH_EPOCHS} --decay-epochs {_SCRATCH_EPOCHS - 1} "
               f"--paste-epochs {_SCRATCH_EPOCHS - 1}", "full_cc-seed2"),
