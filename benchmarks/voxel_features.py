@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from lirafusion.config import O1_FEATURE_SCALE, preset  # noqa: E402
 from lirafusion.data.schema import LIDAR  # noqa: E402
-from lirafusion.model.voxel_encoders import MeanVoxelEncoder  # noqa: E402
+from lirafusion.model.voxel_encoders import MeanVoxelEncoder, valid_point_mask  # noqa: E402
 from lirafusion.model.voxelize import voxelize  # noqa: E402
 
 log = logging.getLogger("voxel_features")
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         pts = torch.from_numpy(frames.frame(token).lidar)
         v = voxelize(pts, voxel.voxel_size, cfg.input.point_range, voxel.max_points_per_voxel, voxel.max_voxels_test)
         feats.append(encoder(v.points, v.num_points))
-        valid = torch.arange(v.points.shape[1])[None] < v.num_points[:, None]
+        valid = valid_point_mask(v.num_points, v.points.shape[1])
         dt = v.points[..., LIDAR.index("dt")]
         mixed.append(torch.where(valid, dt, np.inf).amin(1) != torch.where(valid, dt, -np.inf).amax(1))
         dropped += int(v.dropped_lidar_points)

@@ -69,16 +69,16 @@ PILOT_DIR = REPO / "assets" / "pilot"  # each pilot's record, committed (runs/pi
 CONVERGENCE_DIR = schedule.CONVERGENCE_DIR  # the study's committed curves and logs, one folder a variant
 PILOT_RECORD = "pilot.json"  # in a pilot's committed folder: its line (variant, seed, flags)
 PILOT_PREFIX = "pilot-"  # a pilot's lock and log name: pilot-<name>
-
-
-def pilot_lock_name(name: str) -> str:
-    """The lock (and pause record, log) name of the pilot `name`: runs/locks/pilot-<name>.*"""
-    return f"{PILOT_PREFIX}{name}"
 LOG_GZIP_BYTES = 1 << 20  # a pilot's train.log over this is committed gzipped (one line a step)
 BUDGET_CORE_HOURS = 20.0  # the whole campaign's budget (docs/design.md §1 "Budgeted protocol")
 POLL_S = 5.0
 _PILOT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _LINES = ("`pretrain lo <seed>`, `<variant> <seed>` or `pilot <name> <variant|lo-pretrain> <seed> [train flags]`")
+
+
+def pilot_lock_name(name: str) -> str:
+    """The lock (and pause record, log) name of the pilot `name`: runs/locks/pilot-<name>.*"""
+    return f"{PILOT_PREFIX}{name}"
 
 
 @dataclass(frozen=True)
